@@ -1,0 +1,41 @@
+"""The fixed set of unit directions that sample every ellipsoid's surface (paper Sec. 3.1).
+
+The paper samples 872 points "uniformly distributed" on each ellipsoid in advance; we take the
+Fibonacci (golden-angle) lattice, which is deterministic, has no poles or seams, and is
+near-uniform for any count (every point's Voronoi cell has almost the same area).
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+
+import numpy as np
+import torch
+
+__all__ = ["N_SURFACE_SAMPLES", "sphere_directions"]
+
+N_SURFACE_SAMPLES = 872
+
+
+@functools.lru_cache(maxsize=8)
+def _fibonacci(n: int) -> np.ndarray:
+    k = np.arange(n, dtype=np.float64)
+    z = 1.0 - (2.0 * k + 1.0) / n
+    rho = np.sqrt(np.clip(1.0 - z * z, 0.0, None))
+    phi = k * math.pi * (3.0 - math.sqrt(5.0))
+    pts = np.stack((rho * np.cos(phi), rho * np.sin(phi), z), -1)
+    pts.setflags(write=False)
+    return pts
+
+
+def sphere_directions(
+    n: int = N_SURFACE_SAMPLES,
+    *,
+    dtype: torch.dtype = torch.float32,
+    device: torch.device | str | None = None,
+) -> torch.Tensor:
+    """(n, 3) unit vectors, near-uniform on the sphere; the same for every call with the same n."""
+    if n < 1:
+        raise ValueError(f"sphere_directions: n must be a positive count, got {n}")
+    return torch.as_tensor(_fibonacci(int(n)).copy(), dtype=dtype, device=device)

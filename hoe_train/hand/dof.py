@@ -1,0 +1,154 @@
+"""Joint parameterisations for the sampler: the Euler form vartheta (paper Sec. 3.2).
+
+``vartheta`` (B, 3 + n) holds the hand root's rotation as intrinsic XYZ Euler angles [rad]
+followed by n local hinge angles [rad], n = 45 (three hinges x, y, z per joint: twist, flexion,
+spread) or n = 20 (the anatomical form: flexion on all 15 joints, spread on the four finger MCPs
+and the thumb CMC). So ``|vartheta|`` is 48 or 23 as in the paper. A joint's rotation relative to
+its rest orientation is ``Rx(e_x) @ Ry(e_y) @ Rz(e_z)`` with the absent hinges at zero, the same
+order as the hinges in series of the generated URDF.
+
+``theta -> vartheta`` is exact for 45 DoF (away from gimbal lock, |e_y| = pi/2); for 20 DoF it
+projects: the twist and the spread where there is none are dropped, and with ``clamp=True`` the
+angles are clipped to the anatomical limits. ``vartheta -> theta`` is exact for both.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from typing import NamedTuple
+
+import numpy as np
+import torch
+
+from ..geometry.rotations import (
+    axis_angle_to_matrix,
+    euler_xyz_to_matrix,
+    matrix_to_axis_angle,
+    matrix_to_euler_xyz,
+)
+from .topology import LINK_NAMES, MCP_LINKS, N_LINKS
+
+__all__ = [
+    "Hinge",
+    "hinges",
+    "joint_limits",
+    "vartheta_dim",
+    "vartheta_to_theta",
+    "theta_to_vartheta",
+    "clamp_vartheta",
+    "ROOT_HINGES",
+]
+
+AXES = "xyz"
+
+
+class Hinge(NamedTuple):
+    """One revolute DoF: on ``link`` about its local ``axis`` (0 x, 1 y, 2 z), limits [rad]."""
+
+    name: str
+    link: int
+    axis: int
+    lower: float
+    upper: float
+
+
+# Anatomical limits [rad] of the 20-DoF form: (flexion lower, upper), (spread lower, upper).
+# Positive flexion curls towards the palm; positive spread turns towards the thumb side.
+_FINGER_LIMITS = {
+    1: ((-0.35, 1.60), (-0.35, 0.35)),  # MCP
+    2: ((-0.10, 1.90), None),  # PIP
+    3: ((-0.20, 1.40), None),  # DIP
+}
+_THUMB_LIMITS = {
+    1: ((-0.60, 1.00), (-0.60, 0.80)),  # CMC
+    2: ((-0.30, 1.00), None),  # MCP
+    3: ((-0.35, 1.40), None),  # IP
+}
+
+ROOT_HINGES: tuple[Hinge, ...] = tuple(
+    Hinge(f"root_r{a}", 0, i, -math.pi, math.pi) for i, a in enumerate(AXES)
+)
+
+
+@functools.lru_cache(maxsize=2)
+def hinges(dof: int) -> tuple[Hinge, ...]:
+    """The local hinges of the ``dof``-form (20 or 45), ordered by link then axis."""
+    _check_dof(dof)
+    out = []
+    for link in range(1, N_LINKS):
+        seg = (link - 1) % 3 + 1
+        limits = (_THUMB_LIMITS if link >= 13 else _FINGER_LIMITS)[seg]
+        name = LINK_NAMES[link]
+        if dof == 45:
+            out += [Hinge(f"{name}_r{a}", link, i, -math.pi, math.pi) for i, a in enumerate(AXES)]
+            continue
+        out.append(Hinge(f"{name}_ry", link, 1, *limits[0]))
+        if link in MCP_LINKS:
+            out.append(Hinge(f"{name}_rz", link, 2, *limits[1]))
+    return tuple(out)
+
+
+def _check_dof(dof: int) -> None:
+    if dof not in (20, 45):
+        raise ValueError(f"dof must be 20 (anatomical) or 45 (three hinges per joint), got {dof}")
+
+
+def vartheta_dim(dof: int) -> int:
+    """``|vartheta|`` = 3 root angles + ``dof`` local hinges (23 or 48)."""
+    _check_dof(dof)
+    return 3 + dof
+
+
+def joint_limits(dof: int, *, dtype=torch.float32, device=None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Lower and upper limits (3 + dof,) [rad] of vartheta; the root is limited only to [-pi, pi]."""
+    hs = ROOT_HINGES + hinges(dof)
+    lo = torch.tensor([h.lower for h in hs], dtype=dtype, device=device)
+    hi = torch.tensor([h.upper for h in hs], dtype=dtype, device=device)
+    return lo, hi
+
+
+@functools.lru_cache(maxsize=2)
+def _index(dof: int) -> tuple[np.ndarray, np.ndarray]:
+    hs = hinges(dof)
+    return np.array([h.link for h in hs]), np.array([h.axis for h in hs])
+
+
+def _check_vartheta(vartheta: torch.Tensor, dof: int) -> None:
+    if vartheta.ndim != 2 or vartheta.shape[1] != vartheta_dim(dof):
+        raise ValueError(
+            f"vartheta must have shape (B, {vartheta_dim(dof)}) for dof={dof}, "
+            f"got {tuple(vartheta.shape)}"
+        )
+
+
+def vartheta_to_theta(vartheta: torch.Tensor, dof: int) -> torch.Tensor:
+    """vartheta (B, 3 + dof) [rad] -> theta (B, 16, 3) axis-angle [rad] (exact)."""
+    _check_vartheta(vartheta, dof)
+    links, axes = _index(dof)
+    # Scatter into a flat (B, 16 * 3) buffer out of place, so autograd reaches vartheta.
+    flat = torch.as_tensor(np.concatenate(([0, 1, 2], links * 3 + axes)), device=vartheta.device)
+    euler = vartheta.new_zeros(vartheta.shape[0], N_LINKS * 3).index_copy(1, flat, vartheta)
+    euler = euler.view(-1, N_LINKS, 3)
+    return matrix_to_axis_angle(euler_xyz_to_matrix(euler))
+
+
+def theta_to_vartheta(theta: torch.Tensor, dof: int, *, clamp: bool = True) -> torch.Tensor:
+    """theta (B, 16, 3) [rad] -> vartheta (B, 3 + dof) [rad].
+
+    Exact for dof=45 away from gimbal lock; for dof=20 a projection onto the anatomical hinges,
+    clipped to their limits when ``clamp`` (see the module docstring).
+    """
+    if theta.ndim != 3 or tuple(theta.shape[1:]) != (N_LINKS, 3):
+        raise ValueError(f"theta must have shape (B, 16, 3), got {tuple(theta.shape)}")
+    euler = matrix_to_euler_xyz(axis_angle_to_matrix(theta))
+    links, axes = _index(dof)
+    out = torch.cat((euler[:, 0], euler[:, torch.as_tensor(links), torch.as_tensor(axes)]), 1)
+    return clamp_vartheta(out, dof) if clamp else out
+
+
+def clamp_vartheta(vartheta: torch.Tensor, dof: int) -> torch.Tensor:
+    """vartheta (B, 3 + dof) clipped to :func:`joint_limits`."""
+    _check_vartheta(vartheta, dof)
+    lo, hi = joint_limits(dof, dtype=vartheta.dtype, device=vartheta.device)
+    return torch.maximum(torch.minimum(vartheta, hi), lo)
