@@ -42,6 +42,18 @@ def test_euler_is_intrinsic_xyz():
     np.testing.assert_allclose(rt.euler_xyz_to_matrix(e).numpy(), ref, atol=1e-14)
 
 
+@pytest.mark.parametrize("order", ["xyz", "xzy", "yxz", "yzx", "zxy", "zyx"])
+def test_every_euler_order_matches_scipy_and_round_trips(gen, order):
+    e = (torch.rand(32, 3, generator=gen, dtype=torch.float64) - 0.5) * 2 * torch.tensor(
+        [3.0, 1.5, 3.0], dtype=torch.float64)
+    m = rt.euler_to_matrix(e, order)
+    ref = Rotation.from_euler(order.upper(), e.numpy()).as_matrix()
+    np.testing.assert_allclose(m.numpy(), ref, atol=1e-13)
+    torch.testing.assert_close(rt.matrix_to_euler(m, order), e)
+    with pytest.raises(ValueError, match="permutation of 'xyz'"):
+        rt.euler_to_matrix(e, "xxz")
+
+
 def test_quaternion_convention_is_wxyz():
     q = rt.axis_angle_to_quaternion(torch.tensor([0.0, 0.0, math.pi / 2], dtype=torch.float64))
     torch.testing.assert_close(q, torch.tensor([math.cos(math.pi / 4), 0, 0, math.sin(math.pi / 4)],

@@ -4,8 +4,9 @@ Conventions used everywhere in hoe_train:
 - axis-angle ``a`` (..., 3): rotation by ``|a|`` radians about ``a / |a|``, right-hand rule;
 - rotation matrices ``R`` (..., 3, 3) act on column vectors, ``x_world = R @ x_local``;
 - quaternions (..., 4) are ``(w, x, y, z)``, scalar first;
-- Euler angles (..., 3) are intrinsic XYZ: ``R = Rx(e0) @ Ry(e1) @ Rz(e2)``, the order of three
-  hinges in series (first about x, then about the rotated y, then about the twice-rotated z).
+- Euler angles (..., 3) are intrinsic: for the order ``"xyz"`` (the default),
+  ``R = Rx(e0) @ Ry(e1) @ Rz(e2)``, the rotation of three hinges in series (first about x, then
+  about the rotated y, then about the twice-rotated z); any Tait-Bryan order is available.
 
 Written here rather than taken from pytorch-kinematics' copy of pytorch3d's conversions because
 those return NaN gradients at exactly zero angle (checked: ``axis_angle_to_quaternion`` and
@@ -27,6 +28,8 @@ __all__ = [
     "matrix_to_quaternion",
     "euler_xyz_to_matrix",
     "matrix_to_euler_xyz",
+    "euler_to_matrix",
+    "matrix_to_euler",
     "skew",
     "rotation_angle",
 ]
@@ -158,20 +161,43 @@ def _axis_rotation(axis: int, angle: torch.Tensor) -> torch.Tensor:
     return torch.stack([torch.stack(r, -1) for r in rows], -2)
 
 
-def euler_xyz_to_matrix(e: torch.Tensor) -> torch.Tensor:
-    """e: (..., 3) intrinsic XYZ Euler angles [rad] -> ``Rx(e0) Ry(e1) Rz(e2)`` (..., 3, 3)."""
-    return _axis_rotation(0, e[..., 0]) @ _axis_rotation(1, e[..., 1]) @ _axis_rotation(2, e[..., 2])
+def _parse_order(order: str) -> tuple[int, int, int]:
+    axes = tuple("xyz".index(a) for a in order) if set(order) <= set("xyz") else ()
+    if len(axes) != 3 or len(set(axes)) != 3:
+        raise ValueError(f"Euler order must be a permutation of 'xyz', got {order!r}")
+    return axes
 
 
-def matrix_to_euler_xyz(m: torch.Tensor) -> torch.Tensor:
-    """m: (..., 3, 3) -> intrinsic XYZ Euler angles (..., 3), e1 in [-pi/2, pi/2].
+def euler_to_matrix(e: torch.Tensor, order: str = "xyz") -> torch.Tensor:
+    """e: (..., 3) intrinsic Euler angles [rad] about the axes ``order`` (e.g. ``"yzx"``)
+    -> ``R_order[0](e0) @ R_order[1](e1) @ R_order[2](e2)`` (..., 3, 3)."""
+    i, j, k = _parse_order(order)
+    return _axis_rotation(i, e[..., 0]) @ _axis_rotation(j, e[..., 1]) @ _axis_rotation(k, e[..., 2])
+
+
+def matrix_to_euler(m: torch.Tensor, order: str = "xyz") -> torch.Tensor:
+    """m: (..., 3, 3) -> intrinsic Euler angles (..., 3) for ``order``; e0, e2 in (-pi, pi],
+    e1 in [-pi/2, pi/2].
 
     Gimbal lock at ``|e1| = pi/2``: there only ``e0 + e2`` (or ``e0 - e2``) is determined.
     """
-    e1 = torch.atan2(m[..., 0, 2], torch.sqrt(m[..., 0, 0] ** 2 + m[..., 0, 1] ** 2))
-    e0 = torch.atan2(-m[..., 1, 2], m[..., 2, 2])
-    e2 = torch.atan2(-m[..., 0, 1], m[..., 0, 0])
+    i, j, k = _parse_order(order)
+    # +1 for the cyclic orders (xyz, yzx, zxy), -1 for the others.
+    s = 1.0 if (j - i) % 3 == 1 else -1.0
+    e1 = torch.atan2(s * m[..., i, k], torch.sqrt(m[..., i, i] ** 2 + m[..., i, j] ** 2))
+    e0 = torch.atan2(-s * m[..., j, k], m[..., k, k])
+    e2 = torch.atan2(-s * m[..., i, j], m[..., i, i])
     return torch.stack((e0, e1, e2), -1)
+
+
+def euler_xyz_to_matrix(e: torch.Tensor) -> torch.Tensor:
+    """e: (..., 3) intrinsic XYZ Euler angles [rad] -> ``Rx(e0) Ry(e1) Rz(e2)`` (..., 3, 3)."""
+    return euler_to_matrix(e, "xyz")
+
+
+def matrix_to_euler_xyz(m: torch.Tensor) -> torch.Tensor:
+    """m: (..., 3, 3) -> intrinsic XYZ Euler angles (..., 3), e1 in [-pi/2, pi/2]."""
+    return matrix_to_euler(m, "xyz")
 
 
 def rotation_angle(r1: torch.Tensor, r2: torch.Tensor) -> torch.Tensor:

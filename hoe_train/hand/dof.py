@@ -1,15 +1,18 @@
 """Joint parameterisations for the sampler: the Euler form vartheta (paper Sec. 3.2).
 
 ``vartheta`` (B, 3 + n) holds the hand root's rotation as intrinsic XYZ Euler angles [rad]
-followed by n local hinge angles [rad], n = 45 (three hinges x, y, z per joint: twist, flexion,
-spread) or n = 20 (the anatomical form: flexion on all 15 joints, spread on the four finger MCPs
-and the thumb CMC). So ``|vartheta|`` is 48 or 23 as in the paper. A joint's rotation relative to
-its rest orientation is ``Rx(e_x) @ Ry(e_y) @ Rz(e_z)`` with the absent hinges at zero, the same
-order as the hinges in series of the generated URDF.
+followed by n local hinge angles [rad], n = 45 (three hinges per joint) or n = 20 (the anatomical
+form: flexion on all 15 joints, spread on the four finger MCPs and the thumb CMC). So
+``|vartheta|`` is 48 or 23 as in the paper. A joint's hinges act in the order flexion (local y),
+spread (local z), twist (local x): its rotation relative to rest is
+``Ry(flex) @ Rz(spread) @ Rx(twist)``, intrinsic "yzx", with absent hinges at zero, and the
+generated URDF puts its hinges in series in the same order. Flexion comes first because it is the
+one angle that exceeds 90 degrees (the PIP flexes to 110): an Euler angle in the middle position
+is confined to [-pi/2, pi/2], the outer two are not.
 
-``theta -> vartheta`` is exact for 45 DoF (away from gimbal lock, |e_y| = pi/2); for 20 DoF it
-projects: the twist and the spread where there is none are dropped, and with ``clamp=True`` the
-angles are clipped to the anatomical limits. ``vartheta -> theta`` is exact for both.
+``theta -> vartheta`` is exact for 45 DoF (away from gimbal lock, |spread| = pi/2); for 20 DoF
+it projects: the twist and the spread where there is none are dropped, and with ``clamp=True``
+the angles are clipped to the anatomical limits. ``vartheta -> theta`` is exact for both.
 """
 
 from __future__ import annotations
@@ -23,9 +26,9 @@ import torch
 
 from ..geometry.rotations import (
     axis_angle_to_matrix,
-    euler_xyz_to_matrix,
+    euler_to_matrix,
     matrix_to_axis_angle,
-    matrix_to_euler_xyz,
+    matrix_to_euler,
 )
 from .topology import LINK_NAMES, MCP_LINKS, N_LINKS
 
@@ -41,6 +44,8 @@ __all__ = [
 ]
 
 AXES = "xyz"
+ROOT_ORDER = "xyz"  # intrinsic Euler order of the root rotation
+JOINT_ORDER = "yzx"  # intrinsic Euler order of every finger joint: flexion, spread, twist
 
 
 class Hinge(NamedTuple):
@@ -81,7 +86,9 @@ def hinges(dof: int) -> tuple[Hinge, ...]:
         limits = (_THUMB_LIMITS if link >= 13 else _FINGER_LIMITS)[seg]
         name = LINK_NAMES[link]
         if dof == 45:
-            out += [Hinge(f"{name}_r{a}", link, i, -math.pi, math.pi) for i, a in enumerate(AXES)]
+            # Unconstrained but for the Euler range: the middle angle (spread) is +-pi/2.
+            out += [Hinge(f"{name}_r{a}", link, AXES.index(a), -lim, lim)
+                    for a, lim in zip(JOINT_ORDER, (math.pi, math.pi / 2, math.pi), strict=True)]
             continue
         out.append(Hinge(f"{name}_ry", link, 1, *limits[0]))
         if link in MCP_LINKS:
@@ -111,7 +118,9 @@ def joint_limits(dof: int, *, dtype=torch.float32, device=None) -> tuple[torch.T
 @functools.lru_cache(maxsize=2)
 def _index(dof: int) -> tuple[np.ndarray, np.ndarray]:
     hs = hinges(dof)
-    return np.array([h.link for h in hs]), np.array([h.axis for h in hs])
+    # Each hinge's slot among its joint's three Euler angles (in JOINT_ORDER).
+    slots = [JOINT_ORDER.index(AXES[h.axis]) for h in hs]
+    return np.array([h.link for h in hs]), np.array(slots)
 
 
 def _check_vartheta(vartheta: torch.Tensor, dof: int) -> None:
@@ -125,12 +134,13 @@ def _check_vartheta(vartheta: torch.Tensor, dof: int) -> None:
 def vartheta_to_theta(vartheta: torch.Tensor, dof: int) -> torch.Tensor:
     """vartheta (B, 3 + dof) [rad] -> theta (B, 16, 3) axis-angle [rad] (exact)."""
     _check_vartheta(vartheta, dof)
-    links, axes = _index(dof)
-    # Scatter into a flat (B, 16 * 3) buffer out of place, so autograd reaches vartheta.
-    flat = torch.as_tensor(np.concatenate(([0, 1, 2], links * 3 + axes)), device=vartheta.device)
-    euler = vartheta.new_zeros(vartheta.shape[0], N_LINKS * 3).index_copy(1, flat, vartheta)
-    euler = euler.view(-1, N_LINKS, 3)
-    return matrix_to_axis_angle(euler_xyz_to_matrix(euler))
+    links, slots = _index(dof)
+    # Scatter into a flat (B, 15 * 3) buffer out of place, so autograd reaches vartheta.
+    flat = torch.as_tensor((links - 1) * 3 + slots, device=vartheta.device)
+    euler = vartheta.new_zeros(vartheta.shape[0], (N_LINKS - 1) * 3).index_copy(
+        1, flat, vartheta[:, 3:]).view(-1, N_LINKS - 1, 3)
+    root = euler_to_matrix(vartheta[:, None, :3], ROOT_ORDER)
+    return matrix_to_axis_angle(torch.cat((root, euler_to_matrix(euler, JOINT_ORDER)), 1))
 
 
 def theta_to_vartheta(theta: torch.Tensor, dof: int, *, clamp: bool = True) -> torch.Tensor:
@@ -141,9 +151,11 @@ def theta_to_vartheta(theta: torch.Tensor, dof: int, *, clamp: bool = True) -> t
     """
     if theta.ndim != 3 or tuple(theta.shape[1:]) != (N_LINKS, 3):
         raise ValueError(f"theta must have shape (B, 16, 3), got {tuple(theta.shape)}")
-    euler = matrix_to_euler_xyz(axis_angle_to_matrix(theta))
-    links, axes = _index(dof)
-    out = torch.cat((euler[:, 0], euler[:, torch.as_tensor(links), torch.as_tensor(axes)]), 1)
+    mats = axis_angle_to_matrix(theta)
+    root = matrix_to_euler(mats[:, 0], ROOT_ORDER)
+    euler = matrix_to_euler(mats[:, 1:], JOINT_ORDER)
+    links, slots = _index(dof)
+    out = torch.cat((root, euler[:, torch.as_tensor(links - 1), torch.as_tensor(slots)]), 1)
     return clamp_vartheta(out, dof) if clamp else out
 
 
