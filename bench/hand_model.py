@@ -72,7 +72,7 @@ def main() -> None:
     for batch in args.batches:
         v, theta, beta, phi = _inputs(batch, dev, gen)
         with torch.no_grad():
-            t_fwd = _timeit(lambda: model(beta, theta, phi), args.repeats, dev)
+            t_fwd = _timeit(lambda a=(beta, theta, phi): model(*a), args.repeats, dev)
         b, th, ph = (x.clone().requires_grad_(True) for x in (beta, theta, phi))
 
         def fwd_bwd(b=b, th=th, ph=ph):

@@ -77,7 +77,7 @@ def axis_angle_to_quaternion(a: torch.Tensor) -> torch.Tensor:
 
 
 def quaternion_to_axis_angle(q: torch.Tensor) -> torch.Tensor:
-    """q: (..., 4) quaternion (w, x, y, z), any norm > 0 -> (..., 3) axis-angle, angle in [0, pi]."""
+    """q: (..., 4) quaternion (w, x, y, z), any norm > 0 -> (..., 3) axis-angle, angle <= pi."""
     q = q / q.norm(dim=-1, keepdim=True)
     # q and -q are the same rotation: take w >= 0 so that the angle is at most pi.
     q = torch.where(q[..., :1] < 0, -q, q)
@@ -172,7 +172,8 @@ def euler_to_matrix(e: torch.Tensor, order: str = "xyz") -> torch.Tensor:
     """e: (..., 3) intrinsic Euler angles [rad] about the axes ``order`` (e.g. ``"yzx"``)
     -> ``R_order[0](e0) @ R_order[1](e1) @ R_order[2](e2)`` (..., 3, 3)."""
     i, j, k = _parse_order(order)
-    return _axis_rotation(i, e[..., 0]) @ _axis_rotation(j, e[..., 1]) @ _axis_rotation(k, e[..., 2])
+    r0, r1, r2 = (_axis_rotation(a, e[..., n]) for n, a in enumerate((i, j, k)))
+    return r0 @ r1 @ r2
 
 
 def matrix_to_euler(m: torch.Tensor, order: str = "xyz") -> torch.Tensor:

@@ -107,8 +107,9 @@ def vartheta_dim(dof: int) -> int:
     return 3 + dof
 
 
-def joint_limits(dof: int, *, dtype=torch.float32, device=None) -> tuple[torch.Tensor, torch.Tensor]:
-    """Lower and upper limits (3 + dof,) [rad] of vartheta; the root is limited only to [-pi, pi]."""
+def joint_limits(dof: int, *, dtype=torch.float32, device=None
+                 ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Lower and upper limits (3 + dof,) [rad] of vartheta; the root only to [-pi, pi]."""
     hs = ROOT_HINGES + hinges(dof)
     lo = torch.tensor([h.lower for h in hs], dtype=dtype, device=device)
     hi = torch.tensor([h.upper for h in hs], dtype=dtype, device=device)

@@ -117,7 +117,7 @@ _MCP = {"index": (0.025, 0.10), "middle": (0.006, 0.0), "ring": (-0.013, -0.10),
         "pinky": (-0.030, -0.20)}  # fmt: skip
 # Thumb: CMC joint direction on the palm (unit coordinates), bone direction and nail direction.
 _THUMB_CMC = (-0.45, 0.75, -0.40)
-_THUMB_AXIS = (0.70, 0.68, -0.20)
+_THUMB_AXIS = (0.80, 0.55, -0.25)
 _THUMB_NAIL = (0.0, 0.60, 0.80)
 
 
