@@ -88,15 +88,16 @@ def main() -> None:
         print(f"HandChain  batch {batch:6d}: forward {t_pk * 1e3:9.3f} ms   (pytorch-kinematics)")
     if args.no_mesh:
         return
-    from hoe_train.geometry.meshing import ellipsoids_to_mesh
+    from hoe_train.hand.mesh import hand_mesh
 
-    s = model(*(x[:1].cpu() for x in _inputs(1, "cpu", gen)[1:]))
-    c, r, rot = (x[0, 1:].double().numpy() for x in (s.centres, s.radii, s.rotations))
-    for method in ("manifold", "marching_cubes"):
-        t = _timeit(lambda m=method: ellipsoids_to_mesh(c, r, rot, method=m), 5, "cpu")
-        mesh = ellipsoids_to_mesh(c, r, rot, method=method)
-        print(f"mesh {method:15s}: {t * 1e3:9.1f} ms per hand ({len(mesh.faces)} faces, "
-              f"watertight={mesh.is_watertight}, volume {mesh.volume * 1e6:.2f} cm3)")
+    _, theta, beta, phi = _inputs(1, "cpu", gen)
+    s = model.cpu()(beta, theta, phi)
+    for method, smooth in (("manifold", False), ("manifold", True), ("marching_cubes", False)):
+        t = _timeit(lambda m=method, sm=smooth: hand_mesh(s, method=m, smooth=sm), 5, "cpu")
+        mesh = hand_mesh(s, method=method, smooth=smooth)
+        label = method + (" +hulls" if smooth else "")
+        print(f"mesh {label:22s}: {t * 1e3:9.1f} ms per hand ({len(mesh.faces)} faces, "
+              f"watertight={mesh.is_watertight}, volume {mesh.volume * 1e6:.1f} cm3)")
 
 
 if __name__ == "__main__":

@@ -52,7 +52,8 @@ def skew(v: torch.Tensor) -> torch.Tensor:
 def axis_angle_to_matrix(a: torch.Tensor) -> torch.Tensor:
     """Rodrigues' formula, ``R = I + sin(t)/t K + (1 - cos t)/t^2 K^2`` with ``K = [a]_x``.
 
-    a: (..., 3) axis-angle [rad]. Returns (..., 3, 3).
+    a: (..., 3) axis-angle [rad]. Returns (..., 3, 3). Written with ``K^2 = a a^T - t^2 I`` so
+    that it is a handful of tensor operations: the hand model calls it on every link.
     """
     t2 = (a * a).sum(-1)
     small = t2 < _SMALL_SQ
@@ -60,9 +61,10 @@ def axis_angle_to_matrix(a: torch.Tensor) -> torch.Tensor:
     ts = torch.sqrt(t2s)
     c1 = torch.where(small, 1.0 - t2 / 6.0 + t2 * t2 / 120.0, torch.sin(ts) / ts)
     c2 = torch.where(small, 0.5 - t2 / 24.0 + t2 * t2 / 720.0, (1.0 - torch.cos(ts)) / t2s)
-    k = skew(a)
-    eye = torch.eye(3, dtype=a.dtype, device=a.device).expand(k.shape)
-    return eye + c1[..., None, None] * k + c2[..., None, None] * (k @ k)
+    eye = torch.eye(3, dtype=a.dtype, device=a.device)
+    outer = a[..., :, None] * a[..., None, :]
+    return ((1.0 - c2 * t2)[..., None, None] * eye + c1[..., None, None] * skew(a)
+            + c2[..., None, None] * outer)
 
 
 def axis_angle_to_quaternion(a: torch.Tensor) -> torch.Tensor:

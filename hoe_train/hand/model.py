@@ -28,7 +28,7 @@ from torch import nn
 
 from ..geometry.rotations import axis_angle_to_matrix
 from .template import HandTemplate, default_template
-from .topology import LEVELS, N_LINKS, OPENPOSE_FROM_MANO21, PARENTS, TIP_LINKS
+from .topology import N_LINKS, OPENPOSE_FROM_MANO21, TIP_LINKS
 
 __all__ = ["EllipsoidState", "HandModel", "PHI_DIM"]
 
@@ -74,6 +74,13 @@ class HandModel(nn.Module):
         t = self.template
         for key in ("radii", "rest_rotations", "attach", "anchor", "object_offset"):
             self.register_buffer(key, torch.tensor(getattr(t, key)), persistent=False)
+        # Output joint k is row _openpose[k] of [wrist, joints of links 1..15, tips in finger
+        # order (index, middle, pinky, ring, thumb)]: the MANO+tips ids 16..20 (thumb, index,
+        # middle, ring, pinky tips) map to rows 16 + finger.
+        finger_of_tip = {link: f for f, link in enumerate((3, 6, 9, 12, 15))}
+        rows = [k if k < N_LINKS else N_LINKS + finger_of_tip[TIP_LINKS[k - N_LINKS]]
+                for k in OPENPOSE_FROM_MANO21]
+        self.register_buffer("_openpose", torch.tensor(rows), persistent=False)
 
     def _buffers_like(self, x: torch.Tensor) -> tuple[torch.Tensor, ...]:
         kw = {"dtype": x.dtype, "device": x.device}
@@ -106,37 +113,46 @@ class HandModel(nn.Module):
         _check("phi", phi, (PHI_DIM,))
         t_radii, t_rest, t_attach, t_anchor, t_offset = self._buffers_like(beta)
         radii = t_radii * torch.exp(beta)  # (B, 16, 3)
-        local = t_rest @ axis_angle_to_matrix(theta)  # (B, 16, 3, 3)
+        # One Rodrigues call for the 16 joints and the object's offset rotation.
+        mats = axis_angle_to_matrix(torch.cat((theta, phi[:, None, 3:6]), 1))  # (B, 17, 3, 3)
+        local = t_rest @ mats[:, :N_LINKS]
 
-        rot = [None] * N_LINKS
-        ctr = [None] * N_LINKS
-        jnt = [None] * N_LINKS
-        rot[0] = local[:, 0]
-        ctr[0] = beta.new_zeros(batch, 3) if translation is None else translation
-        jnt[0] = ctr[0] + (rot[0] @ (radii[:, 0] * t_attach[0])[..., None])[..., 0]
-        for level in LEVELS:
-            idx = list(level)
-            par = [PARENTS[k] for k in idx]
-            r_par = torch.stack([rot[p] for p in par], 1)  # (B, 5, 3, 3)
-            c_par = torch.stack([ctr[p] for p in par], 1)
-            joint = c_par + (r_par @ (radii[:, par] * t_attach[idx])[..., None])[..., 0]
-            r_own = r_par @ local[:, idx]
-            centre = joint - (r_own @ (radii[:, idx] * t_anchor[idx])[..., None])[..., 0]
-            for n, k in enumerate(idx):
-                rot[k], ctr[k], jnt[k] = r_own[:, n], centre[:, n], joint[:, n]
-        rotations = torch.stack(rot, 1)
-        centres = torch.stack(ctr, 1)
-        # The fingertip is the far pole (+x) of each distal link.
-        tips = centres[:, TIP_LINKS] + rotations[:, TIP_LINKS, :, 0] * radii[:, TIP_LINKS, :1]
-        joints = torch.cat((torch.stack(jnt, 1), tips), 1)[:, OPENPOSE_FROM_MANO21]
+        palm_rot = local[:, 0]
+        palm_ctr = beta.new_zeros(batch, 3) if translation is None else translation
+        wrist = palm_ctr + _apply(palm_rot, radii[:, 0] * t_attach[0])
+        # Links 1..15 are finger-major in MANO order (five fingers of three segments), so the
+        # tree is walked as three steps over all five fingers at once.
+        seg_local = local[:, 1:].view(batch, 5, 3, 3, 3)
+        seg_radii = radii[:, 1:].view(batch, 5, 3, 3)
+        attach, anchor = t_attach[1:].view(5, 3, 3), t_anchor[1:].view(5, 3, 3)
+        joint = palm_ctr[:, None] + _apply(palm_rot[:, None], radii[:, :1] * attach[:, 0])
+        rot = palm_rot[:, None]
+        rots, ctrs, jnts = [], [], []
+        for seg in range(3):
+            rot = rot @ seg_local[:, :, seg]  # (B, 5, 3, 3)
+            ctr = joint - _apply(rot, seg_radii[:, :, seg] * anchor[:, seg])
+            rots.append(rot)
+            ctrs.append(ctr)
+            jnts.append(joint)
+            if seg < 2:
+                joint = ctr + _apply(rot, seg_radii[:, :, seg] * attach[:, seg + 1])
+        tips = ctr + rot[..., :, 0] * seg_radii[:, :, 2, :1]  # the distal links' far poles
+        rotations = torch.cat((palm_rot[:, None], torch.stack(rots, 2).view(batch, 15, 3, 3)), 1)
+        centres = torch.cat((palm_ctr[:, None], torch.stack(ctrs, 2).view(batch, 15, 3)), 1)
+        all_joints = torch.cat((wrist[:, None], torch.stack(jnts, 2).view(batch, 15, 3), tips), 1)
+        joints = all_joints[:, self._openpose]
 
-        palm_rot, palm_ctr = rotations[:, 0], centres[:, 0]
         obj_radii = radii[:, 0] * torch.exp(phi[:, 0:3])
-        obj_rot = palm_rot @ axis_angle_to_matrix(phi[:, 3:6])
-        obj_ctr = palm_ctr + (palm_rot @ (t_offset + phi[:, 6:9])[..., None])[..., 0]
+        obj_rot = palm_rot @ mats[:, N_LINKS]
+        obj_ctr = palm_ctr + _apply(palm_rot, t_offset + phi[:, 6:9])
         return EllipsoidState(
             torch.cat((obj_ctr[:, None], centres), 1),
             torch.cat((obj_radii[:, None], radii), 1),
             torch.cat((obj_rot[:, None], rotations), 1),
             joints,
         )
+
+
+def _apply(rot: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """Rotate vectors: rot (..., 3, 3) @ v (..., 3) -> (..., 3)."""
+    return (rot @ v[..., None])[..., 0]
