@@ -1,7 +1,7 @@
 """Benchmark: hand forward kinematics plus ellipsoid assembly, and mesh conversion per hand.
 
     python bench/hand_model.py [--device cpu|cuda] [--batches 64 19200] [--repeats 20]
-                               [--threads N] [--no-mesh]
+                               [--threads N] [--compile] [--no-mesh]
 
 Prints one line per case: the median wall time of a call (and of forward + backward for the
 torch model), after warm-up. Rows:
@@ -59,6 +59,8 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=20)
     ap.add_argument("--threads", type=int, default=None,
                     help="torch CPU threads (default: torch's own choice)")
+    ap.add_argument("--compile", action="store_true",
+                    help="also time HandModel under torch.compile (mode reduce-overhead on CUDA)")
     ap.add_argument("--no-mesh", action="store_true", help="skip the mesh conversion rows")
     args = ap.parse_args()
     if args.threads:
@@ -82,6 +84,19 @@ def main() -> None:
         t_fb = _timeit(fwd_bwd, args.repeats, dev)
         print(f"HandModel  batch {batch:6d}: forward {t_fwd * 1e3:9.3f} ms   "
               f"forward+backward {t_fb * 1e3:9.3f} ms")
+        if args.compile:
+            mode = "reduce-overhead" if dev == "cuda" else "default"
+            fast = torch.compile(model, mode=mode, dynamic=False)
+            with torch.no_grad():
+                t_c = _timeit(lambda a=(beta, theta, phi), f=fast: f(*a), args.repeats, dev)
+
+            def fwd_bwd_c(b=b, th=th, ph=ph, fast=fast):
+                s = fast(b, th, ph)
+                (s.centres.sum() + s.joints.sum() + s.radii.sum() + s.rotations.sum()).backward()
+
+            t_cfb = _timeit(fwd_bwd_c, args.repeats, dev)
+            print(f"compiled   batch {batch:6d}: forward {t_c * 1e3:9.3f} ms   "
+                  f"forward+backward {t_cfb * 1e3:9.3f} ms   (torch.compile, {mode})")
         chain = HandChain(beta[0], dof=20, device=dev)
         with torch.no_grad():
             t_pk = _timeit(lambda v=v, chain=chain: chain(v), max(3, args.repeats // 4), dev)

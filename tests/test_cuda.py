@@ -53,6 +53,10 @@ def test_silhouettes_and_raycast_on_cuda(gen):
     hits = raycast_ellipsoids(o, d, s.centres[0], s.radii[0], s.rotations[0])
     hits_g = raycast_ellipsoids(o.cuda(), d.cuda(), *(x[0].cuda() for x in
                                                      (s.centres, s.radii, s.rotations)))
-    assert (hits.index >= 0).any()
-    agree = (hits_g.index.cpu() == hits.index).float().mean()
+    hit, hit_g = hits.index >= 0, hits_g.index.cpu() >= 0
+    assert hit.any()
+    agree = (hit == hit_g).float().mean()
     assert agree > 0.999, agree
+    # Which ellipsoid is nearest can differ where two surfaces cross; the depth cannot.
+    both = hit & hit_g
+    torch.testing.assert_close(hits_g.t.cpu()[both], hits.t[both], atol=1e-5, rtol=1e-5)

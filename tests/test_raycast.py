@@ -169,3 +169,19 @@ def test_orthographic_rays_invert_pixel_map():
 def test_bad_arguments_raise(call, word):
     with pytest.raises(ValueError, match=word):
         call()
+
+
+def test_float32_matches_float64_for_distant_origins():
+    """Rays from 10 m away onto centimetre ellipsoids: the discriminant must not cancel."""
+    gen = torch.Generator().manual_seed(7)
+    n = 12
+    c = torch.randn(n, 3, generator=gen, dtype=torch.float64) * 0.03 + torch.tensor(
+        [0.0, 0.0, 0.5], dtype=torch.float64)
+    r = 0.004 + 0.02 * torch.rand(n, 3, generator=gen, dtype=torch.float64)
+    rot = axis_angle_to_matrix(torch.randn(n, 3, generator=gen, dtype=torch.float64))
+    o, d = orthographic_rays(128, 128, scale=1500.0, offset=(64.0, 64.0), z0=-10.0,
+                             dtype=torch.float64)
+    h64 = raycast_ellipsoids(o, d, c, r, rot)
+    h32 = raycast_ellipsoids(*(x.float() for x in (o, d, c, r, rot)))
+    assert (h64.index >= 0).sum() > 1000
+    assert ((h32.index >= 0) == (h64.index >= 0)).float().mean() > 0.9995

@@ -48,7 +48,10 @@ def _unit_sphere_hits(o: torch.Tensor, d: torch.Tensor):
     a = (d * d).sum(-1)
     b = (o * d).sum(-1)  # half the linear coefficient
     c = (o * o).sum(-1) - 1.0
-    disc = b * b - a * c
+    # b^2 - a c through Lagrange's identity, a - |o x d|^2: the plain form cancels
+    # catastrophically for origins far from the ellipsoid (|o| ~ 1e3 unit radii for a camera
+    # 0.5 m from a finger), where float32 then misjudged about 1 % of grazing rays.
+    disc = a - torch.linalg.cross(o, d).square().sum(-1)
     hit = disc >= 0
     root = torch.sqrt(torch.where(hit, disc, torch.ones_like(disc)))
     # Citardauq form: q has the sign of -b, so neither root subtracts nearly equal numbers,
