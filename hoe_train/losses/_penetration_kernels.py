@@ -1,0 +1,114 @@
+"""Warp kernels of the penetration loss L_in (paper Eq. 4); see ``penetration.py``.
+
+One thread per (sample b, ellipsoid i, surface point p). The point is
+``x = c_i + R_i (r_i * u_p)``; against every ellipsoid j with a non-zero pair weight w[b, i, j]
+the thread evaluates ``E_j(x) = |diag(r_j)^-1 R_j^T (x - c_j)|^2 - 1`` and adds ``-w E_j(x)``
+where ``E_j(x) < 0``. Points outside j's bounding sphere are skipped before the full test,
+which removes most pairs of a hand. Sums and gradients are accumulated with atomics only where
+a point is inside, so the cost of the atomics follows the amount of penetration, and nothing of
+size B x E x E x P is ever stored.
+
+Gradients (backward kernel), with s = dL/dE_j = -w * grad_out[b], q = v / r_j, v = R_j^T d,
+d = x - c_j:
+    dE/dx   = 2 R_j (q / r_j)              -> accumulated for the point, then to c_i, r_i, R_i
+    dE/dc_j = -dE/dx
+    dE/dr_j = -2 q^2 / r_j                 (elementwise)
+    dE/dR_j = 2 d (q / r_j)^T              (outer product)
+and for the point ``x`` itself: dx/dc_i = I, dL/dr_i = (R_i^T g_x) * u_p, dL/dR_i = g_x (r_i*u_p)^T.
+
+All kernels are generic over float32 / float64 (vec3 / mat33 of either precision).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from ..warp_runtime import warp
+
+wp = warp()
+
+
+@wp.func
+def _max3(v: Any):
+    return wp.max(v[0], wp.max(v[1], v[2]))
+
+
+@wp.kernel
+def _penetration_forward_kernel(
+    centres: wp.array(dtype=Any, ndim=2),
+    radii: wp.array(dtype=Any, ndim=2),
+    rotations: wp.array(dtype=Any, ndim=2),
+    directions: wp.array(dtype=Any),
+    weights: wp.array(dtype=Any, ndim=3),
+    loss: wp.array(dtype=Any),
+):
+    b, i, p = wp.tid()
+    n = centres.shape[1]
+    r_i = radii[b, i]
+    x = centres[b, i] + rotations[b, i] @ wp.cw_mul(r_i, directions[p])
+    zero = type(r_i[0])(0.0)
+    one = type(r_i[0])(1.0)
+    acc = zero
+    for j in range(n):
+        w = weights[b, i, j]
+        if w != zero:
+            r_j = radii[b, j]
+            d = x - centres[b, j]
+            bound = _max3(r_j)
+            if wp.dot(d, d) < bound * bound:
+                q = wp.cw_div(wp.transpose(rotations[b, j]) @ d, r_j)
+                e = wp.dot(q, q) - one
+                if e < zero:
+                    acc = acc - w * e
+    if acc != zero:
+        wp.atomic_add(loss, b, acc)
+
+
+@wp.kernel
+def _penetration_backward_kernel(
+    centres: wp.array(dtype=Any, ndim=2),
+    radii: wp.array(dtype=Any, ndim=2),
+    rotations: wp.array(dtype=Any, ndim=2),
+    directions: wp.array(dtype=Any),
+    weights: wp.array(dtype=Any, ndim=3),
+    grad_loss: wp.array(dtype=Any),
+    grad_centres: wp.array(dtype=Any, ndim=2),
+    grad_radii: wp.array(dtype=Any, ndim=2),
+    grad_rotations: wp.array(dtype=Any, ndim=2),
+):
+    b, i, p = wp.tid()
+    n = centres.shape[1]
+    r_i = radii[b, i]
+    u = directions[p]
+    local = wp.cw_mul(r_i, u)
+    rot_i = rotations[b, i]
+    x = centres[b, i] + rot_i @ local
+    zero = type(r_i[0])(0.0)
+    one = type(r_i[0])(1.0)
+    two = type(r_i[0])(2.0)
+    g = grad_loss[b]
+    gx = x - x  # a zero vector of x's type
+    active = bool(False)
+    for j in range(n):
+        w = weights[b, i, j]
+        if w != zero:
+            r_j = radii[b, j]
+            d = x - centres[b, j]
+            bound = _max3(r_j)
+            if wp.dot(d, d) < bound * bound:
+                rot_j = rotations[b, j]
+                q = wp.cw_div(wp.transpose(rot_j) @ d, r_j)
+                e = wp.dot(q, q) - one
+                if e < zero:
+                    s = -w * g
+                    qr = wp.cw_div(q, r_j)
+                    dedx = two * (rot_j @ qr)
+                    gx = gx + s * dedx
+                    active = True
+                    wp.atomic_add(grad_centres, b, j, -s * dedx)
+                    wp.atomic_add(grad_radii, b, j, -two * s * wp.cw_mul(q, qr))
+                    wp.atomic_add(grad_rotations, b, j, two * s * wp.outer(d, qr))
+    if active:
+        wp.atomic_add(grad_centres, b, i, gx)
+        wp.atomic_add(grad_radii, b, i, wp.cw_mul(wp.transpose(rot_i) @ gx, u))
+        wp.atomic_add(grad_rotations, b, i, wp.outer(gx, local))

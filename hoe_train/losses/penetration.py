@@ -1,0 +1,208 @@
+"""The penetration loss L_in of paper Eq. 4, as a Warp kernel behind a torch op.
+
+    L_in(S) = - sum_i sum_{x in Omega(E_i)} sum_{j != i} w_ij E_j(x | S),  where E_j(x) < 0,
+
+over the 872 fixed surface samples ``x = c_i + R_i diag(r_i) u`` of every ellipsoid i (paper
+Sec. 3.1): each point of one ellipsoid that lies inside another adds how deep it lies, in the
+implicit function's units (0 on the surface, -1 at the centre). It covers the hand's self
+penetration and hand-object penetration.
+
+Pairs (``w_ij``, built by :func:`pair_weights`): for the 17-ellipsoid state (object first, then
+the 16 hand links) ``pairs="self"`` counts hand-hand pairs, ``"mutual"`` hand-object pairs in
+both directions, ``"both"`` all of them; for 16 ellipsoids (hand only) only self pairs exist.
+Kinematically adjacent links (a parent and its child) share a joint on both their surfaces, so
+they always touch and any flexion pushes one into the other: these pairs are excluded by default
+(``exclude_adjacent=True``) and would otherwise dominate the loss with motion the joint itself
+allows. ``pair_mask`` (E, E) or (B, E, E), bool or float, multiplies the weights (e.g. to drop a
+sample's object when it has none).
+
+The op is one code path for CPU and CUDA and for float32 and float64; it never materialises the
+points-by-pairs tensor. :func:`penetration_loss_reference` is the plain torch broadcast version
+that the tests and the benchmark compare against: it is exact but needs B x E x P x E x 3
+temporaries (21 GiB at batch 1024).
+"""
+
+from __future__ import annotations
+
+import functools
+
+import torch
+
+from ..geometry.sphere import N_SURFACE_SAMPLES, sphere_directions
+from ..hand.topology import ADJACENT_PAIRS, N_ELLIPSOIDS, N_LINKS, OBJECT
+from ..warp_runtime import launch
+
+__all__ = ["PAIRS", "pair_weights", "penetration_loss", "penetration_loss_reference"]
+
+PAIRS = ("self", "mutual", "both")
+_REDUCTIONS = ("none", "sum", "mean")
+
+
+@functools.lru_cache(maxsize=16)
+def _pair_weights_cpu(n: int, pairs: str, exclude_adjacent: bool) -> torch.Tensor:
+    if pairs not in PAIRS:
+        raise ValueError(f"pairs must be one of {PAIRS}, got {pairs!r}")
+    if n not in (N_LINKS, N_ELLIPSOIDS):
+        raise ValueError(f"expected {N_ELLIPSOIDS} ellipsoids (object + hand) or {N_LINKS} "
+                         f"(hand only), got {n}")
+    is_hand = torch.ones(n, dtype=torch.bool)
+    if n == N_ELLIPSOIDS:
+        is_hand[OBJECT] = False
+    both_hand = is_hand[:, None] & is_hand[None, :]
+    one_each = is_hand[:, None] ^ is_hand[None, :]
+    w = {"self": both_hand, "mutual": one_each, "both": both_hand | one_each}[pairs].clone()
+    w.fill_diagonal_(False)
+    if exclude_adjacent:
+        shift = n - N_LINKS  # hand link k is ellipsoid k + shift
+        for p, k in ADJACENT_PAIRS:
+            w[p + shift, k + shift] = w[k + shift, p + shift] = False
+    return w
+
+
+def pair_weights(n: int = N_ELLIPSOIDS, *, pairs: str = "both", exclude_adjacent: bool = True,
+                 dtype: torch.dtype = torch.float32, device=None) -> torch.Tensor:
+    """The (n, n) pair weights w_ij (0 or 1) of the loss: row i's points against ellipsoid j."""
+    return _pair_weights_cpu(n, pairs, exclude_adjacent).to(dtype=dtype, device=device)
+
+
+def _check_inputs(centres, radii, rotations) -> None:
+    for name, t, tail in (("centres", centres, (3,)), ("radii", radii, (3,)),
+                          ("rotations", rotations, (3, 3))):
+        if not isinstance(t, torch.Tensor):
+            raise ValueError(f"penetration_loss: {name} must be a torch.Tensor, got {type(t)}")
+        if t.ndim != 2 + len(tail) or tuple(t.shape[2:]) != tail:
+            raise ValueError(f"penetration_loss: {name} must have shape (B, E, "
+                             f"{', '.join(map(str, tail))}), got {tuple(t.shape)}")
+    if radii.shape[:2] != centres.shape[:2] or rotations.shape[:2] != centres.shape[:2]:
+        raise ValueError(f"penetration_loss: centres {tuple(centres.shape)}, radii "
+                         f"{tuple(radii.shape)} and rotations {tuple(rotations.shape)} must share "
+                         "(B, E)")
+    devices = {t.device for t in (centres, radii, rotations)}
+    dtypes = {t.dtype for t in (centres, radii, rotations)}
+    if len(devices) > 1:
+        raise ValueError(f"penetration_loss: inputs are on different devices {sorted(map(str, devices))}")
+    if len(dtypes) > 1 or centres.dtype not in (torch.float32, torch.float64):
+        raise ValueError(f"penetration_loss: inputs must all be float32 or all float64, got "
+                         f"{sorted(map(str, dtypes))}")
+    with torch.no_grad():
+        for name, t in (("centres", centres), ("radii", radii), ("rotations", rotations)):
+            if not torch.isfinite(t).all():
+                raise ValueError(f"penetration_loss: {name} contains NaN or inf")
+        if not (radii > 0).all():
+            raise ValueError(f"penetration_loss: every radius must be > 0, got min "
+                             f"{radii.min().item():.3g}")
+
+
+def _weights(batch, n, pairs, exclude_adjacent, pair_mask, like) -> torch.Tensor:
+    w = pair_weights(n, pairs=pairs, exclude_adjacent=exclude_adjacent, dtype=like.dtype,
+                     device=like.device)
+    if pair_mask is not None:
+        mask = torch.as_tensor(pair_mask, device=like.device)
+        if mask.shape not in ((n, n), (batch, n, n)):
+            raise ValueError(f"penetration_loss: pair_mask must be ({n}, {n}) or ({batch}, {n}, "
+                             f"{n}), got {tuple(mask.shape)}")
+        w = w * mask.to(like.dtype)
+    return w.expand(batch, n, n).contiguous()
+
+
+def _reduce(loss: torch.Tensor, reduction: str) -> torch.Tensor:
+    if reduction == "none":
+        return loss
+    return loss.sum() if reduction == "sum" else loss.mean()
+
+
+class _PenetrationFunction(torch.autograd.Function):
+    """Forward and backward are Warp launches; inputs are wrapped detached (environment note:
+    ``wp.from_torch(..., requires_grad=True)`` would allocate ``.grad`` and torch would add the
+    gradient a second time), and the gradients are our own fresh buffers."""
+
+    @staticmethod
+    def forward(ctx, centres, radii, rotations, weights, directions):
+        from . import _penetration_kernels as k
+
+        wp = k.wp
+        batch, n = centres.shape[:2]
+        vec, mat = (wp.vec3d, wp.mat33d) if centres.dtype == torch.float64 else (wp.vec3f,
+                                                                                   wp.mat33f)
+        c, r, rot = (t.detach().contiguous() for t in (centres, radii, rotations))
+        loss = torch.zeros(batch, dtype=centres.dtype, device=centres.device)
+        args = [wp.from_torch(c, dtype=vec), wp.from_torch(r, dtype=vec),
+                wp.from_torch(rot, dtype=mat), wp.from_torch(directions, dtype=vec),
+                wp.from_torch(weights)]
+        launch(k._penetration_forward_kernel, (batch, n, directions.shape[0]),
+               [*args, wp.from_torch(loss)], centres.device)
+        ctx.save_for_backward(c, r, rot, weights, directions)
+        return loss
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad_loss):
+        from . import _penetration_kernels as k
+
+        wp = k.wp
+        c, r, rot, weights, directions = ctx.saved_tensors
+        batch, n = c.shape[:2]
+        vec, mat = (wp.vec3d, wp.mat33d) if c.dtype == torch.float64 else (wp.vec3f, wp.mat33f)
+        gc, gr, grot = torch.zeros_like(c), torch.zeros_like(r), torch.zeros_like(rot)
+        launch(k._penetration_backward_kernel, (batch, n, directions.shape[0]),
+               [wp.from_torch(c, dtype=vec), wp.from_torch(r, dtype=vec),
+                wp.from_torch(rot, dtype=mat), wp.from_torch(directions, dtype=vec),
+                wp.from_torch(weights), wp.from_torch(grad_loss.contiguous()),
+                wp.from_torch(gc, dtype=vec), wp.from_torch(gr, dtype=vec),
+                wp.from_torch(grot, dtype=mat)], c.device)
+        return gc, gr, grot, None, None
+
+
+def penetration_loss(
+    centres: torch.Tensor,
+    radii: torch.Tensor,
+    rotations: torch.Tensor,
+    *,
+    pairs: str = "both",
+    exclude_adjacent: bool = True,
+    pair_mask: torch.Tensor | None = None,
+    reduction: str = "none",
+    n_samples: int = N_SURFACE_SAMPLES,
+) -> torch.Tensor:
+    """L_in (paper Eq. 4) per sample, differentiable w.r.t. centres, radii and rotations.
+
+    centres (B, E, 3) [m], radii (B, E, 3) [m], rotations (B, E, 3, 3) local-to-outer, E = 17
+    (object first, as in :class:`~hoe_train.hand.model.EllipsoidState`) or 16 (hand only); all
+    float32 or all float64, on one device (CPU or CUDA). Returns (B,) with ``reduction="none"``
+    (dimensionless: a sum of implicit-function depths), else its sum or mean. Options: see the
+    module docstring.
+    """
+    _check_inputs(centres, radii, rotations)
+    if reduction not in _REDUCTIONS:
+        raise ValueError(f"penetration_loss: reduction must be one of {_REDUCTIONS}, "
+                         f"got {reduction!r}")
+    batch, n = centres.shape[:2]
+    weights = _weights(batch, n, pairs, exclude_adjacent, pair_mask, centres)
+    directions = sphere_directions(n_samples, dtype=centres.dtype, device=centres.device)
+    loss = _PenetrationFunction.apply(centres, radii, rotations, weights, directions)
+    return _reduce(loss, reduction)
+
+
+def penetration_loss_reference(
+    centres: torch.Tensor,
+    radii: torch.Tensor,
+    rotations: torch.Tensor,
+    *,
+    pairs: str = "both",
+    exclude_adjacent: bool = True,
+    pair_mask: torch.Tensor | None = None,
+    reduction: str = "none",
+    n_samples: int = N_SURFACE_SAMPLES,
+) -> torch.Tensor:
+    """The same loss by plain torch broadcasting, for tests and benchmarks only: it stores
+    (B, E, P, E, 3) temporaries."""
+    _check_inputs(centres, radii, rotations)
+    batch, n = centres.shape[:2]
+    weights = _weights(batch, n, pairs, exclude_adjacent, pair_mask, centres)
+    u = sphere_directions(n_samples, dtype=centres.dtype, device=centres.device)
+    x = centres[:, :, None] + (u * radii[:, :, None]) @ rotations.transpose(-1, -2)  # (B,E,P,3)
+    d = x[:, :, :, None] - centres[:, None, None]  # (B, E_i, P, E_j, 3)
+    local = (d[..., None, :] @ rotations[:, None, None])[..., 0, :] / radii[:, None, None]
+    e = local.square().sum(-1) - 1.0  # (B, E_i, P, E_j)
+    depth = torch.clamp(-e, min=0.0) * weights[:, :, None]
+    return _reduce(depth.sum((1, 2, 3)), reduction)
