@@ -88,7 +88,7 @@ def _penetration_backward_kernel(
     two = type(r_i[0])(2.0)
     g = grad_loss[b]
     gx = x - x  # a zero vector of x's type
-    active = bool(False)
+    active = bool(False)  # noqa: UP018 - Warp needs a constructor for a loop-carried variable
     for j in range(n):
         w = weights[b, i, j]
         if w != zero:

@@ -80,7 +80,8 @@ def _check_inputs(centres, radii, rotations) -> None:
     devices = {t.device for t in (centres, radii, rotations)}
     dtypes = {t.dtype for t in (centres, radii, rotations)}
     if len(devices) > 1:
-        raise ValueError(f"penetration_loss: inputs are on different devices {sorted(map(str, devices))}")
+        raise ValueError(f"penetration_loss: inputs are on different devices "
+                         f"{sorted(map(str, devices))}")
     if len(dtypes) > 1 or centres.dtype not in (torch.float32, torch.float64):
         raise ValueError(f"penetration_loss: inputs must all be float32 or all float64, got "
                          f"{sorted(map(str, dtypes))}")
