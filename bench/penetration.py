@@ -74,6 +74,21 @@ def measure(fn, inputs, repeats: int, device: str) -> tuple[float, float | None]
     return statistics.median(times), peak
 
 
+def measure_forward(inputs, repeats: int, device: str) -> float:
+    """Median seconds of the forward pass alone, without the value check."""
+    with torch.no_grad():
+        for _ in range(3):
+            penetration_loss(*inputs, validate=False)
+        times = []
+        for _ in range(repeats):
+            _sync(device)
+            t0 = time.perf_counter()
+            penetration_loss(*inputs, validate=False)
+            _sync(device)
+            times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
@@ -81,6 +96,8 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=20)
     ap.add_argument("--dtype", choices=("float32", "float64"), default="float32")
     ap.add_argument("--no-reference", action="store_true")
+    ap.add_argument("--variants", nargs="+", default=["tiled"], choices=["tiled", "atomic"],
+                    help="kernel variants to time (tiled: block reductions, the default)")
     ap.add_argument("--reference-max-batch", type=int, default=None,
                     help="largest batch for the reference (default: 1024 on CUDA, 64 on CPU)")
     args = ap.parse_args()
@@ -89,13 +106,20 @@ def main() -> None:
     card = torch.cuda.get_device_name() if dev == "cuda" else "cpu"
     print(f"# penetration bench: device={dev} ({card}), torch {torch.__version__}, {args.dtype}, "
           f"threads={torch.get_num_threads()}")
+    import hoe_train.losses.penetration as pen
+
     for batch in args.batches:
         inputs = scene(batch, dtype, dev)
-        loss = penetration_loss(*inputs)
-        t_w, m_w = measure(penetration_loss, inputs, args.repeats, dev)
-        line = f"batch {batch:5d}: warp {t_w * 1e3:9.3f} ms"
-        if m_w is not None:
-            line += f" ({m_w / 2**20:8.1f} MiB)"
+        line = f"batch {batch:5d}:"
+        t_main = None
+        for variant in args.variants:
+            pen._VARIANT = variant
+            loss = penetration_loss(*inputs)
+            t_w, m_w = measure(penetration_loss, inputs, args.repeats, dev)
+            fwd = measure_forward(inputs, args.repeats, dev)
+            line += f" warp[{variant}] {t_w * 1e3:8.3f} ms (forward {fwd * 1e3:7.3f} ms"
+            line += f", {m_w / 2**20:6.1f} MiB)" if m_w is not None else ")"
+            t_main = t_main or t_w
         if not args.no_reference and batch <= ref_max:
             ref = penetration_loss_reference(*inputs)
             err = ((loss - ref).abs().max() / ref.abs().max()).item()
@@ -103,7 +127,7 @@ def main() -> None:
             line += f"   reference {t_r * 1e3:9.3f} ms"
             if m_r is not None:
                 line += f" ({m_r / 2**30:6.2f} GiB)"
-            line += f"   speed-up {t_r / t_w:6.1f}x   max rel. diff {err:.1e}"
+            line += f"   speed-up {t_r / t_main:6.1f}x   max rel. diff {err:.1e}"
         print(line + f"   mean loss {loss.mean().item():.1f}")
 
 

@@ -24,13 +24,13 @@ def warp():
     return wp
 
 
-def launch(kernel, dim, inputs, device: torch.device) -> None:
+def launch(kernel, dim, inputs, device: torch.device, *, block_dim: int = 256) -> None:
     """Launch ``kernel`` over ``dim`` on the Warp device of ``device``, on torch's current CUDA
     stream there, so that the launch is ordered with the surrounding torch work."""
     wp = warp()
     wp_device = wp.device_from_torch(device)
+    stream = None
     if device.type == "cuda":
         stream = wp.stream_from_torch(torch.cuda.current_stream(device))
-        wp.launch(kernel, dim=dim, inputs=inputs, device=wp_device, stream=stream)
-    else:
-        wp.launch(kernel, dim=dim, inputs=inputs, device=wp_device)
+    wp.launch(kernel, dim=dim, inputs=inputs, device=wp_device, stream=stream,
+              block_dim=block_dim)

@@ -39,7 +39,7 @@ def _special_scenes(gen):
 def _both(fn, c, r, rot, **kw):
     args = [x.clone().requires_grad_(True) for x in (c, r, rot)]
     loss = fn(*args, **kw)
-    (loss * torch.arange(1, len(loss) + 1, dtype=loss.dtype)).sum().backward()
+    (loss * torch.arange(1, len(loss) + 1, dtype=loss.dtype, device=loss.device)).sum().backward()
     return loss.detach(), [a.grad for a in args]
 
 

@@ -112,3 +112,125 @@ def _penetration_backward_kernel(
         wp.atomic_add(grad_centres, b, i, gx)
         wp.atomic_add(grad_radii, b, i, wp.cw_mul(wp.transpose(rot_i) @ gx, u))
         wp.atomic_add(grad_rotations, b, i, wp.outer(gx, local))
+
+
+# Block-cooperative variants: one block of lanes per (sample b, ellipsoid i), each lane taking a
+# stride of the surface points; sums are reduced across the block with tiles and written with
+# one atomic per block. On the CPU a block is one lane (Warp's CPU tile semantics), so the same
+# code visits every point serially there.
+
+
+@wp.func
+def _spheres_apart(c_i: Any, r_i: Any, c_j: Any, r_j: Any):
+    d = c_i - c_j
+    reach = _max3(r_i) + _max3(r_j)
+    return wp.dot(d, d) >= reach * reach
+
+
+@wp.kernel
+def _penetration_forward_tiled_kernel(
+    centres: wp.array(dtype=Any, ndim=2),
+    radii: wp.array(dtype=Any, ndim=2),
+    rotations: wp.array(dtype=Any, ndim=2),
+    directions: wp.array(dtype=Any),
+    weights: wp.array(dtype=Any, ndim=3),
+    loss: wp.array(dtype=Any),
+):
+    b, i, lane = wp.tid()
+    n = centres.shape[1]
+    n_points = directions.shape[0]
+    r_i = radii[b, i]
+    c_i = centres[b, i]
+    rot_i = rotations[b, i]
+    zero = type(r_i[0])(0.0)
+    one = type(r_i[0])(1.0)
+    acc = zero
+    for j in range(n):
+        w = weights[b, i, j]
+        r_j = radii[b, j]
+        c_j = centres[b, j]
+        # the same for every lane of the block, so the block skips whole far pairs together
+        if w != zero and not _spheres_apart(c_i, r_i, c_j, r_j):
+            rot_jt = wp.transpose(rotations[b, j])
+            bound = _max3(r_j)
+            for p in range(lane, n_points, wp.block_dim()):
+                d = c_i + rot_i @ wp.cw_mul(r_i, directions[p]) - c_j
+                if wp.dot(d, d) < bound * bound:
+                    q = wp.cw_div(rot_jt @ d, r_j)
+                    e = wp.dot(q, q) - one
+                    if e < zero:
+                        acc = acc - w * e
+    total = wp.tile_sum(wp.tile(acc))
+    if lane == 0 and total[0] != zero:
+        wp.atomic_add(loss, b, total[0])
+
+
+@wp.kernel
+def _penetration_backward_tiled_kernel(
+    centres: wp.array(dtype=Any, ndim=2),
+    radii: wp.array(dtype=Any, ndim=2),
+    rotations: wp.array(dtype=Any, ndim=2),
+    directions: wp.array(dtype=Any),
+    weights: wp.array(dtype=Any, ndim=3),
+    grad_loss: wp.array(dtype=Any),
+    grad_centres: wp.array(dtype=Any, ndim=2),
+    grad_radii: wp.array(dtype=Any, ndim=2),
+    grad_rotations: wp.array(dtype=Any, ndim=2),
+):
+    b, i, lane = wp.tid()
+    n = centres.shape[1]
+    n_points = directions.shape[0]
+    r_i = radii[b, i]
+    c_i = centres[b, i]
+    rot_i = rotations[b, i]
+    zero = type(r_i[0])(0.0)
+    one = type(r_i[0])(1.0)
+    two = type(r_i[0])(2.0)
+    g = grad_loss[b]
+    zero3 = c_i - c_i
+    zero33 = rot_i - rot_i
+    own_c = zero3
+    own_r = zero3
+    own_rot = zero33
+    for j in range(n):
+        w = weights[b, i, j]
+        r_j = radii[b, j]
+        c_j = centres[b, j]
+        if w != zero and not _spheres_apart(c_i, r_i, c_j, r_j):
+            rot_j = rotations[b, j]
+            rot_jt = wp.transpose(rot_j)
+            bound = _max3(r_j)
+            s = -w * g
+            gc = zero3
+            gr = zero3
+            grot = zero33
+            for p in range(lane, n_points, wp.block_dim()):
+                u = directions[p]
+                local = wp.cw_mul(r_i, u)
+                d = c_i + rot_i @ local - c_j
+                if wp.dot(d, d) < bound * bound:
+                    q = wp.cw_div(rot_jt @ d, r_j)
+                    e = wp.dot(q, q) - one
+                    if e < zero:
+                        qr = wp.cw_div(q, r_j)
+                        gx = (two * s) * (rot_j @ qr)
+                        gc = gc - gx
+                        gr = gr - (two * s) * wp.cw_mul(q, qr)
+                        grot = grot + (two * s) * wp.outer(d, qr)
+                        own_c = own_c + gx
+                        own_r = own_r + wp.cw_mul(wp.transpose(rot_i) @ gx, u)
+                        own_rot = own_rot + wp.outer(gx, local)
+            sum_c = wp.tile_sum(wp.tile(gc, preserve_type=True))
+            sum_r = wp.tile_sum(wp.tile(gr, preserve_type=True))
+            sum_rot = wp.tile_sum(wp.tile(grot, preserve_type=True))
+            if lane == 0:
+                wp.atomic_add(grad_centres, b, j, sum_c[0])
+                wp.atomic_add(grad_radii, b, j, sum_r[0])
+                wp.atomic_add(grad_rotations, b, j, sum_rot[0])
+    sum_c = wp.tile_sum(wp.tile(own_c, preserve_type=True))
+    sum_r = wp.tile_sum(wp.tile(own_r, preserve_type=True))
+    sum_rot = wp.tile_sum(wp.tile(own_rot, preserve_type=True))
+    if lane == 0:
+        wp.atomic_add(grad_centres, b, i, sum_c[0])
+        wp.atomic_add(grad_radii, b, i, sum_r[0])
+        wp.atomic_add(grad_rotations, b, i, sum_rot[0])

@@ -65,6 +65,16 @@ def pair_weights(n: int = N_ELLIPSOIDS, *, pairs: str = "both", exclude_adjacent
     return _pair_weights_cpu(n, pairs, exclude_adjacent).to(dtype=dtype, device=device)
 
 
+@functools.lru_cache(maxsize=32)
+def _constants(n: int, pairs: str, exclude_adjacent: bool, n_samples: int, dtype, device):
+    """Pair weights and surface directions on the inputs' device, made once per combination:
+    copying them there at every call would cost a host-to-device transfer each step. Both are
+    only ever read."""
+    return (pair_weights(n, pairs=pairs, exclude_adjacent=exclude_adjacent, dtype=dtype,
+                         device=device),
+            sphere_directions(n_samples, dtype=dtype, device=device))
+
+
 def _check_inputs(centres, radii, rotations) -> None:
     for name, t, tail in (("centres", centres, (3,)), ("radii", radii, (3,)),
                           ("rotations", rotations, (3, 3))):
@@ -85,31 +95,53 @@ def _check_inputs(centres, radii, rotations) -> None:
     if len(dtypes) > 1 or centres.dtype not in (torch.float32, torch.float64):
         raise ValueError(f"penetration_loss: inputs must all be float32 or all float64, got "
                          f"{sorted(map(str, dtypes))}")
+
+
+def _check_values(centres, radii, rotations) -> None:
+    # One device synchronisation for all checks; the details are worked out only on failure.
     with torch.no_grad():
+        ok = (torch.isfinite(centres).all() & torch.isfinite(radii).all()
+              & torch.isfinite(rotations).all() & (radii > 0).all())
+        if bool(ok):
+            return
         for name, t in (("centres", centres), ("radii", radii), ("rotations", rotations)):
             if not torch.isfinite(t).all():
                 raise ValueError(f"penetration_loss: {name} contains NaN or inf")
-        if not (radii > 0).all():
-            raise ValueError(f"penetration_loss: every radius must be > 0, got min "
-                             f"{radii.min().item():.3g}")
+        raise ValueError(f"penetration_loss: every radius must be > 0, got min "
+                         f"{radii.min().item():.3g}")
 
 
-def _weights(batch, n, pairs, exclude_adjacent, pair_mask, like) -> torch.Tensor:
-    w = pair_weights(n, pairs=pairs, exclude_adjacent=exclude_adjacent, dtype=like.dtype,
-                     device=like.device)
-    if pair_mask is not None:
-        mask = torch.as_tensor(pair_mask, device=like.device)
-        if mask.shape not in ((n, n), (batch, n, n)):
-            raise ValueError(f"penetration_loss: pair_mask must be ({n}, {n}) or ({batch}, {n}, "
-                             f"{n}), got {tuple(mask.shape)}")
-        w = w * mask.to(like.dtype)
-    return w.expand(batch, n, n).contiguous()
+def _weights(batch, n, base, pair_mask, like) -> torch.Tensor:
+    if pair_mask is None:
+        return base.expand(batch, n, n)  # a stride-0 view: Warp reads it in place
+    mask = torch.as_tensor(pair_mask, device=like.device)
+    if mask.shape not in ((n, n), (batch, n, n)):
+        raise ValueError(f"penetration_loss: pair_mask must be ({n}, {n}) or ({batch}, {n}, "
+                         f"{n}), got {tuple(mask.shape)}")
+    return (base * mask.to(like.dtype)).expand(batch, n, n).contiguous()
 
 
 def _reduce(loss: torch.Tensor, reduction: str) -> torch.Tensor:
     if reduction == "none":
         return loss
     return loss.sum() if reduction == "sum" else loss.mean()
+
+
+# Lanes per (sample, ellipsoid) block in the tiled kernels (CUDA; a CPU block is one lane).
+_BLOCK_DIM = 128
+_VARIANT = "tiled"  # "tiled" (block reductions) or "atomic" (a thread per point); for benchmarks
+
+
+def _launch(kernel_name: str, batch: int, n: int, n_points: int, args, device) -> None:
+    from . import _penetration_kernels as k
+
+    if _VARIANT == "tiled":
+        kernel = getattr(k, f"_penetration_{kernel_name}_tiled_kernel")
+        launch(kernel, (batch, n, _BLOCK_DIM if device.type == "cuda" else 1), args, device,
+               block_dim=_BLOCK_DIM)
+    else:
+        kernel = getattr(k, f"_penetration_{kernel_name}_kernel")
+        launch(kernel, (batch, n, n_points), args, device)
 
 
 class _PenetrationFunction(torch.autograd.Function):
@@ -130,8 +162,8 @@ class _PenetrationFunction(torch.autograd.Function):
         args = [wp.from_torch(c, dtype=vec), wp.from_torch(r, dtype=vec),
                 wp.from_torch(rot, dtype=mat), wp.from_torch(directions, dtype=vec),
                 wp.from_torch(weights)]
-        launch(k._penetration_forward_kernel, (batch, n, directions.shape[0]),
-               [*args, wp.from_torch(loss)], centres.device)
+        _launch("forward", batch, n, directions.shape[0], [*args, wp.from_torch(loss)],
+                centres.device)
         ctx.save_for_backward(c, r, rot, weights, directions)
         return loss
 
@@ -145,12 +177,12 @@ class _PenetrationFunction(torch.autograd.Function):
         batch, n = c.shape[:2]
         vec, mat = (wp.vec3d, wp.mat33d) if c.dtype == torch.float64 else (wp.vec3f, wp.mat33f)
         gc, gr, grot = torch.zeros_like(c), torch.zeros_like(r), torch.zeros_like(rot)
-        launch(k._penetration_backward_kernel, (batch, n, directions.shape[0]),
-               [wp.from_torch(c, dtype=vec), wp.from_torch(r, dtype=vec),
-                wp.from_torch(rot, dtype=mat), wp.from_torch(directions, dtype=vec),
-                wp.from_torch(weights), wp.from_torch(grad_loss.contiguous()),
-                wp.from_torch(gc, dtype=vec), wp.from_torch(gr, dtype=vec),
-                wp.from_torch(grot, dtype=mat)], c.device)
+        _launch("backward", batch, n, directions.shape[0],
+                [wp.from_torch(c, dtype=vec), wp.from_torch(r, dtype=vec),
+                 wp.from_torch(rot, dtype=mat), wp.from_torch(directions, dtype=vec),
+                 wp.from_torch(weights), wp.from_torch(grad_loss.contiguous()),
+                 wp.from_torch(gc, dtype=vec), wp.from_torch(gr, dtype=vec),
+                 wp.from_torch(grot, dtype=mat)], c.device)
         return gc, gr, grot, None, None
 
 
@@ -164,6 +196,7 @@ def penetration_loss(
     pair_mask: torch.Tensor | None = None,
     reduction: str = "none",
     n_samples: int = N_SURFACE_SAMPLES,
+    validate: bool = True,
 ) -> torch.Tensor:
     """L_in (paper Eq. 4) per sample, differentiable w.r.t. centres, radii and rotations.
 
@@ -171,15 +204,19 @@ def penetration_loss(
     (object first, as in :class:`~hoe_train.hand.model.EllipsoidState`) or 16 (hand only); all
     float32 or all float64, on one device (CPU or CUDA). Returns (B,) with ``reduction="none"``
     (dimensionless: a sum of implicit-function depths), else its sum or mean. Options: see the
-    module docstring.
+    module docstring. ``validate=False`` skips the NaN / positive-radius check, which costs one
+    device synchronisation per call; shapes, dtypes and devices are always checked.
     """
     _check_inputs(centres, radii, rotations)
+    if validate:
+        _check_values(centres, radii, rotations)
     if reduction not in _REDUCTIONS:
         raise ValueError(f"penetration_loss: reduction must be one of {_REDUCTIONS}, "
                          f"got {reduction!r}")
     batch, n = centres.shape[:2]
-    weights = _weights(batch, n, pairs, exclude_adjacent, pair_mask, centres)
-    directions = sphere_directions(n_samples, dtype=centres.dtype, device=centres.device)
+    base, directions = _constants(n, pairs, exclude_adjacent, n_samples, centres.dtype,
+                                  centres.device)
+    weights = _weights(batch, n, base, pair_mask, centres)
     loss = _PenetrationFunction.apply(centres, radii, rotations, weights, directions)
     return _reduce(loss, reduction)
 
@@ -198,12 +235,14 @@ def penetration_loss_reference(
     """The same loss by plain torch broadcasting, for tests and benchmarks only: it stores
     (B, E, P, E, 3) temporaries."""
     _check_inputs(centres, radii, rotations)
+    _check_values(centres, radii, rotations)
     batch, n = centres.shape[:2]
-    weights = _weights(batch, n, pairs, exclude_adjacent, pair_mask, centres)
-    u = sphere_directions(n_samples, dtype=centres.dtype, device=centres.device)
+    base, u = _constants(n, pairs, exclude_adjacent, n_samples, centres.dtype, centres.device)
+    weights = _weights(batch, n, base, pair_mask, centres)
     x = centres[:, :, None] + (u * radii[:, :, None]) @ rotations.transpose(-1, -2)  # (B,E,P,3)
     d = x[:, :, :, None] - centres[:, None, None]  # (B, E_i, P, E_j, 3)
-    local = (d[..., None, :] @ rotations[:, None, None])[..., 0, :] / radii[:, None, None]
+    # local coordinates R_j^T d / r_j as one broadcast contraction over the 3 axes
+    local = torch.einsum("bipjk,bjkl->bipjl", d, rotations) / radii[:, None, None]
     e = local.square().sum(-1) - 1.0  # (B, E_i, P, E_j)
     depth = torch.clamp(-e, min=0.0) * weights[:, :, None]
     return _reduce(depth.sum((1, 2, 3)), reduction)
