@@ -43,8 +43,17 @@ def _both(fn, c, r, rot, **kw):
     return loss.detach(), [a.grad for a in args]
 
 
+@pytest.fixture(params=["tiled", "atomic"])
+def variant(request, monkeypatch):
+    """Both kernel families: block-cooperative (the default) and one thread per point."""
+    import hoe_train.losses.penetration as pen
+
+    monkeypatch.setattr(pen, "_VARIANT", request.param)
+    return request.param
+
+
 @pytest.mark.parametrize("scene", ["random", "special"])
-def test_kernel_matches_reference_float64(gen, scene):
+def test_kernel_matches_reference_float64(gen, scene, variant):
     c, r, rot = _random_scene(gen, 6) if scene == "random" else _special_scenes(gen)
     kw = {"exclude_adjacent": False}
     loss, grads = _both(penetration_loss, c, r, rot, **kw)
@@ -193,7 +202,7 @@ def test_bad_input_is_named(gen):
 
 
 @pytest.mark.cuda
-def test_cuda_matches_cpu(gen):
+def test_cuda_matches_cpu(gen, variant):
     c, r, rot = _hand_scene(gen, 64)
     cpu_loss, cpu_grads = _both(penetration_loss, *(x.float() for x in (c, r, rot)))
     gpu_loss, gpu_grads = _both(penetration_loss, *(x.float().cuda() for x in (c, r, rot)))
