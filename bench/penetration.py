@@ -5,8 +5,9 @@
 
 Forward plus backward of the 17-ellipsoid state (872 points per ellipsoid against the 16 others,
 adjacent hand links excluded) on random in-limit 20-DoF grasps with the object pushed into the
-palm, so that both self and hand-object penetration occur. Prints the median time per call and,
-on CUDA, the peak memory allocated during the call beyond the inputs. The reference is skipped
+palm, so that both self and hand-object penetration occur. Prints the median time per call
+(with the default input check, with ``validate=False``, and the unchecked forward alone) and, on
+CUDA, the peak memory allocated during the call beyond the inputs. The reference is skipped
 where it would not fit (about 21 KiB of temporaries per sample).
 """
 
@@ -46,14 +47,14 @@ def _sync(device: str) -> None:
         torch.cuda.synchronize()
 
 
-def measure(fn, inputs, repeats: int, device: str) -> tuple[float, float | None]:
+def measure(fn, inputs, repeats: int, device: str, **kw) -> tuple[float, float | None]:
     """Median seconds of forward + backward, and the peak extra memory [bytes] on CUDA."""
     leaves = [x.clone().requires_grad_(True) for x in inputs]
 
     def step():
         for x in leaves:
             x.grad = None
-        fn(*leaves).sum().backward()
+        fn(*leaves, **kw).sum().backward()
 
     for _ in range(3):
         step()
@@ -116,8 +117,10 @@ def main() -> None:
             pen._VARIANT = variant
             loss = penetration_loss(*inputs)
             t_w, m_w = measure(penetration_loss, inputs, args.repeats, dev)
+            t_nv, _ = measure(penetration_loss, inputs, args.repeats, dev, validate=False)
             fwd = measure_forward(inputs, args.repeats, dev)
-            line += f" warp[{variant}] {t_w * 1e3:8.3f} ms (forward {fwd * 1e3:7.3f} ms"
+            line += (f" warp[{variant}] {t_w * 1e3:8.3f} ms (unchecked {t_nv * 1e3:7.3f} ms, "
+                     f"forward {fwd * 1e3:7.3f} ms")
             line += f", {m_w / 2**20:6.1f} MiB)" if m_w is not None else ")"
             t_main = t_main or t_w
         if not args.no_reference and batch <= ref_max:

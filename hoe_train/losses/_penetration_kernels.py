@@ -21,6 +21,7 @@ All kernels are generic over float32 / float64 (vec3 / mat33 of either precision
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 from ..warp_runtime import warp
@@ -234,3 +235,21 @@ def _penetration_backward_tiled_kernel(
         wp.atomic_add(grad_centres, b, i, sum_c[0])
         wp.atomic_add(grad_radii, b, i, sum_r[0])
         wp.atomic_add(grad_rotations, b, i, sum_rot[0])
+
+
+@functools.lru_cache(maxsize=8)
+def concrete(name: str, variant: str, double: bool):
+    """The float32 or float64 instance of a kernel, made once: launching a generic kernel
+    infers its argument types on every call, which costs more host time than the whole launch
+    of a batch-64 loss."""
+    vec, mat, s = (wp.vec3d, wp.mat33d, wp.float64) if double else (wp.vec3f, wp.mat33f,
+                                                                     wp.float32)
+    inputs = [wp.array(dtype=vec, ndim=2), wp.array(dtype=vec, ndim=2),
+              wp.array(dtype=mat, ndim=2), wp.array(dtype=vec), wp.array(dtype=s, ndim=3)]
+    if name == "forward":
+        types = [*inputs, wp.array(dtype=s)]
+    else:
+        types = [*inputs, wp.array(dtype=s), wp.array(dtype=vec, ndim=2),
+                 wp.array(dtype=vec, ndim=2), wp.array(dtype=mat, ndim=2)]
+    suffix = "_tiled_kernel" if variant == "tiled" else "_kernel"
+    return wp.overload(globals()[f"_penetration_{name}{suffix}"], types)

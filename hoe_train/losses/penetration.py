@@ -132,16 +132,24 @@ _BLOCK_DIM = 128
 _VARIANT = "tiled"  # "tiled" (block reductions) or "atomic" (a thread per point); for benchmarks
 
 
-def _launch(kernel_name: str, batch: int, n: int, n_points: int, args, device) -> None:
+def _launch(kernel_name: str, batch: int, n: int, n_points: int, tensors, device) -> None:
+    """Launch one of the kernels on ``tensors`` (torch, wrapped without copies)."""
     from . import _penetration_kernels as k
 
+    wp = k.wp
+    double = tensors[0].dtype == torch.float64
+    vec, mat = (wp.vec3d, wp.mat33d) if double else (wp.vec3f, wp.mat33f)
+    # Element types per argument: points and radii as vec3, rotations as mat33, the rest scalar.
+    kinds = {"c": vec, "m": mat, "s": None}
+    layout = "ccmcs" + ("s" if kernel_name == "forward" else "sccm")
+    args = [wp.from_torch(t, dtype=kinds[kind], return_ctype=True)
+            for t, kind in zip(tensors, layout, strict=True)]
+    kernel = k.concrete(kernel_name, _VARIANT, double)
     if _VARIANT == "tiled":
-        kernel = getattr(k, f"_penetration_{kernel_name}_tiled_kernel")
-        launch(kernel, (batch, n, _BLOCK_DIM if device.type == "cuda" else 1), args, device,
-               block_dim=_BLOCK_DIM)
+        dim = (batch, n, _BLOCK_DIM if device.type == "cuda" else 1)
     else:
-        kernel = getattr(k, f"_penetration_{kernel_name}_kernel")
-        launch(kernel, (batch, n, n_points), args, device)
+        dim = (batch, n, n_points)
+    launch(kernel, dim, args, device, block_dim=_BLOCK_DIM)
 
 
 class _PenetrationFunction(torch.autograd.Function):
@@ -151,18 +159,10 @@ class _PenetrationFunction(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, centres, radii, rotations, weights, directions):
-        from . import _penetration_kernels as k
-
-        wp = k.wp
         batch, n = centres.shape[:2]
-        vec, mat = (wp.vec3d, wp.mat33d) if centres.dtype == torch.float64 else (wp.vec3f,
-                                                                                   wp.mat33f)
         c, r, rot = (t.detach().contiguous() for t in (centres, radii, rotations))
         loss = torch.zeros(batch, dtype=centres.dtype, device=centres.device)
-        args = [wp.from_torch(c, dtype=vec), wp.from_torch(r, dtype=vec),
-                wp.from_torch(rot, dtype=mat), wp.from_torch(directions, dtype=vec),
-                wp.from_torch(weights)]
-        _launch("forward", batch, n, directions.shape[0], [*args, wp.from_torch(loss)],
+        _launch("forward", batch, n, directions.shape[0], (c, r, rot, directions, weights, loss),
                 centres.device)
         ctx.save_for_backward(c, r, rot, weights, directions)
         return loss
@@ -170,19 +170,11 @@ class _PenetrationFunction(torch.autograd.Function):
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, grad_loss):
-        from . import _penetration_kernels as k
-
-        wp = k.wp
         c, r, rot, weights, directions = ctx.saved_tensors
         batch, n = c.shape[:2]
-        vec, mat = (wp.vec3d, wp.mat33d) if c.dtype == torch.float64 else (wp.vec3f, wp.mat33f)
         gc, gr, grot = torch.zeros_like(c), torch.zeros_like(r), torch.zeros_like(rot)
         _launch("backward", batch, n, directions.shape[0],
-                [wp.from_torch(c, dtype=vec), wp.from_torch(r, dtype=vec),
-                 wp.from_torch(rot, dtype=mat), wp.from_torch(directions, dtype=vec),
-                 wp.from_torch(weights), wp.from_torch(grad_loss.contiguous()),
-                 wp.from_torch(gc, dtype=vec), wp.from_torch(gr, dtype=vec),
-                 wp.from_torch(grot, dtype=mat)], c.device)
+                (c, r, rot, directions, weights, grad_loss.contiguous(), gc, gr, grot), c.device)
         return gc, gr, grot, None, None
 
 
