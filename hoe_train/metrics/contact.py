@@ -3,7 +3,7 @@
 The paper (Sec. 4, "Contact Quality") adopts Hasson et al.'s *max penetration* and *intersection
 volume*, with the ellipsoid hand converted to its convex-hull-smoothed mesh. Both peer
 definitions are kept by name so that numbers can be compared with published tables, next to an
-exact volume (see ``/work/shared/reference/metrics.md``):
+exact volume (the peers' definitions and their flaws are summarised in the team's metrics notes):
 
 - :func:`intersection_volume`: exact, the volume of the boolean intersection (manifold3d).
 - :func:`intersection_volume_voxels`: Hasson's 5 mm surface-voxel count (biased, see there), or
