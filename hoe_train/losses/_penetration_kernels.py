@@ -178,63 +178,63 @@ def _penetration_backward_tiled_kernel(
     grad_radii: wp.array(dtype=Any, ndim=2),
     grad_rotations: wp.array(dtype=Any, ndim=2),
 ):
-    # One block per (b, i, j): the pairs run in parallel rather than one after another inside
-    # a block, which made the backward latency-bound (six block reductions per pair in series).
-    b, i, j, lane = wp.tid()
-    w = weights[b, i, j]
+    b, i, lane = wp.tid()
+    n = centres.shape[1]
+    n_points = directions.shape[0]
     r_i = radii[b, i]
     c_i = centres[b, i]
-    r_j = radii[b, j]
-    c_j = centres[b, j]
+    rot_i = rotations[b, i]
     zero = type(r_i[0])(0.0)
-    if w == zero or _spheres_apart(c_i, r_i, c_j, r_j):
-        return  # the same for the whole block, so no lane is left waiting in a reduction
     one = type(r_i[0])(1.0)
     two = type(r_i[0])(2.0)
-    n_points = directions.shape[0]
-    rot_i = rotations[b, i]
-    rot_it = wp.transpose(rot_i)
-    rot_j = rotations[b, j]
-    rot_jt = wp.transpose(rot_j)
-    bound = _max3(r_j)
-    s2 = two * (-w * grad_loss[b])  # 2 dL/dE_j
+    g = grad_loss[b]
     zero3 = c_i - c_i
     zero33 = rot_i - rot_i
-    gc = zero3
-    gr = zero3
-    grot = zero33
     own_c = zero3
     own_r = zero3
     own_rot = zero33
-    for p in range(lane, n_points, wp.block_dim()):
-        u = directions[p]
-        local = wp.cw_mul(r_i, u)
-        d = c_i + rot_i @ local - c_j
-        if wp.dot(d, d) < bound * bound:
-            q = wp.cw_div(rot_jt @ d, r_j)
-            e = wp.dot(q, q) - one
-            if e < zero:
-                qr = wp.cw_div(q, r_j)
-                gx = s2 * (rot_j @ qr)
-                gc = gc - gx
-                gr = gr - s2 * wp.cw_mul(q, qr)
-                grot = grot + s2 * wp.outer(d, qr)
-                own_c = own_c + gx
-                own_r = own_r + wp.cw_mul(rot_it @ gx, u)
-                own_rot = own_rot + wp.outer(gx, local)
-    sum_gc = wp.tile_sum(wp.tile(gc, preserve_type=True))
-    sum_gr = wp.tile_sum(wp.tile(gr, preserve_type=True))
-    sum_grot = wp.tile_sum(wp.tile(grot, preserve_type=True))
-    sum_oc = wp.tile_sum(wp.tile(own_c, preserve_type=True))
-    sum_or = wp.tile_sum(wp.tile(own_r, preserve_type=True))
-    sum_orot = wp.tile_sum(wp.tile(own_rot, preserve_type=True))
+    for j in range(n):
+        w = weights[b, i, j]
+        r_j = radii[b, j]
+        c_j = centres[b, j]
+        if w != zero and not _spheres_apart(c_i, r_i, c_j, r_j):
+            rot_j = rotations[b, j]
+            rot_jt = wp.transpose(rot_j)
+            bound = _max3(r_j)
+            s = -w * g
+            gc = zero3
+            gr = zero3
+            grot = zero33
+            for p in range(lane, n_points, wp.block_dim()):
+                u = directions[p]
+                local = wp.cw_mul(r_i, u)
+                d = c_i + rot_i @ local - c_j
+                if wp.dot(d, d) < bound * bound:
+                    q = wp.cw_div(rot_jt @ d, r_j)
+                    e = wp.dot(q, q) - one
+                    if e < zero:
+                        qr = wp.cw_div(q, r_j)
+                        gx = (two * s) * (rot_j @ qr)
+                        gc = gc - gx
+                        gr = gr - (two * s) * wp.cw_mul(q, qr)
+                        grot = grot + (two * s) * wp.outer(d, qr)
+                        own_c = own_c + gx
+                        own_r = own_r + wp.cw_mul(wp.transpose(rot_i) @ gx, u)
+                        own_rot = own_rot + wp.outer(gx, local)
+            sum_c = wp.tile_sum(wp.tile(gc, preserve_type=True))
+            sum_r = wp.tile_sum(wp.tile(gr, preserve_type=True))
+            sum_rot = wp.tile_sum(wp.tile(grot, preserve_type=True))
+            if lane == 0:
+                wp.atomic_add(grad_centres, b, j, sum_c[0])
+                wp.atomic_add(grad_radii, b, j, sum_r[0])
+                wp.atomic_add(grad_rotations, b, j, sum_rot[0])
+    sum_c = wp.tile_sum(wp.tile(own_c, preserve_type=True))
+    sum_r = wp.tile_sum(wp.tile(own_r, preserve_type=True))
+    sum_rot = wp.tile_sum(wp.tile(own_rot, preserve_type=True))
     if lane == 0:
-        wp.atomic_add(grad_centres, b, j, sum_gc[0])
-        wp.atomic_add(grad_radii, b, j, sum_gr[0])
-        wp.atomic_add(grad_rotations, b, j, sum_grot[0])
-        wp.atomic_add(grad_centres, b, i, sum_oc[0])
-        wp.atomic_add(grad_radii, b, i, sum_or[0])
-        wp.atomic_add(grad_rotations, b, i, sum_orot[0])
+        wp.atomic_add(grad_centres, b, i, sum_c[0])
+        wp.atomic_add(grad_radii, b, i, sum_r[0])
+        wp.atomic_add(grad_rotations, b, i, sum_rot[0])
 
 
 @functools.lru_cache(maxsize=8)

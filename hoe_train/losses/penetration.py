@@ -145,10 +145,8 @@ def _launch(kernel_name: str, batch: int, n: int, n_points: int, tensors, device
     args = [wp.from_torch(t, dtype=kinds[kind], return_ctype=True)
             for t, kind in zip(tensors, layout, strict=True)]
     kernel = k.concrete(kernel_name, _VARIANT, double)
-    lanes = _BLOCK_DIM if device.type == "cuda" else 1
     if _VARIANT == "tiled":
-        # forward: a block per (b, i); backward: a block per pair (b, i, j)
-        dim = (batch, n, lanes) if kernel_name == "forward" else (batch, n, n, lanes)
+        dim = (batch, n, _BLOCK_DIM if device.type == "cuda" else 1)
     else:
         dim = (batch, n, n_points)
     launch(kernel, dim, args, device, block_dim=_BLOCK_DIM)
