@@ -121,6 +121,22 @@ def _weights(batch, n, base, pair_mask, like) -> torch.Tensor:
     return (base * mask.to(like.dtype)).expand(batch, n, n).contiguous()
 
 
+def _prepare(centres, radii, rotations, pairs, exclude_adjacent, pair_mask, reduction, n_samples,
+             validate):
+    """Checks shared by the op and the reference; returns the (B, E, E) pair weights and the
+    (P, 3) surface directions on the inputs' device and dtype."""
+    _check_inputs(centres, radii, rotations)
+    if validate:
+        _check_values(centres, radii, rotations)
+    if reduction not in _REDUCTIONS:
+        raise ValueError(f"penetration_loss: reduction must be one of {_REDUCTIONS}, "
+                         f"got {reduction!r}")
+    batch, n = centres.shape[:2]
+    base, directions = _constants(n, pairs, exclude_adjacent, n_samples, centres.dtype,
+                                  centres.device)
+    return _weights(batch, n, base, pair_mask, centres), directions
+
+
 def _reduce(loss: torch.Tensor, reduction: str) -> torch.Tensor:
     if reduction == "none":
         return loss
@@ -199,16 +215,8 @@ def penetration_loss(
     module docstring. ``validate=False`` skips the NaN / positive-radius check, which costs one
     device synchronisation per call; shapes, dtypes and devices are always checked.
     """
-    _check_inputs(centres, radii, rotations)
-    if validate:
-        _check_values(centres, radii, rotations)
-    if reduction not in _REDUCTIONS:
-        raise ValueError(f"penetration_loss: reduction must be one of {_REDUCTIONS}, "
-                         f"got {reduction!r}")
-    batch, n = centres.shape[:2]
-    base, directions = _constants(n, pairs, exclude_adjacent, n_samples, centres.dtype,
-                                  centres.device)
-    weights = _weights(batch, n, base, pair_mask, centres)
+    weights, directions = _prepare(centres, radii, rotations, pairs, exclude_adjacent, pair_mask,
+                                   reduction, n_samples, validate)
     loss = _PenetrationFunction.apply(centres, radii, rotations, weights, directions)
     return _reduce(loss, reduction)
 
@@ -226,11 +234,8 @@ def penetration_loss_reference(
 ) -> torch.Tensor:
     """The same loss by plain torch broadcasting, for tests and benchmarks only: it stores
     (B, E, P, E, 3) temporaries."""
-    _check_inputs(centres, radii, rotations)
-    _check_values(centres, radii, rotations)
-    batch, n = centres.shape[:2]
-    base, u = _constants(n, pairs, exclude_adjacent, n_samples, centres.dtype, centres.device)
-    weights = _weights(batch, n, base, pair_mask, centres)
+    weights, u = _prepare(centres, radii, rotations, pairs, exclude_adjacent, pair_mask,
+                          reduction, n_samples, True)
     x = centres[:, :, None] + (u * radii[:, :, None]) @ rotations.transpose(-1, -2)  # (B,E,P,3)
     d = x[:, :, :, None] - centres[:, None, None]  # (B, E_i, P, E_j, 3)
     # local coordinates R_j^T d / r_j as one broadcast contraction over the 3 axes
