@@ -1,0 +1,162 @@
+"""The canonical sample format: schema checks, atomic sharded writes, reading and validation."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from hoe_train.data.schema import FLAGS, SampleError, check_sample, empty_sample
+from hoe_train.data.shards import (
+    INDEX,
+    CanonicalDataset,
+    DatasetError,
+    ShardWriter,
+    validate_dataset,
+)
+from hoe_train.hand import HandModel
+
+
+def _sample(k: int, *, hand=True, obj=True) -> dict:
+    s = empty_sample()
+    rng = np.random.default_rng(k)
+    model = HandModel()
+    beta = torch.zeros(1, 16, 3, dtype=torch.float64)
+    theta = torch.zeros(1, 16, 3, dtype=torch.float64)
+    theta[0, 0] = torch.tensor([np.pi, 0.0, 0.0])  # palm facing the camera
+    state = model(beta, theta)
+    palm = np.array([0.0, 0.0, 0.5])
+    kmat = np.array([[600.0, 0, 128], [0, 600.0, 128], [0, 0, 1]])
+    joints = state.joints[0].numpy() + palm
+    uv = (joints / joints[:, 2:]) @ kmat.T
+    s.update(image=rng.integers(0, 255, (256, 256, 3), dtype=np.uint8), K=kmat,
+             sample_id=f"s{k:04d}", source="test", object_id="C0" if obj else "",
+             object_mesh="cbf:C0" if obj else "")
+    has = np.zeros(len(FLAGS), bool)
+    if hand:
+        s.update(joints_3d=joints, joints_2d=uv[:, :2], beta=beta[0].numpy(),
+                 theta=theta[0].numpy(), palm_centre=palm)
+        s["hand_mask"][100:150, 100:150] = True
+        has[[FLAGS.index(f) for f in ("hand_3d", "hand_2d", "hand_mask", "hand_ellipsoids")]] = 1
+    if obj:
+        s.update(object_centre_3d=state.centres[0, 0].numpy() + palm, object_centre_2d=[128, 128],
+                 phi=np.zeros(9), object_mass=0.0871, object_friction=0.689)
+        s["object_mask"][120:160, 90:140] = True
+        has[[FLAGS.index(f) for f in ("object_pose", "object_mask", "object_physics")]] = 1
+    s.update(centres=state.centres[0].numpy() + palm, radii=state.radii[0].numpy(),
+             rotations=state.rotations[0].numpy(), has=has)
+    return s
+
+
+def test_round_trip_in_shards(tmp_path):
+    samples = [_sample(k, hand=k != 3, obj=k != 1) for k in range(5)]
+    with ShardWriter(tmp_path / "ds", shard_size=2, source="test") as w:
+        for s in samples:
+            w.add(s)
+    index = json.loads((tmp_path / "ds" / INDEX).read_text())
+    assert [s["count"] for s in index["shards"]] == [2, 2, 1]
+    assert validate_dataset(tmp_path / "ds") == 5
+    ds = CanonicalDataset(tmp_path / "ds")
+    assert len(ds) == 5
+    for k, s in enumerate(samples):
+        got = ds[k]
+        ref = check_sample(s)
+        for name, value in ref.items():
+            if isinstance(value, str):
+                assert got[name] == value
+            else:
+                np.testing.assert_array_equal(got[name], value, err_msg=name)
+    assert np.isnan(ds[3]["joints_3d"]).all() and not ds[3]["has"][0]  # object-only sample
+    assert ds[-1]["sample_id"] == "s0004"
+    with pytest.raises(IndexError):
+        ds[5]
+
+
+@pytest.mark.parametrize("change, message", [
+    (lambda s: s.update(joints_3d=s["joints_3d"] * 1000), "joints_3d must be in metres"),
+    (lambda s: s.update(radii=s["radii"] * 1000), "radii must be in"),
+    (lambda s: s["joints_2d"].__setitem__((0, 0), np.nan), "joints_2d has NaN"),
+    (lambda s: s.update(K=np.eye(3) * -1), "K must be a pinhole"),
+    (lambda s: s.update(image=s["image"][:128]), r"image must have shape \(256, 256, 3\)"),
+    (lambda s: s.update(image=s["image"].astype(np.float32)), "image must be uint8"),
+    (lambda s: s.update(object_mass=87.1), "object_mass must be in"),
+    (lambda s: s.pop("sample_id"), "missing field"),
+])
+def test_check_sample_names_the_problem(change, message):
+    s = _sample(0)
+    change(s)
+    with pytest.raises(SampleError, match=message):
+        check_sample(s, where="sample 's0000'")
+
+
+def test_interrupted_writes_leave_only_complete_shards(tmp_path, monkeypatch):
+    root = tmp_path / "ds"
+    with pytest.raises(RuntimeError, match="stop"):
+        with ShardWriter(root, shard_size=2) as w:
+            for k in range(3):
+                w.add(_sample(k))
+            raise RuntimeError("stop")
+    assert validate_dataset(root) == 2  # the third sample's shard never appeared
+    assert sorted(p.name for p in root.iterdir()) == [INDEX, "shard-00000"]
+    # a crash in the middle of writing a shard's files
+    calls = {"n": 0}
+    real_save = np.save
+
+    def failing_save(path, arr):
+        calls["n"] += 1
+        if calls["n"] == 5:
+            raise OSError("disk full")
+        real_save(path, arr)
+
+    monkeypatch.setattr(np, "save", failing_save)
+    with pytest.raises(OSError, match="disk full"):
+        with ShardWriter(root, shard_size=2, resume=True) as w:
+            w.add(_sample(10))
+            w.add(_sample(11))
+    monkeypatch.setattr(np, "save", real_save)
+    assert sorted(p.name for p in root.iterdir()) == [INDEX, "shard-00000"]
+    assert validate_dataset(root) == 2
+    with ShardWriter(root, shard_size=2, resume=True) as w:  # resuming continues the numbering
+        w.add(_sample(10))
+    assert validate_dataset(root) == 3
+    with pytest.raises(DatasetError, match="already exists"):
+        ShardWriter(root)
+
+
+def test_validator_names_the_first_bad_sample(tmp_path):
+    root = tmp_path / "ds"
+    with ShardWriter(root, shard_size=4) as w:
+        for k in range(4):
+            w.add(_sample(k))
+    radii = np.load(root / "shard-00000" / "radii.npy")
+    radii[2] *= 1000  # sample 2 written in millimetres
+    np.save(root / "shard-00000" / "radii.npy", radii)
+    with pytest.raises(DatasetError, match=r"shard-00000\[2\] \(sample_id 's0002'\).*radii"):
+        validate_dataset(root)
+    np.save(root / "shard-00000" / "radii.npy", radii[:3])
+    with pytest.raises(DatasetError, match=r"radii.npy: expected float32 \(4, 17, 3\)"):
+        validate_dataset(root)
+    (root / "shard-00000" / "radii.npy").write_bytes(b"not numpy")
+    with pytest.raises(DatasetError, match="unreadable shard"):
+        validate_dataset(root)
+    with pytest.raises(DatasetError, match="no dataset index"):
+        CanonicalDataset(tmp_path)
+
+
+def test_duplicate_ids_are_refused(tmp_path):
+    with ShardWriter(tmp_path / "ds") as w:
+        w.add(_sample(0))
+        with pytest.raises(SampleError, match="already written"):
+            w.add(_sample(0))
+
+
+def test_dataloader_workers_read_everything(tmp_path):
+    with ShardWriter(tmp_path / "ds", shard_size=3) as w:
+        for k in range(7):
+            w.add(_sample(k))
+    ds = CanonicalDataset(tmp_path / "ds")
+    ids = [ds[0]["sample_id"]]  # opens shard 0 in the parent before forking
+    loader = torch.utils.data.DataLoader(ds, batch_size=2, num_workers=2,
+                                         collate_fn=lambda b: [s["sample_id"] for s in b])
+    ids = [i for batch in loader for i in batch]
+    assert ids == [f"s{k:04d}" for k in range(7)]
