@@ -11,16 +11,19 @@ from omegaconf import DictConfig
 from hoe_train.cli_args import normalise_stage_override
 
 MISSING = (
-    "train.py: stage {stage} training is not available yet. It needs the built-in synthetic "
-    "dataset (`hoe-synth`, issue 4) and the network, losses and Lightning training loop (issue 6). "
-    "What exists today: the ellipsoid geometry and the hand model (`hoe_train.geometry`, "
-    "`hoe_train.hand`), tested by `make test`."
+    "train.py: the training data is ready at {data}, but stage {stage} training is not "
+    "available yet: the network, losses and Lightning training loop arrive with issue 6."
 )
 
 
 @hydra.main(config_path="conf", config_name="config", version_base="1.3")
 def main(cfg: DictConfig) -> None:
-    print(MISSING.format(stage=cfg.stage.number), file=sys.stderr)
+    from hoe_train.data.default import ensure_synthetic
+
+    d = cfg.data
+    data = ensure_synthetic(d.cache_dir, d.n, d.seed, workers=d.workers, hand_only=d.hand_only,
+                            object_only=d.object_only)
+    print(MISSING.format(data=data, stage=cfg.stage.number), file=sys.stderr)
     raise SystemExit(2)
 
 

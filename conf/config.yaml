@@ -1,7 +1,8 @@
 # Root configuration of `python train.py`. One group per swappable part; stage presets only
-# override. Groups for data, model, losses, trainer, callbacks and logger arrive with training.
+# override. Groups for model, losses, trainer, callbacks and logger arrive with training.
 defaults:
   - paths: default
+  - data: synthetic
   - stage: s1
   - _self_
 

@@ -48,9 +48,9 @@ class GraspConfig:
     offset_y: tuple[float, float] = (-0.015, 0.015)
     pose_noise: float = 0.02  # std of the flexion noise after closing [rad]
     max_penetration: float = 0.005  # [m], deeper samples are rejected
-    coarse_steps: int = 16
-    fine_steps: int = 8
-    contact_points: int = 96  # surface samples per segment for the contact tests
+    coarse_steps: int = 12
+    fine_steps: int = 6
+    contact_points: int = 48  # surface samples per segment for the contact tests
     max_rounds: int = 20  # resampling rounds for rejected samples
 
 
@@ -102,10 +102,14 @@ def _min_e(model, beta, vartheta, links, obj, directions) -> torch.Tensor:
     state = model(beta, vartheta_to_theta(vartheta, 20))
     sel = [k + 1 for k in links]  # hand link k is ellipsoid k + 1
     c, r, rot = state.centres[:, sel], state.radii[:, sel], state.rotations[:, sel]
-    x = c[:, :, None] + (directions * r[:, :, None]) @ rot.transpose(-1, -2)  # (N, L, P, 3)
-    oc, o_r, orot = obj
-    u = ((x - oc[:, None, None]) @ orot[:, None]) / o_r[:, None, None]
-    return (u.square().sum(-1) - 1).amin(-1)
+    oc, o_r, orot = (x[:, None] for x in obj)
+    # Map each segment's unit sphere straight into the object's unit-sphere coordinates,
+    # q = b + A u, so that the per-point work is one small matrix product per segment.
+    to_obj = orot.transpose(-1, -2) / o_r[..., None]  # (N, 1, 3, 3)
+    a = to_obj @ rot * r[..., None, :]  # (N, L, 3, 3)
+    b = (to_obj @ (c - oc)[..., None])[..., 0]  # (N, L, 3)
+    q = b[:, :, None] + directions @ a.transpose(-1, -2)  # (N, L, P, 3)
+    return (q.square().sum(-1) - 1).amin(-1)
 
 
 def _sweep(model, beta, vartheta, level, obj, directions, cfg) -> torch.Tensor:

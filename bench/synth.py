@@ -1,0 +1,83 @@
+"""Benchmark: the built-in synthetic dataset, samples per second end to end and per stage.
+
+    python bench/synth.py [--n 256] [--workers 2] [--batch-size 32] [--device cpu|cuda]
+
+End to end is ``hoe-synth``'s writer (grasps, rendering, shading, checks, shard writes) into a
+temporary folder with the given number of worker processes. The stage rows time one batch in
+this process: grasp synthesis, the whole batch generation, and the ray-cast render alone (batch
+16, 256x256, 16 ellipsoids + a 2k-triangle mesh) on the chosen device.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from hoe_train.data.grasps import sample_grasps  # noqa: E402
+from hoe_train.data.synth_cli import write_synthetic  # noqa: E402
+from hoe_train.data.synthetic import generate_batch  # noqa: E402
+
+
+def _best(fn, repeats: int) -> float:
+    fn()
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return min(times)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--n", type=int, default=256)
+    ap.add_argument("--workers", type=int, default=os.cpu_count() or 1)
+    ap.add_argument("--batch-size", type=int, default=32)
+    ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    args = ap.parse_args()
+    print(f"# synth bench: cpus={os.cpu_count()}, workers={args.workers}, device={args.device}")
+    bs = args.batch_size
+    sizes = torch.full((bs, 3), 0.06, dtype=torch.float64)
+    t = _best(lambda: sample_grasps(sizes, generator=torch.Generator().manual_seed(0)), 2)
+    print(f"grasps            : {t / bs * 1e3:8.2f} ms per sample (batch {bs})")
+    t = _best(lambda: generate_batch(0, 1, bs), 2)
+    print(f"generate_batch    : {t / bs * 1e3:8.2f} ms per sample (batch {bs}, one process)")
+    if args.device == "cuda":
+        import trimesh
+
+        from hoe_train.render import render
+
+        b = 16
+        c = torch.zeros(b, 17, 3, device="cuda")
+        c[..., 2] = 0.5
+        r = torch.full((b, 17, 3), 0.01, device="cuda")
+        rot = torch.eye(3, device="cuda").expand(b, 17, 3, 3).contiguous()
+        k = torch.tensor([[600.0, 0, 127.5], [0, 600.0, 127.5], [0, 0, 1]], device="cuda")
+        mesh = trimesh.creation.capsule(height=0.06, radius=0.03, count=[32, 32])
+        poses = torch.eye(4, device="cuda").repeat(b, 1, 1)
+        poses[:, 2, 3] = 0.45
+        kw = dict(meshes=[mesh] * b, mesh_poses=poses)
+
+        def run():
+            render(c, r, rot, k, 256, 256, **kw)
+            torch.cuda.synchronize()
+
+        t = _best(run, 5)
+        print(f"render (cuda)     : {t / b * 1e3:8.3f} ms per image (batch {b})")
+    with tempfile.TemporaryDirectory() as tmp:
+        summary = write_synthetic(Path(tmp) / "ds", args.n, seed=0, workers=args.workers,
+                                  batch_size=bs, progress=False)
+    print(f"end to end        : {summary['samples_per_s']:8.1f} samples/s ({args.n} samples, "
+          f"{args.workers} workers, {summary['seconds']:.1f} s)")
+
+
+if __name__ == "__main__":
+    main()

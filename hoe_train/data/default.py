@@ -1,0 +1,47 @@
+"""The default training data: the built-in synthetic set, generated on first use into a cache
+folder and reused afterwards, so that ``python train.py stage=1`` runs on a fresh machine."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import uuid
+from pathlib import Path
+
+from .schema import SCHEMA_VERSION
+from .shards import DatasetError, validate_dataset
+
+__all__ = ["ensure_synthetic"]
+
+_STAMP = "synthetic.json"
+
+
+def ensure_synthetic(cache_dir, n: int = 2048, seed: int = 0, *, workers: int = 1,
+                     hand_only: float = 0.1, object_only: float = 0.1,
+                     progress: bool = True) -> Path:
+    """The folder of a synthetic dataset with these settings under ``cache_dir``: reused when it
+    exists and validates, else generated. Generation goes to a hidden temporary folder renamed
+    into place at the end, so an interrupted run never leaves a dataset that looks complete."""
+    from .synth_cli import write_synthetic
+
+    params = {"schema_version": SCHEMA_VERSION, "n": n, "seed": seed, "hand_only": hand_only,
+              "object_only": object_only}
+    name = f"synthetic-v{SCHEMA_VERSION}-n{n}-seed{seed}-h{hand_only:g}-o{object_only:g}"
+    root = Path(cache_dir) / name
+    if (root / _STAMP).is_file():
+        try:
+            if json.loads((root / _STAMP).read_text()) == params and validate_dataset(root) == n:
+                return root
+        except (DatasetError, json.JSONDecodeError):
+            pass
+        shutil.rmtree(root)  # stale or damaged: regenerate
+    tmp = root.with_name(f".{name}.{uuid.uuid4().hex}.tmp")
+    try:
+        write_synthetic(tmp, n, seed=seed, workers=workers, hand_only=hand_only,
+                        object_only=object_only, progress=progress)
+        (tmp / _STAMP).write_text(json.dumps(params))
+        tmp.rename(root)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return root

@@ -1,0 +1,123 @@
+"""``hoe-synth``: write the built-in synthetic dataset in the canonical format.
+
+    hoe-synth --out DIR --n N --seed S [--workers W] [--batch-size 32] [--shard-size 1024]
+              [--hand-only 0.1] [--object-only 0.1] [--contact-sheet PNG]
+
+Batches are generated in parallel worker processes and written in batch order, so the dataset
+is the same for a seed whatever the number of workers. An interrupted run leaves only complete
+shards (see ``shards.py``); the output folder must not already hold a dataset.
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing as mp
+import sys
+import time
+from pathlib import Path
+
+__all__ = ["main", "write_synthetic"]
+
+
+def _warm() -> None:
+    import torch
+
+    from .synthetic import SynthConfig, _objects
+
+    # One torch thread per worker: the workers already fill the cores, and torch's thread pool
+    # spinning against the other processes made two workers slower than one.
+    torch.set_num_threads(1)
+    _objects(SynthConfig().n_random_objects)  # each worker builds the object meshes once
+
+
+def _batch(args):
+    from .synthetic import SynthConfig, generate_batch
+
+    seed, index, size, hand_only, object_only = args
+    return generate_batch(seed, index, size, SynthConfig(hand_only=hand_only,
+                                                         object_only=object_only))
+
+
+def write_synthetic(out, n: int, *, seed: int = 0, workers: int = 1, batch_size: int = 32,
+                    shard_size: int = 1024, hand_only: float = 0.1, object_only: float = 0.1,
+                    contact_sheet_path=None, progress: bool = True) -> dict:
+    """Generate ``n`` samples into ``out``; returns a summary (counts per kind, seconds)."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
+
+    from .contact_sheet import contact_sheet
+    from .schema import FLAGS
+    from .shards import ShardWriter
+    from .synthetic import SynthConfig
+
+    if n < 1 or workers < 1 or batch_size < 1:
+        raise ValueError(f"n ({n}), workers ({workers}) and batch_size ({batch_size}) must be "
+                         ">= 1")
+    SynthConfig(hand_only=hand_only, object_only=object_only)  # validates the shares
+    jobs = [(seed, i, min(batch_size, n - i * batch_size), hand_only, object_only)
+            for i in range((n + batch_size - 1) // batch_size)]
+    counts = {"hand_and_object": 0, "hand_only": 0, "object_only": 0}
+    first: list[dict] = []
+    start = time.perf_counter()
+    hand, obj = FLAGS.index("hand_3d"), FLAGS.index("object_pose")
+    pool = None
+    if workers > 1:
+        # A fork server: a clean process (no OpenMP or CUDA state inherited from this one, so
+        # no fork deadlocks) that has imported the generator once; workers fork from it.
+        ctx = mp.get_context("forkserver")
+        ctx.set_forkserver_preload(["hoe_train.data.synthetic"])
+        pool = ctx.Pool(workers, initializer=_warm)
+    try:
+        results = pool.imap(_batch, jobs) if pool else map(_batch, jobs)
+        with ShardWriter(out, shard_size=shard_size, source="synthetic") as writer, Progress(
+                "[progress.description]{task.description}", BarColumn(), MofNCompleteColumn(),
+                TimeRemainingColumn(), disable=not progress) as bar:
+            task = bar.add_task("hoe-synth", total=n)
+            for samples in results:
+                for s in samples:
+                    writer.add(s)
+                    key = ("hand_and_object" if s["has"][hand] and s["has"][obj]
+                           else "hand_only" if s["has"][hand] else "object_only")
+                    counts[key] += 1
+                    if len(first) < 16:
+                        first.append(s)
+                bar.advance(task, len(samples))
+    finally:
+        if pool:
+            pool.terminate()
+    seconds = time.perf_counter() - start
+    if contact_sheet_path:
+        contact_sheet(first, contact_sheet_path)
+    return {"samples": n, **counts, "seconds": seconds, "samples_per_s": n / seconds,
+            "out": str(out)}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="hoe-synth", description=__doc__.splitlines()[0])
+    ap.add_argument("--out", required=True, type=Path, help="output folder (new)")
+    ap.add_argument("--n", required=True, type=int, help="number of samples")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--workers", type=int, default=1)
+    ap.add_argument("--batch-size", type=int, default=32)
+    ap.add_argument("--shard-size", type=int, default=1024)
+    ap.add_argument("--hand-only", type=float, default=0.1)
+    ap.add_argument("--object-only", type=float, default=0.1)
+    ap.add_argument("--contact-sheet", type=Path, default=None,
+                    help="also write a PNG of the first 16 samples")
+    args = ap.parse_args(argv)
+    try:
+        summary = write_synthetic(args.out, args.n, seed=args.seed, workers=args.workers,
+                                  batch_size=args.batch_size, shard_size=args.shard_size,
+                                  hand_only=args.hand_only, object_only=args.object_only,
+                                  contact_sheet_path=args.contact_sheet)
+    except ValueError as e:
+        print(f"hoe-synth: {e}", file=sys.stderr)
+        return 2
+    print(f"hoe-synth: wrote {summary['samples']} samples to {summary['out']} "
+          f"({summary['hand_and_object']} hand+object, {summary['hand_only']} hand only, "
+          f"{summary['object_only']} object only) in {summary['seconds']:.1f} s, "
+          f"{summary['samples_per_s']:.1f} samples/s")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

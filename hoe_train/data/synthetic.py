@@ -1,0 +1,176 @@
+"""The built-in synthetic dataset: rendered hand-object grasps with full annotations.
+
+Per batch (deterministic for ``(seed, batch index)``, whatever the number of workers):
+
+1. objects drawn from the catalogue (the 22 CBF objects plus random procedural shapes);
+2. grasps from :func:`~hoe_train.data.grasps.sample_grasps`, in the palm frame;
+3. a camera: the palm turned by a uniformly random rotation and placed 0.35-0.9 m in front of a
+   DexYCB-like pinhole camera (615 px focal length, 640x480), so the perspective matches the
+   real data the network will meet;
+4. the crop: the square box around the projected hand and object, widened by 1.3, rendered
+   directly at 256x256 with the crop's intrinsics (no resampling);
+5. rendering by ray casting: the hand as its 16 ellipsoids, the object as its mesh; shading with
+   skin tones, a random object colour and light, over random backgrounds; the visible masks come
+   from the same rays;
+6. a share of hand-only and object-only samples (stage 1 is semi-supervised): the absent part is
+   not drawn and its annotations are marked absent.
+
+Everything is in the OpenCV camera frame, metres. Each sample follows the canonical schema
+(:mod:`hoe_train.data.schema`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import numpy as np
+import torch
+
+from ..geometry.rotations import matrix_to_axis_angle
+from ..geometry.sphere import sphere_directions
+from ..hand.model import HandModel
+from .grasps import GraspConfig, random_rotations, sample_grasps
+from .objects import ObjectSpec, catalogue, object_mesh
+from .schema import FLAGS, IMAGE_SIZE, empty_sample
+
+__all__ = ["SynthConfig", "generate_batch", "FULL_IMAGE_K"]
+
+F64 = torch.float64
+# DexYCB's colour cameras: about 615 px focal length at 640x480.
+FULL_IMAGE_K = np.array([[615.0, 0.0, 319.5], [0.0, 615.0, 239.5], [0.0, 0.0, 1.0]])
+# Skin tones (linear RGB in [0, 1]), light to dark.
+_SKIN = np.array([[0.96, 0.80, 0.69], [0.92, 0.72, 0.58], [0.80, 0.58, 0.42],
+                  [0.65, 0.45, 0.32], [0.45, 0.30, 0.20], [0.30, 0.20, 0.13]])
+
+
+@dataclasses.dataclass(frozen=True)
+class SynthConfig:
+    """Generation settings: shares of samples without object / without hand, the number of
+    random procedural objects beside the CBF ones, the camera distance range [m], the crop
+    margin, and the grasp settings."""
+
+    hand_only: float = 0.1
+    object_only: float = 0.1
+    n_random_objects: int = 40
+    distance: tuple[float, float] = (0.35, 0.9)
+    margin: float = 1.3
+    grasp: GraspConfig = GraspConfig()
+
+    def __post_init__(self) -> None:
+        if not (0 <= self.hand_only and 0 <= self.object_only
+                and self.hand_only + self.object_only < 1):
+            raise ValueError(f"hand_only ({self.hand_only}) and object_only "
+                             f"({self.object_only}) must be >= 0 and sum to less than 1")
+        if not 0 < self.distance[0] < self.distance[1]:
+            raise ValueError(f"distance must be an increasing pair of positive metres, got "
+                             f"{self.distance}")
+
+
+@functools.lru_cache(maxsize=4)
+def _objects(n_random: int) -> tuple[tuple[ObjectSpec, ...], tuple]:
+    specs = catalogue(n_random, seed=0)
+    return specs, tuple(object_mesh(s) for s in specs)
+
+
+def _project(points: np.ndarray, k: np.ndarray) -> np.ndarray:
+    """(..., 3) camera-frame points [m] -> (..., 2) pixels."""
+    uvw = points @ k.T
+    return uvw[..., :2] / uvw[..., 2:]
+
+
+def generate_batch(seed: int, batch_index: int, batch_size: int,
+                   config: SynthConfig | None = None) -> list[dict]:
+    """``batch_size`` canonical samples, the same for the same (seed, batch_index)."""
+    from ..render import backgrounds, crop_to_box, render, shade, visible_masks
+
+    cfg = config or SynthConfig()
+    rng = np.random.default_rng([seed, batch_index])
+    gen = torch.Generator().manual_seed(int(rng.integers(2**62)))
+    specs, meshes = _objects(cfg.n_random_objects)
+    choice = rng.integers(len(specs), size=batch_size)
+    sizes = torch.tensor(np.array([specs[i].size for i in choice]), dtype=F64)
+    grasp = sample_grasps(sizes, generator=gen, config=cfg.grasp)
+    kind = rng.choice(3, size=batch_size, p=[1 - cfg.hand_only - cfg.object_only,
+                                              cfg.hand_only, cfg.object_only])
+    # kind: 0 hand and object, 1 hand only, 2 object only
+
+    rot = random_rotations(batch_size, gen)
+    dist = rng.uniform(*cfg.distance, size=batch_size)
+    lateral = rng.uniform(-0.15, 0.15, size=(batch_size, 2)) * dist[:, None]
+    palm = torch.tensor(np.concatenate((lateral, dist[:, None]), 1), dtype=F64)
+    theta = grasp.theta.clone()
+    theta[:, 0] = matrix_to_axis_angle(rot)
+    state = HandModel()(grasp.beta, theta, grasp.phi, translation=palm)
+    obj_rot = (rot @ grasp.object_rotation).numpy()
+    obj_pos = ((rot @ grasp.object_centre[..., None])[..., 0] + palm).numpy()
+
+    # The crop box: the projected hand surface and object mesh, for the parts that are drawn.
+    u = sphere_directions(48, dtype=F64)
+    hand_pts = (state.centres[:, 1:, None] + (u * state.radii[:, 1:, None])
+                @ state.rotations[:, 1:].transpose(-1, -2)).reshape(batch_size, -1, 3).numpy()
+    boxes = np.zeros((batch_size, 4))
+    for b in range(batch_size):
+        pts = []
+        if kind[b] != 2:
+            pts.append(hand_pts[b])
+        if kind[b] != 1:
+            verts = np.asarray(meshes[choice[b]].vertices)
+            pts.append(verts @ obj_rot[b].T + obj_pos[b])
+        uv = _project(np.concatenate(pts), FULL_IMAGE_K)
+        boxes[b] = np.concatenate((uv.min(0), uv.max(0)))
+    k_crop, _ = crop_to_box(torch.tensor(FULL_IMAGE_K).expand(batch_size, 3, 3),
+                            torch.tensor(boxes), IMAGE_SIZE, margin=cfg.margin)
+    k_crop = k_crop.numpy()
+
+    keep = torch.ones(batch_size, 17, dtype=torch.bool)
+    keep[:, 0] = False  # the object is drawn as its mesh, not its ellipsoid
+    keep[torch.as_tensor(kind == 2), 1:] = False
+    mesh_list = [meshes[choice[b]] if kind[b] != 1 else None for b in range(batch_size)]
+    poses = torch.eye(4, dtype=F64).repeat(batch_size, 1, 1)
+    poses[:, :3, :3] = torch.tensor(obj_rot)
+    poses[:, :3, 3] = torch.tensor(obj_pos)
+    out = render(state.centres.float(), state.radii.float(), state.rotations.float(),
+                 torch.tensor(k_crop, dtype=torch.float32), IMAGE_SIZE, IMAGE_SIZE,
+                 meshes=mesh_list, mesh_poses=poses, ellipsoid_mask=keep)
+    hand_mask, object_mask = visible_masks(out.ids, range(1, 17), [17])
+    colours = np.empty((batch_size, 18, 3))
+    skin = _SKIN[rng.integers(len(_SKIN), size=batch_size)]
+    colours[:] = skin[:, None] * rng.uniform(0.92, 1.05, size=(batch_size, 18, 1))
+    colours[:, 0] = colours[:, 17] = rng.uniform(0.05, 0.95, size=(batch_size, 3))
+    light = rng.normal(size=(batch_size, 3)) + np.array([0.0, -1.0, -2.0])
+    light /= np.linalg.norm(light, axis=1, keepdims=True)
+    images = shade(out, base_colours=np.clip(colours, 0, 1), light_dir=light,
+                   background=backgrounds(batch_size, IMAGE_SIZE, IMAGE_SIZE, rng=rng), rng=rng)
+
+    joints = state.joints.numpy()
+    samples = []
+    for b in range(batch_size):
+        s = empty_sample()
+        spec = specs[choice[b]]
+        s.update(image=np.asarray(images[b]), K=k_crop[b],
+                 sample_id=f"synth-{seed}-{batch_index:06d}-{b:04d}", source="synthetic")
+        has = np.zeros(len(FLAGS), dtype=bool)
+        rows = []
+        if kind[b] != 2:
+            s.update(joints_3d=joints[b], joints_2d=_project(joints[b], k_crop[b]),
+                     beta=grasp.beta[b].numpy(), theta=theta[b].numpy(),
+                     palm_centre=palm[b].numpy(), hand_mask=hand_mask[b].cpu().numpy())
+            has[[FLAGS.index(f) for f in ("hand_3d", "hand_2d", "hand_mask",
+                                          "hand_ellipsoids")]] = True
+            rows += list(range(1, 17))
+        if kind[b] != 1:
+            s.update(object_centre_3d=obj_pos[b], object_centre_2d=_project(obj_pos[b],
+                                                                             k_crop[b]),
+                     phi=grasp.phi[b].numpy(), object_mask=object_mask[b].cpu().numpy(),
+                     object_mass=spec.mass, object_friction=spec.friction,
+                     object_id=spec.id, object_mesh=f"catalogue:{spec.id}")
+            has[[FLAGS.index(f) for f in ("object_pose", "object_mask",
+                                          "object_physics")]] = True
+            rows.append(0)
+        for name in ("centres", "radii", "rotations"):
+            full = getattr(state, name)[b].numpy()
+            s[name][rows] = full[rows]
+        s["has"] = has
+        samples.append(s)
+    return samples

@@ -1,0 +1,132 @@
+"""The built-in synthetic dataset: rendered samples agree with their own annotations."""
+
+import numpy as np
+import pytest
+import torch
+
+from hoe_train.data.schema import FLAGS, check_sample
+from hoe_train.data.shards import CanonicalDataset, validate_dataset
+from hoe_train.data.synth_cli import main, write_synthetic
+from hoe_train.data.synthetic import SynthConfig, generate_batch
+from hoe_train.geometry.silhouette import ellipse_mask, pinhole_ellipse
+from hoe_train.hand import HandModel
+
+HAND, OBJ = FLAGS.index("hand_3d"), FLAGS.index("object_pose")
+
+
+@pytest.fixture(scope="module")
+def batch():
+    return generate_batch(7, 0, 12, SynthConfig(hand_only=0.3, object_only=0.2))
+
+
+def test_samples_follow_the_schema_and_are_deterministic(batch):
+    for s in batch:
+        check_sample(s)
+    again = generate_batch(7, 0, 12, SynthConfig(hand_only=0.3, object_only=0.2))
+    for a, b in zip(batch, again, strict=True):
+        np.testing.assert_array_equal(a["image"], b["image"])
+        np.testing.assert_array_equal(a["joints_3d"], b["joints_3d"])
+    other = generate_batch(8, 0, 12, SynthConfig(hand_only=0.3, object_only=0.2))
+    assert not np.array_equal(other[0]["image"], batch[0]["image"])
+    kinds = {(bool(s["has"][HAND]), bool(s["has"][OBJ])) for s in batch}
+    assert (True, True) in kinds and len(kinds) >= 2
+
+
+def _analytic_hand_mask(s):
+    m, S, valid = pinhole_ellipse(*(torch.tensor(s[k][1:], dtype=torch.float64)
+                                    for k in ("centres", "radii", "rotations")),
+                                  torch.tensor(s["K"], dtype=torch.float64))
+    assert valid.all()
+    return ellipse_mask(m, S, 256, 256).any(0).numpy()
+
+
+def test_masks_agree_with_analytic_silhouettes(batch):
+    checked = 0
+    for s in batch:
+        if not s["has"][HAND]:
+            assert not s["hand_mask"].any()
+            continue
+        analytic = _analytic_hand_mask(s)
+        visible = s["hand_mask"]
+        assert visible.sum() > 500
+        assert (visible & ~analytic).sum() <= 0.005 * visible.sum()  # visible within amodal
+        if not s["has"][OBJ]:  # nothing in front of the hand: visible == amodal
+            iou = (visible & analytic).sum() / (visible | analytic).sum()
+            assert iou > 0.99, iou
+            checked += 1
+        if s["has"][OBJ]:
+            assert s["object_mask"].any() and not (s["object_mask"] & visible).any()
+    assert checked >= 1
+
+
+def test_joints_project_into_the_hand_mask(batch):
+    for s in batch:
+        if not s["has"][HAND] or s["has"][OBJ]:
+            continue
+        mask = s["hand_mask"]
+        grown = mask.copy()  # joints on the silhouette's edge count: grow the mask by 1 px
+        grown[1:] |= mask[:-1]
+        grown[:-1] |= mask[1:]
+        grown[:, 1:] |= mask[:, :-1]
+        grown[:, :-1] |= mask[:, 1:]
+        uv = np.rint(s["joints_2d"]).astype(int)
+        inside = (uv >= 0).all(1) & (uv < 256).all(1)
+        assert inside.all()
+        assert grown[uv[:, 1], uv[:, 0]].all()
+
+
+def test_ground_truth_reproduces_the_ellipsoids(batch):
+    model = HandModel()
+    for s in batch:
+        if not (s["has"][HAND] and s["has"][OBJ]):
+            continue
+        state = model(*(torch.tensor(s[k], dtype=torch.float64)[None]
+                        for k in ("beta", "theta", "phi")),
+                      translation=torch.tensor(s["palm_centre"], dtype=torch.float64)[None])
+        np.testing.assert_allclose(state.centres[0].numpy(), s["centres"], atol=1e-6)
+        np.testing.assert_allclose(state.radii[0].numpy(), s["radii"], rtol=1e-5)
+        np.testing.assert_allclose(state.joints[0].numpy(), s["joints_3d"], atol=1e-6)
+        np.testing.assert_allclose(s["object_centre_3d"], s["centres"][0], atol=1e-6)
+
+
+@pytest.mark.slow
+def test_writer_is_deterministic_across_workers_and_cli(tmp_path, capsys):
+    one = write_synthetic(tmp_path / "one", 8, seed=3, workers=1, batch_size=4,
+                          contact_sheet_path=tmp_path / "sheet.png", progress=False)
+    two = write_synthetic(tmp_path / "two", 8, seed=3, workers=2, batch_size=4, progress=False)
+    assert one["samples"] == two["samples"] == 8 and validate_dataset(tmp_path / "two") == 8
+    a, b = CanonicalDataset(tmp_path / "one"), CanonicalDataset(tmp_path / "two")
+    for k in range(8):
+        np.testing.assert_array_equal(a[k]["image"], b[k]["image"])
+    assert (tmp_path / "sheet.png").stat().st_size > 10_000
+    assert main(["--out", str(tmp_path / "cli"), "--n", "4", "--batch-size", "2"]) == 0
+    assert "wrote 4 samples" in capsys.readouterr().out
+    assert main(["--out", str(tmp_path / "cli"), "--n", "4"]) == 2  # exists: refused
+    assert "already exists" in capsys.readouterr().err
+
+
+def test_default_data_is_generated_once_and_reused(tmp_path, monkeypatch):
+    import hoe_train.data.synth_cli as cli
+    from hoe_train.data.default import ensure_synthetic
+
+    root = ensure_synthetic(tmp_path, n=4, seed=1, progress=False)
+    assert validate_dataset(root) == 4
+    real = cli.write_synthetic
+
+    def refuse(*a, **k):
+        raise AssertionError("regenerated a valid dataset")
+
+    monkeypatch.setattr(cli, "write_synthetic", refuse)
+    assert ensure_synthetic(tmp_path, n=4, seed=1, progress=False) == root
+    (root / "shard-00000" / "radii.npy").write_bytes(b"broken")
+
+    def interrupted(out, *a, **k):
+        real(out, 2, seed=1, progress=False)  # part of the work, then the job dies
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(cli, "write_synthetic", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        ensure_synthetic(tmp_path, n=4, seed=1, progress=False)
+    assert sorted(p.name for p in tmp_path.iterdir()) == []  # damaged one removed, no partial
+    monkeypatch.setattr(cli, "write_synthetic", real)
+    assert validate_dataset(ensure_synthetic(tmp_path, n=4, seed=1, progress=False)) == 4
