@@ -2,6 +2,9 @@
 
     python bench/synth.py [--n 256] [--workers 2] [--batch-size 32] [--device cpu|cuda]
 
+With ``--device cuda`` grasps, kinematics and rendering run on the GPU (``generate_batch``'s
+device); shading, crops and shard writes stay on the host.
+
 End to end is ``hoe-synth``'s writer (grasps, rendering, shading, checks, shard writes) into a
 temporary folder with the given number of worker processes. The stage rows time one batch in
 this process: grasp synthesis, the whole batch generation, and the ray-cast render alone (batch
@@ -46,10 +49,12 @@ def main() -> None:
     print(f"# synth bench: cpus={os.cpu_count()}, workers={args.workers}, device={args.device}")
     bs = args.batch_size
     sizes = torch.full((bs, 3), 0.06, dtype=torch.float64)
-    t = _best(lambda: sample_grasps(sizes, generator=torch.Generator().manual_seed(0)), 2)
-    print(f"grasps            : {t / bs * 1e3:8.2f} ms per sample (batch {bs})")
-    t = _best(lambda: generate_batch(0, 1, bs), 2)
-    print(f"generate_batch    : {t / bs * 1e3:8.2f} ms per sample (batch {bs}, one process)")
+    dev = args.device
+    t = _best(lambda: sample_grasps(sizes, generator=torch.Generator().manual_seed(0),
+                                    device=dev), 2)
+    print(f"grasps ({dev})      : {t / bs * 1e3:8.2f} ms per sample (batch {bs})")
+    t = _best(lambda: generate_batch(0, 1, bs, device=dev), 2)
+    print(f"generate_batch ({dev}): {t / bs * 1e3:8.2f} ms per sample (batch {bs}, one process)")
     if args.device == "cuda":
         import trimesh
 
@@ -74,7 +79,7 @@ def main() -> None:
         print(f"render (cuda)     : {t / b * 1e3:8.3f} ms per image (batch {b})")
     with tempfile.TemporaryDirectory() as tmp:
         summary = write_synthetic(Path(tmp) / "ds", args.n, seed=0, workers=args.workers,
-                                  batch_size=bs, progress=False)
+                                  batch_size=bs, progress=False, device=dev)
     print(f"end to end        : {summary['samples_per_s']:8.1f} samples/s ({args.n} samples, "
           f"{args.workers} workers, {summary['seconds']:.1f} s)")
 

@@ -130,3 +130,15 @@ def test_default_data_is_generated_once_and_reused(tmp_path, monkeypatch):
     assert sorted(p.name for p in tmp_path.iterdir()) == []  # damaged one removed, no partial
     monkeypatch.setattr(cli, "write_synthetic", real)
     assert validate_dataset(ensure_synthetic(tmp_path, n=4, seed=1, progress=False)) == 4
+
+
+@pytest.mark.cuda
+def test_cuda_generation_matches_cpu():
+    cpu = generate_batch(3, 0, 4)
+    gpu = generate_batch(3, 0, 4, device="cuda")
+    for a, b in zip(cpu, gpu, strict=True):
+        assert a["sample_id"] == b["sample_id"]
+        np.testing.assert_allclose(b["joints_3d"], a["joints_3d"], atol=1e-5, equal_nan=True)
+        np.testing.assert_allclose(b["K"], a["K"], rtol=1e-5)
+        for m in ("hand_mask", "object_mask"):
+            assert (a[m] == b[m]).mean() > 0.995, m

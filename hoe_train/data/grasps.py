@@ -72,13 +72,19 @@ class GraspBatch:
     penetration: torch.Tensor
 
 
-def _uniform(gen, shape, lo, hi):
-    return lo + (hi - lo) * torch.rand(shape, generator=gen, dtype=F64)
+def _uniform(gen, shape, lo, hi, device=None):
+    # Random numbers always come from the CPU generator, so that a seed gives the same grasps
+    # on every device.
+    return (lo + (hi - lo) * torch.rand(shape, generator=gen, dtype=F64)).to(device)
 
 
-def random_rotations(n: int, gen: torch.Generator) -> torch.Tensor:
+def _normal(gen, shape, device=None):
+    return torch.randn(shape, generator=gen, dtype=F64).to(device)
+
+
+def random_rotations(n: int, gen: torch.Generator, device=None) -> torch.Tensor:
     """(n, 3, 3) rotations uniform on SO(3) (normalised Gaussian quaternions)."""
-    return quaternion_to_matrix(torch.randn(n, 4, generator=gen, dtype=F64))
+    return quaternion_to_matrix(_normal(gen, (n, 4), device))
 
 
 def max_penetration_depth(points: torch.Tensor, centre, radii, rotation) -> torch.Tensor:
@@ -115,15 +121,16 @@ def _min_e(model, beta, vartheta, links, obj, directions) -> torch.Tensor:
 def _sweep(model, beta, vartheta, level, obj, directions, cfg) -> torch.Tensor:
     """Close the ``level``-th joint (0 MCP/CMC, 1 PIP/MCP, 2 DIP/IP) of all five fingers."""
     flex = _flex_index()
-    lo, hi = joint_limits(20, dtype=F64)
+    dev = beta.device
+    lo, hi = joint_limits(20, dtype=F64, device=dev)
     n = beta.shape[0]
     joints = [chain[level] for chain in FINGERS.values()]
     cols = [flex[k] for k in joints]
     moving = [list(chain[level:]) for chain in FINGERS.values()]
     start, stop = lo[cols].expand(n, -1).clone(), hi[cols].expand(n, -1).clone()
-    contact_any = torch.zeros(n, len(cols), dtype=torch.bool)
+    contact_any = torch.zeros(n, len(cols), dtype=torch.bool, device=dev)
     for steps in (cfg.coarse_steps, cfg.fine_steps):
-        t = torch.linspace(0, 1, steps, dtype=F64)
+        t = torch.linspace(0, 1, steps, dtype=F64, device=dev)
         angles = start[:, :, None] + (stop - start)[:, :, None] * t  # (N, 5, S)
         cand = vartheta[:, None].repeat(1, steps, 1)  # (N, S, 23)
         cand[:, :, cols] = angles.transpose(1, 2)
@@ -158,28 +165,30 @@ def _sweep(model, beta, vartheta, level, obj, directions, cfg) -> torch.Tensor:
 
 
 def _one_round(n, model, obj_size, cfg, gen, directions) -> GraspBatch:
-    lo, hi = joint_limits(20, dtype=F64)
-    s = _uniform(gen, (n, 1, 1), -cfg.shape_scale, cfg.shape_scale)
-    beta = s + cfg.shape_noise * torch.randn(n, 16, 3, generator=gen, dtype=F64)
+    dev = obj_size.device
+    lo, hi = joint_limits(20, dtype=F64, device=dev)
+    s = _uniform(gen, (n, 1, 1), -cfg.shape_scale, cfg.shape_scale, dev)
+    beta = s + cfg.shape_noise * _normal(gen, (n, 16, 3), dev)
     t = model.template
-    palm_r = torch.tensor(t.radii[0], dtype=F64) * torch.exp(beta[:, 0])
+    palm_r = torch.tensor(t.radii[0], dtype=F64, device=dev) * torch.exp(beta[:, 0])
 
     obj_r = obj_size / 2
-    obj_rot = random_rotations(n, gen)
-    normal = torch.tensor([0.0, 0.0, 1.0], dtype=F64)
+    obj_rot = random_rotations(n, gen, dev)
+    normal = torch.tensor([0.0, 0.0, 1.0], dtype=F64, device=dev)
     support = ((obj_rot.transpose(-1, -2) @ normal) * obj_r).norm(dim=-1)  # half-extent along z
-    centre = torch.stack((_uniform(gen, (n,), *cfg.offset_x), _uniform(gen, (n,), *cfg.offset_y),
-                          -(palm_r[:, 2] + support + _uniform(gen, (n,), *cfg.gap))), -1)
+    centre = torch.stack((_uniform(gen, (n,), *cfg.offset_x, dev),
+                          _uniform(gen, (n,), *cfg.offset_y, dev),
+                          -(palm_r[:, 2] + support + _uniform(gen, (n,), *cfg.gap, dev))), -1)
     obj = (centre, obj_r, obj_rot)
 
-    vartheta = torch.zeros(n, 23, dtype=F64)
+    vartheta = torch.zeros(n, 23, dtype=F64, device=dev)
     spread = [3 + i for i, h in enumerate(hinges(20)) if h.axis == 2]
     vartheta[:, spread] = lo[spread] + (hi[spread] - lo[spread]) * _uniform(
-        gen, (n, len(spread)), 0.3, 0.7)
+        gen, (n, len(spread)), 0.3, 0.7, dev)
     for level in range(3):
         vartheta = _sweep(model, beta, vartheta, level, obj, directions, cfg)
     flex = list(_flex_index().values())
-    vartheta[:, flex] += cfg.pose_noise * torch.randn(n, len(flex), generator=gen, dtype=F64)
+    vartheta[:, flex] += cfg.pose_noise * _normal(gen, (n, len(flex)), dev)
     vartheta[:, 3:] = torch.maximum(torch.minimum(vartheta[:, 3:], hi[3:]), lo[3:])
     theta = vartheta_to_theta(vartheta, 20)
     state = model(beta, theta)
@@ -191,25 +200,28 @@ def _one_round(n, model, obj_size, cfg, gen, directions) -> GraspBatch:
     # of the hand model reads it back), so that the ground truth is unique.
     c_r, c_rot = disambiguate_axes(obj_r, obj_rot, palm_r, state.rotations[:, 1])
     phi = torch.cat((torch.log(c_r / palm_r), matrix_to_axis_angle(c_rot),
-                     centre - torch.tensor(t.object_offset, dtype=F64)), -1)
+                     centre - torch.tensor(t.object_offset, dtype=F64, device=dev)), -1)
     return GraspBatch(beta, theta, phi, vartheta, obj_r, obj_rot, centre, depth)
 
 
 def sample_grasps(object_sizes: torch.Tensor, *, generator: torch.Generator,
-                  config: GraspConfig | None = None) -> GraspBatch:
-    """One grasp per row of ``object_sizes`` (N, 3) [m] (the objects' bounding-box extents).
+                  config: GraspConfig | None = None, device=None) -> GraspBatch:
+    """One grasp per row of ``object_sizes`` (N, 3) [m] (the objects' bounding-box extents),
+    computed on ``device`` (default: that of ``object_sizes``) from the CPU ``generator``.
 
     Rejected samples (too deep) are redrawn with the same object until all pass or
     ``config.max_rounds`` is reached, which raises ``RuntimeError`` naming how many failed.
     """
     cfg = config or GraspConfig()
     sizes = torch.as_tensor(object_sizes, dtype=F64)
+    device = torch.device(device) if device is not None else sizes.device
+    sizes = sizes.to(device)
     if sizes.ndim != 2 or sizes.shape[1] != 3 or not (sizes > 0).all():
         raise ValueError(f"object_sizes must be (N, 3) positive extents [m], got "
                          f"{tuple(sizes.shape)}")
-    model = HandModel()
-    directions = sphere_directions(cfg.contact_points, dtype=F64)
-    todo = torch.arange(sizes.shape[0])
+    model = HandModel().to(device)
+    directions = sphere_directions(cfg.contact_points, dtype=F64, device=device)
+    todo = torch.arange(sizes.shape[0], device=device)
     result: GraspBatch | None = None
     for _ in range(cfg.max_rounds):
         batch = _one_round(len(todo), model, sizes[todo], cfg, generator, directions)

@@ -1,7 +1,7 @@
 """``hoe-synth``: write the built-in synthetic dataset in the canonical format.
 
     hoe-synth --out DIR --n N --seed S [--workers W] [--batch-size 32] [--shard-size 1024]
-              [--hand-only 0.1] [--object-only 0.1] [--contact-sheet PNG]
+              [--hand-only 0.1] [--object-only 0.1] [--device cpu|cuda] [--contact-sheet PNG]
 
 Batches are generated in parallel worker processes and written in batch order, so the dataset
 is the same for a seed whatever the number of workers. An interrupted run leaves only complete
@@ -33,15 +33,16 @@ def _warm() -> None:
 def _batch(args):
     from .synthetic import SynthConfig, generate_batch
 
-    seed, index, size, hand_only, object_only = args
+    seed, index, size, hand_only, object_only, device = args
     return generate_batch(seed, index, size, SynthConfig(hand_only=hand_only,
-                                                         object_only=object_only))
+                                                         object_only=object_only), device=device)
 
 
 def write_synthetic(out, n: int, *, seed: int = 0, workers: int = 1, batch_size: int = 32,
                     shard_size: int = 1024, hand_only: float = 0.1, object_only: float = 0.1,
-                    contact_sheet_path=None, progress: bool = True) -> dict:
-    """Generate ``n`` samples into ``out``; returns a summary (counts per kind, seconds)."""
+                    contact_sheet_path=None, progress: bool = True, device: str = "cpu") -> dict:
+    """Generate ``n`` samples into ``out`` (grasps and rendering on ``device``); returns a
+    summary (counts per kind, seconds)."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
 
     from .contact_sheet import contact_sheet
@@ -53,7 +54,7 @@ def write_synthetic(out, n: int, *, seed: int = 0, workers: int = 1, batch_size:
         raise ValueError(f"n ({n}), workers ({workers}) and batch_size ({batch_size}) must be "
                          ">= 1")
     SynthConfig(hand_only=hand_only, object_only=object_only)  # validates the shares
-    jobs = [(seed, i, min(batch_size, n - i * batch_size), hand_only, object_only)
+    jobs = [(seed, i, min(batch_size, n - i * batch_size), hand_only, object_only, device)
             for i in range((n + batch_size - 1) // batch_size)]
     counts = {"hand_and_object": 0, "hand_only": 0, "object_only": 0}
     first: list[dict] = []
@@ -101,6 +102,7 @@ def main(argv=None) -> int:
     ap.add_argument("--shard-size", type=int, default=1024)
     ap.add_argument("--hand-only", type=float, default=0.1)
     ap.add_argument("--object-only", type=float, default=0.1)
+    ap.add_argument("--device", default="cpu", help="cpu or cuda[:k]: grasps and rendering")
     ap.add_argument("--contact-sheet", type=Path, default=None,
                     help="also write a PNG of the first 16 samples")
     args = ap.parse_args(argv)
@@ -108,7 +110,7 @@ def main(argv=None) -> int:
         summary = write_synthetic(args.out, args.n, seed=args.seed, workers=args.workers,
                                   batch_size=args.batch_size, shard_size=args.shard_size,
                                   hand_only=args.hand_only, object_only=args.object_only,
-                                  contact_sheet_path=args.contact_sheet)
+                                  contact_sheet_path=args.contact_sheet, device=args.device)
     except ValueError as e:
         print(f"hoe-synth: {e}", file=sys.stderr)
         return 2
