@@ -22,6 +22,7 @@ is in the palm frame; the caller puts it in front of a camera (``root_rotation``
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import torch
 
@@ -98,6 +99,7 @@ def max_penetration_depth(points: torch.Tensor, centre, radii, rotation) -> torc
     return depth.amax(-1)
 
 
+@functools.lru_cache(maxsize=1)
 def _flex_index() -> dict[int, int]:
     """vartheta column of each link's flexion hinge."""
     return {h.link: 3 + n for n, h in enumerate(hinges(20)) if h.axis == 1}

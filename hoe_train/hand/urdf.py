@@ -147,6 +147,7 @@ class HandChain:
             raise RuntimeError(f"HandChain: URDF joints {names} differ from the tree's {ours}")
         # Column of the chain's joint vector for each of ours: [t (3), vartheta (3 + dof)].
         self._order = torch.tensor([ours.index(n) for n in names], device=device)
+        self._names = tuple(ours)
         self._frames = ["wrist", *LINK_NAMES[1:], *_TIP_NAMES]
         self._frame_idx = self.chain.get_frame_indices(*self._frames, *LINK_NAMES[:1])
         kw = {"dtype": dtype, "device": device}
@@ -156,8 +157,7 @@ class HandChain:
     @property
     def joint_names(self) -> list[str]:
         """Names of [t (3), vartheta (3 + dof)] in order."""
-        return list(ROOT_TRANSLATION_JOINTS) + [h.name for h in self.tree.root_hinges] + [
-            h.name for spec in self.tree.links for h in spec.hinges]
+        return list(self._names)
 
     def forward(self, vartheta: torch.Tensor, translation: torch.Tensor | None = None) -> ChainPose:
         """vartheta (B, 3 + dof) [rad], translation (B, 3) [m] or None -> :class:`ChainPose`."""
