@@ -40,7 +40,8 @@ def _sample(k: int, *, hand=True, obj=True) -> dict:
         has[[FLAGS.index(f) for f in ("hand_3d", "hand_2d", "hand_mask", "hand_ellipsoids")]] = 1
     if obj:
         s.update(object_centre_3d=state.centres[0, 0].numpy() + palm, object_centre_2d=[128, 128],
-                 phi=np.zeros(9), object_mass=0.0871, object_friction=0.689)
+                 object_rotation=state.rotations[0, 0].numpy(), phi=np.zeros(9),
+                 object_mass=0.0871, object_friction=0.689)
         s["object_mask"][120:160, 90:140] = True
         has[[FLAGS.index(f) for f in ("object_pose", "object_mask", "object_physics")]] = 1
     s.update(centres=state.centres[0].numpy() + palm, radii=state.radii[0].numpy(),
@@ -80,6 +81,7 @@ def test_round_trip_in_shards(tmp_path):
     (lambda s: s.update(image=s["image"][:128]), r"image must have shape \(256, 256, 3\)"),
     (lambda s: s.update(image=s["image"].astype(np.float32)), "image must be uint8"),
     (lambda s: s.update(object_mass=87.1), "object_mass must be in"),
+    (lambda s: s.update(object_rotation=2 * np.eye(3)), "object_rotation must be a proper"),
     (lambda s: s.pop("sample_id"), "missing field"),
 ])
 def test_check_sample_names_the_problem(change, message):

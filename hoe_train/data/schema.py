@@ -1,4 +1,4 @@
-"""The canonical sample format, version 1: what every data source writes (camera frame, SI).
+"""The canonical sample format, version 2: what every data source writes (camera frame, SI).
 
 One sample is a 256x256 RGB crop with its annotations. Arrays (numpy, fixed dtype and shape):
 
@@ -10,6 +10,7 @@ One sample is a 256x256 RGB crop with its annotations. Arrays (numpy, fixed dtyp
 | joints_3d | float32 | (21, 3) | hand joints, camera frame [m], OpenPose order |
 | joints_2d | float32 | (21, 2) | their projections [px] |
 | object_centre_3d / _2d | float32 | (3,) / (2,) | object centre [m] / [px] |
+| object_rotation | float32 | (3, 3) | the object mesh's frame to the camera frame (its origin is object_centre_3d) |
 | beta, theta, phi | float32 | (16, 3), (16, 3), (9,) | ellipsoid ground truth (paper Eq. 2) |
 | palm_centre | float32 | (3,) | camera-frame position of the state's origin [m] |
 | centres, radii, rotations | float32 | (17, 3), (17, 3), (17, 3, 3) | posed ellipsoids [m] |
@@ -30,7 +31,7 @@ import numpy as np
 __all__ = ["SCHEMA_VERSION", "IMAGE_SIZE", "FIELDS", "STRINGS", "FLAGS", "FLAG_FIELDS",
            "SampleError", "empty_sample", "check_sample"]
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: object_rotation (the mesh frame's pose)
 IMAGE_SIZE = 256
 
 FIELDS: dict[str, tuple[np.dtype, tuple[int, ...]]] = {
@@ -42,6 +43,7 @@ FIELDS: dict[str, tuple[np.dtype, tuple[int, ...]]] = {
     "joints_2d": (np.dtype(np.float32), (21, 2)),
     "object_centre_3d": (np.dtype(np.float32), (3,)),
     "object_centre_2d": (np.dtype(np.float32), (2,)),
+    "object_rotation": (np.dtype(np.float32), (3, 3)),
     "beta": (np.dtype(np.float32), (16, 3)),
     "theta": (np.dtype(np.float32), (16, 3)),
     "phi": (np.dtype(np.float32), (9,)),
@@ -62,7 +64,7 @@ FLAG_FIELDS: dict[str, tuple[str, ...]] = {
     "hand_2d": ("joints_2d",),
     "hand_mask": ("hand_mask",),
     "hand_ellipsoids": ("beta", "theta", "palm_centre"),
-    "object_pose": ("object_centre_3d", "object_centre_2d", "phi"),
+    "object_pose": ("object_centre_3d", "object_centre_2d", "object_rotation", "phi"),
     "object_mask": ("object_mask",),
     "object_physics": ("object_mass", "object_friction"),
 }
@@ -152,6 +154,12 @@ def check_sample(sample: dict, *, where: str = "sample") -> dict:
                 and np.allclose(np.linalg.det(rot), 1.0, atol=1e-4)):
             raise SampleError(f"{where}: rotations of the present ellipsoids must be proper "
                               "rotation matrices")
+    if _present(has, "object_pose"):
+        rot = out["object_rotation"].astype(np.float64)
+        if not (np.allclose(rot @ rot.T, np.eye(3), atol=1e-4)
+                and abs(np.linalg.det(rot) - 1.0) < 1e-4):
+            raise SampleError(f"{where}: object_rotation must be a proper rotation matrix, got "
+                              f"{rot.tolist()}")
     if _present(has, "object_physics"):
         m, f = float(out["object_mass"]), float(out["object_friction"])
         if not (_MASS[0] <= m <= _MASS[1]) or not (_FRICTION[0] <= f <= _FRICTION[1]):

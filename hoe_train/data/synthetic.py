@@ -170,7 +170,8 @@ def generate_batch(seed: int, batch_index: int, batch_size: int,
         if kind[b] != 1:
             s.update(object_centre_3d=obj_pos[b], object_centre_2d=_project(obj_pos[b],
                                                                              k_crop[b]),
-                     phi=grasp_cpu["phi"][b], object_mask=object_mask[b],
+                     object_rotation=obj_rot[b], phi=grasp_cpu["phi"][b],
+                     object_mask=object_mask[b],
                      object_mass=spec.mass, object_friction=spec.friction,
                      object_id=spec.id, object_mesh=f"catalogue:{spec.id}")
             has[[FLAGS.index(f) for f in ("object_pose", "object_mask",
