@@ -1,0 +1,101 @@
+"""The stability cost C = C_S + C_R of paper Eqs. 5-6, from a batch of rollouts.
+
+C_S = ||p_hat - p_tilde||_2 + L_Q(q_hat^-1 q_tilde)
+      + ||vartheta_hat - vartheta_tilde||_1 / |vartheta| + ||t_hat - t_tilde||_2
+C_R = 1/T sum_t ||f(t) - M a||^2 / ||M g||^2 + ||tau(t) - I alpha||^2 / tau_ref^2 + exp(-m(t))
+
+Reading of the symbols (the paper leaves them implicit): p_tilde, q_tilde are the object's
+estimated (start) pose and p_hat, q_hat its pose after the T steps; vartheta_tilde, t_tilde
+the estimated hand pose and root translation (t_tilde = 0) and vartheta_hat, t_hat the sample
+under test; L_Q is the rotation angle [rad]. f(t) is the *resultant* force on the object, the
+hand's contact force plus gravity, so that a = 0 (the paper's static target) is met exactly by
+an object the hand holds still: f = 0. tau(t) is the hand's contact torque about the object's
+centre of mass (gravity has none there). The paper's torque normaliser ||I_o alpha||^2 is zero
+for its alpha = 0; here tau_ref = M ||g|| L (see :class:`~hoe_train.physics.config.CostConfig`).
+Units: C_S mixes metres and radians as the paper does; C_R is dimensionless.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+from .config import CostConfig
+from .mjcf import quat_from_matrix
+from .rollout import RolloutResult, quat_angle
+from .scene import Scene
+
+__all__ = ["StabilityCost", "stability_cost", "TERMS"]
+
+TERMS = ("object_translation", "object_rotation", "hand_pose", "hand_translation", "force",
+         "torque", "contacts")
+
+
+class StabilityCost(NamedTuple):
+    """Per-rollout cost (W,) and each term (W,) before switching (so a report can show the
+    terms an ablation left out); ``total`` sums the switched-on terms, or is the displacement
+    for ``objective="displacement"``; inf for failed rollouts."""
+
+    total: np.ndarray
+    object_translation: np.ndarray
+    object_rotation: np.ndarray
+    hand_pose: np.ndarray
+    hand_translation: np.ndarray
+    force: np.ndarray
+    torque: np.ndarray
+    contacts: np.ndarray
+
+    @property
+    def c_s(self) -> np.ndarray:
+        return self.object_translation + self.object_rotation + self.hand_pose \
+            + self.hand_translation
+
+    @property
+    def c_r(self) -> np.ndarray:
+        return self.force + self.torque + self.contacts
+
+
+def stability_cost(result: RolloutResult, scenes: list[Scene] | Scene, vartheta: np.ndarray,
+                   translation: np.ndarray, *, scene_index: np.ndarray | None = None,
+                   gravity=(0.0, 9.81, 0.0), config: CostConfig | None = None) -> StabilityCost:
+    """The cost of W rollouts (paper Eqs. 5-6).
+
+    result: W rollouts of T steps; scenes and scene_index (W,) as given to the backend;
+    vartheta (W, 3 + dof) [rad] and translation (W, 3) [m]: the sampled hand states;
+    gravity (3,) [m/s^2]: the scene's.
+    """
+    cfg = config or CostConfig()
+    scenes = [scenes] if isinstance(scenes, Scene) else list(scenes)
+    n_world = len(vartheta)
+    idx = np.zeros(n_world, np.int64) if scene_index is None else np.asarray(scene_index)
+    p0 = np.stack([scenes[i].obj.position for i in idx]) if n_world else np.zeros((0, 3))
+    q0 = (np.stack([quat_from_matrix(scenes[i].obj.rotation) for i in idx]) if n_world
+          else np.zeros((0, 4)))
+    v0 = np.stack([scenes[i].vartheta for i in idx]) if n_world else vartheta
+    t0 = np.stack([scenes[i].translation for i in idx]) if n_world else translation
+    mass = np.array([scenes[i].obj.mass for i in idx])
+    if cfg.torque_length == "size":
+        arm = np.array([scenes[i].obj.half_extent for i in idx])
+    else:
+        arm = np.full(n_world, float(cfg.torque_length))
+
+    g = np.asarray(gravity, dtype=np.float64)
+    weight = mass * np.linalg.norm(g)  # ||M g|| [N]
+    obj_t = np.linalg.norm(result.obj_pos[:, -1] - p0, axis=-1)
+    obj_r = quat_angle(result.obj_quat[:, -1], q0)
+    hand_p = np.abs(np.asarray(vartheta) - v0).sum(-1) / v0.shape[-1]
+    hand_t = np.linalg.norm(np.asarray(translation) - t0, axis=-1)
+    resultant = result.force + mass[:, None, None] * g  # hand contacts plus gravity [N]
+    force = (np.square(resultant).sum(-1) / np.square(weight)[:, None]).mean(1)
+    torque = (np.square(result.torque).sum(-1) / np.square(weight * arm)[:, None]).mean(1)
+    contacts = np.exp(-result.contacts.astype(np.float64)).mean(1)
+
+    terms = dict(object_translation=obj_t, object_rotation=obj_r, hand_pose=hand_p,
+                 hand_translation=hand_t, force=force, torque=torque, contacts=contacts)
+    if cfg.objective == "displacement":
+        total = obj_t.copy()
+    else:
+        total = sum(np.where(getattr(cfg, k), v, 0.0) for k, v in terms.items())
+    total = np.where(result.failed | ~np.isfinite(total), np.inf, total)
+    return StabilityCost(total, **terms)

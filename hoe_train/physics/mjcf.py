@@ -1,0 +1,171 @@
+"""The MuJoCo model (MJCF) of a :class:`~hoe_train.physics.scene.Scene`, and per-world states.
+
+One MJCF string drives MuJoCo C and mujoco-warp alike. Layout of the generated model:
+
+- the palm is a mocap body (kinematic, infinite mass): its pose per world is the sampled root
+  rotation and translation; the finger links hang below it as nested bodies, one hinge per
+  DoF of ``tree.dof`` in the order of :func:`~hoe_train.hand.dof.hinges` (so qpos[:n] is
+  vartheta[3:]), each held at its target by a position actuator (PD: kp, kv);
+- the object is a free body after the hand: qpos[n:n + 7] (position, quaternion w x y z),
+  qvel[n:n + 6] (linear velocity, world frame; angular velocity, local frame);
+- hand geoms collide with the object only (contype/conaffinity), never with each other;
+- one contact sensor, the net hand-on-object wrench (``reduce="netforce"``), gives per step
+  [m, f (3), tau_P (3), P (3)]: the number of contacts, the force and the torque about the
+  force-weighted contact centroid P, in the scene frame.
+
+Everything is in the scene frame of ``scene.py`` (camera axes, palm at the origin, metres).
+"""
+
+from __future__ import annotations
+
+import xml.etree.ElementTree as ET
+from typing import NamedTuple
+
+import numpy as np
+import torch
+
+from ..geometry.rotations import euler_to_matrix, matrix_to_quaternion
+from ..hand.dof import ROOT_ORDER
+from ..hand.tree import HandTree
+from .config import PhysicsConfig
+from .scene import Scene
+
+__all__ = ["scene_mjcf", "Layout", "layout", "world_states", "SENSOR_DIM", "root_pose",
+           "quat_from_matrix"]
+
+SENSOR_DIM = 10  # found, force (3), torque (3), pos (3)
+_HAND_BITS = dict(contype="0", conaffinity="1")
+_OBJECT_BITS = dict(contype="1", conaffinity="0")
+
+
+class Layout(NamedTuple):
+    """Where things sit in the compiled model's vectors (see the module docstring)."""
+
+    n_hinge: int
+    nq: int
+    nv: int
+    obj_qpos: int
+    obj_qvel: int
+
+
+def layout(scene: Scene) -> Layout:
+    n = scene.dof
+    return Layout(n, n + 7, n + 6, n, n)
+
+
+def _fmt(values) -> str:
+    return " ".join(f"{float(v):.9g}" for v in np.ravel(values))
+
+
+def quat_from_matrix(rot: np.ndarray) -> np.ndarray:
+    """Rotation matrix (..., 3, 3) -> unit quaternion (..., 4), w x y z, w >= 0."""
+    return matrix_to_quaternion(torch.as_tensor(np.asarray(rot, dtype=np.float64))).numpy()
+
+
+def root_pose(hand: Scene | HandTree, vartheta: np.ndarray, translation: np.ndarray
+              ) -> tuple[np.ndarray, np.ndarray]:
+    """Palm poses for N samples of a scene's (or a tree's) hand: vartheta (N, 3 + dof),
+    translation (N, 3) [m] -> positions (N, 3) and quaternions (N, 4) w x y z, with
+    R_palm = rest_0 @ R_xyz(vartheta[:3]) as in :class:`~hoe_train.hand.model.HandModel`."""
+    tree = hand.tree if isinstance(hand, Scene) else hand
+    rest = torch.as_tensor(tree.links[0].joint_rotation)
+    rot = rest @ euler_to_matrix(torch.as_tensor(np.asarray(vartheta)[:, :3]), ROOT_ORDER)
+    return np.asarray(translation, dtype=np.float64), quat_from_matrix(rot.numpy())
+
+
+def scene_mjcf(scene: Scene, cfg: PhysicsConfig | None = None) -> str:
+    """The MJCF of ``scene`` under ``cfg`` (defaults: :class:`PhysicsConfig`)."""
+    cfg = cfg or PhysicsConfig()
+    friction = scene.obj.friction if scene.obj.friction is not None else cfg.friction
+    contact = dict(friction=f"{friction:.6g} 0.005 0.0001", solref=_fmt(cfg.solref),
+                   condim=str(cfg.condim))
+    root = ET.Element("mujoco", model=scene.name)
+    ET.SubElement(root, "compiler", angle="radian", autolimits="true")
+    ET.SubElement(root, "option", timestep=f"{cfg.timestep:.9g}", gravity=_fmt(cfg.gravity),
+                  integrator=cfg.integrator, iterations=str(cfg.iterations),
+                  ls_iterations=str(cfg.ls_iterations))
+    asset = ET.SubElement(root, "asset")
+    for i, part in enumerate(scene.obj.parts):
+        ET.SubElement(asset, "mesh", name=f"object_part{i}", vertex=_fmt(part))
+    world = ET.SubElement(root, "worldbody")
+
+    tree = scene.tree
+    bodies: dict[int, ET.Element] = {}
+    actuators = []
+    for k, link in enumerate(tree.links):
+        if link.parent < 0:
+            pos, quat = root_pose(scene, scene.vartheta[None], scene.translation[None])
+            body = ET.SubElement(world, "body", name=link.name, mocap="true", pos=_fmt(pos[0]),
+                                 quat=_fmt(quat[0]))
+        else:
+            body = ET.SubElement(bodies[link.parent], "body", name=link.name,
+                                 pos=_fmt(link.joint_xyz),
+                                 quat=_fmt(quat_from_matrix(link.joint_rotation)))
+            for h in link.hinges:
+                ET.SubElement(body, "joint", name=h.name, type="hinge",
+                              axis=_fmt(np.eye(3)[h.axis]), range=_fmt((h.lower, h.upper)),
+                              armature=f"{cfg.armature:.6g}")
+                actuators.append(h)
+            ET.SubElement(body, "inertial", pos=_fmt(link.ellipsoid_offset),
+                          mass=f"{link.mass:.9g}", diaginertia=_fmt(link.inertia))
+        ET.SubElement(body, "geom", name=f"{link.name}_geom", type="ellipsoid",
+                      size=_fmt(link.radii), pos=_fmt(link.ellipsoid_offset), **contact,
+                      **_HAND_BITS)
+        bodies[k] = body
+
+    obj = scene.obj
+    body = ET.SubElement(world, "body", name="object", pos=_fmt(obj.position),
+                         quat=_fmt(quat_from_matrix(obj.rotation)))
+    ET.SubElement(body, "freejoint", name="object_free")
+    i_ = obj.inertia
+    ET.SubElement(body, "inertial", pos=_fmt(obj.com), mass=f"{obj.mass:.9g}",
+                  fullinertia=_fmt((i_[0, 0], i_[1, 1], i_[2, 2], i_[0, 1], i_[0, 2], i_[1, 2])))
+    if obj.parts:
+        for i in range(len(obj.parts)):
+            ET.SubElement(body, "geom", name=f"object_geom{i}", type="mesh",
+                          mesh=f"object_part{i}", **contact, **_OBJECT_BITS)
+    else:
+        ET.SubElement(body, "geom", name="object_geom0", type="ellipsoid", size=_fmt(obj.radii),
+                      **contact, **_OBJECT_BITS)
+
+    act = ET.SubElement(root, "actuator")
+    for h in actuators:
+        ET.SubElement(act, "position", name=f"pd_{h.name}", joint=h.name, kp=f"{cfg.kp:.6g}",
+                      kv=f"{cfg.kv:.6g}", ctrlrange=_fmt((h.lower, h.upper)))
+    sensor = ET.SubElement(root, "sensor")
+    ET.SubElement(sensor, "contact", name="hand_on_object", body1="object",
+                  subtree2=tree.links[0].name, data="found force torque pos", reduce="netforce",
+                  num="1")
+    return ET.tostring(root, encoding="unicode")
+
+
+class WorldStates(NamedTuple):
+    """Initial per-world arrays for N samples (float64): qpos (N, nq), qvel (N, nv), ctrl
+    (N, n), mocap_pos (N, 3), mocap_quat (N, 4)."""
+
+    qpos: np.ndarray
+    qvel: np.ndarray
+    ctrl: np.ndarray
+    mocap_pos: np.ndarray
+    mocap_quat: np.ndarray
+
+
+def world_states(scene: Scene, vartheta: np.ndarray, translation: np.ndarray) -> WorldStates:
+    """Start states of N rollouts: the hand at its sampled pose (joints at their targets, at
+    rest), the object at rest in its estimated pose.
+
+    vartheta (N, 3 + dof) [rad], translation (N, 3) [m].
+    """
+    vartheta = np.asarray(vartheta, dtype=np.float64)
+    translation = np.asarray(translation, dtype=np.float64)
+    n = len(vartheta)
+    lay = layout(scene)
+    if vartheta.shape != (n, 3 + lay.n_hinge) or translation.shape != (n, 3):
+        raise ValueError(f"world_states: vartheta must be (N, {3 + lay.n_hinge}) and translation "
+                         f"(N, 3), got {vartheta.shape} and {translation.shape}")
+    qpos = np.zeros((n, lay.nq))
+    qpos[:, :lay.n_hinge] = vartheta[:, 3:]
+    qpos[:, lay.obj_qpos:lay.obj_qpos + 3] = scene.obj.position
+    qpos[:, lay.obj_qpos + 3:lay.obj_qpos + 7] = quat_from_matrix(scene.obj.rotation)
+    pos, quat = root_pose(scene, vartheta, translation)
+    return WorldStates(qpos, np.zeros((n, lay.nv)), vartheta[:, 3:].copy(), pos, quat)

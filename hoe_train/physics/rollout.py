@@ -1,0 +1,86 @@
+"""What a physics backend returns for a batch of rollouts, and the pieces every backend shares.
+
+Conventions (both backends): step t runs MuJoCo's forward pass on the state at the start of the
+step (contacts, forces, the contact sensor) and then integrates. So the wrench of step t acts on
+the pre-step pose, and the recorded object pose of step t is the post-step one, *before* the
+reset rule of paper Sec. 3.2 looks at it: if that pose strays beyond the reset distance or
+angle, the object is put back at rest in its start pose and ``reset[w, t]`` is set; step t + 1
+then starts from the start pose.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+import torch
+
+from ..geometry.rotations import quaternion_to_matrix
+from .mjcf import SENSOR_DIM
+
+__all__ = ["RolloutResult", "hand_wrench", "quat_angle", "strayed", "EXPLODED_SPEED"]
+
+# A rollout whose object moves faster than this [m/s], or whose state turns non-finite, failed:
+# nothing in a hand-held scene moves at 30 m/s (a dropped object reaches 5 m/s in 0.5 s).
+EXPLODED_SPEED = 30.0
+
+
+class RolloutResult(NamedTuple):
+    """W rollouts of T steps (numpy, scene frame: camera axes, palm at the origin, SI units).
+
+    contacts (W, T) int: hand-object contact points m(t). force (W, T, 3) [N] and torque
+    (W, T, 3) [N m]: the resultant wrench of the hand's contacts on the object, the torque about
+    the object's centre of mass. obj_pos (W, T, 3) [m] and obj_quat (W, T, 4) (w x y z): the
+    object's frame after each step (before any reset). reset (W, T) bool. hand_qpos (W, n)
+    [rad]: the hinges after the last step. failed (W,) bool: the state turned non-finite or the
+    object exceeded :data:`EXPLODED_SPEED`; such a rollout's other fields are meaningless.
+    """
+
+    contacts: np.ndarray
+    force: np.ndarray
+    torque: np.ndarray
+    obj_pos: np.ndarray
+    obj_quat: np.ndarray
+    reset: np.ndarray
+    hand_qpos: np.ndarray
+    failed: np.ndarray
+
+    def __getitem__(self, index):  # rows of every field: result[mask] or result[a:b]
+        if isinstance(index, int) and not isinstance(index, bool):
+            return tuple.__getitem__(self, index)
+        return RolloutResult(*(f[index] for f in self))
+
+
+def quat_angle(q: np.ndarray, q0: np.ndarray) -> np.ndarray:
+    """Rotation angle [rad] of q0^-1 q for unit quaternions (..., 4) w x y z, in [0, pi]."""
+    dot = np.abs((np.asarray(q) * np.asarray(q0)).sum(-1))
+    return 2.0 * np.arccos(np.clip(dot, 0.0, 1.0))
+
+
+def strayed(pos: np.ndarray, quat: np.ndarray, pos0: np.ndarray, quat0: np.ndarray,
+            distance: float, angle: float) -> np.ndarray:
+    """The paper's reset rule: ||p - p0|| > distance [m] or angle(q0^-1 q) > angle [rad]."""
+    return (np.linalg.norm(pos - pos0, axis=-1) > distance) | (quat_angle(quat, quat0) > angle)
+
+
+def hand_wrench(sensordata: np.ndarray, pre_pos: np.ndarray, pre_quat: np.ndarray,
+                com_local: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Contact sensor rows -> (m, f, tau) of the hand on the object.
+
+    sensordata (..., 10): [found, F, tau_P, P] of MuJoCo's netforce contact sensor with body1
+    the object; F and tau_P are the wrench on the hand (body 2), so the object receives their
+    negatives. pre_pos (..., 3), pre_quat (..., 4): the object's frame at the start of the step;
+    com_local (..., 3) [m] (broadcast against them): the centre of mass in the object frame.
+    Returns m (...) int, f (..., 3) [N], tau (..., 3) [N m] about the centre of mass:
+    tau = -(tau_P + (P - com) x F).
+    """
+    if sensordata.shape[-1] != SENSOR_DIM:
+        raise ValueError(f"sensordata must end in {SENSOR_DIM} values, got {sensordata.shape}")
+    found = np.rint(sensordata[..., 0]).astype(np.int64)
+    force, tau_p, point = sensordata[..., 1:4], sensordata[..., 4:7], sensordata[..., 7:10]
+    rot = quaternion_to_matrix(torch.as_tensor(pre_quat, dtype=torch.float64)).numpy()
+    com_local = np.asarray(com_local, dtype=np.float64)
+    com = pre_pos + np.einsum("...ij,...j->...i", rot, com_local)
+    # No contact: the sensor writes zeros (P = 0); the arm is then irrelevant (F = 0).
+    torque = -(tau_p + np.cross(point - com, force))
+    return found, -force, torque

@@ -1,0 +1,155 @@
+"""Stability-driven refinement: the paper's iterative sampling (Sec. 3.2) over (vartheta, t).
+
+Per scene a diagonal Gaussian over the hand pose vartheta (3 + dof,) [rad] and the root
+translation t (3,) [m] starts at the estimate with the configured spreads. Each of K iterations
+draws N samples per scene (clipped to the joint limits), simulates all scenes' samples in one
+backend batch, scores them with the stability cost, and refits the Gaussian to the samples
+weighted by exp(-(C - C_min) / (temperature * (median(C) - C_min))): the weighted mean and the
+weighted per-dimension standard deviation, floored. The paper says that lower-cost samples get
+greater weight and that the variances are refitted before resampling; the weighting and the
+mean update are this implementation's choice (the cross-entropy / MPPI family). The result is
+the lowest-cost sample seen, which is never worse than the estimate: the first iteration's
+sample 0 is the estimate itself. Failed rollouts (non-finite or exploded) cost inf, get zero
+weight and are counted.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable, Sequence
+from typing import NamedTuple
+
+import numpy as np
+
+from .config import CostConfig, SamplerConfig
+from .cost import TERMS, StabilityCost, stability_cost
+from .scene import Scene, clamp_pose
+
+__all__ = ["RefineResult", "refine"]
+
+
+class RefineResult(NamedTuple):
+    """The refined state of one scene.
+
+    vartheta (3 + dof,) [rad] and translation (3,) [m]: the lowest-cost sample; cost: its C;
+    terms: each cost term of it (dict of floats); initial_cost / initial_terms: the same for
+    the estimate; history (K, 3): per iteration the best, median and mean finite cost; failed:
+    rollouts that failed over the whole run; resets: object resets in the best rollout;
+    object_pos (3,) [m] and object_quat (4,): the object's pose after the best rollout.
+    """
+
+    vartheta: np.ndarray
+    translation: np.ndarray
+    cost: float
+    terms: dict
+    initial_cost: float
+    initial_terms: dict
+    history: np.ndarray
+    failed: int
+    resets: int
+    object_pos: np.ndarray
+    object_quat: np.ndarray
+
+
+def _terms(cost: StabilityCost, i: int) -> dict:
+    return {k: float(getattr(cost, k)[i]) for k in TERMS}
+
+
+def refine(scenes: Sequence[Scene], backend, config: SamplerConfig | None = None,
+           cost_config: CostConfig | None = None,
+           progress: Callable[[int, np.ndarray], None] | None = None) -> list[RefineResult]:
+    """Refine every scene (one shared DoF form, ``config.dof``) with ``backend``.
+
+    backend: a :class:`~hoe_train.physics.backend_mujoco.MujocoBackend` or
+    :class:`~hoe_train.physics.backend_warp.WarpBackend`; all scenes' samples go into one
+    rollout batch per iteration (S * N worlds). progress(k, best_costs (S,)) is called after
+    each iteration. Deterministic for ``config.seed`` and a deterministic backend.
+    """
+    cfg = config or SamplerConfig()
+    ccfg = cost_config or CostConfig()
+    scenes = list(scenes)
+    if not scenes:
+        raise ValueError("refine: no scenes given")
+    for s in scenes:
+        if s.dof != cfg.dof:
+            raise ValueError(f"refine: scene {s.name!r} has dof {s.dof}, the sampler dof "
+                             f"{cfg.dof}; build the scenes with dof={cfg.dof}")
+    # The estimate within the joint limits: the samples are clipped to them, so the cost's
+    # vartheta_tilde must be too (else the estimate itself pays a hand-pose term).
+    scenes = [dataclasses.replace(s, vartheta=clamp_pose(s.vartheta[None], cfg.dof)[0])
+              for s in scenes]
+    n_scene, n = len(scenes), cfg.samples
+    dim = 3 + cfg.dof
+    rng = np.random.default_rng(cfg.seed)
+    gravity = backend.config.gravity
+
+    mean_v = np.stack([s.vartheta for s in scenes])  # (S, D)
+    mean_t = np.stack([s.translation for s in scenes])  # (S, 3)
+    std_v = np.full((n_scene, dim), cfg.init_std_pose)
+    floor_v = np.full(dim, cfg.min_std_pose)
+    if not cfg.sample_root_rotation:
+        std_v[:, :3] = 0.0
+        floor_v[:3] = 0.0
+    std_t = np.full((n_scene, 3), cfg.init_std_translation)
+    scene_index = np.repeat(np.arange(n_scene), n)
+
+    best_cost = np.full(n_scene, np.inf)
+    best_v, best_t = mean_v.copy(), mean_t.copy()
+    best_terms: list[dict] = [{} for _ in scenes]
+    best_pose = [(s.obj.position.copy(), np.array([1.0, 0, 0, 0])) for s in scenes]
+    best_resets = np.zeros(n_scene, np.int64)
+    init_cost, init_terms = np.full(n_scene, np.inf), [{} for _ in scenes]
+    failed = np.zeros(n_scene, np.int64)
+    history = np.full((cfg.iterations, n_scene, 3), np.inf)
+
+    for k in range(cfg.iterations):
+        v = mean_v[:, None] + std_v[:, None] * rng.standard_normal((n_scene, n, dim))
+        t = mean_t[:, None] + std_t[:, None] * rng.standard_normal((n_scene, n, 3))
+        if k == 0:
+            v[:, 0], t[:, 0] = mean_v, mean_t
+        v = clamp_pose(v.reshape(-1, dim), cfg.dof)
+        t = t.reshape(-1, 3)
+        result = backend.rollout(scenes, v, t, cfg.steps, scene_index=scene_index,
+                                 reset_distance=ccfg.reset_distance,
+                                 reset_angle=ccfg.reset_angle)
+        cost = stability_cost(result, scenes, v, t, scene_index=scene_index, gravity=gravity,
+                              config=ccfg)
+        c = cost.total.reshape(n_scene, n)
+        vs, ts = v.reshape(n_scene, n, dim), t.reshape(n_scene, n, 3)
+        for s in range(n_scene):
+            rows = slice(s * n, (s + 1) * n)
+            ok = np.isfinite(c[s])
+            failed[s] += int((~ok).sum())
+            if k == 0:
+                init_cost[s] = c[s, 0]
+                init_terms[s] = _terms(cost, s * n)
+            if ok.any():
+                j = int(np.argmin(np.where(ok, c[s], np.inf)))
+                history[k, s] = (c[s, j], np.median(c[s, ok]), c[s, ok].mean())
+                if c[s, j] < best_cost[s]:
+                    best_cost[s] = c[s, j]
+                    best_v[s], best_t[s] = vs[s, j], ts[s, j]
+                    best_terms[s] = _terms(cost, s * n + j)
+                    best_pose[s] = (result.obj_pos[rows][j, -1].copy(),
+                                    result.obj_quat[rows][j, -1].copy())
+                    best_resets[s] = int(result.reset[rows][j].sum())
+                # Refit the Gaussian to the weighted finite samples.
+                cs = c[s, ok]
+                spread = max(float(np.median(cs) - cs.min()), 1e-12)
+                w = np.exp(-(cs - cs.min()) / (cfg.temperature * spread))
+                w /= w.sum()
+                xv, xt = vs[s, ok], ts[s, ok]
+                mean_v[s] = w @ xv
+                mean_t[s] = w @ xt
+                std_v[s] = np.maximum(np.sqrt(w @ np.square(xv - mean_v[s])), floor_v)
+                std_t[s] = np.maximum(np.sqrt(w @ np.square(xt - mean_t[s])),
+                                      cfg.min_std_translation)
+                if not cfg.sample_root_rotation:
+                    mean_v[s, :3], std_v[s, :3] = scenes[s].vartheta[:3], 0.0
+        if progress is not None:
+            progress(k, best_cost.copy())
+
+    return [RefineResult(best_v[s].copy(), best_t[s].copy(), float(best_cost[s]), best_terms[s],
+                         float(init_cost[s]), init_terms[s], history[:, s].copy(),
+                         int(failed[s]), int(best_resets[s]), best_pose[s][0], best_pose[s][1])
+            for s in range(n_scene)]

@@ -1,0 +1,202 @@
+"""The simulated hand-object scene: one description that every physics backend is built from.
+
+Frame: the scene frame has the camera's axes (x right, y down, z forward, so gravity is +y) and
+its origin at the estimated palm centre; metres, kilograms, radians. The hand is the personalised
+16-link tree of :func:`~hoe_train.hand.tree.hand_tree`, its palm a kinematic root placed by the
+root rotation (vartheta[:3], intrinsic XYZ) and a translation t; the object is a free rigid body
+whose collision shape is its mesh's convex hull, a given convex decomposition, or its ellipsoid.
+
+Nothing here imports an engine: see ``mjcf.py`` for the MuJoCo model and ``backend_*.py`` for
+the simulators.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import torch
+
+from ..hand.dof import clamp_vartheta, theta_to_vartheta, vartheta_dim
+from ..hand.model import HandModel
+from ..hand.tree import HandTree, hand_tree
+
+__all__ = ["ObjectBody", "Scene", "object_from_mesh", "object_from_ellipsoid",
+           "scene_from_state", "DEFAULT_DENSITY"]
+
+DEFAULT_DENSITY = 500.0  # kg/m^3 for objects without a measured mass (paper Sec. 3.2)
+_MIN_VOLUME = 1e-9  # m^3 (1 mm^3): below this a body has "no volume"
+
+
+def _finite(name: str, value, shape) -> np.ndarray:
+    arr = np.asarray(value, dtype=np.float64)
+    if arr.shape != tuple(shape):
+        raise ValueError(f"{name} must have shape {tuple(shape)}, got {arr.shape}")
+    if not np.isfinite(arr).all():
+        raise ValueError(f"{name} contains NaN or inf: {arr.tolist()}")
+    return arr
+
+
+def _rotation(name: str, value) -> np.ndarray:
+    rot = _finite(name, value, (3, 3))
+    if np.abs(rot @ rot.T - np.eye(3)).max() > 1e-4 or np.linalg.det(rot) < 0:
+        raise ValueError(f"{name} must be a rotation matrix (orthonormal, det +1), got "
+                         f"{rot.tolist()}")
+    return rot
+
+
+@dataclasses.dataclass(frozen=True)
+class ObjectBody:
+    """The object: collision shape and mass properties in its local frame, and its pose.
+
+    parts: convex pieces, each a (V_i, 3) [m] vertex array in the local frame (the engine takes
+    each piece's convex hull); empty for an ellipsoid object. radii (3,) [m]: the ellipsoid's
+    semi-axes along the local axes (also the size used to normalise the torque term).
+    rotation (3, 3) local-to-scene and position (3,) [m]: the local frame's pose in the scene.
+    mass [kg]; com (3,) [m] local; inertia (3, 3) [kg m^2] about the centre of mass, local axes.
+    friction: hand-object Coulomb coefficient, or None for the physics configuration's default.
+    """
+
+    parts: tuple[np.ndarray, ...]
+    radii: np.ndarray
+    rotation: np.ndarray
+    position: np.ndarray
+    mass: float
+    com: np.ndarray
+    inertia: np.ndarray
+    friction: float | None = None
+    name: str = "object"
+
+    @property
+    def half_extent(self) -> float:
+        """Mean half-extent [m] of the object's local bounding box (ellipsoid: mean radius)."""
+        if not self.parts:
+            return float(np.mean(self.radii))
+        pts = np.concatenate(self.parts)
+        return float(np.mean((pts.max(0) - pts.min(0)) / 2))
+
+
+def _check_mass(mass: float, where: str) -> float:
+    if not (isinstance(mass, (int, float, np.floating)) and math.isfinite(mass) and mass > 0):
+        raise ValueError(f"{where}: mass must be a positive finite number [kg], got {mass!r}")
+    return float(mass)
+
+
+def _check_friction(friction, where: str):
+    if friction is None:
+        return None
+    if not (math.isfinite(friction) and 0 < friction <= 2.0):
+        raise ValueError(f"{where}: friction must be in (0, 2], got {friction!r}")
+    return float(friction)
+
+
+def object_from_mesh(mesh, rotation, position, *, mass: float | None = None,
+                     friction: float | None = None, density: float = DEFAULT_DENSITY,
+                     parts=None, name: str = "object") -> ObjectBody:
+    """An object from a watertight mesh (trimesh.Trimesh) in its local frame [m].
+
+    Mass properties come from the solid mesh: ``mass`` [kg] if given (the measured value), else
+    ``density`` [kg/m^3] times the volume. ``parts``: an optional convex decomposition (sequence
+    of (V_i, 3) vertex arrays, local frame) for a concave object; by default the engine collides
+    with the mesh's convex hull. Raises ValueError for a mesh without volume.
+    """
+    import trimesh  # the mass properties; kept out of module import
+
+    where = f"object {name!r}"
+    if not isinstance(mesh, trimesh.Trimesh):
+        raise ValueError(f"{where}: mesh must be a trimesh.Trimesh, got {type(mesh).__name__}")
+    if len(mesh.faces) < 4 or not mesh.is_watertight or not mesh.volume > _MIN_VOLUME:
+        raise ValueError(f"{where}: the mesh has no volume (watertight={mesh.is_watertight}, "
+                         f"volume={float(mesh.volume):.3g} m^3, {len(mesh.faces)} faces); a "
+                         "physics body needs a closed solid of at least 1 mm^3")
+    verts = _finite(f"{where} vertices", mesh.vertices, mesh.vertices.shape)
+    mass = _check_mass(mass, where) if mass is not None else density * float(mesh.volume)
+    inertia = np.asarray(mesh.moment_inertia, dtype=np.float64) * (mass / float(mesh.mass))
+    if parts is None:
+        parts = (verts,)
+    else:
+        parts = tuple(_finite(f"{where} part {i}", p, np.shape(p)) for i, p in enumerate(parts))
+        if not parts or any(p.ndim != 2 or p.shape[1] != 3 or len(p) < 4 for p in parts):
+            raise ValueError(f"{where}: parts must be (V_i, 3) vertex arrays with V_i >= 4")
+    ext = (verts.max(0) - verts.min(0)) / 2
+    return ObjectBody(parts, ext, _rotation(f"{where} rotation", rotation),
+                      _finite(f"{where} position", position, (3,)), mass,
+                      np.asarray(mesh.center_mass, dtype=np.float64), inertia,
+                      _check_friction(friction, where), name)
+
+
+def object_from_ellipsoid(radii, rotation, position, *, mass: float | None = None,
+                          friction: float | None = None, density: float = DEFAULT_DENSITY,
+                          name: str = "object") -> ObjectBody:
+    """An ellipsoid object: semi-axes ``radii`` (3,) [m] along its local axes, solid."""
+    where = f"object {name!r}"
+    r = _finite(f"{where} radii", radii, (3,))
+    volume = 4.0 / 3.0 * math.pi * float(np.prod(r))
+    if not (r > 0).all() or volume < _MIN_VOLUME:
+        raise ValueError(f"{where}: the ellipsoid has no volume (radii {r.tolist()} m)")
+    mass = _check_mass(mass, where) if mass is not None else density * volume
+    a, b, c = r
+    inertia = np.diag(mass / 5.0 * np.array([b * b + c * c, a * a + c * c, a * a + b * b]))
+    return ObjectBody((), r, _rotation(f"{where} rotation", rotation),
+                      _finite(f"{where} position", position, (3,)), mass, np.zeros(3), inertia,
+                      _check_friction(friction, where), name)
+
+
+@dataclasses.dataclass(frozen=True)
+class Scene:
+    """One hand-object scene to simulate.
+
+    tree: the personalised hand; vartheta (3 + dof,) [rad]: the estimated pose (root XYZ Euler,
+    then the local hinges of ``tree.dof``); translation (3,) [m]: the estimated root
+    translation (zero: the palm at the scene origin); obj: the object.
+    """
+
+    tree: HandTree
+    vartheta: np.ndarray
+    translation: np.ndarray
+    obj: ObjectBody
+    name: str = "scene"
+
+    def __post_init__(self):
+        n = vartheta_dim(self.tree.dof)
+        _finite(f"scene {self.name!r} vartheta", self.vartheta, (n,))
+        _finite(f"scene {self.name!r} translation", self.translation, (3,))
+
+    @property
+    def dof(self) -> int:
+        return self.tree.dof
+
+
+def scene_from_state(beta, theta, phi=None, *, obj: ObjectBody | None = None, mesh=None,
+                     mass: float | None = None, friction: float | None = None, dof: int = 20,
+                     name: str = "scene") -> Scene:
+    """The scene of one estimated state S(beta, theta, phi) (paper "Scene initialization").
+
+    beta (16, 3), theta (16, 3) [rad], phi (9,): one state as in :class:`HandModel`; the palm
+    centre is the scene origin. The object is ``obj`` if given (its pose in the scene frame),
+    else ``mesh`` (a trimesh in the object ellipsoid's local frame, as the object catalogue
+    builds them) placed at the pose phi gives, else the ellipsoid phi describes. theta becomes
+    the Euler form vartheta of ``dof`` (20: projected onto the anatomical hinges and clipped to
+    their limits). Raises ValueError for NaN or wrongly shaped input.
+    """
+    b = torch.as_tensor(_finite(f"scene {name!r} beta", beta, (16, 3)))[None]
+    th = torch.as_tensor(_finite(f"scene {name!r} theta", theta, (16, 3)))[None]
+    vartheta = theta_to_vartheta(th, dof)[0].numpy()
+    if obj is None:
+        if phi is None:
+            raise ValueError(f"scene {name!r}: give phi (the object's state), obj or both")
+        ph = torch.as_tensor(_finite(f"scene {name!r} phi", phi, (9,)))[None]
+        state = HandModel().double()(b, th, ph)
+        rot, pos = state.rotations[0, 0].numpy(), state.centres[0, 0].numpy()
+        if mesh is not None:
+            obj = object_from_mesh(mesh, rot, pos, mass=mass, friction=friction)
+        else:
+            obj = object_from_ellipsoid(state.radii[0, 0].numpy(), rot, pos, mass=mass,
+                                        friction=friction)
+    return Scene(hand_tree(b[0], dof=dof), vartheta, np.zeros(3), obj, name)
+
+
+def clamp_pose(vartheta: np.ndarray, dof: int) -> np.ndarray:
+    """vartheta (N, 3 + dof) clipped to the joint limits (numpy in, numpy out)."""
+    return clamp_vartheta(torch.as_tensor(vartheta), dof).numpy()

@@ -1,0 +1,270 @@
+"""The physics scene, the MuJoCo C backend, the stability cost and the sampler (paper Sec. 3.2)."""
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from hoe_train.geometry.sphere import sphere_directions
+from hoe_train.hand.dof import vartheta_to_theta
+from hoe_train.hand.model import HandModel
+from hoe_train.hand.tree import hand_tree
+from hoe_train.physics.backend_mujoco import MujocoBackend
+from hoe_train.physics.canonical import canonical_scenes, verdict
+from hoe_train.physics.config import CostConfig, PhysicsConfig, SamplerConfig
+from hoe_train.physics.cost import stability_cost
+from hoe_train.physics.rollout import RolloutResult
+from hoe_train.physics.sampler import refine
+from hoe_train.physics.scene import (
+    Scene,
+    object_from_ellipsoid,
+    object_from_mesh,
+    scene_from_state,
+)
+
+G = 9.81
+
+
+@pytest.fixture(scope="module")
+def scenes():
+    return canonical_scenes()
+
+
+@pytest.fixture(scope="module")
+def backend():
+    b = MujocoBackend(threads=2)
+    yield b
+    b.close()
+
+
+@pytest.fixture(scope="module")
+def canonical_runs(scenes, backend):
+    return {k: backend.rollout([c.scene], c.scene.vartheta[None], np.zeros((1, 3)), 120)
+            for k, c in scenes.items()}
+
+
+@pytest.mark.parametrize("name", ["palm_up", "sideways", "palm_down", "open_hand", "pinch",
+                                  "disk_on_palm"])
+def test_canonical_verdicts(scenes, canonical_runs, name):
+    c, r = scenes[name], canonical_runs[name]
+    assert not r.failed[0]
+    assert verdict(r, c.scene)[0] == c.held
+    if c.held:
+        # The hand carries the weight: its force balances -m g within 5 % over the last
+        # 20 steps, and the torque about the centre of mass is small against m g L.
+        mg = c.scene.obj.mass * G
+        f = r.force[0, -20:].mean(0)
+        assert np.linalg.norm(f - np.array([0.0, -mg, 0.0])) < 0.05 * mg, f
+        assert np.abs(r.torque[0, -20:].mean(0)).max() < 0.05 * mg * c.scene.obj.half_extent
+    else:
+        assert r.reset[0].sum() >= 2  # dropped, put back, dropped again
+        assert (r.contacts[0] == 0).mean() > 0.5
+
+
+def test_momentum_balance(scenes, canonical_runs):
+    """m (p[t] - 2 p[t-1] + p[t-2]) / dt^2 = f_hand(t) + m g for the free object (a cube, its
+    centre of mass at its frame origin), step by step while nothing resets."""
+    c, r = scenes["palm_up"], canonical_runs["palm_up"]
+    assert np.linalg.norm(c.scene.obj.com) < 1e-9
+    m, dt = c.scene.obj.mass, PhysicsConfig().timestep
+    p = r.obj_pos[0]
+    acc = (p[2:] - 2 * p[1:-1] + p[:-2]) / dt**2
+    rhs = (r.force[0, 2:] + m * np.array([0.0, G, 0.0])) / m
+    np.testing.assert_allclose(acc, rhs, atol=2e-3 * G)
+
+
+def test_gravity_and_contacts_are_what_drops(scenes, backend):
+    """Zero gravity: the open hand no longer drops the cube."""
+    c = scenes["open_hand"]
+    zero_g = MujocoBackend(PhysicsConfig(gravity=(0.0, 0.0, 0.0)), threads=1)
+    r = zero_g.rollout([c.scene], c.scene.vartheta[None], np.zeros((1, 3)), 120)
+    assert not r.reset.any()
+    assert np.linalg.norm(r.obj_pos[0, -1] - c.scene.obj.position) < 1e-3
+
+
+def test_reset_rule_is_exact(scenes, backend):
+    """Every reset happens on the first step where the object has strayed 0.1 m, after which
+    it restarts at rest from its start pose: the drop between resets is the same free fall."""
+    c = scenes["open_hand"]
+    r = backend.rollout([c.scene], c.scene.vartheta[None], np.zeros((1, 3)), 120)
+    steps = np.flatnonzero(r.reset[0])
+    d = np.linalg.norm(r.obj_pos[0] - c.scene.obj.position, axis=-1)
+    assert (d[steps] > 0.1).all()
+    starts = np.concatenate(([0], steps[:-1] + 1))
+    for a, b in zip(starts, steps, strict=True):
+        assert (d[a:b] <= 0.1).all()
+    assert len(set(np.diff(steps))) == 1  # identical falls: the restart state is exact
+
+
+def test_batched_scenes_match_single(scenes, backend):
+    """Several scenes in one batch give each scene's own results."""
+    names = ["palm_up", "open_hand", "pinch"]
+    sc = [scenes[k].scene for k in names]
+    v = np.stack([s.vartheta for s in sc])
+    r = backend.rollout(sc, v, np.zeros((3, 3)), 60, scene_index=np.arange(3))
+    for i, s in enumerate(sc):
+        one = backend.rollout([s], s.vartheta[None], np.zeros((1, 3)), 60)
+        np.testing.assert_allclose(r.obj_pos[i], one.obj_pos[0], atol=1e-9)
+        np.testing.assert_array_equal(r.reset[i], one.reset[0])
+
+
+def test_exploded_rollout_is_failed(scenes):
+    c = scenes["palm_up"]
+    wild = MujocoBackend(PhysicsConfig(kp=1e6, kv=1e-6, armature=1e-8), threads=1)
+    r = wild.rollout([c.scene], c.scene.vartheta[None], np.zeros((1, 3)), 20)
+    assert r.failed[0]
+    cost = stability_cost(r, c.scene, c.scene.vartheta[None], np.zeros((1, 3)))
+    assert cost.total[0] == np.inf
+
+
+def _rollout(n, t, *, contacts=0, force=None, pos=None):
+    f = np.zeros((n, t, 3)) if force is None else force
+    p = np.zeros((n, t, 3)) if pos is None else pos
+    q = np.tile([1.0, 0, 0, 0], (n, t, 1))
+    return RolloutResult(np.full((n, t), contacts), f, np.zeros((n, t, 3)), p, q,
+                         np.zeros((n, t), bool), np.zeros((n, 20)), np.zeros(n, bool))
+
+
+def test_cost_terms_by_hand(scenes):
+    """Eq. 6 on constructed rollouts: held still -> C_R = e^-m only; no contact -> force 1."""
+    s = scenes["palm_up"].scene
+    s = dataclasses.replace(s, obj=dataclasses.replace(s.obj, position=np.zeros(3),
+                                                       rotation=np.eye(3)))
+    mg = s.obj.mass * G
+    held = _rollout(1, 10, contacts=3, force=np.tile([0.0, -mg, 0.0], (1, 10, 1)))
+    c = stability_cost(held, s, s.vartheta[None], np.zeros((1, 3)))
+    assert c.force[0] == pytest.approx(0.0, abs=1e-12)
+    assert c.contacts[0] == pytest.approx(math.exp(-3))
+    assert c.total[0] == pytest.approx(math.exp(-3))
+    free = _rollout(1, 10, pos=np.tile([0.0, 0.03, 0.04], (1, 10, 1)))
+    v = s.vartheta[None] + 0.23
+    c = stability_cost(free, s, v, np.array([[0.0, 0.0, 0.02]]))
+    assert c.force[0] == pytest.approx(1.0)
+    assert c.contacts[0] == pytest.approx(1.0)
+    assert c.object_translation[0] == pytest.approx(0.05)
+    assert c.hand_pose[0] == pytest.approx(0.23)
+    assert c.hand_translation[0] == pytest.approx(0.02)
+    assert c.total[0] == pytest.approx(2.0 + 0.05 + 0.23 + 0.02)
+    no_force = CostConfig(force=False, contacts=False)
+    assert stability_cost(free, s, v, np.array([[0.0, 0.0, 0.02]]),
+                          config=no_force).total[0] == pytest.approx(0.3)
+    disp = CostConfig(objective="displacement")
+    assert stability_cost(free, s, v, np.zeros((1, 3)),
+                          config=disp).total[0] == pytest.approx(0.05)
+
+
+def _small(k=4, n=32, **kw):
+    return SamplerConfig(iterations=k, samples=n, steps=60, **kw)
+
+
+def test_sampler_lowers_cost_from_perturbed_start(scenes, backend):
+    s = scenes["palm_up"].scene
+    v = s.vartheta.copy()
+    v[3:] -= 0.3  # fingers opened: the grasp loosens
+    start = dataclasses.replace(s, vartheta=v)
+    (res,) = refine([start], backend, _small(k=4, n=48))
+    assert np.isfinite(res.initial_cost)
+    assert res.cost < 0.5 * res.initial_cost
+    assert res.history.shape == (4, 3)
+    assert np.all(np.diff(np.minimum.accumulate(res.history[:, 0])) <= 0)
+
+
+def test_sampler_is_deterministic(scenes, backend):
+    s = scenes["pinch"].scene
+    a = refine([s], backend, _small(k=2, n=16, seed=7))[0]
+    b = refine([s], backend, _small(k=2, n=16, seed=7))[0]
+    np.testing.assert_array_equal(a.vartheta, b.vartheta)
+    assert a.cost == b.cost
+
+
+def _penetration(scene: Scene, vartheta: np.ndarray, translation=(0.0, 0.0, 0.0)) -> float:
+    """Deepest hand-surface point inside the (ellipsoid) object [m], approximately."""
+    from hoe_train.data.grasps import max_penetration_depth
+
+    theta = vartheta_to_theta(torch.as_tensor(vartheta)[None], scene.dof)
+    beta = torch.as_tensor(np.log(np.stack([lk.radii for lk in scene.tree.links])
+                                  / HandModel().template.radii))[None]
+    t = torch.as_tensor(translation, dtype=torch.float64)[None]
+    st = HandModel().double()(beta, theta, translation=t)
+    d = sphere_directions(200, dtype=torch.float64)
+    pts = st.centres[0, 1:, None] + torch.einsum("kij,kpj->kpi", st.rotations[0, 1:],
+                                                 st.radii[0, 1:, None] * d)
+    o = scene.obj
+    return float(max_penetration_depth(pts.reshape(1, -1, 3), torch.as_tensor(o.position)[None],
+                                       torch.as_tensor(o.radii)[None],
+                                       torch.as_tensor(o.rotation)[None])[0])
+
+
+def test_sampler_moves_hand_out_of_object(scenes, backend):
+    """An ellipsoid object pushed 16 mm into the palm: the refined hand leaves it."""
+    s = scenes["palm_up"].scene
+    p = s.obj.position - 0.016 * s.obj.position / np.linalg.norm(s.obj.position)
+    obj = object_from_ellipsoid(s.obj.radii, s.obj.rotation, p, mass=s.obj.mass)
+    deep = Scene(s.tree, s.vartheta, np.zeros(3), obj, "deep")
+    before = _penetration(deep, deep.vartheta)
+    (res,) = refine([deep], backend, _small(k=4, n=48))
+    after = _penetration(deep, res.vartheta, res.translation)
+    assert before > 0.006
+    assert after < 0.5 * before
+    assert res.cost < res.initial_cost
+
+
+class _FailingBackend(MujocoBackend):
+    """Marks every rollout whose first hinge exceeds the estimate's as failed."""
+
+    def __init__(self, threshold):
+        super().__init__(threads=1)
+        self.threshold = threshold
+
+    def rollout(self, scenes, vartheta, translation, steps, **kw):
+        r = super().rollout(scenes, vartheta, translation, steps, **kw)
+        bad = np.asarray(vartheta)[:, 3] > self.threshold
+        return r._replace(failed=r.failed | bad)
+
+
+def test_failed_rollouts_are_never_chosen(scenes):
+    s = scenes["palm_up"].scene
+    be = _FailingBackend(s.vartheta[3])
+    res = refine([s], be, _small(k=3, n=24))[0]
+    assert res.failed > 0
+    assert res.vartheta[3] <= s.vartheta[3]
+    assert np.isfinite(res.cost)
+
+
+def test_scene_from_state_places_the_object():
+    gen = torch.Generator().manual_seed(0)
+    beta = 0.05 * torch.randn(16, 3, generator=gen, dtype=torch.float64)
+    theta = torch.zeros(16, 3, dtype=torch.float64)
+    phi = torch.tensor([0.0, 0.0, 0.0, 0.1, 0.0, 0.0, 0.0, 0.0, -0.03], dtype=torch.float64)
+    sc = scene_from_state(beta, theta, phi)
+    st = HandModel().double()(beta[None], theta[None], phi[None])
+    np.testing.assert_allclose(sc.obj.position, st.centres[0, 0].numpy())
+    np.testing.assert_allclose(sc.obj.radii, st.radii[0, 0].numpy())
+    assert sc.obj.mass == pytest.approx(500.0 * 4 / 3 * math.pi * np.prod(sc.obj.radii))
+
+
+def test_bad_input_is_named():
+    import trimesh
+
+    flat = trimesh.Trimesh(vertices=[[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0]],
+                           faces=[[0, 1, 2], [1, 3, 2]])
+    with pytest.raises(ValueError, match="no volume"):
+        object_from_mesh(flat, np.eye(3), np.zeros(3), name="plate")
+    with pytest.raises(ValueError, match="no volume"):
+        object_from_ellipsoid([0.02, 0.0, 0.02], np.eye(3), np.zeros(3))
+    with pytest.raises(ValueError, match="NaN"):
+        object_from_ellipsoid([0.02, 0.02, 0.02], np.eye(3), [0.0, np.nan, 0.0])
+    box = trimesh.creation.box((0.03, 0.03, 0.03))
+    obj = object_from_mesh(box, np.eye(3), np.zeros(3))
+    v = np.zeros(23)
+    v[5] = np.nan
+    with pytest.raises(ValueError, match="vartheta contains NaN"):
+        Scene(hand_tree(None), v, np.zeros(3), obj)
+    with pytest.raises(ValueError, match="theta"):
+        scene_from_state(np.zeros((16, 3)), np.full((16, 3), np.nan), np.zeros(9))
+    with pytest.raises(ValueError, match="mass"):
+        object_from_mesh(box, np.eye(3), np.zeros(3), mass=-1.0)
+    with pytest.raises(ValueError, match="solref"):
+        PhysicsConfig(solref=(0.001, 1.0))
