@@ -218,3 +218,17 @@ def test_bad_arguments_raise_value_error():
         random_objects(2, seed=-1)
     with pytest.raises(ValueError, match="n must"):
         random_objects(-1, seed=0)
+
+
+def test_spec_by_id_resolves_catalogue_references():
+    from hoe_train.data.objects import spec_by_id
+
+    cat = catalogue(12, seed=0)
+    for spec in (cat[3], cat[22], cat[-1]):
+        assert spec_by_id(spec.id) == spec
+    with pytest.raises(ValueError, match="unknown catalogue object 'Q7'"):
+        spec_by_id("Q7")
+    wrong = cat[22].id.replace(cat[22].shape, next(s for s in ("box", "capsule")
+                                                   if s != cat[22].shape))
+    with pytest.raises(ValueError, match="is 'proc_"):
+        spec_by_id(wrong)

@@ -33,6 +33,7 @@ __all__ = [
     "PROCEDURAL_SHAPES",
     "ObjectSpec",
     "catalogue",
+    "spec_by_id",
     "cbf_objects",
     "density_mass",
     "inertia",
@@ -391,3 +392,25 @@ def random_objects(n: int, *, seed: int, size_range=None) -> list[ObjectSpec]:
 def catalogue(n_random: int = 0, *, seed: int = 0) -> tuple[ObjectSpec, ...]:
     """The 22 CBF objects (table order) followed by ``random_objects(n_random, seed=seed)``."""
     return cbf_objects() + tuple(random_objects(n_random, seed=seed))
+
+
+@lru_cache(maxsize=256)
+def spec_by_id(object_id: str, *, seed: int = 0) -> ObjectSpec:
+    """The catalogue object named ``object_id``: a CBF id (``C1``) or a procedural one
+    (``proc_<shape>_<index>``, of ``random_objects(..., seed=seed)``; the synthetic dataset's
+    mesh references ``catalogue:<id>`` use seed 0). Raises ValueError for an unknown id."""
+    cbf = {s.id: s for s in cbf_objects()}
+    if object_id in cbf:
+        return cbf[object_id]
+    parts = object_id.split("_")
+    if len(parts) == 3 and parts[0] == "proc" and parts[1] in PROCEDURAL_SHAPES \
+            and parts[2].isdigit():
+        index = int(parts[2])
+        spec = random_objects(index + 1, seed=seed)[index]
+        if spec.id == object_id:
+            return spec
+        raise ValueError(f"catalogue object {object_id!r}: procedural object {index} of seed "
+                         f"{seed} is {spec.id!r}, not a {parts[1]}")
+    raise ValueError(f"unknown catalogue object {object_id!r}: expected a CBF id "
+                     f"({', '.join(cbf)}) or proc_<shape>_<index> with shape in "
+                     f"{PROCEDURAL_SHAPES}")

@@ -187,3 +187,50 @@ class MujocoBackend:
         hand_qpos = states[:, -1, q0:q0 + lay.n_hinge]
         return RolloutResult(contacts, force, torque, obj_pos, obj_quat, reset, hand_qpos,
                              failed)
+
+
+def contact_points(backend: MujocoBackend, scene: Scene, vartheta: np.ndarray,
+                   translation: np.ndarray, steps: int, *, reset_distance: float = 0.1,
+                   reset_angle: float = 0.3 * np.pi) -> list[dict]:
+    """The individual hand-object contacts after a rollout of one sample (paper: the result's
+    "contact point and contact force").
+
+    Runs the sample for ``steps`` steps on ``backend`` (MuJoCo C), then one forward pass on the
+    final state. Returns one dict per contact: ``link`` (the hand link's name), ``position``
+    (3,) [m], ``normal`` (3,) (unit, pointing from the hand into the object) and ``force`` (3,)
+    [N], the hand's force on the object, all in the scene frame, and ``depth`` [m] (positive
+    when the surfaces interpenetrate).
+    """
+    mj = _mujoco()
+    model = backend.model(scene)
+    r = backend.rollout([scene], np.asarray(vartheta)[None], np.asarray(translation)[None],
+                        steps, reset_distance=reset_distance, reset_angle=reset_angle)
+    lay = layout(scene)
+    ws = world_states(scene, np.asarray(vartheta)[None], np.asarray(translation)[None])
+    data = mj.MjData(model)
+    data.qpos[:] = ws.qpos[0]
+    data.qpos[:lay.n_hinge] = r.hand_qpos[0]
+    data.qpos[lay.obj_qpos:lay.obj_qpos + 3] = r.obj_pos[0, -1]
+    data.qpos[lay.obj_qpos + 3:lay.obj_qpos + 7] = r.obj_quat[0, -1]
+    data.ctrl[:] = ws.ctrl[0]
+    data.mocap_pos[:] = ws.mocap_pos[0]
+    data.mocap_quat[:] = ws.mocap_quat[0]
+    mj.mj_forward(model, data)
+    obj_body = mj.mj_name2id(model, mj.mjtObj.mjOBJ_BODY, "object")
+    out = []
+    wrench = np.zeros(6)
+    for i in range(data.ncon):
+        con = data.contact[i]
+        g1, g2 = int(con.geom[0]), int(con.geom[1])
+        hand_geom = g1 if model.geom_bodyid[g2] == obj_body else g2
+        mj.mj_contactForce(model, data, i, wrench)
+        frame = con.frame.reshape(3, 3)  # rows: normal (geom1 -> geom2), two tangents
+        force = frame.T @ wrench[:3]  # on geom2, from geom1
+        normal = frame[0].copy()
+        if hand_geom == g2:  # the object is geom1: turn both towards the object
+            force, normal = -force, -normal
+        out.append(dict(link=mj.mj_id2name(model, mj.mjtObj.mjOBJ_BODY,
+                                           int(model.geom_bodyid[hand_geom])),
+                        position=con.pos.copy(), normal=normal, force=force,
+                        depth=float(-con.dist)))
+    return out

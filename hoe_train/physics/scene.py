@@ -200,3 +200,11 @@ def scene_from_state(beta, theta, phi=None, *, obj: ObjectBody | None = None, me
 def clamp_pose(vartheta: np.ndarray, dof: int) -> np.ndarray:
     """vartheta (N, 3 + dof) clipped to the joint limits (numpy in, numpy out)."""
     return clamp_vartheta(torch.as_tensor(vartheta), dof).numpy()
+
+
+def vartheta_to_theta_np(vartheta: np.ndarray, dof: int) -> np.ndarray:
+    """One pose vartheta (3 + dof,) [rad] -> theta (16, 3) axis-angle [rad] (numpy)."""
+    from ..hand.dof import vartheta_to_theta
+
+    return vartheta_to_theta(torch.as_tensor(np.asarray(vartheta, dtype=np.float64))[None],
+                             dof)[0].numpy()

@@ -1,0 +1,197 @@
+"""Reading scenes for ``hoe-refine`` (JSON or the canonical format) and writing its results.
+
+JSON input: a list of scenes, or ``{"scenes": [...]}``; each scene is an object with
+
+- ``name`` (string, optional), ``beta`` (16 x 3), ``theta`` (16 x 3) [rad], ``phi`` (9): one
+  ellipsoid state (paper Eq. 2), the palm centre at the scene origin, camera axes;
+- ``object`` (optional): ``mesh`` ("catalogue:ID" for the built-in objects, or a mesh file
+  trimesh reads; absent: the ellipsoid phi describes), ``mass`` [kg], ``friction``, and
+  ``rotation`` (3 x 3) and ``position`` (3,) [m] of the mesh's frame in the scene frame (absent:
+  the object ellipsoid's pose from phi).
+
+Canonical-format input: a dataset folder (``index.json``); every sample with hand ellipsoids
+and an object pose becomes a scene, its object the catalogue mesh at ``object_rotation`` and
+``object_centre_3d`` (relative to ``palm_centre``); other samples are skipped and reported.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from .scene import Scene, object_from_mesh, scene_from_state
+
+__all__ = ["load_scenes", "write_results", "InputError"]
+
+
+class InputError(ValueError):
+    """Bad ``hoe-refine`` input; the message names the file, the scene and the key."""
+
+
+def _mesh(ref: str, where: str):
+    import trimesh
+
+    if ref.startswith("catalogue:"):
+        from ..data.objects import object_mesh, spec_by_id
+
+        try:
+            return object_mesh(spec_by_id(ref.split(":", 1)[1]))
+        except ValueError as exc:
+            raise InputError(f"{where}: {exc}") from exc
+    path = Path(ref)
+    if not path.is_file():
+        raise InputError(f"{where}: mesh file {ref!r} not found")
+    try:
+        mesh = trimesh.load(path, force="mesh")
+    except Exception as exc:  # noqa: BLE001 - trimesh raises many kinds
+        raise InputError(f"{where}: could not read mesh {ref!r}: {exc}") from exc
+    return mesh
+
+
+def _array(entry: dict, key: str, shape, where: str) -> np.ndarray:
+    if key not in entry:
+        raise InputError(f"{where}: missing key {key!r} (expected an array of shape {shape})")
+    try:
+        arr = np.asarray(entry[key], dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise InputError(f"{where}: {key!r} is not numeric: {exc}") from exc
+    if arr.shape != tuple(shape):
+        raise InputError(f"{where}: {key!r} must have shape {tuple(shape)}, got {arr.shape}")
+    if not np.isfinite(arr).all():
+        raise InputError(f"{where}: {key!r} contains NaN or inf")
+    return arr
+
+
+def _scene_from_json(entry, where: str, dof: int, object_mode: str) -> Scene:
+    if not isinstance(entry, dict):
+        raise InputError(f"{where}: a scene must be a JSON object, got {type(entry).__name__}")
+    name = str(entry.get("name", where.rsplit(" ", 1)[-1]))
+    beta = _array(entry, "beta", (16, 3), where)
+    theta = _array(entry, "theta", (16, 3), where)
+    obj_entry = entry.get("object", {}) or {}
+    if not isinstance(obj_entry, dict):
+        raise InputError(f"{where}: 'object' must be a JSON object")
+    mass = obj_entry.get("mass")
+    friction = obj_entry.get("friction")
+    has_pose = "rotation" in obj_entry or "position" in obj_entry
+    phi = _array(entry, "phi", (9,), where) if ("phi" in entry or not has_pose) else None
+    try:
+        if "mesh" in obj_entry and object_mode == "mesh":
+            mesh = _mesh(str(obj_entry["mesh"]), where)
+            if has_pose:
+                obj = object_from_mesh(mesh, _array(obj_entry, "rotation", (3, 3), where),
+                                       _array(obj_entry, "position", (3,), where), mass=mass,
+                                       friction=friction, name=name)
+                return scene_from_state(beta, theta, phi, obj=obj, dof=dof, name=name)
+            return scene_from_state(beta, theta, phi, mesh=mesh, mass=mass, friction=friction,
+                                    dof=dof, name=name)
+        return scene_from_state(beta, theta, phi, mass=mass, friction=friction, dof=dof,
+                                name=name)
+    except InputError:
+        raise
+    except ValueError as exc:
+        raise InputError(f"{where}: {exc}") from exc
+
+
+def _load_json(path: Path, dof: int, object_mode: str) -> tuple[list[Scene], list[str]]:
+    try:
+        data = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise InputError(f"{path}: not valid JSON ({exc})") from exc
+    entries = data.get("scenes") if isinstance(data, dict) else data
+    if not isinstance(entries, list) or not entries:
+        raise InputError(f"{path}: expected a non-empty list of scenes or {{\"scenes\": [...]}}")
+    return [_scene_from_json(e, f"{path} scene {i}", dof, object_mode)
+            for i, e in enumerate(entries)], []
+
+
+def _load_canonical(path: Path, dof: int, object_mode: str, limit: int | None
+                    ) -> tuple[list[Scene], list[str]]:
+    from ..data.schema import FLAGS
+    from ..data.shards import CanonicalDataset
+
+    ds = CanonicalDataset(path)
+    scenes, skipped = [], []
+    need = [FLAGS.index("hand_ellipsoids"), FLAGS.index("object_pose")]
+    for i in range(len(ds)):
+        if limit is not None and len(scenes) >= limit:
+            break
+        s = ds[i]
+        sid = s["sample_id"]
+        if not s["has"][need].all():
+            skipped.append(f"{sid}: no hand ellipsoids or no object pose")
+            continue
+        phys = bool(s["has"][FLAGS.index("object_physics")])
+        mass = float(s["object_mass"]) if phys else None
+        friction = float(s["object_friction"]) if phys else None
+        where = f"{path} sample {sid!r}"
+        try:
+            if object_mode == "mesh" and s["object_mesh"]:
+                obj = object_from_mesh(_mesh(s["object_mesh"], where),
+                                       s["object_rotation"].astype(np.float64),
+                                       (s["object_centre_3d"] - s["palm_centre"]).astype(
+                                           np.float64), mass=mass, friction=friction,
+                                       name=s["object_id"] or sid)
+                scenes.append(scene_from_state(s["beta"], s["theta"], s["phi"], obj=obj,
+                                               dof=dof, name=sid))
+            else:
+                scenes.append(scene_from_state(s["beta"], s["theta"], s["phi"], mass=mass,
+                                               friction=friction, dof=dof, name=sid))
+        except InputError as exc:
+            skipped.append(f"{sid}: {exc}")
+        except ValueError as exc:
+            skipped.append(f"{sid}: {exc}")
+    return scenes, skipped
+
+
+def load_scenes(path, *, dof: int = 20, object_mode: str = "mesh", limit: int | None = None
+                ) -> tuple[list[Scene], list[str]]:
+    """Scenes from a JSON file or a canonical-format folder; returns (scenes, skipped), the
+    latter one line per skipped sample with the reason. ``object_mode`` "mesh" or "ellipsoid"
+    (collide with the object's ellipsoid even where a mesh is known)."""
+    if object_mode not in ("mesh", "ellipsoid"):
+        raise InputError(f"object_mode must be 'mesh' or 'ellipsoid', got {object_mode!r}")
+    path = Path(path)
+    if path.is_dir():
+        if not (path / "index.json").is_file():
+            raise InputError(f"{path}: a folder input must be a canonical-format dataset (no "
+                             "index.json found)")
+        return _load_canonical(path, dof, object_mode, limit)
+    if not path.is_file():
+        raise InputError(f"{path}: no such file or folder")
+    scenes, skipped = _load_json(path, dof, object_mode)
+    return (scenes[:limit] if limit is not None else scenes), skipped
+
+
+def _jsonable(x):
+    if isinstance(x, dict):
+        return {k: _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return _jsonable(x.tolist())
+    if isinstance(x, (np.floating, float)):
+        return float(x) if np.isfinite(x) else None
+    if isinstance(x, np.integer):
+        return int(x)
+    return x
+
+
+def write_results(path, payload: dict) -> None:
+    """Write ``payload`` as JSON atomically: a temporary file in the same folder, renamed into
+    place, so an interrupted run leaves no partial file. Non-finite floats become null."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as f:
+            json.dump(_jsonable(payload), f, indent=1)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
