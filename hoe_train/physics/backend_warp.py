@@ -1,0 +1,525 @@
+"""mujoco-warp backend: many worlds of one scene stepped together on a GPU (or Warp's CPU device).
+
+The same MJCF as the MuJoCo C backend (``mjcf.py``) is compiled by MuJoCo and put on the Warp
+device; the worlds of one scene share that Model and one batched Data (nworld = the number of
+worlds of the scene). Each of the T steps is ``mujoco_warp.step`` followed by one small kernel of
+this module, one thread per world, that
+
+- records the contact sensor's 10 values (computed in that step's forward pass, on the pre-step
+  pose) and the object's post-step qpos (7) and linear velocity (3) at the world's step counter
+  (a device array, so the loop can be replayed as a graph), and flags non-finite states;
+- applies the reset rule of paper Sec. 3.2 exactly, after every step: an object farther than the
+  reset distance from its start, or turned more than the reset angle, is put back at rest in its
+  start pose (its 7 qpos and 6 qvel slots; the world's solver warm start is cleared, as the
+  MuJoCo backend's restart does) and ``reset[w, t]`` is set.
+
+Scenes that differ only in numbers mujoco-warp can batch per world (the hand's shape, the
+object's mass, pose and friction: body positions, masses and inertias, geom sizes and friction)
+share one Model whose batched fields hold each world's values (``put_model``'s
+``batch_sizes``), so many scenes x N samples run in one launch; scenes whose meshes differ (one
+object against another) run as separate groups, one launch each.
+
+Model, Data, the history buffers and the captured graph of the whole T-step loop are cached per
+(group of scenes, worlds per scene, steps), so repeated calls of one shape (the sampler's K iterations)
+only reset the Data, copy the new initial states and replay the graph. Warp 1.19 captures graphs
+on CUDA and on CPU alike (on CPU the replay avoids Python's per-launch cost, about 25x faster).
+
+mujoco-warp computes in float32; the results are returned as float64 numpy arrays. Conventions
+and fields are those of :mod:`hoe_train.physics.rollout` (shared with :class:`MujocoBackend`).
+
+``warp``, ``mujoco_warp`` and ``mujoco`` are imported lazily: importing this module is cheap.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import hashlib
+import math
+from collections import OrderedDict
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from .config import PhysicsConfig
+from .mjcf import SENSOR_DIM, Layout, layout, scene_mjcf, world_states
+from .rollout import EXPLODED_SPEED, RolloutResult, hand_wrench
+from .scene import Scene
+
+__all__ = ["WarpBackend", "CapacityError"]
+
+_OBJ_DIM = 10  # per step: object qpos (position 3, quaternion w x y z 4), linear velocity (3)
+
+
+class CapacityError(RuntimeError):
+    """mujoco-warp ran out of preallocated contact or constraint slots (results would be wrong:
+    contacts or constraint rows were dropped)."""
+
+
+def _wp():
+    from ..warp_runtime import warp
+
+    return warp()
+
+
+def _mjw():
+    _wp()
+    import mujoco_warp
+
+    return mujoco_warp
+
+
+def _capacity_flags():
+    """The mujoco-warp overflow bits that mean dropped contacts or constraints, by name."""
+    o = _mjw().OverflowType
+    return {f.name: int(f) for f in (o.NEFC, o.NJMAX_NNZ, o.BROADPHASE, o.NARROWPHASE, o.CCD,
+                                     o.CONTACT_MATCH, o.NVMAX, o.HFIELD)}
+
+
+@functools.lru_cache(maxsize=1)
+def _record_kernel():
+    """The per-step record-and-reset kernel, one thread per world (built on first use)."""
+    wp = _wp()
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def record_and_reset(
+        qpos: wp.array2d(dtype=wp.float32),  # (nworld, nq)
+        qvel: wp.array2d(dtype=wp.float32),  # (nworld, nv)
+        qacc_warmstart: wp.array2d(dtype=wp.float32),  # (nworld, nv)
+        sensordata: wp.array2d(dtype=wp.float32),  # (nworld, nsensordata)
+        sensor_adr: int,
+        qadr: int,
+        vadr: int,
+        start: wp.array2d(dtype=wp.float32),  # (nworld, 7): start position, quaternion
+        limits: wp.array(dtype=wp.float32),  # (2,): reset distance [m], reset angle [rad]
+        step: wp.array(dtype=wp.int32),  # (nworld,): next step index of each world
+        obj_hist: wp.array3d(dtype=wp.float32),  # (nworld, T, 10)
+        sensor_hist: wp.array3d(dtype=wp.float32),  # (nworld, T, 10)
+        reset_hist: wp.array2d(dtype=wp.int32),  # (nworld, T)
+        bad: wp.array(dtype=wp.int32),  # (nworld,): 1 once the state turned non-finite
+    ):
+        w = wp.tid()
+        t = step[w]
+        if t >= reset_hist.shape[1]:
+            return
+        step[w] = t + 1
+        for i in range(10):
+            sensor_hist[w, t, i] = sensordata[w, sensor_adr + i]
+        finite = wp.int32(1)
+        for i in range(qpos.shape[1]):
+            if not wp.isfinite(qpos[w, i]):
+                finite = 0
+        for i in range(qvel.shape[1]):
+            if not wp.isfinite(qvel[w, i]):
+                finite = 0
+        for i in range(7):
+            obj_hist[w, t, i] = qpos[w, qadr + i]
+        for i in range(3):
+            obj_hist[w, t, 7 + i] = qvel[w, vadr + i]
+        reset_hist[w, t] = 0
+        if finite == 0:
+            bad[w] = 1
+            return
+        dp = wp.vec3(qpos[w, qadr] - start[w, 0], qpos[w, qadr + 1] - start[w, 1],
+                     qpos[w, qadr + 2] - start[w, 2])
+        dot = wp.float32(0.0)
+        for i in range(4):
+            dot += qpos[w, qadr + 3 + i] * start[w, 3 + i]
+        angle = 2.0 * wp.acos(wp.min(wp.abs(dot), 1.0))
+        if wp.length(dp) > limits[0] or angle > limits[1]:
+            for i in range(7):
+                qpos[w, qadr + i] = start[w, i]
+            for i in range(6):
+                qvel[w, vadr + i] = 0.0
+            for i in range(qacc_warmstart.shape[1]):
+                qacc_warmstart[w, i] = 0.0
+            reset_hist[w, t] = 1
+
+    return record_and_reset
+
+
+@dataclasses.dataclass
+class _Compiled:
+    """One scene on the device: the MjModel, the mujoco-warp Model and the buffer sizes."""
+
+    scene: Scene  # kept alive so that its id() stays unique while cached
+    mjm: Any
+    model: Any
+    sensor_adr: int
+    nconmax: int
+    njmax: int
+    signature: str = ""  # equal for scenes that can share one batched Model
+    members: tuple = ()  # the scenes of a batched group (kept alive)
+
+
+# Model arrays that may differ within a batched group although mujoco-warp does not batch them:
+# dof_length only weights the velocity norm of the sleep feature, which these scenes leave off.
+_UNBATCHED_OK = frozenset({"dof_length"})
+
+
+@functools.lru_cache(maxsize=1)
+def _model_array_fields() -> tuple[tuple[str, ...], tuple[str, ...]]:
+    """(batchable, fixed) names of mujoco-warp's Model array fields."""
+    from mujoco_warp._src import types, warp_util
+
+    batchable, fixed = [], []
+    for f in dataclasses.fields(types.Model):
+        if warp_util.is_array_spec(f.type):
+            (batchable if f.type.shape and f.type.shape[0] == "*" else fixed).append(f.name)
+    return tuple(batchable), tuple(fixed)
+
+
+def _signature(model, mjm) -> str:
+    """A digest of everything a batched Model cannot hold per world (sizes, topology, meshes)."""
+    h = hashlib.sha1()
+    h.update(repr((mjm.nq, mjm.nv, mjm.nu, mjm.nbody, mjm.ngeom, mjm.nmesh, mjm.nsensordata,
+                   mjm.nmeshvert, mjm.nmeshface)).encode())
+    for name in _model_array_fields()[1]:
+        arr = getattr(model, name, None)
+        if arr is None or name in _UNBATCHED_OK:
+            continue
+        a = arr.numpy()
+        h.update(name.encode() + repr(a.shape).encode() + np.ascontiguousarray(a).tobytes())
+    return h.hexdigest()
+
+
+@dataclasses.dataclass
+class _Run:
+    """Device state for rollouts of one (scene, nworld, steps): Data, histories, graph."""
+
+    data: Any
+    start: Any  # (n, 7) float32
+    limits: Any  # (2,) float32
+    step: Any  # (n,) int32
+    bad: Any  # (n,) int32
+    obj_hist: Any  # (n, T, 10) float32
+    sensor_hist: Any  # (n, T, 10) float32
+    reset_hist: Any  # (n, T) int32
+    warm: bool = False
+    graph: Any = None
+
+
+class WarpBackend:
+    """Rollouts of scenes with mujoco-warp on ``device`` ("cuda", "cuda:N" or "cpu"; default
+    the first GPU if Warp sees one, else the CPU).
+
+    ``rollout(scenes, vartheta, translation, steps, ...)`` simulates world w of scene
+    ``scenes[scene_index[w]]`` from the sampled pose vartheta[w] (3 + dof,) [rad] and root
+    translation translation[w] (3,) [m], exactly as :class:`MujocoBackend` does (same fields,
+    frames and reset rule; float32 physics).
+
+    graph: replay a captured graph of the T-step loop (default True; Warp captures on CPU too).
+    nconmax / njmax: contacts / constraint rows allocated per world (default: sized from the
+    scene's hand-object geom pairs); a rollout that exceeds them raises :class:`CapacityError`.
+    cache_size: how many (scene, nworld, steps) device states to keep. On a GPU, contacts are
+    gathered with atomics, so a repeated call matches the last one to float32 rounding only.
+    """
+
+    name = "mujoco_warp"
+
+    def __init__(self, config: PhysicsConfig | None = None, *, device: str | None = None,
+                 graph: bool = True, nconmax: int | None = None, njmax: int | None = None,
+                 cache_size: int = 4):
+        for key, v in (("nconmax", nconmax), ("njmax", njmax)):
+            if v is not None and not (isinstance(v, int) and v >= 1):
+                raise ValueError(f"WarpBackend: {key} must be a positive integer, got {v!r}")
+        if not (isinstance(cache_size, int) and cache_size >= 1):
+            raise ValueError(f"WarpBackend: cache_size must be a positive integer, got "
+                             f"{cache_size!r}")
+        self.config = config or PhysicsConfig()
+        wp = _wp()
+        if device is None:
+            device = "cuda" if wp.is_cuda_available() else "cpu"
+        try:
+            self._device = wp.get_device(device)
+        except (RuntimeError, ValueError) as exc:
+            raise ValueError(f"WarpBackend: unknown Warp device {device!r}: {exc}") from exc
+        self.device = str(self._device)
+        self.graph = bool(graph)
+        self._nconmax, self._njmax = nconmax, njmax
+        self.cache_size = cache_size
+        self._models: dict[int, _Compiled] = {}
+        self._groups: dict[tuple, _Compiled] = {}
+        self._runs: OrderedDict[tuple, _Run] = OrderedDict()
+
+    # -- compiled scenes --------------------------------------------------------------------
+
+    def _compiled(self, scene: Scene) -> _Compiled:
+        key = id(scene)
+        if key not in self._models:
+            import mujoco
+
+            mjw = _mjw()
+            try:
+                mjm = mujoco.MjModel.from_xml_string(scene_mjcf(scene, self.config))
+            except ValueError as exc:
+                raise ValueError(f"scene {scene.name!r}: MuJoCo could not compile it: {exc}"
+                                 ) from exc
+            lay = layout(scene)
+            jnt = mujoco.mj_name2id(mjm, mujoco.mjtObj.mjOBJ_JOINT, "object_free")
+            sensor = mujoco.mj_name2id(mjm, mujoco.mjtObj.mjOBJ_SENSOR, "hand_on_object")
+            found = (mjm.nq, mjm.nv, mjm.nu, int(mjm.jnt_qposadr[jnt]) if jnt >= 0 else None,
+                     int(mjm.jnt_dofadr[jnt]) if jnt >= 0 else None,
+                     int(mjm.sensor_dim[sensor]) if sensor >= 0 else None)
+            wanted = (lay.nq, lay.nv, lay.n_hinge, lay.obj_qpos, lay.obj_qvel, SENSOR_DIM)
+            if found != wanted:
+                raise ValueError(f"scene {scene.name!r}: compiled model (nq, nv, nu, object qpos "
+                                 f"and dof address, sensor dim) = {found}, layout() says "
+                                 f"{wanted}")
+            nconmax, njmax = self._sizes(mjm)
+            with self._scoped_device():
+                model = mjw.put_model(mjm)
+            model.opt.warn_overflow = 0  # overflows are checked after the rollout and raised
+            if self._device.is_cuda and not _wp().is_conditional_graph_supported():
+                model.opt.graph_conditional = False
+            self._models[key] = _Compiled(scene, mjm, model, int(mjm.sensor_adr[sensor]),
+                                          nconmax, njmax, _signature(model, mjm), (scene,))
+        return self._models[key]
+
+    def _batched(self, members: list[Scene], counts: list[int]) -> _Compiled:
+        """One Model for the worlds of several alike scenes (same signature), world w taking
+        its batched fields from its scene; worlds are ordered scene by scene, counts[i] each."""
+        comps = [self._compiled(s) for s in members]
+        if len(comps) == 1:
+            return comps[0]
+        key = ("group", tuple(id(s) for s in members), tuple(counts))
+        if key in self._groups:
+            return self._groups[key]
+        mjw = _mjw()
+        base = comps[0]
+        differing = [name for name in _model_array_fields()[0]
+                     if getattr(base.model, name, None) is not None
+                     and any(not np.array_equal(getattr(c.model, name).numpy(),
+                                                getattr(base.model, name).numpy())
+                             for c in comps[1:])]
+        n_world = int(sum(counts))
+        with self._scoped_device():
+            model = mjw.put_model(base.mjm, batch_sizes={k: n_world for k in differing})
+            for name in differing:
+                rows = [np.repeat(getattr(c.model, name).numpy()[:1], n, axis=0)
+                        for c, n in zip(comps, counts, strict=True)]
+                getattr(model, name).assign(np.concatenate(rows))
+        model.opt.warn_overflow = 0
+        if self._device.is_cuda and not _wp().is_conditional_graph_supported():
+            model.opt.graph_conditional = False
+        while len(self._groups) >= self.cache_size:
+            self._groups.pop(next(iter(self._groups)))
+        group = _Compiled(members[0], base.mjm, model, base.sensor_adr,
+                          max(c.nconmax for c in comps), max(c.njmax for c in comps),
+                          base.signature, tuple(members))
+        self._groups[key] = group
+        return group
+
+    def _sizes(self, mjm) -> tuple[int, int]:
+        """(nconmax, njmax) per world: every hand-object geom pair in contact, twice over (the
+        pool is shared by all worlds), capped at 4 contacts per hand geom; rows per contact for
+        the model's cone and largest condim, plus one per limited hinge."""
+        hand = np.flatnonzero(mjm.geom_conaffinity & ~mjm.geom_contype & 1)
+        obj = np.flatnonzero(mjm.geom_contype & ~mjm.geom_conaffinity & 1)
+        contacts = max(8, min(2 * len(hand) * len(obj), 4 * len(hand)))
+        condim = int(mjm.geom_condim.max())
+        rows = condim if int(mjm.opt.cone) == 1 else max(1, 2 * (condim - 1))  # 1: elliptic
+        nconmax = self._nconmax or contacts
+        njmax = self._njmax or (nconmax * rows + int(mjm.jnt_limited.sum()))
+        return nconmax, njmax
+
+    def _scoped_device(self):
+        return _wp().ScopedDevice(self._device)
+
+    def close(self) -> None:
+        """Drop the cached graphs, device states and models (frees device memory)."""
+        self._runs.clear()
+        self._groups.clear()
+        self._models.clear()
+
+    def __del__(self):
+        try:
+            self.close()
+        except Exception:  # noqa: BLE001 - interpreter shutdown
+            pass
+
+    # -- device states ----------------------------------------------------------------------
+
+    def _run(self, comp: _Compiled, n: int, steps: int) -> _Run:
+        if len(comp.members) == 1:
+            key = (id(comp.scene), n, steps)
+        else:  # a batched group: its Model depends on the worlds per scene too
+            key = (tuple(id(s) for s in comp.members), id(comp.model), n, steps)
+        if key in self._runs:
+            self._runs.move_to_end(key)
+            return self._runs[key]
+        wp, mjw = _wp(), _mjw()
+        while len(self._runs) >= self.cache_size:
+            self._runs.popitem(last=False)
+        with self._scoped_device():
+            data = mjw.make_data(comp.mjm, nworld=n, nconmax=comp.nconmax, njmax=comp.njmax)
+            run = _Run(data=data,
+                       start=wp.zeros((n, 7), dtype=wp.float32),
+                       limits=wp.zeros(2, dtype=wp.float32),
+                       step=wp.zeros(n, dtype=wp.int32),
+                       bad=wp.zeros(n, dtype=wp.int32),
+                       obj_hist=wp.zeros((n, steps, _OBJ_DIM), dtype=wp.float32),
+                       sensor_hist=wp.zeros((n, steps, SENSOR_DIM), dtype=wp.float32),
+                       reset_hist=wp.zeros((n, steps), dtype=wp.int32))
+        self._runs[key] = run
+        return run
+
+    def _step(self, comp: _Compiled, run: _Run, lay: Layout) -> None:
+        """One physics step of every world, then the record-and-reset kernel."""
+        wp, mjw = _wp(), _mjw()
+        d = run.data
+        mjw.step(comp.model, d)
+        wp.launch(_record_kernel(), dim=d.nworld,
+                  inputs=[d.qpos, d.qvel, d.qacc_warmstart, d.sensordata, comp.sensor_adr,
+                          lay.obj_qpos, lay.obj_qvel, run.start, run.limits, run.step,
+                          run.obj_hist, run.sensor_hist, run.reset_hist, run.bad])
+
+    def _start(self, comp: _Compiled, run: _Run, init: tuple[np.ndarray, ...]) -> None:
+        """Reset the Data (time, warm start, contacts, overflow flags...) and write the initial
+        states and reset limits."""
+        mjw = _mjw()
+        qpos, ctrl, mocap_pos, mocap_quat, start, limits = init
+        d = run.data
+        mjw.reset_data(comp.model, d)
+        d.qpos.assign(qpos)
+        d.ctrl.assign(ctrl)
+        d.mocap_pos.assign(mocap_pos[:, None])
+        d.mocap_quat.assign(mocap_quat[:, None])
+        run.start.assign(start)
+        run.limits.assign(limits)
+        run.step.zero_()
+        run.bad.zero_()
+
+    def _simulate(self, comp: _Compiled, run: _Run, lay: Layout, steps: int,
+                  init: tuple[np.ndarray, ...]) -> None:
+        wp = _wp()
+        with self._scoped_device():
+            if not run.warm:  # build every kernel (and load its module) outside any capture
+                self._start(comp, run, init)
+                self._step(comp, run, lay)
+                run.warm = True
+            self._start(comp, run, init)
+            if not self.graph:
+                for _ in range(steps):
+                    self._step(comp, run, lay)
+                return
+            if run.graph is None:
+                # Every module was loaded by the warm-up step: capture without loading all of
+                # Warp's registered modules (mujoco-warp registers many this never uses).
+                with wp.ScopedCapture(device=self._device, force_module_load=False) as capture:
+                    for _ in range(steps):
+                        self._step(comp, run, lay)
+                run.graph = capture.graph
+            wp.capture_launch(run.graph)
+
+    # -- the rollout ------------------------------------------------------------------------
+
+    def rollout(self, scenes: Sequence[Scene], vartheta: np.ndarray, translation: np.ndarray,
+                steps: int, *, scene_index: np.ndarray | None = None,
+                reset_distance: float = 0.1, reset_angle: float = 0.3 * np.pi
+                ) -> RolloutResult:
+        """W rollouts of ``steps`` steps; see :class:`RolloutResult` for the fields.
+
+        vartheta (W, 3 + dof) [rad], translation (W, 3) [m]; scene_index (W,) int into
+        ``scenes`` (default: all worlds of ``scenes[0]``). All scenes must share one DoF form.
+        reset_distance [m], reset_angle [rad]: the reset rule. Raises ValueError for bad
+        arguments and :class:`CapacityError` if contacts or constraints overflowed.
+        """
+        scenes = list(scenes)
+        if not scenes or not all(isinstance(s, Scene) for s in scenes):
+            raise ValueError("scenes must be a non-empty sequence of Scene")
+        if len({s.dof for s in scenes}) > 1:
+            raise ValueError("rollout: all scenes of one batch must share one DoF form, got "
+                             f"{sorted({s.dof for s in scenes})}")
+        if isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or steps < 1:
+            raise ValueError(f"steps must be a positive integer, got {steps!r}")
+        steps = int(steps)
+        for key, v in (("reset_distance", reset_distance), ("reset_angle", reset_angle)):
+            if not (isinstance(v, (int, float, np.floating)) and math.isfinite(v) and v > 0):
+                raise ValueError(f"{key} must be a positive finite number, got {v!r}")
+        lay = layout(scenes[0])
+        vartheta = np.asarray(vartheta, dtype=np.float64)
+        translation = np.asarray(translation, dtype=np.float64)
+        if vartheta.ndim != 2 or vartheta.shape[1] != 3 + lay.n_hinge:
+            raise ValueError(f"vartheta must be (W, {3 + lay.n_hinge}), got {vartheta.shape}")
+        n_world = len(vartheta)
+        if translation.shape != (n_world, 3):
+            raise ValueError(f"translation must be (W, 3) = ({n_world}, 3), got "
+                             f"{translation.shape}")
+        if not (np.isfinite(vartheta).all() and np.isfinite(translation).all()):
+            raise ValueError("vartheta and translation must be finite")
+        idx = (np.zeros(n_world, dtype=np.int64) if scene_index is None
+               else np.asarray(scene_index))
+        if (idx.shape != (n_world,) or (n_world and not np.issubdtype(idx.dtype, np.integer))
+                or (n_world and (idx.min() < 0 or idx.max() >= len(scenes)))):
+            raise ValueError(f"scene_index must be (W,) = ({n_world},) indices into the "
+                             f"{len(scenes)} scenes, got shape {idx.shape}")
+
+        obj = np.zeros((n_world, steps, _OBJ_DIM))
+        sensors = np.zeros((n_world, steps, SENSOR_DIM))
+        reset = np.zeros((n_world, steps), dtype=bool)
+        bad = np.zeros(n_world, dtype=bool)
+        hand_qpos = np.zeros((n_world, lay.n_hinge))
+        start_pos = np.zeros((n_world, 3))
+        start_quat = np.zeros((n_world, 4))
+        com = np.zeros((n_world, 3))
+        limits = np.array([reset_distance, reset_angle], dtype=np.float32)
+        f32 = functools.partial(np.ascontiguousarray, dtype=np.float32)
+        # Group the scenes that can share one batched Model; one launch per group.
+        groups: dict[str, list[int]] = {}
+        for s in range(len(scenes)):
+            if (idx == s).any():
+                groups.setdefault(self._compiled(scenes[s]).signature, []).append(s)
+        for members in groups.values():
+            per = [np.flatnonzero(idx == s) for s in members]
+            rows = np.concatenate(per)
+            comp = self._batched([scenes[s] for s in members], [len(r) for r in per])
+            states = [world_states(scenes[s], vartheta[r], translation[r])
+                      for s, r in zip(members, per, strict=True)]
+            qpos = np.concatenate([w.qpos for w in states])
+            start = qpos[:, lay.obj_qpos:lay.obj_qpos + 7]
+            run = self._run(comp, len(rows), steps)
+            self._simulate(comp, run, lay, steps, (
+                f32(qpos), f32(np.concatenate([w.ctrl for w in states])),
+                f32(np.concatenate([w.mocap_pos for w in states])),
+                f32(np.concatenate([w.mocap_quat for w in states])), f32(start), limits))
+            overflow = run.data.overflow.numpy()
+            self._check_overflow(comp, overflow)
+            obj[rows] = run.obj_hist.numpy()
+            sensors[rows] = run.sensor_hist.numpy()
+            reset[rows] = run.reset_hist.numpy() != 0
+            bad[rows] = run.bad.numpy() != 0
+            hand_qpos[rows] = run.data.qpos.numpy()[:, :lay.n_hinge]
+            start_pos[rows], start_quat[rows] = start[:, :3], start[:, 3:]
+            for s, r in zip(members, per, strict=True):
+                com[r] = scenes[s].obj.com
+
+        obj_pos, obj_quat, obj_vel = obj[..., :3], obj[..., 3:7], obj[..., 7:10]
+        # The pose each step started from: the previous post-step pose, or the start pose at
+        # t = 0 and after a reset (as in MujocoBackend).
+        pre_pos = np.concatenate((start_pos[:, None], obj_pos[:, :-1]), 1)
+        pre_quat = np.concatenate((start_quat[:, None], obj_quat[:, :-1]), 1)
+        after_reset = np.concatenate((np.zeros((n_world, 1), bool), reset[:, :-1]), 1)
+        pre_pos[after_reset] = np.broadcast_to(start_pos[:, None], pre_pos.shape)[after_reset]
+        pre_quat[after_reset] = np.broadcast_to(start_quat[:, None], pre_quat.shape)[after_reset]
+        contacts, force, torque = hand_wrench(sensors, pre_pos, pre_quat, com[:, None])
+        speed = np.linalg.norm(obj_vel, axis=-1)
+        failed = bad | ~np.isfinite(obj).all((1, 2)) | ~np.isfinite(sensors).all((1, 2))
+        failed |= np.nan_to_num(speed, nan=np.inf).max(1, initial=0.0) > EXPLODED_SPEED
+        return RolloutResult(contacts, force, torque, obj_pos.copy(), obj_quat.copy(), reset,
+                             hand_qpos, failed)
+
+    @staticmethod
+    def _check_overflow(comp: _Compiled, overflow: np.ndarray) -> None:
+        hit = {name: int(((overflow & bit) != 0).sum())
+               for name, bit in _capacity_flags().items()}
+        hit = {k: v for k, v in hit.items() if v}
+        if hit:
+            worlds = ", ".join(f"{k} in {v} worlds" for k, v in hit.items())
+            names = ", ".join(repr(s.name) for s in comp.members[:3])
+            more = f" and {len(comp.members) - 3} more" if len(comp.members) > 3 else ""
+            raise CapacityError(f"scene(s) {names}{more}: mujoco-warp overflowed ({worlds}) with "
+                                f"nconmax={comp.nconmax}, njmax={comp.njmax} per world; contacts "
+                                "or constraint rows were dropped. Pass larger nconmax / njmax "
+                                "to WarpBackend.")
