@@ -10,7 +10,7 @@ One sample is a 256x256 RGB crop with its annotations. Arrays (numpy, fixed dtyp
 | joints_3d | float32 | (21, 3) | hand joints, camera frame [m], OpenPose order |
 | joints_2d | float32 | (21, 2) | their projections [px] |
 | object_centre_3d / _2d | float32 | (3,) / (2,) | object centre [m] / [px] |
-| object_rotation | float32 | (3, 3) | the object mesh's frame to the camera frame (its origin is object_centre_3d) |
+| object_rotation | float32 | (3, 3) | object mesh frame to camera (origin: object_centre_3d) |
 | beta, theta, phi | float32 | (16, 3), (16, 3), (9,) | ellipsoid ground truth (paper Eq. 2) |
 | palm_centre | float32 | (3,) | camera-frame position of the state's origin [m] |
 | centres, radii, rotations | float32 | (17, 3), (17, 3), (17, 3, 3) | posed ellipsoids [m] |
