@@ -22,7 +22,8 @@ object against another) run as separate groups, one launch each.
 Model, Data, the history buffers and the captured graph of the whole T-step loop are cached per
 (group of scenes, worlds per scene, steps), so repeated calls of one shape (the sampler's K
 iterations) only reset the Data, copy the new initial states and replay the graph. Warp 1.19
-captures graphs on CUDA and on CPU alike (on CPU the replay avoids Python's per-launch cost, about 25x faster).
+captures graphs on CUDA and on CPU alike (on CPU the replay avoids Python's per-launch cost,
+about 25x faster).
 
 mujoco-warp computes in float32; the results are returned as float64 numpy arrays. Conventions
 and fields are those of :mod:`hoe_train.physics.rollout` (shared with :class:`MujocoBackend`).
