@@ -1,0 +1,89 @@
+"""Training data: label-consistent augmentation, the mixing sampler and batches."""
+
+import numpy as np
+import pytest
+import torch
+
+from hoe_train.data.augment import AugmentConfig, augment_sample
+from hoe_train.data.datamodule import HOEDataModule, MixedSampler, Source, TrainingSamples
+from hoe_train.data.schema import FLAGS
+from hoe_train.hand.model import HandModel
+
+
+@pytest.fixture(scope="module")
+def synth(tmp_path_factory):
+    from hoe_train.data.synth_cli import write_synthetic
+
+    root = tmp_path_factory.mktemp("dm") / "synth"
+    write_synthetic(root, 12, seed=5, batch_size=12, progress=False)
+    return root
+
+
+def _project(K, x):
+    p = x @ K.T
+    return p[..., :2] / p[..., 2:]
+
+
+def test_augmentation_keeps_labels_consistent(synth):
+    ds = TrainingSamples(synth)
+    rest = HandModel().rest_rotations[0].float()
+    cfg = AugmentConfig(rotation=0.5, scale=1.3, shift=20.0, p_geometric=1.0)
+    checked = 0
+    for i in range(len(ds)):
+        s = ds[i]
+        if not s["has"][FLAGS.index("hand_ellipsoids")]:
+            continue
+        a = augment_sample({k: v.clone() for k, v in s.items()}, cfg,
+                           np.random.default_rng(i), rest)
+        # 2D labels are the projections of the rolled 3D labels through the new K.
+        torch.testing.assert_close(_project(a["K"].double(), a["joints_3d"].double()),
+                                   a["joints_2d"].double(), atol=2e-3, rtol=0)
+        # The ground-truth state still reproduces the stored ellipsoids.
+        st = HandModel().double()(a["beta"][None].double(), a["theta"][None].double(),
+                                  a["phi"][None].double() if s["has"][FLAGS.index(
+                                      "object_pose")] else None,
+                                  translation=a["palm_centre"][None].double())
+        torch.testing.assert_close(st.centres[0, 1:], a["centres"][1:].double(), atol=1e-5,
+                                   rtol=0)
+        torch.testing.assert_close(st.rotations[0, 1:], a["rotations"][1:].double(),
+                                   atol=1e-5, rtol=0)
+        # The hand mask moved with the joints: most visible joints fall on it.
+        uv = a["joints_2d"].round().long()
+        inside = (uv >= 0).all(1) & (uv < 256).all(1)
+        on = a["hand_mask"][uv[inside, 1], uv[inside, 0]].float().mean()
+        assert on > 0.5
+        checked += 1
+    assert checked >= 3
+
+
+def test_colour_only_keeps_geometry(synth):
+    s = TrainingSamples(synth)[0]
+    a = augment_sample({k: v.clone() for k, v in s.items()}, AugmentConfig(p_geometric=0.0),
+                       np.random.default_rng(0), torch.eye(3))
+    for k in ("K", "joints_2d", "hand_mask"):
+        torch.testing.assert_close(a[k], s[k], equal_nan=True)
+    assert not torch.equal(a["image"], s["image"])
+
+
+def test_mixed_sampler_weights_and_determinism():
+    sm = MixedSampler([10, 1000], [3.0, 1.0], 4000, seed=1)
+    draws = list(sm)
+    share = np.mean([d[0] == 0 for d in draws])
+    assert abs(share - 0.75) < 0.03
+    assert all(0 <= d[1] < (10, 1000)[d[0]] for d in draws)
+    assert draws == list(sm)
+    sm.set_epoch(1)
+    assert draws != list(sm)
+
+
+def test_batches(synth):
+    dm = HOEDataModule([Source("synthetic", str(synth), str(synth))], batch_size=4, workers=0,
+                       augment=AugmentConfig(), epoch_size=8)
+    batches = list(dm.train_dataloader())
+    assert len(batches) == 2
+    b = batches[0]
+    assert b["image"].shape == (4, 3, 256, 256) and b["image"].dtype == torch.uint8
+    assert b["joints_3d"].shape == (4, 21, 3) and b["has"].shape == (4, len(FLAGS))
+    assert len(list(dm.val_dataloader())) == 3
+    with pytest.raises(ValueError, match="weight"):
+        HOEDataModule([Source("x", str(synth), None, weight=0.0)])
