@@ -1,30 +1,26 @@
 """Training entry point: ``python train.py stage=1`` or ``python train.py stage=2``.
 
-A thin Hydra wrapper; the work is done in the ``hoe_train`` package.
+A thin Hydra wrapper (``conf/``); the work is done in :mod:`hoe_train.training.run`.
+``python train.py task=joint_regressor`` fits the joint regressor on its own.
 """
 
 import sys
+from pathlib import Path
 
 import hydra
+from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
 from hoe_train.cli_args import normalise_stage_override
 
-MISSING = (
-    "train.py: the training data is ready at {data}, but stage {stage} training is not "
-    "available yet: the network, losses and Lightning training loop arrive with issue 6."
-)
-
 
 @hydra.main(config_path="conf", config_name="config", version_base="1.3")
 def main(cfg: DictConfig) -> None:
-    from hoe_train.data.default import ensure_synthetic
+    from hoe_train.training.run import main as run
 
-    d = cfg.data
-    data = ensure_synthetic(d.cache_dir, d.n, d.seed, workers=d.workers, hand_only=d.hand_only,
-                            object_only=d.object_only)
-    print(MISSING.format(data=data, stage=cfg.stage.number), file=sys.stderr)
-    raise SystemExit(2)
+    code = run(cfg, Path(HydraConfig.get().runtime.output_dir))
+    if code:
+        raise SystemExit(code)
 
 
 if __name__ == "__main__":

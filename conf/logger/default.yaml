@@ -1,0 +1,3 @@
+# Per-term losses and validation metrics to TensorBoard and CSV, in the run folder.
+tensorboard: true
+csv: true

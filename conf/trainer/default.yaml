@@ -1,0 +1,20 @@
+# Lightning Trainer settings. precision "auto": bf16-mixed on a GPU, 32-bit on the CPU;
+# channels_last "auto": on a GPU only.
+accelerator: auto
+devices: 1
+strategy: auto
+max_epochs: 2
+max_steps: -1
+precision: auto
+channels_last: auto
+gradient_clip_val: 1.0
+log_every_n_steps: 10
+val_check_interval: 1.0
+limit_val_batches: 1.0
+num_sanity_val_steps: 1
+deterministic: false
+optim:
+  lr: 1.0e-3
+  weight_decay: 1.0e-4
+  warmup_steps: 100
+  final_ratio: 0.05

@@ -1,0 +1,197 @@
+"""What ``python train.py`` does, from its Hydra configuration (see ``conf/``).
+
+- ``task=train``: the data (the synthetic default is generated on first use), the frozen joint
+  regressor (fitted on first use when its file is missing), the Lightning module of ``stage``,
+  its loggers and callbacks, then ``Trainer.fit``. Stage 2 starts from ``stage.init_from``: a
+  checkpoint path or "latest" (the newest stage-1 run with a last.ckpt). ``resume`` continues an
+  interrupted run of the same stage in its own folder.
+- ``task=joint_regressor``: fits J(beta, theta) on the hand model and saves it.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+from omegaconf import DictConfig, OmegaConf
+
+__all__ = ["main", "latest_checkpoint", "ConfigError"]
+
+
+class ConfigError(ValueError):
+    """A configuration value that cannot work; the message names the key."""
+
+
+def latest_checkpoint(output_dir, stage_name: str) -> Path | None:
+    """The newest ``last.ckpt`` under ``output_dir/train/<stage_name>/*/checkpoints``."""
+    runs = sorted(Path(output_dir).glob(f"train/{stage_name}/*/checkpoints/last.ckpt"),
+                  key=lambda p: p.stat().st_mtime)
+    return runs[-1] if runs else None
+
+
+def _joint_regressor(cfg: DictConfig, *, refit: bool = False):
+    from ..models.joint_regressor import (
+        fit_joint_regressor,
+        load_joint_regressor,
+        save_joint_regressor,
+    )
+
+    jr = cfg.model.joint_regressor
+    path = Path(jr.path)
+    if path.is_file() and not refit:
+        return load_joint_regressor(path)
+    print(f"train.py: fitting the joint regressor J(beta, theta) ({jr.steps} steps) -> {path}",
+          file=sys.stderr)
+    model, metrics = fit_joint_regressor(steps=int(jr.steps), batch=int(jr.batch),
+                                         lr=float(jr.lr), seed=int(cfg.seed))
+    save_joint_regressor(model, path)
+    print(f"train.py: joint regressor held-out error {metrics['val_mpjpe_m'] * 1000:.2f} mm",
+          file=sys.stderr)
+    return model
+
+
+def _sources(cfg: DictConfig):
+    from ..data.datamodule import Source
+    from ..data.default import ensure_synthetic
+
+    d = cfg.data
+    if d.name != "synthetic":
+        raise ConfigError(f"data.name={d.name!r}: only the built-in 'synthetic' source exists "
+                          "so far (the converters add the public datasets)")
+    train = ensure_synthetic(d.cache_dir, int(d.n), int(d.seed), workers=int(d.workers),
+                             hand_only=float(d.hand_only), object_only=float(d.object_only))
+    val = ensure_synthetic(d.cache_dir, int(d.val_n), int(d.val_seed), workers=int(d.workers),
+                           hand_only=float(d.hand_only), object_only=float(d.object_only))
+    return [Source("synthetic", str(train), str(val), float(d.weight))]
+
+
+def _init_checkpoint(cfg: DictConfig) -> Path | None:
+    init = cfg.stage.init_from
+    if init is None:
+        return None
+    if init == "latest":
+        found = latest_checkpoint(cfg.paths.output_dir, "s1")
+        if found is None:
+            raise ConfigError(
+                f"stage.init_from=latest: no stage-1 run with a last.ckpt under "
+                f"{Path(cfg.paths.output_dir) / 'train' / 's1'}; run `python train.py stage=1` "
+                "first or give stage.init_from=PATH")
+        return found
+    path = Path(init)
+    if not path.is_file():
+        raise ConfigError(f"stage.init_from={init!r}: no such checkpoint file")
+    return path
+
+
+def _resume(cfg: DictConfig) -> Path | None:
+    if cfg.resume is None:
+        return None
+    if cfg.resume == "latest":
+        found = latest_checkpoint(cfg.paths.output_dir, cfg.stage.name)
+        if found is None:
+            raise ConfigError(f"resume=latest: no {cfg.stage.name} run with a last.ckpt under "
+                              f"{Path(cfg.paths.output_dir) / 'train' / cfg.stage.name}")
+        return found
+    path = Path(cfg.resume)
+    if not path.is_file():
+        raise ConfigError(f"resume={cfg.resume!r}: no such checkpoint file")
+    return path
+
+
+def _train(cfg: DictConfig, run_dir: Path) -> None:
+    import lightning as L
+    import torch
+    from lightning.pytorch.callbacks import (
+        LearningRateMonitor,
+        ModelCheckpoint,
+        RichProgressBar,
+        TQDMProgressBar,
+    )
+    from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
+
+    from ..data.augment import AugmentConfig
+    from ..data.datamodule import HOEDataModule
+    from ..losses.objective import LossWeights
+    from ..models.network import NetConfig
+    from .module import HOEModule, OptimConfig
+
+    L.seed_everything(int(cfg.seed), workers=True, verbose=False)
+    resume = _resume(cfg)
+    if resume is not None:
+        run_dir = resume.parent.parent  # continue in the interrupted run's folder
+    init = _init_checkpoint(cfg) if resume is None else None
+    gpu = torch.cuda.is_available() and cfg.trainer.accelerator in ("auto", "gpu", "cuda")
+    t = cfg.trainer
+    precision = ("bf16-mixed" if gpu else "32-true") if t.precision == "auto" else t.precision
+    channels_last = gpu if t.channels_last == "auto" else bool(t.channels_last)
+
+    net = NetConfig(heatmap_size=int(cfg.model.heatmap_size), pretrained=cfg.model.pretrained,
+                    decoder_channels=tuple(cfg.model.decoder_channels),
+                    head_hidden=int(cfg.model.head_hidden), dropout=float(cfg.model.dropout))
+    weights = LossWeights(**OmegaConf.to_container(cfg.losses.weights))
+    module = HOEModule(stage=int(cfg.stage.number), net=net, weights=weights,
+                       joint_regressor=_joint_regressor(cfg),
+                       optim=OptimConfig(**OmegaConf.to_container(t.optim)),
+                       channels_last=channels_last, penetration=bool(cfg.losses.penetration))
+    if init is not None:
+        state = torch.load(init, map_location="cpu", weights_only=False)["state_dict"]
+        missing, unexpected = module.load_state_dict(state, strict=False)
+        bad = [k for k in missing if not k.startswith(("joint_regressor.", "hand_model."))]
+        if bad or unexpected:
+            raise ConfigError(f"stage.init_from={str(init)!r}: checkpoint does not fit the "
+                              f"model (missing {bad[:5]}, unexpected {list(unexpected)[:5]})")
+        print(f"train.py: stage {cfg.stage.number} starts from {init}", file=sys.stderr)
+
+    d = cfg.data
+    dm = HOEDataModule(_sources(cfg), batch_size=int(d.batch_size),
+                       workers=int(d.loader_workers), epoch_size=d.epoch_size,
+                       augment=AugmentConfig(**OmegaConf.to_container(d.augment)),
+                       seed=int(cfg.seed), pin_memory=gpu)
+
+    c = cfg.callbacks
+    callbacks = [ModelCheckpoint(dirpath=run_dir / "checkpoints", monitor=c.checkpoint.monitor,
+                                 mode=c.checkpoint.mode, save_top_k=int(c.checkpoint.save_top_k),
+                                 save_last=bool(c.checkpoint.save_last),
+                                 filename="best-{epoch:03d}")]
+    if c.progress == "rich":
+        callbacks.append(RichProgressBar())
+    elif c.progress == "tqdm":
+        callbacks.append(TQDMProgressBar())
+    loggers = []
+    if cfg.logger.tensorboard:
+        loggers.append(TensorBoardLogger(save_dir=str(run_dir), name="", version="tensorboard"))
+    if cfg.logger.csv:
+        loggers.append(CSVLogger(save_dir=str(run_dir), name="", version="csv"))
+    if c.lr_monitor and loggers:
+        callbacks.append(LearningRateMonitor(logging_interval="step"))
+    run_dir.mkdir(parents=True, exist_ok=True)
+    (run_dir / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))
+
+    trainer = L.Trainer(
+        accelerator=t.accelerator, devices=t.devices, strategy=t.strategy,
+        max_epochs=int(t.max_epochs), max_steps=int(t.max_steps), precision=precision,
+        gradient_clip_val=float(t.gradient_clip_val), log_every_n_steps=int(t.log_every_n_steps),
+        val_check_interval=t.val_check_interval, limit_val_batches=t.limit_val_batches,
+        num_sanity_val_steps=int(t.num_sanity_val_steps), deterministic=bool(t.deterministic),
+        default_root_dir=str(run_dir), logger=loggers or False, callbacks=callbacks,
+        enable_progress_bar=c.progress != "none", enable_model_summary=False)
+    trainer.fit(module, train_dataloaders=dm.train_dataloader(),
+                val_dataloaders=dm.val_dataloader(),
+                ckpt_path=str(resume) if resume is not None else None)
+    print(f"train.py: stage {cfg.stage.number} finished; checkpoints in {run_dir / 'checkpoints'}",
+          file=sys.stderr)
+
+
+def main(cfg: DictConfig, run_dir: Path) -> int:
+    try:
+        if cfg.task == "joint_regressor":
+            _joint_regressor(cfg, refit=True)
+            return 0
+        if cfg.task != "train":
+            raise ConfigError(f"task={cfg.task!r}: expected 'train' or 'joint_regressor'")
+        _train(cfg, run_dir)
+        return 0
+    except ConfigError as exc:
+        print(f"train.py: {exc}", file=sys.stderr)
+        return 2
+

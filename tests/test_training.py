@@ -1,0 +1,211 @@
+"""Two-stage training: configurations, `python train.py stage=1|2` end to end, overfitting,
+resuming, and the loss masking of hand-only batches."""
+
+import csv
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = ["data.n=12", "data.val_n=4", "data.batch_size=4", "data.loader_workers=0",
+        "model.joint_regressor.steps=30", "trainer.max_epochs=1", "trainer.max_steps=2",
+        "trainer.log_every_n_steps=1", "callbacks.progress=none", "data.epoch_size=8"]
+
+
+def _compose(overrides):
+    from hydra import compose, initialize_config_dir
+
+    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+        return compose(config_name="config", overrides=overrides)
+
+
+@pytest.mark.parametrize("overrides", [
+    ["stage=s1"], ["stage=s2"], ["trainer=ddp"], ["task=joint_regressor"],
+    ["losses.weights.penetration=0", "losses.penetration=false"], ["resume=latest"],
+])
+def test_every_config_option_composes(overrides):
+    cfg = _compose(overrides)
+    assert cfg.stage.number in (1, 2)
+    assert cfg.trainer.optim.lr > 0
+    if "trainer=ddp" in overrides:
+        assert cfg.trainer.strategy == "ddp" and cfg.trainer.devices == -1
+
+
+def test_module_builds_for_each_stage():
+    from omegaconf import OmegaConf
+
+    from hoe_train.losses.objective import LossWeights
+    from hoe_train.models.joint_regressor import JointRegressor
+    from hoe_train.models.network import NetConfig
+    from hoe_train.training.module import HOEModule
+
+    cfg = _compose([])
+    for stage in (1, 2):
+        m = HOEModule(stage=stage, net=NetConfig(), joint_regressor=JointRegressor(),
+                      weights=LossWeights(**OmegaConf.to_container(cfg.losses.weights)))
+        out = m(torch.zeros(1, 3, 256, 256, dtype=torch.uint8))
+        assert out["beta"].shape == (1, 16, 3)
+        assert not any(p.requires_grad for p in m.joint_regressor.parameters())
+
+
+def _train_py(tmp_path, *args, check=True):
+    env = dict(os.environ, HOE_ROOT=str(tmp_path), PYTHONUNBUFFERED="1")
+    proc = subprocess.run([sys.executable, str(ROOT / "train.py"), *args, *TINY],
+                          cwd=tmp_path, env=env, capture_output=True, text=True, timeout=900)
+    if check and proc.returncode != 0:
+        raise AssertionError(f"train.py {args} failed ({proc.returncode}):\n"
+                             f"{proc.stdout[-3000:]}\n{proc.stderr[-5000:]}")
+    return proc
+
+
+@pytest.mark.slow
+def test_train_py_stage_1_then_2(tmp_path):
+    _train_py(tmp_path, "stage=1")
+    s1 = list((tmp_path / "outputs" / "train" / "s1").glob("*/checkpoints/last.ckpt"))
+    assert len(s1) == 1
+    run = s1[0].parent.parent
+    assert (run / "config.yaml").is_file()
+    rows = list(csv.DictReader(open(next((run / "csv").glob("metrics.csv")))))
+    assert any(r.get("train/loss") for r in rows)
+    assert any(r.get("val/mpjpe_rr_mm") for r in rows)
+    assert list((run / "val_grid").glob("*.png"))
+    assert (tmp_path / "data" / "joint_regressor.pt").is_file()
+    proc = _train_py(tmp_path, "stage=2")
+    assert "starts from" in proc.stderr and str(s1[0]) in proc.stderr
+    assert list((tmp_path / "outputs" / "train" / "s2").glob("*/checkpoints/last.ckpt"))
+
+
+def test_stage_2_without_stage_1_says_what_to_do(tmp_path):
+    proc = _train_py(tmp_path, "stage=2", check=False)
+    assert proc.returncode == 2
+    assert "no stage-1 run" in proc.stderr and "stage=1" in proc.stderr
+
+
+def test_bad_task_is_named(tmp_path):
+    proc = _train_py(tmp_path, "task=nope", check=False)
+    assert proc.returncode == 2 and "task='nope'" in proc.stderr
+
+
+@pytest.fixture(scope="module")
+def tiny_data(tmp_path_factory):
+    from hoe_train.data.synth_cli import write_synthetic
+
+    root = tmp_path_factory.mktemp("train") / "synth"
+    write_synthetic(root, 8, seed=11, batch_size=8, progress=False, hand_only=0.0,
+                    object_only=0.0)
+    return root
+
+
+@pytest.fixture(scope="module")
+def regressor():
+    from hoe_train.models.joint_regressor import fit_joint_regressor
+
+    return fit_joint_regressor(steps=0)[0]
+
+
+def _module(stage, regressor, lr=1e-3):
+    from hoe_train.losses.objective import LossWeights
+    from hoe_train.models.network import NetConfig
+    from hoe_train.training.module import HOEModule, OptimConfig
+
+    torch.manual_seed(0)
+    return HOEModule(stage=stage, net=NetConfig(), weights=LossWeights(),
+                     joint_regressor=regressor, optim=OptimConfig(lr=lr, warmup_steps=1))
+
+
+@pytest.mark.slow
+def test_overfits_eight_samples(tiny_data, regressor):
+    from hoe_train.data.datamodule import TrainingSamples, collate
+
+    ds = TrainingSamples(tiny_data)
+    batch = collate([ds[i] for i in range(8)])
+    m = _module(1, regressor)
+    opt = torch.optim.AdamW(m.net.parameters(), lr=1e-3)
+    losses = []
+    for _ in range(30):
+        _, _, total, _ = m._shared(batch)
+        opt.zero_grad()
+        total.backward()
+        opt.step()
+        losses.append(total.item())
+    assert losses[-1] < losses[0] / 10, losses
+
+
+def test_hand_only_batch_gives_no_object_gradient(tiny_data, regressor):
+    from hoe_train.data.datamodule import TrainingSamples, collate
+    from hoe_train.data.schema import FLAGS
+
+    ds = TrainingSamples(tiny_data)
+    batch = collate([ds[i] for i in range(2)])
+    for f in ("object_pose", "object_mask", "object_physics"):
+        batch["has"][:, FLAGS.index(f)] = False
+    for k in ("phi", "object_centre_3d", "object_centre_2d", "object_rotation"):
+        batch[k] = torch.full_like(batch[k], float("nan"))
+    batch["object_mask"][:] = False
+    m = _module(2, regressor)
+    out = m(batch["image"])
+    for v in out.values():
+        v.retain_grad()
+    joints = m.joint_regressor(out["beta"], out["theta"])
+    total, terms = m.loss(out, batch, joints)
+    total.backward()
+    assert torch.isfinite(total)
+    assert out["phi"].grad is None or not out["phi"].grad.abs().any()
+    assert not out["object_mask"].grad.abs().any()
+    assert not out["heatmaps"].grad[:, 21].abs().any()  # the object centre's channel
+    assert out["theta"].grad.abs().any()
+
+
+def _stop_after_first_epoch():
+    """A callback that ends the run after epoch 0 as an interruption would (the LR schedule
+    stays that of the whole run, unlike a shorter max_epochs)."""
+    import lightning as L
+
+    class Stop(L.Callback):
+        def on_train_epoch_end(self, trainer, pl_module):
+            trainer.should_stop = True
+
+    return Stop()
+
+
+def _fit(module, data, root, epochs, ckpt=None, stop_early=False):
+    import lightning as L
+    from lightning.pytorch.callbacks import ModelCheckpoint
+    from lightning.pytorch.loggers import CSVLogger
+
+    from hoe_train.data.augment import AugmentConfig
+    from hoe_train.data.datamodule import HOEDataModule, Source
+
+    dm = HOEDataModule([Source("s", str(data), None)], batch_size=4, workers=0,
+                       augment=AugmentConfig(), seed=3)
+    trainer = L.Trainer(max_epochs=epochs, accelerator="cpu", logger=CSVLogger(root, name="",
+                        version="csv"), default_root_dir=root, enable_progress_bar=False,
+                        enable_model_summary=False, log_every_n_steps=1,
+                        callbacks=[ModelCheckpoint(dirpath=root / "ckpt", save_last=True)]
+                        + ([_stop_after_first_epoch()] if stop_early else []),
+                        num_sanity_val_steps=0, limit_val_batches=0)
+    trainer.fit(module, train_dataloaders=dm.train_dataloader(), ckpt_path=ckpt)
+    rows = csv.DictReader(open(root / "csv" / "metrics.csv"))
+    return {int(r["step"]): float(r["train/loss"]) for r in rows if r.get("train/loss")}
+
+
+@pytest.mark.slow
+def test_resume_reproduces_the_uninterrupted_run(tiny_data, regressor, tmp_path):
+    import lightning as L
+
+    L.seed_everything(0)
+    full = _fit(_module(1, regressor), tiny_data, tmp_path / "full", epochs=2)
+    L.seed_everything(0)
+    cut = _fit(_module(1, regressor), tiny_data, tmp_path / "cut", epochs=2, stop_early=True)
+    assert sorted(cut) == [0, 1]
+    L.seed_everything(123)  # the checkpoint, not the seed, must carry the run on
+    resumed = _fit(_module(1, regressor), tiny_data, tmp_path / "cut", epochs=2,
+                   ckpt=str(tmp_path / "cut" / "ckpt" / "last.ckpt"))
+    later = sorted(k for k in full if k >= 2)
+    assert later and all(k in resumed for k in later)
+    for k in later:
+        assert resumed[k] == pytest.approx(full[k], rel=1e-4), (k, resumed[k], full[k])
