@@ -5,6 +5,7 @@ devices: 1
 strategy: auto
 max_epochs: 2
 max_steps: -1
+max_time: null      # e.g. "00:00:07:00" (DD:HH:MM:SS): stop after that wall time
 precision: auto
 channels_last: auto
 gradient_clip_val: 1.0

@@ -47,14 +47,15 @@ class TrainingSamples(Dataset):
     def __getitem__(self, key) -> dict:
         i, epoch, draw = (int(key), 0, int(key)) if np.ndim(key) == 0 else map(int, key)
         raw = self.data[i]
-        s = {k: torch.from_numpy(np.ascontiguousarray(raw[k])) for k in _TENSOR_FIELDS}
+        # Copies: the shards are read-only memory maps, and torch wants writable memory.
+        s = {k: torch.from_numpy(np.array(raw[k])) for k in _TENSOR_FIELDS}
         s["image"] = s["image"].permute(2, 0, 1).contiguous()  # (3, H, W) uint8
         if self.augment is not None:
             if self._rest_palm is None:
                 from ..hand.template import default_template
 
-                self._rest_palm = torch.as_tensor(default_template().rest_rotations[0],
-                                                  dtype=torch.float32)
+                self._rest_palm = torch.tensor(default_template().rest_rotations[0],
+                                               dtype=torch.float32)
             rng = np.random.default_rng((self.seed, epoch, draw))
             s = augment_sample(s, self.augment, rng, self._rest_palm)
         return s

@@ -169,7 +169,8 @@ def _train(cfg: DictConfig, run_dir: Path) -> None:
 
     trainer = L.Trainer(
         accelerator=t.accelerator, devices=t.devices, strategy=t.strategy,
-        max_epochs=int(t.max_epochs), max_steps=int(t.max_steps), precision=precision,
+        max_epochs=int(t.max_epochs), max_steps=int(t.max_steps), max_time=t.max_time,
+        precision=precision,
         gradient_clip_val=float(t.gradient_clip_val), log_every_n_steps=int(t.log_every_n_steps),
         val_check_interval=t.val_check_interval, limit_val_batches=t.limit_val_batches,
         num_sanity_val_steps=int(t.num_sanity_val_steps), deterministic=bool(t.deterministic),
