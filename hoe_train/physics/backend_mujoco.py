@@ -21,7 +21,7 @@ import numpy as np
 
 from .config import PhysicsConfig
 from .mjcf import SENSOR_DIM, layout, scene_mjcf, world_states
-from .rollout import EXPLODED_SPEED, RolloutResult, hand_wrench, strayed
+from .rollout import EXPLODED_SPEED, RolloutResult, hand_wrench, pre_step_pose, strayed
 from .scene import Scene
 
 __all__ = ["MujocoBackend"]
@@ -168,13 +168,7 @@ class MujocoBackend:
 
         obj_pos = states[..., q0 + lay.obj_qpos:q0 + lay.obj_qpos + 3]
         obj_quat = states[..., q0 + lay.obj_qpos + 3:q0 + lay.obj_qpos + 7]
-        # The pose each step started from: the previous post-step pose, or the start pose at
-        # t = 0 and after a reset.
-        pre_pos = np.concatenate((start_pos[:, None], obj_pos[:, :-1]), 1)
-        pre_quat = np.concatenate((start_quat[:, None], obj_quat[:, :-1]), 1)
-        after_reset = np.concatenate((np.zeros((n_world, 1), bool), reset[:, :-1]), 1)
-        pre_pos[after_reset] = np.broadcast_to(start_pos[:, None], pre_pos.shape)[after_reset]
-        pre_quat[after_reset] = np.broadcast_to(start_quat[:, None], pre_quat.shape)[after_reset]
+        pre_pos, pre_quat = pre_step_pose(obj_pos, obj_quat, start_pos, start_quat, reset)
         contacts, force, torque = hand_wrench(sensors, pre_pos, pre_quat, com[:, None])
         speed = np.linalg.norm(states[..., v0 + lay.obj_qvel:v0 + lay.obj_qvel + 3], axis=-1)
         failed = ~np.isfinite(states).all((1, 2)) | ~np.isfinite(sensors).all((1, 2))

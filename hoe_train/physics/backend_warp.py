@@ -45,7 +45,7 @@ import numpy as np
 
 from .config import PhysicsConfig
 from .mjcf import SENSOR_DIM, Layout, layout, scene_mjcf, world_states
-from .rollout import EXPLODED_SPEED, RolloutResult, hand_wrench
+from .rollout import EXPLODED_SPEED, RolloutResult, hand_wrench, pre_step_pose
 from .scene import Scene
 
 __all__ = ["WarpBackend", "CapacityError"]
@@ -497,13 +497,7 @@ class WarpBackend:
                 com[r] = scenes[s].obj.com
 
         obj_pos, obj_quat, obj_vel = obj[..., :3], obj[..., 3:7], obj[..., 7:10]
-        # The pose each step started from: the previous post-step pose, or the start pose at
-        # t = 0 and after a reset (as in MujocoBackend).
-        pre_pos = np.concatenate((start_pos[:, None], obj_pos[:, :-1]), 1)
-        pre_quat = np.concatenate((start_quat[:, None], obj_quat[:, :-1]), 1)
-        after_reset = np.concatenate((np.zeros((n_world, 1), bool), reset[:, :-1]), 1)
-        pre_pos[after_reset] = np.broadcast_to(start_pos[:, None], pre_pos.shape)[after_reset]
-        pre_quat[after_reset] = np.broadcast_to(start_quat[:, None], pre_quat.shape)[after_reset]
+        pre_pos, pre_quat = pre_step_pose(obj_pos, obj_quat, start_pos, start_quat, reset)
         contacts, force, torque = hand_wrench(sensors, pre_pos, pre_quat, com[:, None])
         speed = np.linalg.norm(obj_vel, axis=-1)
         failed = bad | ~np.isfinite(obj).all((1, 2)) | ~np.isfinite(sensors).all((1, 2))

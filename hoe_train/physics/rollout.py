@@ -18,7 +18,8 @@ import torch
 from ..geometry.rotations import quaternion_to_matrix
 from .mjcf import SENSOR_DIM
 
-__all__ = ["RolloutResult", "hand_wrench", "quat_angle", "strayed", "EXPLODED_SPEED"]
+__all__ = ["RolloutResult", "hand_wrench", "pre_step_pose", "quat_angle", "strayed",
+           "EXPLODED_SPEED"]
 
 # A rollout whose object moves faster than this [m/s], or whose state turns non-finite, failed:
 # nothing in a hand-held scene moves at 30 m/s (a dropped object reaches 5 m/s in 0.5 s).
@@ -84,3 +85,16 @@ def hand_wrench(sensordata: np.ndarray, pre_pos: np.ndarray, pre_quat: np.ndarra
     # No contact: the sensor writes zeros (P = 0); the arm is then irrelevant (F = 0).
     torque = -(tau_p + np.cross(point - com, force))
     return found, -force, torque
+
+
+def pre_step_pose(obj_pos: np.ndarray, obj_quat: np.ndarray, start_pos: np.ndarray,
+                  start_quat: np.ndarray, reset: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The object pose each step started from: the previous step's recorded pose, or the start
+    pose at t = 0 and right after a reset. obj_pos (W, T, 3), obj_quat (W, T, 4), start_pos
+    (W, 3), start_quat (W, 4), reset (W, T) -> (W, T, 3), (W, T, 4)."""
+    pre_pos = np.concatenate((start_pos[:, None], obj_pos[:, :-1]), 1)
+    pre_quat = np.concatenate((start_quat[:, None], obj_quat[:, :-1]), 1)
+    after = np.concatenate((np.zeros((len(reset), 1), bool), reset[:, :-1]), 1)
+    pre_pos[after] = np.broadcast_to(start_pos[:, None], pre_pos.shape)[after]
+    pre_quat[after] = np.broadcast_to(start_quat[:, None], pre_quat.shape)[after]
+    return pre_pos, pre_quat
