@@ -69,14 +69,14 @@ def stability_cost(result: RolloutResult, scenes: list[Scene] | Scene, vartheta:
     scenes = [scenes] if isinstance(scenes, Scene) else list(scenes)
     n_world = len(vartheta)
     idx = np.zeros(n_world, np.int64) if scene_index is None else np.asarray(scene_index)
-    p0 = np.stack([scenes[i].obj.position for i in idx]) if n_world else np.zeros((0, 3))
-    q0 = (np.stack([quat_from_matrix(scenes[i].obj.rotation) for i in idx]) if n_world
-          else np.zeros((0, 4)))
-    v0 = np.stack([scenes[i].vartheta for i in idx]) if n_world else vartheta
-    t0 = np.stack([scenes[i].translation for i in idx]) if n_world else translation
-    mass = np.array([scenes[i].obj.mass for i in idx])
+    # Per scene once, then gathered per world: the sampler scores S x N worlds per iteration.
+    p0 = np.stack([s.obj.position for s in scenes])[idx]
+    q0 = quat_from_matrix(np.stack([s.obj.rotation for s in scenes]))[idx]
+    v0 = np.stack([s.vartheta for s in scenes])[idx]
+    t0 = np.stack([s.translation for s in scenes])[idx]
+    mass = np.array([s.obj.mass for s in scenes])[idx]
     if cfg.torque_length == "size":
-        arm = np.array([scenes[i].obj.half_extent for i in idx])
+        arm = np.array([s.obj.half_extent for s in scenes])[idx]
     else:
         arm = np.full(n_world, float(cfg.torque_length))
 
