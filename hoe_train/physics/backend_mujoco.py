@@ -21,7 +21,14 @@ import numpy as np
 
 from .config import PhysicsConfig
 from .mjcf import SENSOR_DIM, layout, scene_mjcf, world_states
-from .rollout import EXPLODED_SPEED, RolloutResult, hand_wrench, pre_step_pose, strayed
+from .rollout import (
+    EXPLODED_SPEED,
+    RolloutResult,
+    check_batch,
+    hand_wrench,
+    pre_step_pose,
+    strayed,
+)
 from .scene import Scene
 
 __all__ = ["MujocoBackend"]
@@ -91,18 +98,9 @@ class MujocoBackend:
         (default: all worlds of ``scenes[0]``). All scenes must share one DoF form.
         """
         mj = _mujoco()
-        vartheta = np.asarray(vartheta, dtype=np.float64)
-        translation = np.asarray(translation, dtype=np.float64)
+        scenes, vartheta, translation, idx, steps, lay = check_batch(
+            scenes, vartheta, translation, steps, scene_index, reset_distance, reset_angle)
         n_world = len(vartheta)
-        idx = (np.zeros(n_world, dtype=np.int64) if scene_index is None
-               else np.asarray(scene_index, dtype=np.int64))
-        if idx.shape != (n_world,) or (n_world and (idx.min() < 0 or idx.max() >= len(scenes))):
-            raise ValueError(f"scene_index must be (W,) = ({n_world},) indices into the "
-                             f"{len(scenes)} scenes, got shape {idx.shape}")
-        if len({s.dof for s in scenes}) > 1:
-            raise ValueError("rollout: all scenes of one batch must share one DoF form, got "
-                             f"{sorted({s.dof for s in scenes})}")
-        lay = layout(scenes[0])
         models = [self.model(s) for s in scenes]
         spec = int(mj.mjtState.mjSTATE_FULLPHYSICS)
         cspec = int(mj.mjtState.mjSTATE_CTRL | mj.mjtState.mjSTATE_MOCAP_POS

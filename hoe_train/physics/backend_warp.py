@@ -36,7 +36,6 @@ from __future__ import annotations
 import dataclasses
 import functools
 import hashlib
-import math
 from collections import OrderedDict
 from collections.abc import Sequence
 from typing import Any
@@ -45,7 +44,7 @@ import numpy as np
 
 from .config import PhysicsConfig
 from .mjcf import SENSOR_DIM, Layout, layout, scene_mjcf, world_states
-from .rollout import EXPLODED_SPEED, RolloutResult, hand_wrench, pre_step_pose
+from .rollout import EXPLODED_SPEED, RolloutResult, check_batch, hand_wrench, pre_step_pose
 from .scene import Scene
 
 __all__ = ["WarpBackend", "CapacityError"]
@@ -427,35 +426,9 @@ class WarpBackend:
         reset_distance [m], reset_angle [rad]: the reset rule. Raises ValueError for bad
         arguments and :class:`CapacityError` if contacts or constraints overflowed.
         """
-        scenes = list(scenes)
-        if not scenes or not all(isinstance(s, Scene) for s in scenes):
-            raise ValueError("scenes must be a non-empty sequence of Scene")
-        if len({s.dof for s in scenes}) > 1:
-            raise ValueError("rollout: all scenes of one batch must share one DoF form, got "
-                             f"{sorted({s.dof for s in scenes})}")
-        if isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or steps < 1:
-            raise ValueError(f"steps must be a positive integer, got {steps!r}")
-        steps = int(steps)
-        for key, v in (("reset_distance", reset_distance), ("reset_angle", reset_angle)):
-            if not (isinstance(v, (int, float, np.floating)) and math.isfinite(v) and v > 0):
-                raise ValueError(f"{key} must be a positive finite number, got {v!r}")
-        lay = layout(scenes[0])
-        vartheta = np.asarray(vartheta, dtype=np.float64)
-        translation = np.asarray(translation, dtype=np.float64)
-        if vartheta.ndim != 2 or vartheta.shape[1] != 3 + lay.n_hinge:
-            raise ValueError(f"vartheta must be (W, {3 + lay.n_hinge}), got {vartheta.shape}")
+        scenes, vartheta, translation, idx, steps, lay = check_batch(
+            scenes, vartheta, translation, steps, scene_index, reset_distance, reset_angle)
         n_world = len(vartheta)
-        if translation.shape != (n_world, 3):
-            raise ValueError(f"translation must be (W, 3) = ({n_world}, 3), got "
-                             f"{translation.shape}")
-        if not (np.isfinite(vartheta).all() and np.isfinite(translation).all()):
-            raise ValueError("vartheta and translation must be finite")
-        idx = (np.zeros(n_world, dtype=np.int64) if scene_index is None
-               else np.asarray(scene_index))
-        if (idx.shape != (n_world,) or (n_world and not np.issubdtype(idx.dtype, np.integer))
-                or (n_world and (idx.min() < 0 or idx.max() >= len(scenes)))):
-            raise ValueError(f"scene_index must be (W,) = ({n_world},) indices into the "
-                             f"{len(scenes)} scenes, got shape {idx.shape}")
 
         obj = np.zeros((n_world, steps, _OBJ_DIM))
         sensors = np.zeros((n_world, steps, SENSOR_DIM))

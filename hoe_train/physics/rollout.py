@@ -10,16 +10,19 @@ then starts from the start pose.
 
 from __future__ import annotations
 
+import math
+from collections.abc import Sequence
 from typing import NamedTuple
 
 import numpy as np
 import torch
 
 from ..geometry.rotations import quaternion_to_matrix
-from .mjcf import SENSOR_DIM
+from .mjcf import SENSOR_DIM, Layout, layout
+from .scene import Scene
 
-__all__ = ["RolloutResult", "hand_wrench", "pre_step_pose", "quat_angle", "strayed",
-           "EXPLODED_SPEED"]
+__all__ = ["RolloutResult", "RolloutBatch", "check_batch", "hand_wrench", "pre_step_pose",
+           "quat_angle", "strayed", "EXPLODED_SPEED"]
 
 # A rollout whose object moves faster than this [m/s], or whose state turns non-finite, failed:
 # nothing in a hand-held scene moves at 30 m/s (a dropped object reaches 5 m/s in 0.5 s).
@@ -98,3 +101,50 @@ def pre_step_pose(obj_pos: np.ndarray, obj_quat: np.ndarray, start_pos: np.ndarr
     pre_pos[after] = np.broadcast_to(start_pos[:, None], pre_pos.shape)[after]
     pre_quat[after] = np.broadcast_to(start_quat[:, None], pre_quat.shape)[after]
     return pre_pos, pre_quat
+
+
+class RolloutBatch(NamedTuple):
+    """A backend's checked arguments: scenes, vartheta (W, 3 + dof) and translation (W, 3)
+    float64, scene_index (W,) int64, steps, and the shared model layout."""
+
+    scenes: list
+    vartheta: np.ndarray
+    translation: np.ndarray
+    scene_index: np.ndarray
+    steps: int
+    layout: Layout
+
+
+def check_batch(scenes: Sequence[Scene], vartheta, translation, steps, scene_index,
+                reset_distance, reset_angle) -> RolloutBatch:
+    """Validate a backend's ``rollout`` arguments (every backend takes the same); raises
+    ValueError naming the argument and what was expected."""
+    scenes = list(scenes)
+    if not scenes or not all(isinstance(s, Scene) for s in scenes):
+        raise ValueError("scenes must be a non-empty sequence of Scene")
+    if len({s.dof for s in scenes}) > 1:
+        raise ValueError("rollout: all scenes of one batch must share one DoF form, got "
+                         f"{sorted({s.dof for s in scenes})}")
+    if isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or steps < 1:
+        raise ValueError(f"steps must be a positive integer, got {steps!r}")
+    for key, v in (("reset_distance", reset_distance), ("reset_angle", reset_angle)):
+        if not (isinstance(v, (int, float, np.floating)) and math.isfinite(v) and v > 0):
+            raise ValueError(f"{key} must be a positive finite number, got {v!r}")
+    lay = layout(scenes[0])
+    vartheta = np.asarray(vartheta, dtype=np.float64)
+    translation = np.asarray(translation, dtype=np.float64)
+    if vartheta.ndim != 2 or vartheta.shape[1] != 3 + lay.n_hinge:
+        raise ValueError(f"vartheta must be (W, {3 + lay.n_hinge}), got {vartheta.shape}")
+    n_world = len(vartheta)
+    if translation.shape != (n_world, 3):
+        raise ValueError(f"translation must be (W, 3) = ({n_world}, 3), got "
+                         f"{translation.shape}")
+    if not (np.isfinite(vartheta).all() and np.isfinite(translation).all()):
+        raise ValueError("vartheta and translation must be finite")
+    idx = (np.zeros(n_world, dtype=np.int64) if scene_index is None
+           else np.asarray(scene_index))
+    if (idx.shape != (n_world,) or (n_world and not np.issubdtype(idx.dtype, np.integer))
+            or (n_world and (idx.min() < 0 or idx.max() >= len(scenes)))):
+        raise ValueError(f"scene_index must be (W,) = ({n_world},) indices into the "
+                         f"{len(scenes)} scenes, got shape {idx.shape}")
+    return RolloutBatch(scenes, vartheta, translation, idx.astype(np.int64), int(steps), lay)
