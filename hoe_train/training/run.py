@@ -65,37 +65,34 @@ def _sources(cfg: DictConfig):
     return [Source("synthetic", str(train), str(val), float(d.weight))]
 
 
-def _init_checkpoint(cfg: DictConfig) -> Path | None:
-    init = cfg.stage.init_from
-    if init is None:
+def _checkpoint(value, key: str, output_dir, stage_name: str, label: str, hint: str
+                ) -> Path | None:
+    """A checkpoint setting: None, "latest" (the newest ``stage_name`` run's last.ckpt) or a
+    path; ``key``, ``label`` and ``hint`` make the error say which setting failed and what to
+    do."""
+    if value is None:
         return None
-    if init == "latest":
-        found = latest_checkpoint(cfg.paths.output_dir, "s1")
+    if value == "latest":
+        found = latest_checkpoint(output_dir, stage_name)
         if found is None:
-            raise ConfigError(
-                f"stage.init_from=latest: no stage-1 run with a last.ckpt under "
-                f"{Path(cfg.paths.output_dir) / 'train' / 's1'}; run `python train.py stage=1` "
-                "first or give stage.init_from=PATH")
+            raise ConfigError(f"{key}=latest: no {label} run with a last.ckpt under "
+                              f"{Path(output_dir) / 'train' / stage_name}{hint}")
         return found
-    path = Path(init)
+    path = Path(value)
     if not path.is_file():
-        raise ConfigError(f"stage.init_from={init!r}: no such checkpoint file")
+        raise ConfigError(f"{key}={value!r}: no such checkpoint file")
     return path
+
+
+def _init_checkpoint(cfg: DictConfig) -> Path | None:
+    return _checkpoint(cfg.stage.init_from, "stage.init_from", cfg.paths.output_dir, "s1",
+                       "stage-1",
+                       "; run `python train.py stage=1` first or give stage.init_from=PATH")
 
 
 def _resume(cfg: DictConfig) -> Path | None:
-    if cfg.resume is None:
-        return None
-    if cfg.resume == "latest":
-        found = latest_checkpoint(cfg.paths.output_dir, cfg.stage.name)
-        if found is None:
-            raise ConfigError(f"resume=latest: no {cfg.stage.name} run with a last.ckpt under "
-                              f"{Path(cfg.paths.output_dir) / 'train' / cfg.stage.name}")
-        return found
-    path = Path(cfg.resume)
-    if not path.is_file():
-        raise ConfigError(f"resume={cfg.resume!r}: no such checkpoint file")
-    return path
+    return _checkpoint(cfg.resume, "resume", cfg.paths.output_dir, cfg.stage.name,
+                       cfg.stage.name, "")
 
 
 def _train(cfg: DictConfig, run_dir: Path) -> None:
