@@ -11,17 +11,14 @@ import sys
 
 import numpy as np
 import pytest
-import torch
 
-from hoe_train.data.grasps import sample_grasps
-from hoe_train.data.objects import catalogue, object_mesh
-from hoe_train.geometry.rotations import quaternion_to_matrix
 from hoe_train.hand.tree import hand_tree
 from hoe_train.physics.backend_mujoco import MujocoBackend
 from hoe_train.physics.backend_warp import CapacityError, WarpBackend
-from hoe_train.physics.mjcf import root_pose, world_states
+from hoe_train.physics.canonical import canonical_scenes
+from hoe_train.physics.mjcf import world_states
 from hoe_train.physics.rollout import quat_angle, strayed
-from hoe_train.physics.scene import Scene, object_from_mesh
+from hoe_train.physics.scene import Scene
 
 G = 9.81
 STEPS = 80
@@ -33,21 +30,8 @@ DROPPED = [2, 4]
 def scenes():
     """The palm-up grasp of the 19 g cube C1 (held: 9 contacts), and the same hand with the cube
     8 cm away from it (it falls from the start)."""
-    spec = next(s for s in catalogue() if s.id == "C1")
-    mesh = object_mesh(spec)
-    g = sample_grasps(torch.tensor([spec.size], dtype=torch.float64),
-                      generator=torch.Generator().manual_seed(3))
-    v = g.vartheta[0].numpy().copy()
-    v[:3] = [-np.pi / 2, 0, 0]  # palm up
-    tree = hand_tree(g.beta[0], dof=20)
-    s0 = Scene(tree, v, np.zeros(3), object_from_mesh(mesh, np.eye(3), np.zeros(3),
-                                                       mass=spec.mass))
-    _, quat = root_pose(s0, v[None], np.zeros((1, 3)))
-    rp = quaternion_to_matrix(torch.tensor(quat[0])).numpy()
-    obj = object_from_mesh(mesh, rp @ g.object_rotation[0].numpy(),
-                           rp @ g.object_centre[0].numpy(), mass=spec.mass,
-                           friction=spec.friction)
-    held = Scene(tree, v, np.zeros(3), obj, name="held")
+    held = dataclasses.replace(canonical_scenes()["palm_up"].scene, name="held")
+    obj, tree, v = held.obj, held.tree, held.vartheta
     away = Scene(tree, v, np.zeros(3),
                  dataclasses.replace(obj, position=obj.position + np.array([0.0, 0.0, 0.08])),
                  name="away")
@@ -232,8 +216,6 @@ def test_bad_input(scenes, cpu_backend):
 def test_alike_scenes_share_one_launch(scenes, cpu_backend):
     """Scenes with another hand shape or object pose batch into one Model (per-world fields);
     a scene with another mesh runs as its own group. Each world's result is its scene's."""
-    from hoe_train.physics.canonical import canonical_scenes
-
     held, away = scenes
     wide = dataclasses.replace(held, tree=hand_tree(np.full((16, 3), 0.04), dof=20),
                                name="wide")

@@ -24,7 +24,7 @@ from .shards import CanonicalDataset
 __all__ = ["TrainingSamples", "MixedSamples", "MixedSampler", "Source", "HOEDataModule",
            "collate"]
 
-_TENSOR_FIELDS = tuple(k for k in FIELDS)
+_TENSOR_FIELDS = tuple(FIELDS)
 
 
 class TrainingSamples(Dataset):

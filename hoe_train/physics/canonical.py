@@ -36,9 +36,9 @@ class CanonicalScene(NamedTuple):
 
 def _grasp_scene(object_id: str, seed: int, root, open_hinges=None, name: str = "") -> Scene:
     from ..data.grasps import sample_grasps
-    from ..data.objects import catalogue, object_mesh
+    from ..data.objects import object_mesh, spec_by_id
 
-    spec = {s.id: s for s in catalogue()}[object_id]
+    spec = spec_by_id(object_id)
     mesh = object_mesh(spec)
     g = sample_grasps(torch.tensor([spec.size], dtype=torch.float64),
                       generator=torch.Generator().manual_seed(seed))
@@ -62,9 +62,9 @@ def root_pose_of(tree, vartheta) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _disk_on_palm() -> Scene:
-    from ..data.objects import catalogue, object_mesh
+    from ..data.objects import object_mesh, spec_by_id
 
-    spec = {s.id: s for s in catalogue()}["E0"]  # 152 mm disk, 20 mm thick, 95.8 g
+    spec = spec_by_id("E0")  # 152 mm disk, 20 mm thick, 95.8 g
     mesh = object_mesh(spec)
     tree = hand_tree(None, dof=20)
     v = np.zeros(23)
