@@ -111,7 +111,8 @@ def main() -> None:
     from hoe_train.models.network import NetConfig
     from hoe_train.training.module import HOEModule
 
-    held = ensure_synthetic(out / "data" / "heldout", args.heldout, 4242, progress=False)
+    held = ensure_synthetic(out / "data" / "heldout", args.heldout, 4242, progress=False,
+                            device="auto")
     loader = HOEDataModule([Source("held", str(held), str(held))], batch_size=64,
                            workers=4).val_dataloader()
     init = HOEModule(stage=2, net=NetConfig(), weights=LossWeights(),

@@ -9,6 +9,7 @@ val_seed: 1000
 hand_only: 0.1
 object_only: 0.1
 workers: 1          # generation processes (first use only)
+device: auto        # generation device: cpu, cuda[:k] or auto (CUDA when present)
 loader_workers: 2   # DataLoader processes
 batch_size: 32
 epoch_size: null    # samples drawn per epoch (null: the training set's size)

@@ -18,10 +18,18 @@ _STAMP = "synthetic.json"
 
 def ensure_synthetic(cache_dir, n: int = 2048, seed: int = 0, *, workers: int = 1,
                      hand_only: float = 0.1, object_only: float = 0.1,
-                     progress: bool = True) -> Path:
+                     progress: bool = True, device: str = "cpu") -> Path:
     """The folder of a synthetic dataset with these settings under ``cache_dir``: reused when it
     exists and validates, else generated. Generation goes to a hidden temporary folder renamed
-    into place at the end, so an interrupted run never leaves a dataset that looks complete."""
+    into place at the end, so an interrupted run never leaves a dataset that looks complete.
+
+    device: where grasps and rendering run ("cpu", "cuda[:k]", or "auto": CUDA when torch sees
+    one). The cache is keyed by the settings only: the random draws come from CPU generators,
+    so both devices make the same grasps (up to float rounding)."""
+    if device == "auto":
+        import torch
+
+        device = "cuda" if torch.cuda.is_available() else "cpu"
     from .synth_cli import write_synthetic
 
     params = {"schema_version": SCHEMA_VERSION, "n": n, "seed": seed, "hand_only": hand_only,
@@ -38,7 +46,7 @@ def ensure_synthetic(cache_dir, n: int = 2048, seed: int = 0, *, workers: int = 
     tmp = root.with_name(f".{name}.{uuid.uuid4().hex}.tmp")
     try:
         write_synthetic(tmp, n, seed=seed, workers=workers, hand_only=hand_only,
-                        object_only=object_only, progress=progress)
+                        object_only=object_only, progress=progress, device=device)
         (tmp / _STAMP).write_text(json.dumps(params))
         tmp.rename(root)
     except BaseException:

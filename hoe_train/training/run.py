@@ -58,10 +58,10 @@ def _sources(cfg: DictConfig):
     if d.name != "synthetic":
         raise ConfigError(f"data.name={d.name!r}: only the built-in 'synthetic' source exists "
                           "so far (the converters add the public datasets)")
-    train = ensure_synthetic(d.cache_dir, int(d.n), int(d.seed), workers=int(d.workers),
-                             hand_only=float(d.hand_only), object_only=float(d.object_only))
-    val = ensure_synthetic(d.cache_dir, int(d.val_n), int(d.val_seed), workers=int(d.workers),
-                           hand_only=float(d.hand_only), object_only=float(d.object_only))
+    kw = {"workers": int(d.workers), "hand_only": float(d.hand_only),
+          "object_only": float(d.object_only), "device": str(d.get("device", "auto"))}
+    train = ensure_synthetic(d.cache_dir, int(d.n), int(d.seed), **kw)
+    val = ensure_synthetic(d.cache_dir, int(d.val_n), int(d.val_seed), **kw)
     return [Source("synthetic", str(train), str(val), float(d.weight))]
 
 
