@@ -83,12 +83,20 @@ def test_round_trip_in_shards(tmp_path):
     (lambda s: s.update(object_mass=87.1), "object_mass must be in"),
     (lambda s: s.update(object_rotation=2 * np.eye(3)), "object_rotation must be a proper"),
     (lambda s: s.pop("sample_id"), "missing field"),
+    (lambda s: s.update(phi=np.full(9, np.nan)), "phi has NaN"),
 ])
 def test_check_sample_names_the_problem(change, message):
     s = _sample(0)
     change(s)
     with pytest.raises(SampleError, match=message):
         check_sample(s, where="sample 's0000'")
+
+
+def test_object_only_sample_needs_no_phi():
+    """phi is the object relative to the palm: an object-only sample (no hand) may leave it NaN."""
+    s = _sample(0, hand=False)
+    s["phi"] = np.full(9, np.nan)
+    assert np.isnan(check_sample(s)["phi"]).all()
 
 
 def test_interrupted_writes_leave_only_complete_shards(tmp_path, monkeypatch):

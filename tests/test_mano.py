@@ -521,3 +521,12 @@ def test_cuda_matches_cpu(right):
     a = layer(pose, betas).vertices
     b = layer.to("cuda")(pose.cuda(), betas.cuda()).vertices
     torch.testing.assert_close(b.cpu(), a)
+
+
+def test_zero_betas_width_is_the_template(right):
+    """GRAB-style subject templates come without betas: a (B, 0) betas tensor poses the template."""
+    layer = ManoLayer(right)
+    pose = _rand_pose(2, 48, seed=3)
+    empty = layer(pose, torch.zeros(2, 0, dtype=torch.float64))
+    zeros = layer(pose, torch.zeros(2, 10, dtype=torch.float64))
+    torch.testing.assert_close(empty.vertices, zeros.vertices)

@@ -22,6 +22,8 @@ Strings: ``sample_id`` (unique within a dataset), ``source`` (dataset name), ``o
 
 Absent annotations: their ``has`` flag is False, float fields are NaN and masks all False, so
 that a loader can mask each loss term per sample (stage 1 mixes hand-only and object-only data).
+``phi`` (the object relative to the palm) is required only when both ``object_pose`` and
+``hand_ellipsoids`` are present; it may be NaN in an object-only sample.
 """
 
 from __future__ import annotations
@@ -64,7 +66,7 @@ FLAG_FIELDS: dict[str, tuple[str, ...]] = {
     "hand_2d": ("joints_2d",),
     "hand_mask": ("hand_mask",),
     "hand_ellipsoids": ("beta", "theta", "palm_centre"),
-    "object_pose": ("object_centre_3d", "object_centre_2d", "object_rotation", "phi"),
+    "object_pose": ("object_centre_3d", "object_centre_2d", "object_rotation"),
     "object_mask": ("object_mask",),
     "object_physics": ("object_mass", "object_friction"),
 }
@@ -132,6 +134,12 @@ def check_sample(sample: dict, *, where: str = "sample") -> dict:
                 if not np.isfinite(out[name]).all():
                     raise SampleError(f"{where}: {name} has NaN or inf although '{flag}' is "
                                       "present")
+    # phi is the object relative to the palm (Eq. 2): defined only when both are annotated, so an
+    # object-only frame of a real dataset (DexYCB's no-hand frames) keeps its pose without it.
+    if _present(has, "object_pose") and _present(has, "hand_ellipsoids"):
+        if not np.isfinite(out["phi"]).all():
+            raise SampleError(f"{where}: phi has NaN or inf although 'object_pose' and "
+                              "'hand_ellipsoids' are present")
     if _present(has, "hand_3d"):
         z = out["joints_3d"][:, 2]
         if (z <= 0).any() or np.abs(out["joints_3d"]).max() > _MAX_DISTANCE:

@@ -39,6 +39,8 @@ FINGERTIP_VERTEX_IDS: dict[str, dict[str, int]] = {
     "smplx": {"thumb": 744, "index": 320, "middle": 443, "ring": 554, "pinky": 671},
     "freihand": {"thumb": 744, "index": 320, "middle": 443, "ring": 555, "pinky": 672},
     "ho3d": {"thumb": 744, "index": 333, "middle": 444, "ring": 555, "pinky": 672},
+    # ContactPose's own MANO utilities (read there, not yet checked against a real copy here)
+    "contactpose": {"thumb": 745, "index": 333, "middle": 444, "ring": 555, "pinky": 672},
 }
 
 
@@ -209,8 +211,10 @@ class ManoLayer(nn.Module):
 
         # Shape blend shapes and rest joints.
         k = betas.shape[1]
-        sd = self._cast("shapedirs", dt)[..., :k].reshape(-1, k)  # (778 * 3, k)
-        v_shaped = self._cast("v_template", dt) + (betas @ sd.T).reshape(B, -1, 3)
+        v_shaped = self._cast("v_template", dt).expand(B, -1, -1)
+        if k:  # k = 0: a subject template without betas (GRAB)
+            sd = self._cast("shapedirs", dt)[..., :k].reshape(-1, k)  # (778 * 3, k)
+            v_shaped = v_shaped + (betas @ sd.T).reshape(B, -1, 3)
         J = self._cast("J_regressor", dt) @ v_shaped  # (B, 16, 3)
 
         # Pose blend shapes.
