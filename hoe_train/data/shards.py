@@ -26,7 +26,8 @@ import numpy as np
 
 from .schema import FIELDS, FLAGS, IMAGE_SIZE, SCHEMA_VERSION, STRINGS, SampleError, check_sample
 
-__all__ = ["DatasetError", "ShardWriter", "CanonicalDataset", "validate_dataset", "INDEX"]
+__all__ = ["DatasetError", "ShardWriter", "CanonicalDataset", "validate_dataset", "INDEX",
+           "new_index", "read_index", "write_index", "write_shard"]
 
 INDEX = "index.json"
 
@@ -56,6 +57,75 @@ def _read_index(root: Path) -> dict:
     if not isinstance(index.get("shards"), list):
         raise DatasetError(f"{path}: key 'shards' must be a list")
     return index
+
+
+def new_index(source: str = "") -> dict:
+    """The index of an empty dataset (what :class:`ShardWriter` starts from)."""
+    return {"schema_version": SCHEMA_VERSION, "image_size": IMAGE_SIZE, "flags": list(FLAGS),
+            "source": source, "shards": []}
+
+
+def read_index(root) -> dict:
+    """The index of the dataset folder ``root``; :class:`DatasetError` if it is missing, not
+    JSON, of another schema version, or without a ``shards`` list. Extra keys are kept (a
+    writer may record its own state there, e.g. the converter's finished chunks)."""
+    return _read_index(Path(root))
+
+
+def write_index(root, index: dict) -> None:
+    """Replace ``root``'s index with ``index`` atomically (temporary file, then rename)."""
+    _write_json_atomic(Path(root) / INDEX, index)
+
+
+def write_shard(root, name: str, samples: list[dict], *, staged: bool = False) -> Path:
+    """Check ``samples`` against the schema and write them as the shard folder ``name``.
+
+    The shard is written into a hidden temporary folder in ``root``; with ``staged=False``
+    it is then renamed to ``root / name`` and that path is returned; with ``staged=True`` the
+    temporary folder is returned and the caller publishes it (``os.replace(tmp, root / name)``)
+    when its index entry is ready, e.g. in another process. Either way a folder named
+    ``name`` only ever holds a whole shard. The index is not touched: list the shard
+    (``{"name": name, "count": len(samples)}``) with :func:`write_index`.
+    Raises :class:`~hoe_train.data.schema.SampleError` naming the sample for a bad sample,
+    ValueError for an empty list or a duplicate sample_id, and DatasetError when ``root /
+    name`` exists already.
+    """
+    root = Path(root)
+    if not samples:
+        raise ValueError(f"write_shard: shard {name!r} needs at least one sample")
+    checked = [check_sample(s, where=f"sample {s.get('sample_id', '?')!r}") for s in samples]
+    ids = [s["sample_id"] for s in checked]
+    if len(set(ids)) != len(ids):
+        dup = sorted({i for i in ids if ids.count(i) > 1})
+        raise ValueError(f"write_shard: shard {name!r} repeats sample_id(s) {dup[:5]}")
+    final = root / name
+    if final.exists():
+        raise DatasetError(f"{final}: exists already; remove it or write elsewhere")
+    tmp = _write_arrays(root, name, checked)
+    if staged:
+        return tmp
+    try:
+        os.replace(tmp, final)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return final
+
+
+def _write_arrays(root: Path, name: str, checked: list[dict]) -> Path:
+    """Checked samples as one shard in a new hidden temporary folder of ``root`` (returned);
+    nothing is left behind if writing fails."""
+    tmp = root / f".{name}.{uuid.uuid4().hex}.tmp"
+    tmp.mkdir(parents=True)
+    try:
+        for field in FIELDS:
+            np.save(tmp / f"{field}.npy", np.stack([s[field] for s in checked]))
+        (tmp / "strings.json").write_text(json.dumps({k: [s[k] for s in checked]
+                                                      for k in STRINGS}))
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return tmp
 
 
 class ShardWriter:
@@ -106,13 +176,8 @@ class ShardWriter:
         if final.exists():
             raise DatasetError(f"{final}: exists but is not in the index (left by another "
                                "writer?); remove it or write elsewhere")
-        tmp = self.root / f".{name}.{uuid.uuid4().hex}.tmp"
-        tmp.mkdir()
+        tmp = _write_arrays(self.root, name, self._buffer)
         try:
-            for field in FIELDS:
-                np.save(tmp / f"{field}.npy", np.stack([s[field] for s in self._buffer]))
-            strings = {k: [s[k] for s in self._buffer] for k in STRINGS}
-            (tmp / "strings.json").write_text(json.dumps(strings))
             os.replace(tmp, final)
         except BaseException:
             shutil.rmtree(tmp, ignore_errors=True)
