@@ -108,6 +108,37 @@ def test_every_dataset_converts_with_its_options(name, datasets, mano_dir, tmp_p
     assert options[expect[0]] == expect[1]
     if name == "ho3d":  # the models folder gave the meshes
         assert CanonicalDataset(out)[0]["object_mesh"].endswith("textured_simple.obj")
+    _ellipsoids_reproduce_the_hand(CanonicalDataset(out), name)
+
+
+NON_TIPS = [k for k in range(21) if k not in (4, 8, 12, 16, 20)]
+
+
+def _ellipsoids_reproduce_the_hand(ds, name):
+    """The converted ground truth S(beta*, theta*) (paper Eq. 2), placed at palm_centre, puts
+    the hand's joints where the dataset's keypoints are. The fake MANO is built on the ellipsoid
+    template, so only the box fit and the inverse separate them; tips (MANO vertices, not
+    joints) are left out."""
+    import torch
+
+    from hoe_train.data.schema import FLAGS
+    from hoe_train.hand.model import HandModel
+
+    flags = [FLAGS.index(f) for f in ("hand_3d", "hand_ellipsoids")]
+    rows = [ds[i] for i in range(len(ds)) if ds[i]["has"][flags].all()]
+    assert rows, f"{name}: no converted frame has a hand"
+    beta = torch.as_tensor(np.stack([r["beta"] for r in rows]), dtype=torch.float64)
+    theta = torch.as_tensor(np.stack([r["theta"] for r in rows]), dtype=torch.float64)
+    joints = HandModel().to(torch.float64)(beta, theta).joints.numpy()
+    joints += np.stack([r["palm_centre"] for r in rows])[:, None]
+    truth = np.stack([r["joints_3d"] for r in rows])
+    err = np.linalg.norm(joints - truth, axis=-1)[:, NON_TIPS] * 1e3
+    # Millimetres are the method itself: LBS blends the parts near the joints, so their boxes
+    # are not rigid copies of the template (2 mm median at 0.3 rad joint noise, 4 mm at 0.5;
+    # these fixtures' poses give 5-10 mm median, 8-23 mm at the 90th percentile). An axis, unit
+    # or frame error is far larger.
+    assert np.median(err) < 15.0 and np.percentile(err, 90) < 30.0, (name, np.median(err),
+                                                                     err.max())
 
 
 def test_help_options_lists_defaults(capsys):
