@@ -31,8 +31,9 @@ from pathlib import Path
 
 import numpy as np
 import yaml
-from PIL import Image
 
+from ._io import checked_array as _checked
+from ._io import read_image as _read_rgb
 from .frame import DatasetRootError, Frame, FrameError, ManoParams, ObjectPose
 from .registry import DatasetParser, register
 
@@ -49,20 +50,6 @@ YCB_CLASSES: dict[int, str] = {
 }  # fmt: skip
 HAND_LABEL = 255
 _SHAPES = {"seg": (480, 640), "pose_m": (1, 51), "joint_3d": (1, 21, 3)}
-
-
-def _checked(frame_id: str, path: Path, key: str, value, shape: tuple[int, ...]) -> np.ndarray:
-    """``value`` as a finite float64 array of ``shape``, else FrameError naming file and key."""
-    try:
-        a = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise FrameError(frame_id, f"expected a numeric array of shape {shape}", path=path,
-                         key=key) from None
-    if a.shape != shape:
-        raise FrameError(frame_id, f"expected shape {shape}, got {a.shape}", path=path, key=key)
-    if not np.isfinite(a).all():
-        raise FrameError(frame_id, "holds NaN or infinite values", path=path, key=key)
-    return a
 
 
 def _yaml(frame_id: str, path: Path) -> dict:
@@ -269,14 +256,3 @@ class DexYCB(DatasetParser):
         return Frame(frame_id=frame_id, image=image, K=K, hand=hand, joints_3d=joints,
                      object=obj, hand_mask=seg == HAND_LABEL, object_mask=seg == ycb_id,
                      fingertips="dexycb").validated()
-
-
-def _read_rgb(frame_id: str, path: Path) -> np.ndarray:
-    """(H, W, 3) uint8 RGB of an image file, else FrameError naming the file."""
-    if not path.is_file():
-        raise FrameError(frame_id, "image file is missing", path=path)
-    try:
-        with Image.open(path) as im:
-            return np.asarray(im.convert("RGB"), dtype=np.uint8)
-    except (OSError, ValueError, SyntaxError) as e:
-        raise FrameError(frame_id, f"cannot decode the image ({e})", path=path) from None

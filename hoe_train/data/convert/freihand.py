@@ -27,8 +27,9 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
-from PIL import Image
 
+from ._io import checked_array as _checked
+from ._io import read_image as _read_image
 from .frame import DatasetRootError, Frame, FrameError, ManoParams
 from .registry import DatasetParser, register
 
@@ -36,31 +37,6 @@ __all__ = ["FreiHAND", "VERSIONS"]
 
 VERSIONS: tuple[str, ...] = ("gs", "hom", "sample", "auto")  # order of the image blocks
 _TABLES = {"K": (3, 3), "xyz": (21, 3), "mano": (1, 61)}  # json name -> one entry's shape
-
-
-def _checked(frame_id: str, path: Path, key: str, value, shape: tuple[int, ...]) -> np.ndarray:
-    """``value`` as a finite float64 array of ``shape``, else FrameError naming file and key."""
-    try:
-        a = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise FrameError(frame_id, f"expected a numeric array of shape {shape}", path=path,
-                         key=key) from None
-    if a.shape != shape:
-        raise FrameError(frame_id, f"expected shape {shape}, got {a.shape}", path=path, key=key)
-    if not np.isfinite(a).all():
-        raise FrameError(frame_id, "holds NaN or infinite values", path=path, key=key)
-    return a
-
-
-def _read_image(frame_id: str, path: Path, mode: str) -> np.ndarray:
-    """An image file as a uint8 array in PIL ``mode`` ("RGB": (H, W, 3), "L": (H, W))."""
-    if not path.is_file():
-        raise FrameError(frame_id, "image file is missing", path=path)
-    try:
-        with Image.open(path) as im:
-            return np.asarray(im.convert(mode), dtype=np.uint8)
-    except (OSError, ValueError, SyntaxError) as e:  # PIL's errors for truncated / bad data
-        raise FrameError(frame_id, f"cannot decode the image ({e})", path=path) from None
 
 
 @register

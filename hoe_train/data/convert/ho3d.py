@@ -40,6 +40,8 @@ from PIL import Image
 
 from hoe_train.hand.topology import OPENPOSE_FROM_MANO21
 
+from ._io import checked_array as _checked
+from ._io import read_image as _read_image
 from .frame import DatasetRootError, Frame, FrameError, ManoParams, ObjectPose
 from .registry import DatasetParser, register
 
@@ -98,20 +100,6 @@ def _load_meta(frame_id: str, path: Path) -> dict:
     return data
 
 
-def _checked(frame_id: str, path: Path, key: str, value, shape: tuple[int, ...]) -> np.ndarray:
-    """``value`` as a finite float64 array of ``shape``, else FrameError naming file and key."""
-    try:
-        a = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise FrameError(frame_id, f"expected a numeric array of shape {shape}", path=path,
-                         key=key) from None
-    if a.shape != shape:
-        raise FrameError(frame_id, f"expected shape {shape}, got {a.shape}", path=path, key=key)
-    if not np.isfinite(a).all():
-        raise FrameError(frame_id, "holds NaN or infinite values", path=path, key=key)
-    return a
-
-
 def _rodrigues(r: np.ndarray) -> np.ndarray:
     """(3,) axis-angle [rad] -> (3, 3) rotation matrix."""
     theta = float(np.linalg.norm(r))
@@ -120,14 +108,6 @@ def _rodrigues(r: np.ndarray) -> np.ndarray:
     k = r / theta
     Kx = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
     return np.eye(3) + np.sin(theta) * Kx + (1.0 - np.cos(theta)) * (Kx @ Kx)
-
-
-def _read_image(frame_id: str, path: Path) -> np.ndarray:
-    try:
-        with Image.open(path) as im:
-            return np.asarray(im.convert("RGB"), dtype=np.uint8)
-    except (OSError, ValueError, SyntaxError) as e:
-        raise FrameError(frame_id, f"cannot decode the image ({e})", path=path) from None
 
 
 def _first(folder: Path, stem: str, exts: tuple[str, ...]) -> Path | None:
