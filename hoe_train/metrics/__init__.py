@@ -1,6 +1,14 @@
-"""Evaluation metrics. ``contact``: hand-object max penetration and intersection volume, exact
-and peer-compatible (Hasson's surface voxels, CPF's nearest vertex), on meshes [m] and on
-ellipsoid scenes; reports in mm and cm3."""
+"""Evaluation metrics.
+
+- ``contact``: hand-object max penetration and intersection volume, exact and peer-compatible
+  (Hasson's surface voxels, CPF's nearest vertex), on meshes [m] and on ellipsoid scenes;
+  reports in mm and cm3.
+- ``pose``: state errors of the paper's Table 1: MPJPE of the 21 joints (absolute and
+  root-relative) [mm], mask IoU and the visible masks of an ellipsoid state, the object's MPVPE
+  [mm] with the ellipsoid's axis ambiguity resolved; NaN-safe per-sample values and summaries.
+- ``simulation``: Hasson's simulation displacement [mm, cm] on the sampler's MuJoCo engine and
+  the paper's stability cost of an estimate (Table 2). MuJoCo is imported on first use.
+"""
 
 from .contact import (
     ContactGeometry,
@@ -10,6 +18,24 @@ from .contact import (
     max_penetration,
     scene_contact_geometry,
 )
+from .pose import (
+    ROOT_MIDDLE_MCP,
+    ROOT_WRIST,
+    MetricSummary,
+    align_reference_mesh,
+    mask_iou,
+    mpjpe_mm,
+    mpvpe_mm,
+    state_masks,
+    summarise,
+)
+from .simulation import (
+    HASSON_STEPS,
+    PAPER_STEPS,
+    SimulationDisplacement,
+    simulation_displacement,
+    state_stability_cost,
+)
 
 __all__ = [
     "ContactGeometry",
@@ -18,4 +44,18 @@ __all__ = [
     "intersection_volume_voxels",
     "max_penetration",
     "scene_contact_geometry",
+    "ROOT_MIDDLE_MCP",
+    "ROOT_WRIST",
+    "MetricSummary",
+    "align_reference_mesh",
+    "mask_iou",
+    "mpjpe_mm",
+    "mpvpe_mm",
+    "state_masks",
+    "summarise",
+    "HASSON_STEPS",
+    "PAPER_STEPS",
+    "SimulationDisplacement",
+    "simulation_displacement",
+    "state_stability_cost",
 ]
