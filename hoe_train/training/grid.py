@@ -13,10 +13,12 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-__all__ = ["prediction_grid"]
+__all__ = ["draw_dots", "mask_outline", "prediction_grid"]
 
 
-def _dots(img: np.ndarray, uv: np.ndarray, colour, r: int = 2) -> None:
+def draw_dots(img: np.ndarray, uv: np.ndarray, colour, r: int = 2) -> None:
+    """Paint (2r+1)-pixel squares of ``colour`` into ``img`` (H, W, 3) uint8 at ``uv`` (N, 2)
+    [px]; non-finite or out-of-image points are skipped or clipped."""
     h, w = img.shape[:2]
     for u, v in uv:
         if not (np.isfinite(u) and np.isfinite(v)):
@@ -25,7 +27,8 @@ def _dots(img: np.ndarray, uv: np.ndarray, colour, r: int = 2) -> None:
         img[max(v - r, 0):min(v + r + 1, h), max(u - r, 0):min(u + r + 1, w)] = colour
 
 
-def _outline(mask: np.ndarray) -> np.ndarray:
+def mask_outline(mask: np.ndarray) -> np.ndarray:
+    """The boundary pixels of a (H, W) bool mask (mask pixels with an outside 4-neighbour)."""
     inner = mask[1:-1, 1:-1] & mask[:-2, 1:-1] & mask[2:, 1:-1] & mask[1:-1, :-2] & mask[1:-1, 2:]
     edge = mask.copy()
     edge[1:-1, 1:-1] &= ~inner
@@ -62,9 +65,9 @@ def prediction_grid(batch: dict, out: dict, *, columns: int = 4) -> np.ndarray:
         img[masks["object"][i]] = 0.6 * img[masks["object"][i]] + 0.4 * np.array([0, 80, 255])
         img = img.astype(np.uint8)
         if bool(valid[i].sum() >= 2):
-            img[_outline(proj[i])] = (255, 230, 0)
-        _dots(img, batch["joints_2d"][i].cpu().numpy(), (0, 255, 0))
-        _dots(img, pred2d[i, :21], (255, 255, 255), r=1)
+            img[mask_outline(proj[i])] = (255, 230, 0)
+        draw_dots(img, batch["joints_2d"][i].cpu().numpy(), (0, 255, 0))
+        draw_dots(img, pred2d[i, :21], (255, 255, 255), r=1)
         tiles.append(img)
     rows = -(-n // columns)
     grid = np.zeros((rows * h, columns * w, 3), np.uint8)

@@ -1,0 +1,139 @@
+"""``hoe-infer``: images or folders of images -> per image a JSON, an overlay PNG and a GLB.
+
+    hoe-infer IMAGES_OR_FOLDERS... --bundle BUNDLE --out DIR [--refine] [--batch 16]
+              [--device cpu|cuda] [--intrinsics FX FY CX CY] [--no-glb]
+              [--refine-iterations 30 --refine-samples 300 --refine-steps 120]
+
+Folders are listed (not recursively, hidden files left out, sorted by name). Files that are
+not readable images are reported by name and skipped. Outputs are ``DIR/<stem>.json``,
+``DIR/<stem>.png`` and ``DIR/<stem>.glb`` (stems made unique with ``-1``, ``-2`` ...); keys
+and units of the JSON are in ``outputs.py``. Exit code 0 when at least one image was
+processed, 1 when none was, 2 for a bad bundle or arguments.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+__all__ = ["main", "build_parser", "list_inputs"]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="hoe-infer", description=__doc__.splitlines()[0])
+    ap.add_argument("inputs", nargs="+", help="image files or folders of images")
+    ap.add_argument("--bundle", required=True, help="a folder written by hoe-export")
+    ap.add_argument("--out", required=True, help="output folder")
+    ap.add_argument("--refine", action="store_true", help="refine with the physics sampler")
+    ap.add_argument("--batch", type=int, default=16, help="images per network batch")
+    ap.add_argument("--device", default="cpu", help="cpu or cuda")
+    ap.add_argument("--intrinsics", type=float, nargs=4, metavar=("FX", "FY", "CX", "CY"),
+                    default=None, help="pinhole intrinsics of the images [px]: gives the "
+                    "palm's camera-frame translation")
+    ap.add_argument("--no-glb", action="store_true", help="skip the GLB scenes")
+    ap.add_argument("--refine-iterations", type=int, default=30)
+    ap.add_argument("--refine-samples", type=int, default=300)
+    ap.add_argument("--refine-steps", type=int, default=120)
+    ap.add_argument("--threads", type=int, default=None, help="MuJoCo threads (all cores)")
+    return ap
+
+
+def list_inputs(inputs) -> tuple[list[Path], list[str]]:
+    """(files, problems): folders expanded to their sorted non-hidden files; a missing path
+    becomes one problem line naming it."""
+    files, problems = [], []
+    for name in inputs:
+        p = Path(name)
+        if p.is_dir():
+            files += sorted(f for f in p.iterdir() if f.is_file() and not f.name.startswith("."))
+        elif p.is_file():
+            files.append(p)
+        else:
+            problems.append(f"{name}: no such file or folder")
+    return files, problems
+
+
+def _read(path: Path):
+    """(H, W, 3) uint8 RGB, or raise ValueError naming the file."""
+    import numpy as np
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        with Image.open(path) as im:
+            return np.asarray(im.convert("RGB"))
+    except (UnidentifiedImageError, OSError, ValueError) as exc:
+        raise ValueError(f"{path}: not a readable image ({type(exc).__name__}: {exc})") from exc
+
+
+def _stems(files: list[Path]) -> list[str]:
+    seen, out = {}, []
+    for f in files:
+        n = seen.get(f.stem, 0)
+        seen[f.stem] = n + 1
+        out.append(f.stem if n == 0 else f"{f.stem}-{n}")
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from ..export.bundle import BundleError, load_bundle
+    from .outputs import write_glb, write_json, write_png
+
+    console = Console(stderr=True, soft_wrap=True)
+    if args.batch < 1:
+        console.print(f"hoe-infer: --batch must be >= 1, got {args.batch}")
+        return 2
+    try:
+        predictor = load_bundle(args.bundle, device=args.device)
+    except BundleError as exc:
+        console.print(f"hoe-infer: {exc}", markup=False)
+        return 2
+    K = None
+    if args.intrinsics is not None:
+        fx, fy, cx, cy = args.intrinsics
+        K = [[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]]
+    files, skipped = list_inputs(args.inputs)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    stems = dict(zip(files, _stems(files), strict=True))
+    refine_opts = dict(iterations=args.refine_iterations, samples=args.refine_samples,
+                       steps=args.refine_steps, threads=args.threads)
+    done = 0
+    with Progress(TextColumn("[bold]infer[/bold]"), BarColumn(), MofNCompleteColumn(),
+                  TimeElapsedColumn(), console=console) as bar:
+        task = bar.add_task("images", total=len(files))
+        for lo in range(0, len(files), args.batch):
+            images, names = [], []
+            for f in files[lo:lo + args.batch]:
+                try:
+                    images.append(_read(f))
+                    names.append(f)
+                except ValueError as exc:
+                    skipped.append(str(exc))
+                    bar.advance(task)
+            if not images:
+                continue
+            results = predictor.predict(images, K=None if K is None else [K] * len(images),
+                                        refine=args.refine, refine_options=refine_opts,
+                                        batch_size=args.batch)
+            for f, r in zip(names, results, strict=True):
+                stem = out / stems[f]
+                write_json(r, stem.with_suffix(".json"), source=str(f))
+                write_png(r, stem.with_suffix(".png"))
+                if not args.no_glb:
+                    write_glb(r, stem.with_suffix(".glb"))
+                done += 1
+                bar.advance(task)
+    for line in skipped:
+        console.print(f"skipped {line}", markup=False)
+    console.print(f"hoe-infer: {done} image(s) processed, {len(skipped)} skipped, "
+                  f"outputs in {out}", markup=False)
+    return 0 if done else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,206 @@
+"""The Python inference API: images -> ellipsoid state, joints, object pose (paper Sec. 3.1),
+optionally refined by the stability-driven sampler (paper Sec. 3.2).
+
+    from hoe_train.export import load_bundle
+    predictor = load_bundle("bundle/")
+    results = predictor.predict(images, K=K, refine=True)
+
+Image rule: every image is centre-cropped to a square of side ``min(H, W)`` (the longer side is
+cut equally on both ends, the lower end getting the odd pixel) and resized to 256 x 256
+(bilinear, antialiased); 256 x 256 images are used as they are. ``crop`` in each result records
+``offset`` (x0, y0) [px] and ``scale`` (256 / side) so that a crop pixel maps back as
+``u = (u_crop + 0.5) / scale - 0.5 + x0`` (OpenCV pixel centres); K is mapped the same way.
+
+Frames and units: every 3D output is in metres with camera axes (OpenCV: x right, y down,
+z forward) and the palm centre at the origin; ``palm_translation`` [m] (camera frame) is
+recovered only when K is given: the weak-perspective camera fitted between the regressed
+joints and the predicted 2D joints gives the scale s [px/m], hence the depth ``z = f / s``, and
+the palm's image ``t`` [px], back-projected through K.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+__all__ = ["Predictor", "prepare_images", "refine_results", "IMAGE_SIZE"]
+
+IMAGE_SIZE = 256
+
+
+def _to_chw_float(img, where: str) -> torch.Tensor:
+    t = img if isinstance(img, torch.Tensor) else torch.from_numpy(np.array(img))
+    if t.ndim != 3:
+        raise ValueError(f"{where}: expected an (H, W, 3) or (3, H, W) image, got shape "
+                         f"{tuple(t.shape)}")
+    if t.shape[0] != 3:
+        if t.shape[-1] != 3:
+            raise ValueError(f"{where}: no RGB channel dimension of size 3 in {tuple(t.shape)}")
+        t = t.permute(2, 0, 1)
+    if t.dtype == torch.uint8:
+        return t.float() / 255.0  # the same arithmetic as models.network.normalise
+    if not t.is_floating_point():
+        raise ValueError(f"{where}: images must be uint8 or float in [0, 1], got {t.dtype}")
+    return t.float()
+
+
+def prepare_images(images, K=None) -> tuple[torch.Tensor, list[dict], torch.Tensor | None]:
+    """Images -> (B, 3, 256, 256) float in [0, 1], per-image crop records, crop K (B, 3, 3).
+
+    ``images``: a (B, 3, H, W) or (B, H, W, 3) tensor or array, or a list of (H, W, 3) /
+    (3, H, W) images (sizes may differ); uint8 in [0, 255] or float in [0, 1]. ``K``: None,
+    one (3, 3) for all images or (B, 3, 3) intrinsics of the original images [px].
+    """
+    if isinstance(images, (torch.Tensor, np.ndarray)) and np.ndim(images) == 4:
+        images = list(images)
+    if not isinstance(images, (list, tuple)) or not images:
+        raise ValueError("predict: images must be a non-empty batch or list of images")
+    batch, crops = [], []
+    for i, img in enumerate(images):
+        x = _to_chw_float(img, f"image {i}")
+        h, w = x.shape[-2:]
+        side = min(h, w)
+        x0, y0 = (w - side) // 2, (h - side) // 2
+        x = x[:, y0:y0 + side, x0:x0 + side]
+        if side != IMAGE_SIZE:
+            x = F.interpolate(x[None], size=(IMAGE_SIZE, IMAGE_SIZE), mode="bilinear",
+                              align_corners=False, antialias=True)[0]
+        batch.append(x)
+        crops.append({"source_size": [int(w), int(h)], "offset": [int(x0), int(y0)],
+                      "scale": IMAGE_SIZE / side})
+    k_crop = None
+    if K is not None:
+        k = torch.as_tensor(np.asarray(K, dtype=np.float64))
+        k = k.expand(len(batch), 3, 3) if k.shape == (3, 3) else k
+        if k.shape != (len(batch), 3, 3):
+            raise ValueError(f"predict: K must be (3, 3) or ({len(batch)}, 3, 3), got "
+                             f"{tuple(k.shape)}")
+        k_crop = k.clone()
+        for i, c in enumerate(crops):
+            s = c["scale"]
+            k_crop[i, :2, :2] *= s
+            k_crop[i, 0, 2] = (k[i, 0, 2] - c["offset"][0] + 0.5) * s - 0.5
+            k_crop[i, 1, 2] = (k[i, 1, 2] - c["offset"][1] + 0.5) * s - 0.5
+    return torch.stack(batch), crops, k_crop
+
+
+class Predictor:
+    """A bundled network (:func:`hoe_train.export.load_bundle` builds one) and its steps.
+
+    net: :class:`HOENet`; joint_regressor: :class:`JointRegressor`; hand_model:
+    :class:`HandModel` with the bundle's template; config: the bundle's config.yaml.
+    """
+
+    def __init__(self, net, joint_regressor, hand_model, *, config: dict, device="cpu"):
+        self.device = torch.device(device)
+        self.net = net.eval().to(self.device)
+        self.joint_regressor = joint_regressor.eval().to(self.device)
+        self.hand_model = hand_model.to(self.device)
+        self.config = config
+
+    @torch.no_grad()
+    def network(self, images01: torch.Tensor) -> dict[str, torch.Tensor]:
+        """(B, 3, 256, 256) float RGB in [0, 1] -> the raw HOENet outputs (``OUTPUT_KEYS``)."""
+        from ..models.network import normalise
+
+        return self.net(normalise(images01.to(self.device)))
+
+    @torch.no_grad()
+    def predict(self, images, K=None, *, refine: bool = False, refine_options=None,
+                batch_size: int = 16) -> list[dict]:
+        """Per image a dict (numpy arrays; see :func:`hoe_train.inference.outputs.write_json`
+        for every key, shape and unit). ``refine``: run the physics sampler on each state
+        (``refine_options``: :func:`refine_results` keywords)."""
+        x, crops, k_crop = prepare_images(images, K)
+        results = []
+        for lo in range(0, len(x), batch_size):
+            results += self._decode(x[lo:lo + batch_size], crops[lo:lo + batch_size],
+                                    None if k_crop is None else k_crop[lo:lo + batch_size])
+        if refine:
+            refine_results(results, **(refine_options or {}))
+        return results
+
+    def _decode(self, x, crops, k_crop) -> list[dict]:
+        from ..losses.projection import fit_weak_perspective
+        from ..losses.targets import soft_argmax_2d
+
+        out = {k: v.float() for k, v in self.network(x).items()}
+        state = self.hand_model(out["beta"], out["theta"], out["phi"])
+        joints = self.joint_regressor(out["beta"], out["theta"])  # (B, 21, 3) [m]
+        uv = soft_argmax_2d(out["heatmaps"], image_size=IMAGE_SIZE)  # (B, 22, 2) crop px
+        s, t, ok = fit_weak_perspective(joints, uv[:, :21], torch.ones_like(uv[:, :21, 0],
+                                                                             dtype=torch.bool))
+        masks = {k: (F.interpolate(out[f"{k}_mask"], size=(IMAGE_SIZE, IMAGE_SIZE),
+                                   mode="bilinear", align_corners=False)[:, 0] > 0)
+                 for k in ("hand", "object")}
+        res = []
+        for i in range(x.shape[0]):
+            n = {k: v[i].cpu().numpy() for k, v in out.items()
+                 if k in ("beta", "theta", "phi")}
+            r = dict(n, centres=state.centres[i].cpu().numpy(),
+                     radii=state.radii[i].cpu().numpy(),
+                     rotations=state.rotations[i].cpu().numpy(),
+                     joints_3d=joints[i].cpu().numpy(), joints_2d=uv[i, :21].cpu().numpy(),
+                     object_centre_2d=uv[i, 21].cpu().numpy(),
+                     weak_perspective={"s": float(s[i]), "t": t[i].cpu().numpy(),
+                                       "ok": bool(ok[i])},
+                     crop=crops[i], image=(x[i].permute(1, 2, 0).cpu().numpy() * 255 + 0.5
+                                           ).clip(0, 255).astype(np.uint8),
+                     hand_mask=masks["hand"][i].cpu().numpy(),
+                     object_mask=masks["object"][i].cpu().numpy(), palm_translation=None,
+                     K_crop=None if k_crop is None else k_crop[i].numpy())
+            if k_crop is not None and bool(ok[i]):
+                k = k_crop[i].numpy()
+                z = 0.5 * (k[0, 0] + k[1, 1]) / float(s[i])
+                tu, tv = t[i].double().cpu().numpy()
+                r["palm_translation"] = np.array([(tu - k[0, 2]) * z / k[0, 0],
+                                                  (tv - k[1, 2]) * z / k[1, 1], z])
+            res.append(r)
+        return res
+
+
+def refine_results(results: list[dict], *, iterations: int = 30, samples: int = 300,
+                   steps: int = 120, dof: int = 20, seed: int = 0, threads: int | None = None
+                   ) -> None:
+    """Refine each result's state in place with the stability-driven sampler (paper Sec. 3.2,
+    MuJoCo C on CPU threads; defaults: the paper's K = 30, N = 300, T = 120) and add
+    ``refined``: the sampler's pose (``vartheta``, root ``translation`` [m], ``theta``), the
+    refined hand ellipsoids (``centres``/``radii``/``rotations`` of links 1..16, scene frame =
+    palm-relative camera axes), ``cost`` and ``terms`` before and after (Eqs. 5-6), and
+    ``contacts`` (per contact the hand link, position [m], normal and force [N]). The object
+    is the estimated object ellipsoid (no mesh is known from an image)."""
+    from ..physics.backend_mujoco import MujocoBackend, contact_points
+    from ..physics.config import CostConfig, PhysicsConfig, SamplerConfig
+    from ..physics.sampler import refine
+    from ..physics.scene import scene_from_state, vartheta_to_theta_np
+
+    cfg = SamplerConfig(iterations=iterations, samples=samples, steps=steps, dof=dof, seed=seed)
+    cost = CostConfig()
+    backend = MujocoBackend(PhysicsConfig(), threads=threads)
+    scenes = [scene_from_state(r["beta"].astype(np.float64), r["theta"].astype(np.float64),
+                               r["phi"].astype(np.float64), dof=dof, name=f"image{i}")
+              for i, r in enumerate(results)]
+    hand_model = None
+    for r, scene, res in zip(results, scenes, refine(scenes, backend, cfg, cost), strict=True):
+        theta = vartheta_to_theta_np(res.vartheta, dof)
+        if hand_model is None:
+            from ..hand.model import HandModel
+
+            hand_model = HandModel().double()
+        st = hand_model(torch.as_tensor(r["beta"], dtype=torch.float64)[None],
+                        torch.as_tensor(theta)[None],
+                        translation=torch.as_tensor(res.translation)[None])
+        r["refined"] = {
+            "vartheta": res.vartheta, "translation": res.translation, "theta": theta,
+            "centres": st.centres[0, 1:].numpy(), "radii": st.radii[0, 1:].numpy(),
+            "rotations": st.rotations[0, 1:].numpy(), "cost": res.cost, "terms": res.terms,
+            "initial_cost": res.initial_cost, "initial_terms": res.initial_terms,
+            "failed_rollouts": res.failed, "object_position": res.object_pos,
+            "object_quaternion_wxyz": res.object_quat,
+            "contacts": contact_points(backend, scene, res.vartheta, res.translation, steps,
+                                       reset_distance=cost.reset_distance,
+                                       reset_angle=cost.reset_angle),
+            "sampler": dataclasses.asdict(cfg)}
