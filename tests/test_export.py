@@ -121,22 +121,23 @@ def test_torchscript_parity(setup):
 
 
 def test_onnx_parity(setup, tmp_path):
-    pytest.importorskip("onnx", reason="ONNX export needs the onnx package (not installed)")
-    pytest.importorskip("onnxruntime", reason="ONNX parity needs onnxruntime (not installed)")
-    from hoe_train.export import write_bundle
+    from hoe_train.export import write_bundle  # onnx and onnxruntime are dependencies
 
     out = write_bundle(setup["ckpt"], tmp_path / "b", onnx=True)
     import yaml
 
     info = yaml.safe_load((out / "config.yaml").read_text())["exports"]["onnx"]
     assert "max_abs_diff" in info and info["max_abs_diff"] <= 1e-4
+    assert info["checked"].startswith("onnxruntime")
 
 
-def test_onnx_without_the_package_is_a_clear_error(setup, tmp_path):
+def test_onnx_without_the_package_is_a_clear_error(setup, tmp_path, monkeypatch):
+    """An environment without onnx (it is optional at run time) gets one clear error line."""
     import importlib.util
 
-    if importlib.util.find_spec("onnx") is not None:
-        pytest.skip("onnx is installed: test_onnx_parity covers --onnx")
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec",
+                        lambda name, *a: None if name == "onnx" else real(name, *a))
     from hoe_train.export.cli import main
 
     assert main([str(setup["ckpt"]), "--out", str(tmp_path / "b"), "--onnx"]) == 2
