@@ -10,19 +10,35 @@ from PIL import Image
 from .frame import FrameError
 
 
+class FileProblem(Exception):
+    """A problem in one file (``path``, ``key``, message) found by a helper that does not know
+    the frame; the parser turns it into a :class:`FrameError` naming the frame."""
+
+    def __init__(self, path, key, message):
+        super().__init__(message)
+        self.path, self.key = path, key
+
+
+def numeric_array(value, path: Path, key: str, shape: tuple[int, ...]) -> np.ndarray:
+    """``value`` as a finite float64 array of ``shape``, else FileProblem naming file and key."""
+    try:
+        a = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise FileProblem(path, key, f"expected a numeric array of shape {shape}") from None
+    if a.shape != shape:
+        raise FileProblem(path, key, f"expected shape {shape}, got {a.shape}")
+    if not np.isfinite(a).all():
+        raise FileProblem(path, key, "holds NaN or infinite values")
+    return a
+
+
 def checked_array(frame_id: str, path: Path, key: str, value, shape: tuple[int, ...]
                   ) -> np.ndarray:
     """``value`` as a finite float64 array of ``shape``, else FrameError naming file and key."""
     try:
-        a = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise FrameError(frame_id, f"expected a numeric array of shape {shape}", path=path,
-                         key=key) from None
-    if a.shape != shape:
-        raise FrameError(frame_id, f"expected shape {shape}, got {a.shape}", path=path, key=key)
-    if not np.isfinite(a).all():
-        raise FrameError(frame_id, "holds NaN or infinite values", path=path, key=key)
-    return a
+        return numeric_array(value, path, key, shape)
+    except FileProblem as e:
+        raise FrameError(frame_id, str(e), path=path, key=key) from None
 
 
 def read_image(frame_id: str, path: Path, mode: str = "RGB") -> np.ndarray:

@@ -62,6 +62,8 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
+from ._io import FileProblem as _Bad
+from ._io import numeric_array as _arr
 from .frame import DatasetRootError, Frame, FrameError, ManoParams, ObjectPose
 from .registry import DatasetParser, register
 
@@ -72,14 +74,6 @@ _HANDS = ("left", "right")  # index in the [left, right] lists of both files
 _NO_OBJECT = ("palm_print", "hands")  # ContactPose grasps without an object
 _GRASP = re.compile(r"full(\d+)_([a-z]+)")
 _FRAME = re.compile(r"frame(\d+)_(left|right)")
-
-
-class _Bad(Exception):
-    """A problem in one file: (path, key, message), turned into FrameError by the caller."""
-
-    def __init__(self, path, key, message):
-        super().__init__(message)
-        self.path, self.key = path, key
 
 
 def pose_matrix(pose, where: str = "pose") -> np.ndarray:
@@ -192,18 +186,6 @@ def _get(obj, path: Path, prefix: str, *keys):
         except (KeyError, IndexError, TypeError):
             raise _Bad(path, name, "entry is missing") from None
     return cur
-
-
-def _arr(value, path: Path, key: str, shape: tuple[int, ...]) -> np.ndarray:
-    try:
-        a = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise _Bad(path, key, f"expected numbers of shape {shape}") from None
-    if a.shape != shape:
-        raise _Bad(path, key, f"expected shape {shape}, got {a.shape}")
-    if not np.isfinite(a).all():
-        raise _Bad(path, key, "holds NaN or infinite values")
-    return a
 
 
 def _pose(value, path: Path, key: str) -> np.ndarray:

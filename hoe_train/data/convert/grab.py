@@ -53,6 +53,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from ._io import FileProblem as _Bad
 from .frame import DatasetRootError, Frame, FrameError, ManoParams, ObjectPose
 from .obman import load_pickle
 from .registry import DatasetParser, register
@@ -66,12 +67,6 @@ CONTACT_IDS = {"right": (22, *range(41, 56)), "left": (21, *range(26, 41))}
 GRABNET_SPLIT = {"test": ("mug", "wineglass", "camera", "binoculars", "fryingpan", "toothpaste"),
                  "val": ("apple", "toothbrush", "elephant", "hand")}
 _SUBJECT = re.compile(r"s(\d+)")
-
-
-class _Bad(Exception):
-    def __init__(self, path, key, message):
-        super().__init__(message)
-        self.path, self.key = path, key
 
 
 def virtual_camera(centre, *, distance: float = 0.6, view_direction=(0.0, 1.0, 0.0),

@@ -46,6 +46,8 @@ from PIL import Image
 
 from hoe_train.mano.loader import _NUMPY_ALLOWED, _NUMPY_MODULES, UnsafePickleError, _codecs_encode
 
+from ._io import FileProblem as _Bad
+from ._io import numeric_array
 from .frame import DatasetRootError, Frame, FrameError, ObjectPose
 from .registry import DatasetParser, register
 
@@ -89,24 +91,10 @@ def load_pickle(data: bytes, what: str):
     return _SafeUnpickler(io.BytesIO(data), what).load()
 
 
-class _Bad(Exception):
-    def __init__(self, path, key, message):
-        super().__init__(message)
-        self.path, self.key = path, key
-
-
 def _arr(meta: dict, path: Path, key: str, shape: tuple[int, ...]) -> np.ndarray:
     if key not in meta:
         raise _Bad(path, key, "key is missing")
-    try:
-        a = np.asarray(meta[key], dtype=np.float64)
-    except (TypeError, ValueError):
-        raise _Bad(path, key, f"expected a numeric array of shape {shape}") from None
-    if a.shape != shape:
-        raise _Bad(path, key, f"expected shape {shape}, got {a.shape}")
-    if not np.isfinite(a).all():
-        raise _Bad(path, key, "holds NaN or infinite values")
-    return a
+    return numeric_array(meta[key], path, key, shape)
 
 
 def _text(meta: dict, path: Path, key: str) -> str:
