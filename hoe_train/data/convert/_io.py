@@ -2,12 +2,19 @@
 
 from __future__ import annotations
 
+import io
+import pickle
 from pathlib import Path
 
 import numpy as np
 from PIL import Image
 
+from hoe_train.mano.loader import _NUMPY_ALLOWED, _NUMPY_MODULES, UnsafePickleError, _codecs_encode
+
 from .frame import FrameError
+
+# The MANO loader's numpy whitelist plus inert builtin containers: what dataset pickles hold.
+_BUILTINS = {"set": set, "frozenset": frozenset, "slice": slice, "complex": complex}
 
 
 class FileProblem(Exception):
@@ -51,3 +58,32 @@ def read_image(frame_id: str, path: Path, mode: str = "RGB") -> np.ndarray:
             return np.asarray(im.convert(mode), dtype=np.uint8)
     except (OSError, ValueError, SyntaxError) as e:  # PIL's errors for truncated / bad data
         raise FrameError(frame_id, f"cannot decode the image ({e})", path=path) from None
+
+
+class _SafeUnpickler(pickle.Unpickler):
+    """Resolves numpy arrays, dtypes, scalars and inert builtins; refuses every other class."""
+
+    def __init__(self, file, what: str):
+        super().__init__(file, encoding="latin1")
+        self._what = what
+
+    def find_class(self, module: str, name: str):
+        if module in _NUMPY_MODULES:
+            hit = _NUMPY_ALLOWED.get((module.rsplit(".", 1)[-1], name))
+            if hit is not None:
+                return hit
+        elif module in ("__builtin__", "builtins") and name in _BUILTINS:
+            return _BUILTINS[name]
+        elif module == "_codecs" and name == "encode":
+            return _codecs_encode
+        raise UnsafePickleError(f"{self._what}: refusing to load {module}.{name} (only numpy "
+                                "arrays and plain containers may appear in a dataset pickle)")
+
+
+def load_pickle(data: bytes, what: str):
+    """Unpickle ``data`` (latin1 for Python-2 strings) through the whitelist above.
+
+    Raises UnsafePickleError (naming ``what`` and the class) for anything but numpy arrays,
+    dtypes, scalars and builtin containers; other exceptions for corrupt bytes.
+    """
+    return _SafeUnpickler(io.BytesIO(data), what).load()

@@ -54,8 +54,8 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from ._io import FileProblem as _Bad
+from ._io import load_pickle
 from .frame import DatasetRootError, Frame, FrameError, ManoParams, ObjectPose
-from .obman import load_pickle
 from .registry import DatasetParser, register
 
 __all__ = ["GRAB", "CONTACT_IDS", "GRABNET_SPLIT", "read_npz", "virtual_camera"]
@@ -131,7 +131,7 @@ _HEADERS = {(1, 0): np.lib.format.read_array_header_1_0,
 
 def read_npz(path: Path, keys: tuple[str, ...]) -> dict:
     """``{key: z[key].item()}`` of a GRAB ``.npz``, as ``np.load(allow_pickle=True)`` reads it,
-    but object arrays go through :func:`~.obman.load_pickle` (numpy arrays and builtins only:
+    but object arrays go through :func:`~._io.load_pickle` (numpy arrays and builtins only:
     a pickle can run code). Raises ``_Bad`` naming the file and key."""
     try:
         zf = zipfile.ZipFile(path)

@@ -25,14 +25,12 @@ colour-coded with the hand in the blue channel and the object in the green one (
 the hand mask as OpenCV's channel 0, i.e. blue); a channel >= 128 marks the pixel. A seg image of
 another size than the RGB one (v2 stores half resolution) is resized by nearest neighbour.
 
-Pickles run code when loaded, so meta files go through an unpickler that resolves only numpy's
-array reconstruction; anything else is refused as a corrupt frame.
+Pickles run code when loaded, so meta files go through :func:`._io.load_pickle` (the MANO
+loader's numpy whitelist plus plain containers); anything else is refused as a corrupt frame.
 """
 
 from __future__ import annotations
 
-import io
-import pickle
 from pathlib import Path
 
 import numpy as np
@@ -41,56 +39,21 @@ from PIL import Image
 from hoe_train.hand.topology import OPENPOSE_FROM_MANO21
 
 from ._io import checked_array as _checked
+from ._io import load_pickle
 from ._io import read_image as _read_image
 from .frame import DatasetRootError, Frame, FrameError, ManoParams, ObjectPose
 from .registry import DatasetParser, register
-
-try:  # numpy >= 2
-    from numpy._core import multiarray as _multiarray
-    from numpy._core import numeric as _numeric
-except ImportError:  # numpy 1.x
-    from numpy.core import multiarray as _multiarray
-    from numpy.core import numeric as _numeric
 
 __all__ = ["GL_TO_CV", "HO3D"]
 
 GL_TO_CV = np.diag([1.0, -1.0, -1.0])  # OpenGL camera axes -> OpenCV camera axes (a rotation)
 _HAND_TO_CAMERA = np.diag([1.0, -1.0, -1.0, 1.0])
 
-_ALLOWED = {  # (module with numpy._core spelt numpy.core, name) -> object
-    ("numpy.core.multiarray", "_reconstruct"): _multiarray._reconstruct,
-    ("numpy.core.multiarray", "scalar"): _multiarray.scalar,
-    ("numpy.core.numeric", "_frombuffer"): _numeric._frombuffer,
-    ("numpy", "ndarray"): np.ndarray,
-    ("numpy", "dtype"): np.dtype,
-}
-
-
-def _latin1_encode(obj, encoding="utf-8", errors="strict"):
-    """``_codecs.encode`` as protocol-2 pickles of bytes use it; text codecs only."""
-    if encoding.lower().replace("-", "").replace("_", "") not in ("latin1", "iso88591", "utf8"):
-        raise pickle.UnpicklingError(f"_codecs.encode with codec {encoding!r} refused")
-    return obj.encode(encoding, errors)
-
-
-class _MetaUnpickler(pickle.Unpickler):
-    """Resolves numpy's array / dtype / scalar reconstruction and nothing else."""
-
-    def find_class(self, module: str, name: str):
-        if module == "_codecs" and name == "encode":
-            return _latin1_encode
-        hit = _ALLOWED.get((module.replace("numpy._core", "numpy.core"), name))
-        if hit is None:
-            raise pickle.UnpicklingError(f"refusing to load {module}.{name} (only numpy arrays "
-                                         "may appear in an HO3D meta file)")
-        return hit
-
-
 def _load_meta(frame_id: str, path: Path) -> dict:
     if not path.is_file():
         raise FrameError(frame_id, "annotation file is missing", path=path)
     try:
-        data = _MetaUnpickler(io.BytesIO(path.read_bytes()), encoding="latin1").load()
+        data = load_pickle(path.read_bytes(), f"HO3D meta {path.name}")
     except Exception as e:  # truncated / corrupt bytes raise many types
         raise FrameError(frame_id, f"cannot unpickle the annotation ({type(e).__name__}: {e})",
                          path=path) from None

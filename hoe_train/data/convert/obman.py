@@ -36,18 +36,16 @@ which resolves numpy's array / dtype / scalar reconstruction and inert builtins 
 from __future__ import annotations
 
 import functools
-import io
 import os
-import pickle
 from pathlib import Path
 
 import numpy as np
 from PIL import Image
 
-from hoe_train.mano.loader import _NUMPY_ALLOWED, _NUMPY_MODULES, UnsafePickleError, _codecs_encode
+from hoe_train.mano import UnsafePickleError
 
 from ._io import FileProblem as _Bad
-from ._io import numeric_array
+from ._io import load_pickle, numeric_array
 from .frame import DatasetRootError, Frame, FrameError, ObjectPose
 from .registry import DatasetParser, register
 
@@ -59,36 +57,6 @@ _HAND_LABELS = (22, 24)  # right hand (ObMan's _get_segm); left would be 21, 23
 _OBJECT_LABEL = 100
 _SCENE_CHANNEL = 2  # RGB index of blue: OpenCV's channel 0
 _IMAGE_SIZE = (256, 256)
-_BUILTINS = {"set": set, "frozenset": frozenset, "slice": slice, "complex": complex}
-
-
-class _SafeUnpickler(pickle.Unpickler):
-    """Resolves numpy arrays, dtypes, scalars and inert builtins; refuses every other class."""
-
-    def __init__(self, file, what: str):
-        super().__init__(file, encoding="latin1")
-        self._what = what
-
-    def find_class(self, module: str, name: str):
-        if module in _NUMPY_MODULES:
-            hit = _NUMPY_ALLOWED.get((module.rsplit(".", 1)[-1], name))
-            if hit is not None:
-                return hit
-        elif module in ("__builtin__", "builtins") and name in _BUILTINS:
-            return _BUILTINS[name]
-        elif module == "_codecs" and name == "encode":
-            return _codecs_encode
-        raise UnsafePickleError(f"{self._what}: refusing to load {module}.{name} (only numpy "
-                                "arrays and plain containers may appear in a dataset pickle)")
-
-
-def load_pickle(data: bytes, what: str):
-    """Unpickle ``data`` (latin1 for Python-2 strings) through the whitelist above.
-
-    Raises UnsafePickleError (naming ``what`` and the class) for anything but numpy arrays,
-    dtypes, scalars and builtin containers; other exceptions for corrupt bytes.
-    """
-    return _SafeUnpickler(io.BytesIO(data), what).load()
 
 
 def _arr(meta: dict, path: Path, key: str, shape: tuple[int, ...]) -> np.ndarray:
