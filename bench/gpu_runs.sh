@@ -2,7 +2,7 @@
 # Every GPU figure the open issues ask for, in groups that each fit one device call (600 s).
 #
 #   bash bench/gpu_runs.sh [GROUP...]   GROUP: synth physics physics_tests train quality
-#                                       quality_start quality_wait penetration
+#                                       quality_start quality_wait infer cuda_tests penetration
 #                                       (default: synth physics); logs go to $OUT (or ./gpu_logs)
 #
 # Expects the Python packages the GPU machine lacks under /tmp/site (warp-lang, mujoco,
@@ -72,11 +72,17 @@ for g in "${groups[@]}"; do
       if [ -f "$bg/rc" ]; then echo "--- train_synth exit $(cat "$bg/rc")"
       else echo "--- train_synth still running after ${waited}s"; fi
       tail -n 30 "$out/train_synth.log" 2>/dev/null ;;
+    infer)  # issue 8: network images/s (the refine rows on CUDA are refine_bench's)
+      step infer_bench 120 python3 bench/infer.py --device cuda --batches 1 64 --refine-scenes 0 ;;
+    cuda_tests)  # issues 4, 5, 6 in one pytest (shares the machine with quality_start's run)
+      step all_cuda_tests 420 python3 -m pytest -q -m cuda tests/test_render.py \
+        tests/test_synthetic.py tests/test_physics_warp.py tests/test_network.py tests/test_cuda.py \
+        -p no:cacheprovider ;;
     penetration)  # issue 3 follow-up
       step penetration_bench 240 python3 bench/penetration.py --variants tiled atomic
       step penetration_cuda_tests 120 python3 -m pytest -q -m cuda tests/test_penetration.py \
         -p no:cacheprovider ;;
     *) echo "unknown group $g (synth physics physics_tests train quality quality_start"\
-         "quality_wait penetration)"; exit 2 ;;
+         "quality_wait infer cuda_tests penetration)"; exit 2 ;;
   esac
 done
