@@ -8,6 +8,11 @@ One MJCF string drives MuJoCo C and mujoco-warp alike. Layout of the generated m
   vartheta[3:]), each held at its target by a position actuator (PD: kp, kv);
 - the object is a free body after the hand: qpos[n:n + 7] (position, quaternion w x y z),
   qvel[n:n + 6] (linear velocity, world frame; angular velocity, local frame);
+- each hand link has one collision geom, ``<link>_geom``: its ellipsoid, or, for a scene with
+  ``link_vertices`` (the paper's Table 3 ablation "w/o Ellipsoids"), a mesh geom on the asset
+  ``<link>_mesh`` whose vertices are in the link body's frame (MuJoCo collides with its convex
+  hull). The links' inertials are the ellipsoids' in both cases (the palm, a mocap body, gets
+  the inertial MuJoCo infers from its ellipsoid geom, written out for the mesh geom);
 - hand geoms collide with the object only (contype/conaffinity), never with each other;
 - one contact sensor, the net hand-on-object wrench (``reduce="netforce"``), gives per step
   [m, f (3), tau_P (3), P (3)]: the number of contacts, the force and the torque about the
@@ -36,6 +41,7 @@ __all__ = ["scene_mjcf", "Layout", "layout", "world_states", "SENSOR_DIM", "root
 SENSOR_DIM = 10  # found, force (3), torque (3), pos (3)
 _HAND_BITS = dict(contype="0", conaffinity="1")
 _OBJECT_BITS = dict(contype="1", conaffinity="0")
+_MJCF_DENSITY = 1000.0  # kg/m^3: MuJoCo's default geom density (the mocap palm's inertial)
 
 
 class Layout(NamedTuple):
@@ -73,6 +79,15 @@ def root_pose(hand: Scene | HandTree, vartheta: np.ndarray, translation: np.ndar
     return np.asarray(translation, dtype=np.float64), quat_from_matrix(rot.numpy())
 
 
+def _ellipsoid_inertial(radii: np.ndarray, density: float) -> dict[str, str]:
+    """A solid ellipsoid's mass [kg] and principal inertia [kg m^2] as MJCF attributes."""
+    a, b, c = radii
+    mass = density * 4.0 / 3.0 * np.pi * a * b * c
+    return dict(mass=f"{mass:.9g}",
+                diaginertia=_fmt(mass / 5.0 * np.array([b * b + c * c, a * a + c * c,
+                                                        a * a + b * b])))
+
+
 def scene_mjcf(scene: Scene, cfg: PhysicsConfig | None = None) -> str:
     """The MJCF of ``scene`` under ``cfg`` (defaults: :class:`PhysicsConfig`)."""
     cfg = cfg or PhysicsConfig()
@@ -87,6 +102,10 @@ def scene_mjcf(scene: Scene, cfg: PhysicsConfig | None = None) -> str:
     asset = ET.SubElement(root, "asset")
     for i, part in enumerate(scene.obj.parts):
         ET.SubElement(asset, "mesh", name=f"object_part{i}", vertex=_fmt(part))
+    meshes = scene.link_vertices is not None
+    if meshes:
+        for link, verts in zip(scene.tree.links, scene.link_vertices, strict=True):
+            ET.SubElement(asset, "mesh", name=f"{link.name}_mesh", vertex=_fmt(verts))
     world = ET.SubElement(root, "worldbody")
 
     tree = scene.tree
@@ -97,6 +116,9 @@ def scene_mjcf(scene: Scene, cfg: PhysicsConfig | None = None) -> str:
             pos, quat = root_pose(scene, scene.vartheta[None], scene.translation[None])
             body = ET.SubElement(world, "body", name=link.name, mocap="true", pos=_fmt(pos[0]),
                                  quat=_fmt(quat[0]))
+            if meshes:  # what MuJoCo infers from the ellipsoid geom (kinematic: unused)
+                ET.SubElement(body, "inertial", pos=_fmt(link.ellipsoid_offset),
+                              **_ellipsoid_inertial(link.radii, _MJCF_DENSITY))
         else:
             body = ET.SubElement(bodies[link.parent], "body", name=link.name,
                                  pos=_fmt(link.joint_xyz),
@@ -108,9 +130,13 @@ def scene_mjcf(scene: Scene, cfg: PhysicsConfig | None = None) -> str:
                 actuators.append(h)
             ET.SubElement(body, "inertial", pos=_fmt(link.ellipsoid_offset),
                           mass=f"{link.mass:.9g}", diaginertia=_fmt(link.inertia))
-        ET.SubElement(body, "geom", name=f"{link.name}_geom", type="ellipsoid",
-                      size=_fmt(link.radii), pos=_fmt(link.ellipsoid_offset), **contact,
-                      **_HAND_BITS)
+        if meshes:
+            ET.SubElement(body, "geom", name=f"{link.name}_geom", type="mesh",
+                          mesh=f"{link.name}_mesh", **contact, **_HAND_BITS)
+        else:
+            ET.SubElement(body, "geom", name=f"{link.name}_geom", type="ellipsoid",
+                          size=_fmt(link.radii), pos=_fmt(link.ellipsoid_offset), **contact,
+                          **_HAND_BITS)
         bodies[k] = body
 
     obj = scene.obj

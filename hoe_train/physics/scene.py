@@ -5,6 +5,8 @@ its origin at the estimated palm centre; metres, kilograms, radians. The hand is
 16-link tree of :func:`~hoe_train.hand.tree.hand_tree`, its palm a kinematic root placed by the
 root rotation (vartheta[:3], intrinsic XYZ) and a translation t; the object is a free rigid body
 whose collision shape is its mesh's convex hull, a given convex decomposition, or its ellipsoid.
+The hand links collide with their ellipsoids, or (``Scene.link_vertices``, the paper's Table 3
+ablation "w/o Ellipsoids") with the convex hulls of mesh segments: see ``link_meshes.py``.
 
 Nothing here imports an engine: see ``mjcf.py`` for the MuJoCo model and ``backend_*.py`` for
 the simulators.
@@ -21,6 +23,7 @@ import torch
 from ..hand.dof import clamp_vartheta, theta_to_vartheta, vartheta_dim
 from ..hand.model import HandModel
 from ..hand.tree import HandTree, hand_tree
+from .link_meshes import LINK_MODES, check_link_vertices, with_link_meshes
 
 __all__ = ["ObjectBody", "Scene", "object_from_mesh", "object_from_ellipsoid",
            "scene_from_state", "DEFAULT_DENSITY"]
@@ -150,6 +153,15 @@ class Scene:
     tree: the personalised hand; vartheta (3 + dof,) [rad]: the estimated pose (root XYZ Euler,
     then the local hinges of ``tree.dof``); translation (3,) [m]: the estimated root
     translation (zero: the palm at the scene origin); obj: the object.
+
+    link_vertices: the hand links' collision shapes. None (default): each link collides with
+    its ellipsoid. Else 16 (V_i, 3) [m] vertex arrays, MANO link order, each in its link body's
+    frame (:func:`~hoe_train.physics.link_meshes.link_frames`): link i collides with their
+    convex hull instead (paper Table 3, "w/o Ellipsoids"; build them with
+    :func:`~hoe_train.physics.link_meshes.with_link_meshes`). Mass and inertia of the links are
+    their ellipsoids' either way. Being link-local, they move with the links:
+    ``dataclasses.replace(scene, vartheta=...)`` keeps them (as the sampler does); a new
+    ``tree`` needs new ones.
     """
 
     tree: HandTree
@@ -157,20 +169,29 @@ class Scene:
     translation: np.ndarray
     obj: ObjectBody
     name: str = "scene"
+    link_vertices: tuple[np.ndarray, ...] | None = None
 
     def __post_init__(self):
         n = vartheta_dim(self.tree.dof)
         _finite(f"scene {self.name!r} vartheta", self.vartheta, (n,))
         _finite(f"scene {self.name!r} translation", self.translation, (3,))
+        if self.link_vertices is not None:
+            object.__setattr__(self, "link_vertices", check_link_vertices(
+                self.link_vertices, f"scene {self.name!r} link_vertices"))
 
     @property
     def dof(self) -> int:
         return self.tree.dof
 
+    @property
+    def links(self) -> str:
+        """The hand links' collision shapes: "ellipsoid" or "mesh" (see ``link_vertices``)."""
+        return "ellipsoid" if self.link_vertices is None else "mesh"
+
 
 def scene_from_state(beta, theta, phi=None, *, obj: ObjectBody | None = None, mesh=None,
                      mass: float | None = None, friction: float | None = None, dof: int = 20,
-                     name: str = "scene") -> Scene:
+                     name: str = "scene", links: str = "ellipsoid", link_points=None) -> Scene:
     """The scene of one estimated state S(beta, theta, phi) (paper "Scene initialization").
 
     beta (16, 3), theta (16, 3) [rad], phi (9,): one state as in :class:`HandModel`; the palm
@@ -178,8 +199,21 @@ def scene_from_state(beta, theta, phi=None, *, obj: ObjectBody | None = None, me
     else ``mesh`` (a trimesh in the object ellipsoid's local frame, as the object catalogue
     builds them) placed at the pose phi gives, else the ellipsoid phi describes. theta becomes
     the Euler form vartheta of ``dof`` (20: projected onto the anatomical hinges and clipped to
-    their limits). Raises ValueError for NaN or wrongly shaped input.
+    their limits).
+
+    links: the hand's collision shapes, "ellipsoid" (the paper's model) or "mesh" (its Table 3
+    ablation "w/o Ellipsoids": each link collides with the convex hull of its surface segment,
+    see :mod:`~hoe_train.physics.link_meshes`). link_points (only with "mesh"): 16 (V_i, 3)
+    [m] point sets in the scene frame at the scene's initial pose (vartheta, the palm centre at
+    the origin), MANO link order; None: the smoothed ellipsoid-hand mesh at that pose, split by
+    nearest ellipsoid. Raises ValueError for NaN or wrongly shaped input (for link_points,
+    naming the link).
     """
+    if links not in LINK_MODES:
+        raise ValueError(f"scene {name!r}: links must be one of {LINK_MODES}, got {links!r}")
+    if link_points is not None and links != "mesh":
+        raise ValueError(f"scene {name!r}: link_points given but links={links!r}; pass "
+                         "links='mesh' to collide with them")
     b = torch.as_tensor(_finite(f"scene {name!r} beta", beta, (16, 3)))[None]
     th = torch.as_tensor(_finite(f"scene {name!r} theta", theta, (16, 3)))[None]
     vartheta = theta_to_vartheta(th, dof)[0].numpy()
@@ -194,7 +228,8 @@ def scene_from_state(beta, theta, phi=None, *, obj: ObjectBody | None = None, me
         else:
             obj = object_from_ellipsoid(state.radii[0, 0].numpy(), rot, pos, mass=mass,
                                         friction=friction)
-    return Scene(hand_tree(b[0], dof=dof), vartheta, np.zeros(3), obj, name)
+    scene = Scene(hand_tree(b[0], dof=dof), vartheta, np.zeros(3), obj, name)
+    return with_link_meshes(scene, link_points) if links == "mesh" else scene
 
 
 def clamp_pose(vartheta: np.ndarray, dof: int) -> np.ndarray:
