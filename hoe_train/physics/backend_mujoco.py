@@ -1,13 +1,14 @@
 """MuJoCo C backend: many worlds on CPU threads through ``mujoco.rollout``.
 
-Each scene's MJCF (``mjcf.py``) is compiled once; a batch of rollouts may mix scenes of the same
-DoF form (``rollout`` takes a model per world). The paper's reset rule needs a decision after
-every step, which ``mujoco.rollout`` cannot make, so it is applied exactly by re-running: all
-worlds run T steps; a world whose object strayed at step s is restarted from its state after
-step s with the object put back at rest in its start pose, for the remaining steps, and so on
-until no world strays. Only the restarted worlds' remaining steps are simulated again. (The
-restart begins with a cold constraint-solver warm start, which changes results within the
-solver's tolerance only.)
+Each scene's MJCF (``mjcf.py``) is compiled once (cached per Scene object, so scenes with
+different link meshes, ``Scene.link_vertices``, never share a model); a batch of rollouts may
+mix scenes of the same DoF form (``rollout`` takes a model per world). The paper's reset rule
+needs a decision after every step, which ``mujoco.rollout`` cannot make, so it is applied
+exactly by re-running: all worlds run T steps; a world whose object strayed at step s is
+restarted from its state after step s with the object put back at rest in its start pose, for
+the remaining steps, and so on until no world strays. Only the restarted worlds' remaining
+steps are simulated again. (The restart begins with a cold constraint-solver warm start, which
+changes results within the solver's tolerance only.)
 
 ``mujoco`` is imported lazily: the CLI and the converters must not pay for it at start-up.
 """

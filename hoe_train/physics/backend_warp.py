@@ -17,7 +17,9 @@ Scenes that differ only in numbers mujoco-warp can batch per world (the hand's s
 object's mass, pose and friction: body positions, masses and inertias, geom sizes and friction)
 share one Model whose batched fields hold each world's values (``put_model``'s
 ``batch_sizes``), so many scenes x N samples run in one launch; scenes whose meshes differ (one
-object against another) run as separate groups, one launch each.
+object against another, or the mesh-segment hand links of ``Scene.link_vertices``, which follow
+each hand's shape and pose) run as separate groups, one launch each: mesh vertices are not
+batchable, and the group signature hashes them.
 
 Model, Data, the history buffers and the captured graph of the whole T-step loop are cached per
 (group of scenes, worlds per scene, steps), so repeated calls of one shape (the sampler's K
@@ -184,6 +186,21 @@ def _signature(model, mjm) -> str:
     return h.hexdigest()
 
 
+def _pair_contacts(mjm, g1: int, g2: int) -> int:
+    """The most contacts mujoco-warp's narrow phase writes for one geom pair: 4 where its
+    multi-contact clipping applies (box-box, or two flat-faced geoms, box / mesh / cylinder,
+    with multiccd on: e.g. mesh-segment hand links against a mesh object), else 1 (the
+    ellipsoid hand's pairs)."""
+    import mujoco
+
+    t = mujoco.mjtGeom
+    faced = (int(t.mjGEOM_BOX), int(t.mjGEOM_MESH), int(t.mjGEOM_CYLINDER))
+    a, b = int(mjm.geom_type[g1]), int(mjm.geom_type[g2])
+    multiccd = not (int(mjm.opt.disableflags) & int(mujoco.mjtDisableBit.mjDSBL_MULTICCD))
+    box = int(t.mjGEOM_BOX)
+    return 4 if (a == b == box) or (multiccd and a in faced and b in faced) else 1
+
+
 @dataclasses.dataclass
 class _Run:
     """Device state for rollouts of one (scene, nworld, steps): Data, histories, graph."""
@@ -312,12 +329,14 @@ class WarpBackend:
         return group
 
     def _sizes(self, mjm) -> tuple[int, int]:
-        """(nconmax, njmax) per world: every hand-object geom pair in contact, twice over (the
-        pool is shared by all worlds), capped at 4 contacts per hand geom; rows per contact for
-        the model's cone and largest condim, plus one per limited hinge."""
+        """(nconmax, njmax) per world: every hand-object geom pair in contact with its most
+        contacts (:func:`_pair_contacts`), twice over (the pool is shared by all worlds),
+        capped at 4 contacts per hand geom; rows per contact for the model's cone and largest
+        condim, plus one per limited hinge."""
         hand = np.flatnonzero(mjm.geom_conaffinity & ~mjm.geom_contype & 1)
         obj = np.flatnonzero(mjm.geom_contype & ~mjm.geom_conaffinity & 1)
-        contacts = max(8, min(2 * len(hand) * len(obj), 4 * len(hand)))
+        pairs = sum(_pair_contacts(mjm, h, o) for h in hand for o in obj)
+        contacts = max(8, min(2 * pairs, 4 * len(hand)))
         condim = int(mjm.geom_condim.max())
         rows = condim if int(mjm.opt.cone) == 1 else max(1, 2 * (condim - 1))  # 1: elliptic
         nconmax = self._nconmax or contacts
