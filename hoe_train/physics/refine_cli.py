@@ -3,7 +3,8 @@
     hoe-refine INPUT --out RESULTS.json [--backend mujoco|warp] [--device cpu|cuda]
                [--iterations 30] [--samples 300] [--steps 120] [--dof 20|45] [--seed 0]
                [--objective stability|displacement] [--without TERM ...]
-               [--object mesh|ellipsoid] [--batch-scenes 64] [--limit N] [--threads T]
+               [--object mesh|ellipsoid] [--links ellipsoid|mesh] [--batch-scenes 64]
+               [--limit N] [--threads T]
 
 INPUT is a JSON file of states or a canonical-format dataset folder (see ``refine_io.py``).
 The output JSON holds, per scene, the refined pose (vartheta, root translation, theta), the cost
@@ -11,6 +12,10 @@ and each of its terms before and after, the per-iteration history, the contact p
 of the refined state, and the run's settings. Scenes are refined in batches of
 ``--batch-scenes`` (all their samples in one backend launch). The file is written atomically at
 the end; an interrupted run writes nothing.
+
+``--links mesh`` is the paper's Table 3 ablation "w/o Ellipsoids": the hand links collide with
+the convex hulls of mesh segments (a JSON scene's ``link_points``, else the smoothed
+ellipsoid-hand mesh split by link, see ``link_meshes.py``) instead of their ellipsoids.
 """
 
 from __future__ import annotations
@@ -44,6 +49,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help=f"cost terms to switch off (ablations): {', '.join(_TERMS)}")
     ap.add_argument("--object", choices=("mesh", "ellipsoid"), default="mesh", dest="object_mode",
                     help="collide with the object's mesh (convex hull) or its ellipsoid")
+    ap.add_argument("--links", choices=("ellipsoid", "mesh"), default="ellipsoid",
+                    help="hand links collide with their ellipsoids, or with the convex hulls "
+                         "of mesh segments (the paper's 'w/o Ellipsoids' ablation)")
     ap.add_argument("--batch-scenes", type=int, default=64)
     ap.add_argument("--limit", type=int, default=None, help="refine the first N scenes only")
     return ap
@@ -79,7 +87,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.batch_scenes < 1:
             raise ValueError(f"--batch-scenes must be >= 1, got {args.batch_scenes}")
         scenes, skipped = load_scenes(args.input, dof=args.dof, object_mode=args.object_mode,
-                                      limit=args.limit)
+                                      limit=args.limit, links=args.links)
     except (InputError, ValueError) as exc:
         print(f"hoe-refine: {exc}", file=sys.stderr)
         return 2
@@ -119,6 +127,7 @@ def main(argv: list[str] | None = None) -> int:
             object_quaternion_wxyz=res.object_quat, contacts=contacts))
     payload = dict(
         format="hoe_train.refine/1", input=str(args.input), backend=backend.name,
+        links=args.links,
         seconds=elapsed, sampler=dataclasses.asdict(sampler_cfg),
         cost=dataclasses.asdict(cost_cfg), physics=dataclasses.asdict(physics),
         frame="scene frame: camera axes (+y down), palm centre at the origin, metres, radians",

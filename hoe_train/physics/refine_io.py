@@ -7,11 +7,19 @@ JSON input: a list of scenes, or ``{"scenes": [...]}``; each scene is an object 
 - ``object`` (optional): ``mesh`` ("catalogue:ID" for the built-in objects, or a mesh file
   trimesh reads; absent: the ellipsoid phi describes), ``mass`` [kg], ``friction``, and
   ``rotation`` (3 x 3) and ``position`` (3,) [m] of the mesh's frame in the scene frame (absent:
-  the object ellipsoid's pose from phi).
+  the object ellipsoid's pose from phi);
+- ``link_points`` (optional, read with ``links="mesh"`` only): 16 point lists (V_i x 3) [m],
+  MANO link order, the hand-surface segment of each link in the scene frame at the state's
+  pose (e.g. a MANO mesh split by skinning weights); absent: the default segments of
+  :mod:`~hoe_train.physics.link_meshes`.
 
 Canonical-format input: a dataset folder (``index.json``); every sample with hand ellipsoids
 and an object pose becomes a scene, its object the catalogue mesh at ``object_rotation`` and
 ``object_centre_3d`` (relative to ``palm_centre``); other samples are skipped and reported.
+
+``links``: the hand's collision shapes, "ellipsoid" or "mesh" (paper Table 3 "w/o Ellipsoids":
+each link collides with the convex hull of its surface segment; canonical-format scenes always
+take the default segments, the smoothed ellipsoid-hand mesh split by nearest ellipsoid).
 """
 
 from __future__ import annotations
@@ -23,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .link_meshes import LINK_MODES
 from .scene import Scene, object_from_mesh, scene_from_state
 
 __all__ = ["load_scenes", "write_results", "InputError"]
@@ -66,7 +75,18 @@ def _array(entry: dict, key: str, shape, where: str) -> np.ndarray:
     return arr
 
 
-def _scene_from_json(entry, where: str, dof: int, object_mode: str) -> Scene:
+def _link_points(entry: dict, links: str, where: str):
+    """The scene's ``link_points`` for ``links="mesh"`` (None: the default segments)."""
+    if links != "mesh" or entry.get("link_points") is None:
+        return None
+    pts = entry["link_points"]
+    if not isinstance(pts, list):
+        raise InputError(f"{where}: 'link_points' must be a list of 16 point lists (V_i x 3), "
+                         f"got {type(pts).__name__}")
+    return pts  # checked, per link, by scene_from_state
+
+
+def _scene_from_json(entry, where: str, dof: int, object_mode: str, links: str) -> Scene:
     if not isinstance(entry, dict):
         raise InputError(f"{where}: a scene must be a JSON object, got {type(entry).__name__}")
     name = str(entry.get("name", where.rsplit(" ", 1)[-1]))
@@ -79,6 +99,7 @@ def _scene_from_json(entry, where: str, dof: int, object_mode: str) -> Scene:
     friction = obj_entry.get("friction")
     has_pose = "rotation" in obj_entry or "position" in obj_entry
     phi = _array(entry, "phi", (9,), where) if ("phi" in entry or not has_pose) else None
+    hand = dict(dof=dof, name=name, links=links, link_points=_link_points(entry, links, where))
     try:
         if "mesh" in obj_entry and object_mode == "mesh":
             mesh = _mesh(str(obj_entry["mesh"]), where)
@@ -86,18 +107,18 @@ def _scene_from_json(entry, where: str, dof: int, object_mode: str) -> Scene:
                 obj = object_from_mesh(mesh, _array(obj_entry, "rotation", (3, 3), where),
                                        _array(obj_entry, "position", (3,), where), mass=mass,
                                        friction=friction, name=name)
-                return scene_from_state(beta, theta, phi, obj=obj, dof=dof, name=name)
+                return scene_from_state(beta, theta, phi, obj=obj, **hand)
             return scene_from_state(beta, theta, phi, mesh=mesh, mass=mass, friction=friction,
-                                    dof=dof, name=name)
-        return scene_from_state(beta, theta, phi, mass=mass, friction=friction, dof=dof,
-                                name=name)
+                                    **hand)
+        return scene_from_state(beta, theta, phi, mass=mass, friction=friction, **hand)
     except InputError:
         raise
     except ValueError as exc:
         raise InputError(f"{where}: {exc}") from exc
 
 
-def _load_json(path: Path, dof: int, object_mode: str) -> tuple[list[Scene], list[str]]:
+def _load_json(path: Path, dof: int, object_mode: str, links: str
+               ) -> tuple[list[Scene], list[str]]:
     try:
         data = json.loads(path.read_text())
     except json.JSONDecodeError as exc:
@@ -105,11 +126,11 @@ def _load_json(path: Path, dof: int, object_mode: str) -> tuple[list[Scene], lis
     entries = data.get("scenes") if isinstance(data, dict) else data
     if not isinstance(entries, list) or not entries:
         raise InputError(f"{path}: expected a non-empty list of scenes or {{\"scenes\": [...]}}")
-    return [_scene_from_json(e, f"{path} scene {i}", dof, object_mode)
+    return [_scene_from_json(e, f"{path} scene {i}", dof, object_mode, links)
             for i, e in enumerate(entries)], []
 
 
-def _load_canonical(path: Path, dof: int, object_mode: str, limit: int | None
+def _load_canonical(path: Path, dof: int, object_mode: str, limit: int | None, links: str
                     ) -> tuple[list[Scene], list[str]]:
     from ..data.schema import FLAGS
     from ..data.shards import CanonicalDataset
@@ -137,10 +158,11 @@ def _load_canonical(path: Path, dof: int, object_mode: str, limit: int | None
                                            np.float64), mass=mass, friction=friction,
                                        name=s["object_id"] or sid)
                 scenes.append(scene_from_state(s["beta"], s["theta"], s["phi"], obj=obj,
-                                               dof=dof, name=sid))
+                                               dof=dof, name=sid, links=links))
             else:
                 scenes.append(scene_from_state(s["beta"], s["theta"], s["phi"], mass=mass,
-                                               friction=friction, dof=dof, name=sid))
+                                               friction=friction, dof=dof, name=sid,
+                                               links=links))
         except InputError as exc:
             skipped.append(f"{sid}: {exc}")
         except ValueError as exc:
@@ -148,22 +170,25 @@ def _load_canonical(path: Path, dof: int, object_mode: str, limit: int | None
     return scenes, skipped
 
 
-def load_scenes(path, *, dof: int = 20, object_mode: str = "mesh", limit: int | None = None
-                ) -> tuple[list[Scene], list[str]]:
+def load_scenes(path, *, dof: int = 20, object_mode: str = "mesh", limit: int | None = None,
+                links: str = "ellipsoid") -> tuple[list[Scene], list[str]]:
     """Scenes from a JSON file or a canonical-format folder; returns (scenes, skipped), the
     latter one line per skipped sample with the reason. ``object_mode`` "mesh" or "ellipsoid"
-    (collide with the object's ellipsoid even where a mesh is known)."""
+    (collide with the object's ellipsoid even where a mesh is known). ``links`` "ellipsoid"
+    or "mesh": the hand links' collision shapes (see the module docstring)."""
     if object_mode not in ("mesh", "ellipsoid"):
         raise InputError(f"object_mode must be 'mesh' or 'ellipsoid', got {object_mode!r}")
+    if links not in LINK_MODES:
+        raise InputError(f"links must be one of {LINK_MODES}, got {links!r}")
     path = Path(path)
     if path.is_dir():
         if not (path / "index.json").is_file():
             raise InputError(f"{path}: a folder input must be a canonical-format dataset (no "
                              "index.json found)")
-        return _load_canonical(path, dof, object_mode, limit)
+        return _load_canonical(path, dof, object_mode, limit, links)
     if not path.is_file():
         raise InputError(f"{path}: no such file or folder")
-    scenes, skipped = _load_json(path, dof, object_mode)
+    scenes, skipped = _load_json(path, dof, object_mode, links)
     return (scenes[:limit] if limit is not None else scenes), skipped
 
 
