@@ -15,11 +15,15 @@ Where the segments come from:
 - by default (:func:`default_link_points`): the ellipsoid hand's own surface mesh
   :func:`hoe_train.hand.mesh.hand_mesh` with ``smooth=True`` (the union of the 16 link
   ellipsoids plus the convex hulls of consecutive finger segments: the mesh the intersection
-  metrics use), posed at the scene's initial pose, each vertex x assigned to the link k of
-  smallest scaled ellipsoid distance ``||R_k^T (x - c_k) / r_k||`` (1 on ellipsoid k's surface,
-  below 1 inside it; :func:`assign_to_links`). A vertex of the union lies on the ellipsoid that
-  contributes it, so it goes to that link; the crease-filling hull vertices go to the nearer of
-  the two segments they join.
+  metrics use), posed at the scene's initial pose and subdivided to edges of at most 2 mm, each
+  vertex x assigned to the link k of smallest scaled ellipsoid distance
+  ``||R_k^T (x - c_k) / r_k||`` (1 on ellipsoid k's surface, below 1 inside it;
+  :func:`assign_to_links`). A vertex of the union lies on the ellipsoid that contributes it, so
+  it goes to that link; the crease fill between two finger segments is split between them at
+  about its middle. The corners of every face that touches a segment join it (neighbouring
+  hulls overlap by one strip of faces instead of leaving a gap), and each segment is reduced to
+  its convex-hull vertices. These hulls are fatter than the ellipsoids near the finger joints
+  (1.3 to 2 times a finger ellipsoid's volume): the crease fill is part of the smoothed mesh.
 
 Degenerate segments: a link needs at least 4 points that span a volume (RMS spread along their
 thinnest principal axis at least ``MIN_THICKNESS``), or MuJoCo cannot build a hull. Given
