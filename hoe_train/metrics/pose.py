@@ -132,15 +132,17 @@ def mask_iou(pred, gt, *, valid=None) -> np.ndarray:
 
 
 def state_masks(state, K, height: int = 256, width: int = 256, *, hand: str = "mesh",
-                segments: int = 32) -> tuple[np.ndarray, np.ndarray]:
+                segments: int = 32, object_meshes=None) -> tuple[np.ndarray, np.ndarray]:
     """Visible (hand_mask, object_mask) (B, H, W) bool of ellipsoid states seen by a pinhole.
 
     state: an :class:`~hoe_train.hand.model.EllipsoidState` (centres (B, 17, 3) [m], 0 the
     object, 1..16 the hand) in the OpenCV camera frame (a network state is palm-centred: pose
     it with ``translation = palm_centre``). K (B, 3, 3) or (3, 3) intrinsics [px]. ``hand``:
     "mesh" (the paper's smoothed hull mesh of ``segments`` segments, see the module docstring)
-    or "ellipsoids" (the exact union). The object is its ellipsoid. Each pixel belongs to what
-    its ray hits first. Uses the Warp ray caster of :mod:`hoe_train.render` (CPU or CUDA, where
+    or "ellipsoids" (the exact union). The object is its ellipsoid, or with ``object_meshes``
+    (a list of B ``trimesh.Trimesh`` in the camera frame [m], or None per sample) that mesh: the
+    paper's object mIoU poses the object's reference mesh by the estimate. Each pixel belongs to
+    what its ray hits first. Uses the Warp ray caster of :mod:`hoe_train.render` (CPU or CUDA, where
     the state lives).
     """
     from ..hand.mesh import hand_mesh
@@ -152,16 +154,41 @@ def state_masks(state, K, height: int = 256, width: int = 256, *, hand: str = "m
     if c.dim() != 3 or c.shape[1] != 17:
         raise ValueError(f"state.centres must be (B, 17, 3), got {tuple(c.shape)}")
     K = torch.as_tensor(K).to(c.device, torch.float32)
+    n_ell = c.shape[1]
+    meshes = None if hand == "ellipsoids" else \
+        [hand_mesh(state, b, smooth=True, segments=segments) for b in range(len(c))]
+    if object_meshes is None:
+        if hand == "ellipsoids":
+            out = render(c, r, rot, K, height, width)
+            masks = visible_masks(out.ids, range(1, 17), (0,))
+        else:
+            keep = torch.zeros(c.shape[:2], dtype=torch.bool, device=c.device)
+            keep[:, 0] = True  # the object ellipsoid; the hand is the image's mesh (id 17)
+            out = render(c, r, rot, K, height, width, meshes=meshes, ellipsoid_mask=keep)
+            masks = visible_masks(out.ids, (n_ell,), (0,))
+        return tuple(m.cpu().numpy() for m in masks)
+    if len(object_meshes) != len(c):
+        raise ValueError(f"object_meshes must hold B = {len(c)} meshes or None, got "
+                         f"{len(object_meshes)}")
+    # The renderer takes one mesh per image, so the hand (without the object) and the object
+    # (its mesh, or its ellipsoid where it has none) are cast apart and merged by depth.
+    hand_keep = torch.ones(c.shape[:2], dtype=torch.bool, device=c.device)
+    hand_keep[:, 0] = False
     if hand == "ellipsoids":
-        out = render(c, r, rot, K, height, width)
-        masks = visible_masks(out.ids, range(1, 17), (0,))
+        h = render(c, r, rot, K, height, width, ellipsoid_mask=hand_keep)
+        hand_hit = h.ids >= 1
     else:
-        keep = torch.zeros(c.shape[:2], dtype=torch.bool, device=c.device)
-        keep[:, 0] = True  # the object ellipsoid; the hand is the image's mesh (id 17)
-        meshes = [hand_mesh(state, b, smooth=True, segments=segments) for b in range(len(c))]
-        out = render(c, r, rot, K, height, width, meshes=meshes, ellipsoid_mask=keep)
-        masks = visible_masks(out.ids, (17,), (0,))
-    return tuple(m.cpu().numpy() for m in masks)
+        h = render(c, r, rot, K, height, width, meshes=meshes,
+                   ellipsoid_mask=torch.zeros_like(hand_keep))
+        hand_hit = h.ids == n_ell
+    obj_keep = torch.zeros_like(hand_keep)
+    obj_keep[:, 0] = torch.as_tensor([m is None for m in object_meshes], device=c.device)
+    o = render(c, r, rot, K, height, width, meshes=list(object_meshes), ellipsoid_mask=obj_keep)
+    obj_hit = o.ids >= 0
+    dh = h.depth.masked_fill(~hand_hit, float("inf"))
+    do = o.depth.masked_fill(~obj_hit, float("inf"))
+    hand_mask, obj_mask = hand_hit & (dh < do), obj_hit & (do <= dh)
+    return hand_mask.cpu().numpy(), obj_mask.cpu().numpy()
 
 
 def _ellipsoid(x, name: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

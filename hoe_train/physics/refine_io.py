@@ -34,14 +34,16 @@ import numpy as np
 from .link_meshes import LINK_MODES
 from .scene import Scene, object_from_mesh, scene_from_state
 
-__all__ = ["load_scenes", "write_results", "InputError"]
+__all__ = ["load_scenes", "load_object_mesh", "write_results", "InputError"]
 
 
 class InputError(ValueError):
     """Bad ``hoe-refine`` input; the message names the file, the scene and the key."""
 
 
-def _mesh(ref: str, where: str):
+def load_object_mesh(ref: str, where: str):
+    """The trimesh an object reference names: ``catalogue:ID`` (the built-in objects) or a mesh
+    file trimesh reads; raises InputError naming ``where`` and the reference."""
     import trimesh
 
     if ref.startswith("catalogue:"):
@@ -102,7 +104,7 @@ def _scene_from_json(entry, where: str, dof: int, object_mode: str, links: str) 
     hand = dict(dof=dof, name=name, links=links, link_points=_link_points(entry, links, where))
     try:
         if "mesh" in obj_entry and object_mode == "mesh":
-            mesh = _mesh(str(obj_entry["mesh"]), where)
+            mesh = load_object_mesh(str(obj_entry["mesh"]), where)
             if has_pose:
                 obj = object_from_mesh(mesh, _array(obj_entry, "rotation", (3, 3), where),
                                        _array(obj_entry, "position", (3,), where), mass=mass,
@@ -152,7 +154,7 @@ def _load_canonical(path: Path, dof: int, object_mode: str, limit: int | None, l
         where = f"{path} sample {sid!r}"
         try:
             if object_mode == "mesh" and s["object_mesh"]:
-                obj = object_from_mesh(_mesh(s["object_mesh"], where),
+                obj = object_from_mesh(load_object_mesh(s["object_mesh"], where),
                                        s["object_rotation"].astype(np.float64),
                                        (s["object_centre_3d"] - s["palm_centre"]).astype(
                                            np.float64), mass=mass, friction=friction,

@@ -1,0 +1,16 @@
+# The stability-driven sampler (paper Sec. 3.2) at the paper's settings: K = 30 iterations of
+# N = 300 samples, T = 120 steps, 20 hinge DoFs. backend: mujoco (MuJoCo C on CPU threads) or
+# warp (mujoco-warp; device cuda or cpu).
+iterations: 30
+samples: 300
+steps: 120
+dof: 20
+seed: 0
+objective: stability   # or displacement
+without: []            # cost terms switched off
+links: ellipsoid       # or mesh (hand links as mesh segments)
+object: mesh           # the reference mesh, or ellipsoid
+backend: mujoco
+device: null
+threads: null
+batch_scenes: 64

@@ -1,0 +1,327 @@
+"""``python eval.py``: the paper's Tables 1-3 for a trained network (config ``conf/eval.yaml``).
+
+For each dataset (a canonical-format folder, or ``builtin``: a held-out synthetic set generated
+with its own seed) the first ``limit`` samples are evaluated:
+
+- Table 1: the network's estimates (Ours†) and the same refined by the sampler (Ours), against
+  the annotations (:func:`~hoe_train.evaluation.estimates.state_metrics`) and for contact
+  quality (:func:`~hoe_train.evaluation.simulate.contact_metrics`).
+- Table 2: the annotated states (GT.) and the same refined (Ours‡), contact quality only.
+- Table 3 (on ``table3_dataset``): one row per entry of ``ablations.rows``; each entry of
+  ``ablations.defs`` names the paper's label, the ``refine`` fields it changes and, for the
+  training ablations, the ``train`` override its network was trained with. Those networks are
+  ``runs.<name>`` (a checkpoint, or null: the newest stage-2 run whose saved configuration has
+  that override); the run's ``config.yaml`` is checked against the override, so a row cannot
+  silently come from the wrong network.
+
+Outputs under ``out``: ``table{1,2,3}.md`` and ``.csv``, ``per_sample.npz`` (every metric per
+sample, keyed ``<table>/<dataset>/<column>/<metric>``), histograms of the per-sample metrics
+and the before/after refinement scatter (PNG), and ``summary.json``; each file is written
+atomically, the tables last, so a failed run leaves no table that looks complete.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+__all__ = ["main", "EvalError", "find_run", "override_matches"]
+
+
+class EvalError(ValueError):
+    """A configuration value or input that cannot work; the message names the key or file."""
+
+
+def _log(msg: str) -> None:
+    print(f"eval.py: {msg}", file=sys.stderr, flush=True)
+
+
+# -- checkpoints and the runs of the training ablations --------------------------------------
+
+def _parse_override(text: str) -> tuple[str, object]:
+    if "=" not in text:
+        raise EvalError(f"ablation train override {text!r}: expected KEY=VALUE")
+    key, value = text.split("=", 1)
+    return key.strip(), yaml.safe_load(value)
+
+
+def _select(cfg: dict, key: str):
+    node = cfg
+    for part in key.split("."):
+        if not isinstance(node, dict) or part not in node:
+            return KeyError
+        node = node[part]
+    return node
+
+
+def _run_config(ckpt: Path) -> dict | None:
+    """The resolved training configuration saved beside a checkpoint (``<run>/config.yaml``)."""
+    path = ckpt.parent.parent / "config.yaml"
+    if not path.is_file():
+        return None
+    return yaml.safe_load(path.read_text())
+
+
+def override_matches(cfg: dict, overrides: list[str]) -> bool:
+    """Whether a saved training configuration carries every ``KEY=VALUE`` of ``overrides``."""
+    for text in overrides:
+        key, value = _parse_override(text)
+        got = _select(cfg, key)
+        if got is KeyError or got != value:
+            return False
+    return True
+
+
+def find_run(output_dir, overrides: list[str], exclude: list[list[str]] = ()) -> Path | None:
+    """The newest stage-2 ``last.ckpt`` under ``output_dir/train/s2`` whose run configuration
+    has every override (and none of the ``exclude`` sets completely)."""
+    runs = sorted(Path(output_dir).glob("train/s2/*/checkpoints/last.ckpt"),
+                  key=lambda p: p.stat().st_mtime, reverse=True)
+    for ckpt in runs:
+        cfg = _run_config(ckpt)
+        if cfg is None:
+            continue
+        if override_matches(cfg, overrides) and not any(
+                ex and override_matches(cfg, ex) for ex in exclude):
+            return ckpt
+    return None
+
+
+def _checkpoint_of(value, key: str, output_dir, overrides: list[str], exclude) -> Path:
+    if value in (None, "latest"):
+        found = find_run(output_dir, overrides, exclude)
+        if found is None:
+            need = " ".join(overrides) or "the default settings"
+            raise EvalError(f"{key}={value}: no stage-2 run with {need} under "
+                            f"{Path(output_dir) / 'train' / 's2'}; train one with `python "
+                            f"train.py stage=2 {' '.join(overrides)}` or give {key}=PATH")
+        return found
+    path = Path(str(value))
+    if not path.exists():
+        raise EvalError(f"{key}={value!r}: no such checkpoint file or bundle folder")
+    if overrides:
+        cfg = _run_config(path) if path.is_file() else None
+        if cfg is None:
+            raise EvalError(f"{key}={value!r}: no training config.yaml beside the checkpoint, "
+                            f"so it cannot be checked to be trained with {overrides}")
+        if not override_matches(cfg, overrides):
+            raise EvalError(f"{key}={value!r}: its run was not trained with {overrides} "
+                            f"(see {path.parent.parent / 'config.yaml'})")
+    return path
+
+
+def _predictor(path: Path, device: str, workdir: Path):
+    from ..export import load_bundle, write_bundle
+
+    if path.is_dir():
+        return load_bundle(path, device=device)
+    bundle = workdir / f"bundle_{path.parent.parent.name}_{path.stem}"
+    write_bundle(path, bundle, force=True)
+    return load_bundle(bundle, device=device)
+
+
+# -- datasets ---------------------------------------------------------------------------------
+
+def _dataset(name: str, value, cfg) -> object:
+    from ..data.shards import CanonicalDataset, DatasetError
+
+    if value == "builtin":
+        from ..data.default import ensure_synthetic
+
+        s = cfg.synthetic
+        root = ensure_synthetic(s.cache_dir, int(s.n), int(s.seed), hand_only=0.0,
+                                object_only=0.0, device=str(s.device))
+    else:
+        root = Path(str(value))
+    try:
+        return CanonicalDataset(root)
+    except (DatasetError, OSError, ValueError) as exc:
+        raise EvalError(f"datasets.{name}={str(root)!r}: not a canonical-format dataset "
+                        f"({exc})") from exc
+
+
+# -- one evaluation ---------------------------------------------------------------------------
+
+def _settings(base: dict, change: dict):
+    from .simulate import RefineSettings
+
+    try:
+        return RefineSettings.from_mapping({**base, **change})
+    except (TypeError, ValueError) as exc:
+        raise EvalError(str(exc)) from exc
+
+
+def _metrics(est, samples, gt, settings, *, state: bool, segments: int, backend) -> dict:
+    from .estimates import state_metrics
+    from .simulate import contact_metrics, scenes_of
+
+    # The metric scenes use the paper's hand (ellipsoid links) in the estimate's DoF form.
+    metric = _settings(settings.__dict__, {"links": "ellipsoid", "dof": est.dof})
+    scenes, _ = scenes_of(est, samples, metric, gt=gt, is_gt=est is gt)
+    out = contact_metrics(est, samples, scenes, gt=gt, is_gt=est is gt, backend=backend,
+                          segments=segments)
+    if state:
+        out |= state_metrics(est, samples, gt, segments=segments)
+    if est.cost_after is not None:
+        out["sampler_cost_before"], out["sampler_cost_after"] = est.cost_before, est.cost_after
+    return out
+
+
+def _refined(est, samples, gt, settings, joint_regressor, label: str):
+    from .estimates import refine_estimates
+    from .simulate import scenes_of
+
+    scenes, skipped = scenes_of(est, samples, settings, gt=gt, is_gt=est is gt)
+    n = sum(s is not None for s in scenes)
+    _log(f"{label}: refining {n} scenes (K={settings.iterations}, N={settings.samples}, "
+         f"T={settings.steps}, {settings.backend}); {len(skipped)} left out")
+    if n == 0:
+        raise EvalError(f"{label}: no sample can be refined ({'; '.join(skipped[:3])})")
+    return refine_estimates(est, scenes, settings, joint_regressor=joint_regressor)
+
+
+def evaluate(cfg, out: Path) -> dict:
+    """Run the configured evaluation; returns the summary dict written to summary.json."""
+    from ..physics.backend_mujoco import MujocoBackend
+    from ..physics.config import PhysicsConfig
+    from . import plots
+    from .estimates import gt_estimates, load_samples, network_estimates
+    from .tables import plot_values, table1, table2, table3
+
+    tables = sorted({int(t) for t in cfg.tables})
+    if not tables or any(t not in (1, 2, 3) for t in tables):
+        raise EvalError(f"tables={list(cfg.tables)}: expected some of [1, 2, 3]")
+    if not cfg.datasets:
+        raise EvalError("datasets: give at least one (name: folder, or name: builtin)")
+    import torch
+
+    device = ("cuda" if torch.cuda.is_available() else "cpu") if cfg.device == "auto" \
+        else str(cfg.device)
+    base = dict(cfg.refine)
+    defs = {k: dict(v) for k, v in cfg.ablations.defs.items()}
+    rows = list(cfg.ablations.rows)
+    unknown = [r for r in rows if r not in defs]
+    if unknown:
+        raise EvalError(f"ablations.rows: unknown {unknown}; defined: {sorted(defs)}")
+    train_sets = [list(d.get("train") or []) for d in defs.values() if d.get("train")]
+    out.mkdir(parents=True, exist_ok=True)
+    work = out / ".work"
+    main_ckpt = _checkpoint_of(cfg.checkpoint, "checkpoint", cfg.paths.output_dir, [],
+                               train_sets)
+    _log(f"network: {main_ckpt}")
+    predictor = _predictor(main_ckpt, device, work)
+    backend = MujocoBackend(PhysicsConfig(), threads=base.get("threads"))
+    full = _settings(base, {})
+    seg = int(cfg.segments)
+
+    data = {name: load_samples(_dataset(name, value, cfg), cfg.limit)
+            for name, value in cfg.datasets.items()}
+    per: dict[str, dict] = {}
+    t1, t2 = {}, {}
+    for name, samples in data.items():
+        if not samples:
+            raise EvalError(f"datasets.{name}: no samples")
+        gt = gt_estimates(samples)
+        if 1 in tables or 3 in tables:
+            net = network_estimates(predictor, samples, batch_size=int(cfg.batch_size))
+            _log(f"{name}: {int(net.ok.sum())}/{len(net)} network estimates placed")
+        if 1 in tables:
+            ref = _refined(net, samples, gt, full, predictor.joint_regressor,
+                           f"table 1 {name}")
+            t1[name] = {"network": _metrics(net, samples, gt, full, state=True,
+                                            segments=seg, backend=backend),
+                        "full": _metrics(ref, samples, gt, full, state=True, segments=seg,
+                                         backend=backend)}
+        if 2 in tables:
+            gref = _refined(gt, samples, gt, full, None, f"table 2 {name}")
+            gref_metrics = _metrics(gref, samples, gt, full, state=False, segments=seg,
+                                    backend=backend)
+            t2[name] = {"gt": _metrics(gt, samples, gt, full, state=False, segments=seg,
+                                       backend=backend), "refined": gref_metrics}
+        per[name] = {"samples": len(samples), "gt_ok": int(gt.ok.sum())}
+
+    t3_rows = []
+    if 3 in tables:
+        ds = cfg.table3_dataset or next(iter(data))
+        if ds not in data:
+            raise EvalError(f"table3_dataset={ds!r}: not one of datasets {list(data)}")
+        samples, gt = data[ds], gt_estimates(data[ds])
+        nets = {}
+        for key in rows:
+            d = defs[key]
+            overrides = list(d.get("train") or [])
+            if overrides:
+                ck = _checkpoint_of(cfg.runs.get(key), f"runs.{key}", cfg.paths.output_dir,
+                                    overrides, [])
+                p = _predictor(ck, device, work)
+            else:
+                ck, p = main_ckpt, predictor
+            if str(ck) not in nets:
+                nets[str(ck)] = network_estimates(p, samples, batch_size=int(cfg.batch_size))
+            settings = _settings(base, dict(d.get("refine") or {}))
+            est = _refined(nets[str(ck)], samples, gt, settings, p.joint_regressor,
+                           f"table 3 {key}")
+            m = _metrics(est, samples, gt, full, state=False, segments=seg, backend=backend)
+            how = (f"train.py stage=2 {' '.join(overrides)}; eval.py runs.{key}=CKPT"
+                   if overrides else d.get("override") or "")
+            t3_rows.append((key, str(d["label"]), how, m))
+
+    arrays = {}
+    for tname, tab in (("table1", t1), ("table2", t2)):
+        for ds, cols in tab.items():
+            for col, m in cols.items():
+                arrays |= {f"{tname}/{ds}/{col}/{k}": np.asarray(v) for k, v in m.items()}
+    for key, _, _, m in t3_rows:
+        arrays |= {f"table3/{key}/{k}": np.asarray(v) for k, v in m.items()}
+    _save_npz(out / "per_sample.npz", arrays)
+    for ds, cols in t1.items():
+        plots.plot_histograms(plot_values(cols["full"]), out / f"histograms_{ds}.png")
+        c = cols["full"]
+        if "sampler_cost_after" in c:
+            plots.plot_refinement(c["sampler_cost_before"], c["sampler_cost_after"],
+                                  out / f"refinement_{ds}.png")
+    written = []
+    if t1:
+        written += table1(t1).write(out)
+    if t2:
+        written += table2(t2).write(out)
+    if t3_rows:
+        written += table3(t3_rows, cfg.table3_dataset or next(iter(data))).write(out)
+    summary = {"checkpoint": str(main_ckpt), "device": device, "datasets": per,
+               "refine": base, "tables": [str(p) for p in written]}
+    from .sim2real import _write_atomic
+
+    _write_atomic(out / "summary.json", json.dumps(summary, indent=2, default=str))
+    return summary
+
+
+def _save_npz(path: Path, arrays: dict) -> None:
+    import os
+    import tempfile
+
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    try:
+        with open(tmp, "wb") as f:
+            np.savez(f, **arrays)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def main(cfg, out: Path) -> int:
+    try:
+        summary = evaluate(cfg, Path(out))
+    except EvalError as exc:
+        _log(str(exc))
+        return 2
+    for p in summary["tables"]:
+        if p.endswith(".md"):
+            print(Path(p).read_text())
+    _log(f"wrote {', '.join(summary['tables'])}")
+    return 0

@@ -1,0 +1,184 @@
+"""The paper's tables from per-sample metrics, written as Markdown and CSV.
+
+- Table 1 (state estimation, paper Table 1): per dataset the network alone ("Ours†") and the
+  full pipeline ("Ours", network + stability-driven refinement); rows mIoU_H, MPJPE_H (absolute
+  and root-relative), mIoU_O, MPVPE_O, Max Pene., Inter. (exact and Hasson's voxels).
+- Table 2 (contact quality, paper Table 2): per dataset the ground truth ("GT.") and the ground
+  truth refined ("Ours‡", optimisation only); rows Max Pene., Inter., Disp., SC.
+- Table 3 (ablations, paper Table 3): one row per named configuration with the override that
+  reproduces it; columns Inter., Disp., SC. (and Max Pene.).
+
+Every cell is the mean over the samples that have the value; the CSV (long form: one line per
+table, column, row) also holds the median, the count and the missing count, so nothing is
+averaged silently over a different set of samples.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import io
+import math
+
+import numpy as np
+
+from ..metrics.pose import summarise
+from .sim2real import _write_atomic
+
+__all__ = ["METRICS", "Table", "table1", "table2", "table3", "plot_name", "plot_values"]
+
+# key -> (label, unit, scale to the table's unit, better)
+METRICS: dict[str, tuple[str, str, float, str]] = {
+    "miou_hand": ("mIoU_H", "%", 100.0, "up"),
+    "mpjpe_mm": ("MPJPE_H abs.", "mm", 1.0, "down"),
+    "mpjpe_rr_mm": ("MPJPE_H root-rel.", "mm", 1.0, "down"),
+    "miou_object": ("mIoU_O", "%", 100.0, "up"),
+    "mpvpe_object_mm": ("MPVPE_O", "mm", 1.0, "down"),
+    "max_penetration_mm": ("Max Pene.", "mm", 1.0, "down"),
+    "intersection_volume_cm3": ("Inter.", "cm3", 1.0, "down"),
+    "intersection_volume_hasson_cm3": ("Inter. (Hasson voxels)", "cm3", 1.0, "down"),
+    "displacement_mm": ("Disp.", "mm", 1.0, "down"),
+    "stability_cost": ("SC.", "", 1.0, "down"),
+}
+TABLE1_ROWS = ("miou_hand", "mpjpe_mm", "mpjpe_rr_mm", "miou_object", "mpvpe_object_mm",
+               "max_penetration_mm", "intersection_volume_cm3", "intersection_volume_hasson_cm3")
+TABLE2_ROWS = ("max_penetration_mm", "intersection_volume_cm3", "intersection_volume_hasson_cm3",
+               "displacement_mm", "stability_cost")
+TABLE3_COLUMNS = ("intersection_volume_cm3", "displacement_mm", "stability_cost",
+                  "max_penetration_mm")
+
+
+def plot_name(key: str) -> str:
+    """The per-sample plots' name of a metric: its label with the unit in brackets."""
+    label, unit, _, _ = METRICS[key]
+    return f"{label} [{unit or '-'}]"
+
+
+def plot_values(metrics: dict) -> dict:
+    """``{plot_name: values in the table's unit}`` of the known metrics of ``metrics``."""
+    return {plot_name(k): np.asarray(v, dtype=np.float64) * METRICS[k][2]
+            for k, v in metrics.items() if k in METRICS and np.size(v)}
+
+
+def _label(key: str) -> str:
+    label, unit, _, better = METRICS[key]
+    arrow = "↑" if better == "up" else "↓"
+    return f"{label} ({unit}) {arrow}" if unit else f"{label} {arrow}"
+
+
+@dataclasses.dataclass
+class Cell:
+    """One table entry: the summary of a metric over samples, in the table's unit."""
+
+    mean: float
+    median: float
+    count: int
+    missing: int
+
+    @classmethod
+    def of(cls, key: str, values) -> Cell:
+        s = summarise(np.asarray(values, dtype=np.float64) * METRICS[key][2])
+        return cls(s.mean, s.median, s.count, s.missing)
+
+    def text(self) -> str:
+        return "-" if self.count == 0 or not math.isfinite(self.mean) else f"{self.mean:.2f}"
+
+
+@dataclasses.dataclass
+class Table:
+    """A titled grid: ``rows`` (labels), ``columns`` (labels), ``cells[row][column]`` and an
+    optional per-row note (Table 3's reproducing override)."""
+
+    name: str
+    title: str
+    row_keys: list[str]
+    row_labels: list[str]
+    columns: list[str]
+    cells: dict[str, dict[str, Cell]]
+    notes: dict[str, str] = dataclasses.field(default_factory=dict)
+    note_header: str = "reproduce with"
+    footer: str = ""
+
+    def to_markdown(self) -> str:
+        esc = lambda t: str(t).replace("|", "\\|")  # noqa: E731 - a pipe would split a cell
+        head = ["", *map(esc, self.columns)] + ([self.note_header] if self.notes else [])
+        lines = [f"**{self.title}**", "", "| " + " | ".join(head) + " |",
+                 "|" + "|".join(["---"] + ["---:"] * len(self.columns)
+                                + (["---"] if self.notes else [])) + "|"]
+        for key, label in zip(self.row_keys, self.row_labels, strict=True):
+            row = [esc(label)] + [self.cells[key][c].text() for c in self.columns]
+            if self.notes:
+                row.append(f"`{esc(self.notes[key])}`" if self.notes.get(key) else "")
+            lines.append("| " + " | ".join(row) + " |")
+        counts = sorted({c.count for r in self.cells.values() for c in r.values()})
+        lines += ["", f"Means over the samples with a value (counts {counts[0]}-{counts[-1]}; "
+                      "the CSV has medians and counts per cell)." if counts else ""]
+        if self.footer:
+            lines += ["", self.footer]
+        return "\n".join(lines) + "\n"
+
+    def to_csv(self) -> str:
+        buf = io.StringIO()
+        w = csv.writer(buf, lineterminator="\n")
+        w.writerow(["table", "row", "row_label", "column", "mean", "median", "count", "missing",
+                    "note"])
+        for key, label in zip(self.row_keys, self.row_labels, strict=True):
+            for col in self.columns:
+                c = self.cells[key][col]
+                w.writerow([self.name, key, label, col, format(c.mean, ".10g"),
+                            format(c.median, ".10g"), c.count, c.missing,
+                            self.notes.get(key, "")])
+        return buf.getvalue()
+
+    def write(self, folder) -> tuple:
+        """Write ``<name>.md`` and ``<name>.csv`` into ``folder`` atomically; returns paths."""
+        from pathlib import Path
+
+        folder = Path(folder)
+        return (_write_atomic(folder / f"{self.name}.md", self.to_markdown()),
+                _write_atomic(folder / f"{self.name}.csv", self.to_csv()))
+
+
+def _metric_table(name: str, title: str, keys, columns: dict[str, dict], footer: str) -> Table:
+    cells = {k: {c: Cell.of(k, m.get(k, [])) for c, m in columns.items()} for k in keys}
+    return Table(name, title, list(keys), [_label(k) for k in keys], list(columns), cells,
+                 footer=footer)
+
+
+def table1(per_dataset: dict[str, dict[str, dict]]) -> Table:
+    """Table 1 from ``{dataset: {"network": metrics, "full": metrics}}`` (metrics: key ->
+    per-sample array, see :data:`METRICS`)."""
+    columns = {}
+    for ds, runs in per_dataset.items():
+        columns[f"{ds} Ours†"] = runs["network"]
+        if "full" in runs:
+            columns[f"{ds} Ours"] = runs["full"]
+    return _metric_table("table1", "Table 1: hand-object state estimation", TABLE1_ROWS,
+                         columns, "Ours†: the network alone; Ours: network + stability-driven "
+                         "refinement. MPJPE abs.: camera frame (palm placed by the fitted "
+                         "weak-perspective camera); root-rel.: wrist-aligned.")
+
+
+def table2(per_dataset: dict[str, dict[str, dict]]) -> Table:
+    """Table 2 from ``{dataset: {"gt": metrics, "refined": metrics}}``."""
+    columns = {}
+    for ds, runs in per_dataset.items():
+        columns[f"{ds} GT."] = runs["gt"]
+        columns[f"{ds} Ours‡"] = runs["refined"]
+    return _metric_table("table2", "Table 2: hand-object contact quality", TABLE2_ROWS,
+                         columns, "GT.: the annotated states; Ours‡: the same refined "
+                         "(optimisation only). SC.: the stability cost C (Eqs. 5-6, every "
+                         "term); Disp.: Hasson's simulation displacement; both T = 120.")
+
+
+def table3(rows: list[tuple[str, str, str, dict]], dataset: str) -> Table:
+    """Table 3 from ``[(key, label, override, metrics), ...]`` on ``dataset``."""
+    cols = [_label(k) for k in TABLE3_COLUMNS]
+    cells = {key: {c: Cell.of(k, m.get(k, [])) for c, k in zip(cols, TABLE3_COLUMNS,
+                                                                 strict=True)}
+             for key, _, _, m in rows}
+    return Table("table3", f"Table 3: ablations on {dataset}", [r[0] for r in rows],
+                 [r[1] for r in rows], cols, cells, notes={r[0]: r[2] for r in rows},
+                 footer="Each row refines the network's estimates of the same samples; SC. "
+                        "and Disp. always use the full cost and T = 120, whatever the row "
+                        "optimised.")

@@ -1,0 +1,165 @@
+"""Evaluation pieces: table formatting, run matching, estimates and their metrics."""
+
+from __future__ import annotations
+
+import csv
+import io
+import os
+
+import numpy as np
+import pytest
+import yaml
+
+from hoe_train.evaluation.tables import Table, table1, table3
+
+
+def test_table_cells_are_means_over_present_values_and_csv_has_counts():
+    m = {"mpjpe_mm": np.array([10.0, 20.0, np.nan]), "miou_hand": np.array([0.5, 1.0, 0.75])}
+    t = table1({"ds": {"network": m, "full": {"mpjpe_mm": np.array([np.nan] * 3)}}})
+    md = t.to_markdown()
+    row = next(line for line in md.splitlines() if line.startswith("| MPJPE_H abs."))
+    assert row.split("|")[2].strip() == "15.00"  # (10 + 20) / 2, the NaN left out
+    assert row.split("|")[3].strip() == "-"  # no value at all
+    iou = next(line for line in md.splitlines() if line.startswith("| mIoU_H"))
+    assert iou.split("|")[2].strip() == "75.00"  # in percent
+    rows = list(csv.DictReader(io.StringIO(t.to_csv())))
+    got = next(r for r in rows if r["row"] == "mpjpe_mm" and r["column"] == "ds Ours†")
+    assert (got["count"], got["missing"], float(got["median"])) == ("2", "1", 15.0)
+    assert len(rows) == len(t.row_keys) * len(t.columns)
+
+
+def test_table3_escapes_pipes_and_writes_atomically(tmp_path):
+    m = {"stability_cost": np.array([0.5, 1.5]), "displacement_mm": np.array([1.0, 3.0])}
+    t = table3([("dof45", "with |vartheta| = 48", "refine.dof=45", m),
+                ("x", "a|b", "refine.without=[force]", m)], "synthetic")
+    md = t.to_markdown()
+    for line in md.splitlines():
+        if line.startswith("| with"):  # every row has the header's number of cells
+            assert line.replace("\\|", "").count("|") == md.splitlines()[2].count("|")
+    paths = t.write(tmp_path)
+    assert sorted(p.name for p in paths) == ["table3.csv", "table3.md"]
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]
+    assert isinstance(t, Table) and "1.00" in md  # mean SC
+
+
+def _fake_run(root, name, cfg, mtime):
+    run = root / "train" / "s2" / name
+    (run / "checkpoints").mkdir(parents=True)
+    ckpt = run / "checkpoints" / "last.ckpt"
+    ckpt.write_bytes(b"x")
+    (run / "config.yaml").write_text(yaml.safe_dump(cfg))
+    os.utime(ckpt, (mtime, mtime))
+    return ckpt
+
+
+def test_find_run_matches_saved_overrides(tmp_path):
+    from hoe_train.evaluation.run import EvalError, _checkpoint_of, find_run, override_matches
+
+    plain = {"losses": {"weights": {"penetration": 0.1}}, "stage": {"init_from": "latest"}}
+    no_lin = {"losses": {"weights": {"penetration": 0}}, "stage": {"init_from": "latest"}}
+    scratch = {"losses": {"weights": {"penetration": 0.1}}, "stage": {"init_from": None}}
+    a = _fake_run(tmp_path, "a", plain, 100)
+    b = _fake_run(tmp_path, "b", no_lin, 200)
+    c = _fake_run(tmp_path, "c", scratch, 300)
+    assert override_matches(no_lin, ["losses.weights.penetration=0"])
+    assert not override_matches(plain, ["losses.weights.penetration=0"])
+    assert not override_matches(plain, ["no.such.key=1"])
+    sets = [["losses.weights.penetration=0"], ["stage.init_from=null"]]
+    assert find_run(tmp_path, [], sets) == a  # the newest run that is no ablation
+    assert find_run(tmp_path, sets[0]) == b and find_run(tmp_path, sets[1]) == c
+    with pytest.raises(EvalError, match=r"runs.no_lin=.*not trained with"):
+        _checkpoint_of(str(a), "runs.no_lin", tmp_path, sets[0], [])
+    with pytest.raises(EvalError, match=r"no stage-2 run with stage.init_from=null"):
+        _checkpoint_of(None, "runs.no_pretrain", tmp_path / "empty", sets[1], [])
+    with pytest.raises(EvalError, match="expected KEY=VALUE"):
+        override_matches(plain, ["nonsense"])
+
+
+@pytest.fixture(scope="module")
+def samples(tmp_path_factory):
+    from hoe_train.data.default import ensure_synthetic
+    from hoe_train.data.shards import CanonicalDataset
+    from hoe_train.evaluation.estimates import load_samples
+
+    root = ensure_synthetic(tmp_path_factory.mktemp("evalset"), 3, 77, hand_only=0.0,
+                            object_only=0.0, progress=False)
+    return load_samples(CanonicalDataset(root))
+
+
+def test_ground_truth_estimates_reproduce_the_stored_ellipsoids(samples):
+    from hoe_train.evaluation.estimates import gt_estimates, state_of
+
+    gt = gt_estimates(samples)
+    assert gt.ok.all()
+    st = state_of(gt)
+    for i, s in enumerate(samples):
+        np.testing.assert_allclose(st.centres[i].numpy(), s["centres"], atol=2e-6)
+        np.testing.assert_allclose(st.radii[i].numpy(), s["radii"], rtol=1e-5)
+        np.testing.assert_allclose(st.rotations[i].numpy(), s["rotations"], atol=2e-5)
+
+
+def test_state_metrics_of_the_ground_truth(samples):
+    from hoe_train.evaluation.estimates import gt_estimates, state_metrics
+
+    gt = gt_estimates(samples)
+    m = state_metrics(gt, samples, gt)
+    np.testing.assert_allclose(m["mpjpe_mm"], 0, atol=1e-9)
+    np.testing.assert_allclose(m["mpvpe_object_mm"], 0, atol=1e-3)
+    # The images' hands are the 16 ellipsoids; the metric projects the smoothed hull mesh,
+    # which covers a little more (see hoe_train.metrics.pose), so the IoU is high, not 1.
+    assert (m["miou_hand"] > 0.85).all() and (m["miou_object"] > 0.7).all()
+
+
+def test_object_meshes_make_the_masks_of_the_renderer(samples):
+    """With the hand as its ellipsoids and the object as its posed reference mesh, the masks
+    are those the dataset was rendered with: the depth merge of two casts is exact."""
+    from hoe_train.evaluation.estimates import gt_estimates, state_of
+    from hoe_train.evaluation.simulate import posed_object_mesh
+    from hoe_train.metrics.pose import mask_iou, state_masks
+
+    gt = gt_estimates(samples)
+    meshes = [posed_object_mesh(s, gt, i, gt, True) for i, s in enumerate(samples)]
+    assert all(m is not None for m in meshes)
+    K = np.stack([s["K"] for s in samples])
+    hand, obj = state_masks(state_of(gt), K, hand="ellipsoids", object_meshes=meshes)
+    assert (mask_iou(hand, np.stack([s["hand_mask"] for s in samples])) > 0.98).all()
+    assert (mask_iou(obj, np.stack([s["object_mask"] for s in samples])) > 0.98).all()
+    with pytest.raises(ValueError, match="object_meshes must hold B = 3"):
+        state_masks(state_of(gt), K, object_meshes=meshes[:2])
+
+
+def test_refined_estimate_is_placed_where_the_sampler_scored_it(samples):
+    """The refined pose rebuilt as an estimate (camera frame, object left where it was) and
+    simulated again scores what the sampler reported: the two placements agree."""
+    import dataclasses
+
+    from hoe_train.evaluation.estimates import gt_estimates, refine_estimates
+    from hoe_train.evaluation.simulate import RefineSettings, contact_metrics, scenes_of
+
+    gt = gt_estimates(samples)
+    # Pull the hand 2 cm back along the camera axis: the object drops, the sampler has work.
+    away = dataclasses.replace(gt, palm=gt.palm + np.array([0.0, 0.0, 0.02]))
+    settings = RefineSettings(iterations=3, samples=24, steps=120, seed=3)
+    scenes, skipped = scenes_of(away, samples, settings, gt=gt)
+    assert not skipped
+    ref = refine_estimates(away, scenes, settings)
+    moved = np.abs(ref.palm - away.palm).max(1) > 1e-6
+    assert moved.any(), "the sampler kept every estimate: the test would check nothing"
+    again, _ = scenes_of(ref, samples, settings, gt=gt)
+    m = contact_metrics(ref, samples, again, gt=gt)
+    # The sampler's hand-pose and hand-translation terms are distances from the estimate it
+    # started from; the refined state scored on its own has none. Every other term must agree.
+    own = ref.cost_after - ref.terms_after["hand_pose"] - ref.terms_after["hand_translation"]
+    np.testing.assert_allclose(m["stability_cost"], own, rtol=1e-6, atol=1e-6)
+    assert (ref.cost_after <= ref.cost_before + 1e-9).all()
+
+
+def test_refine_settings_name_the_bad_key():
+    from hoe_train.evaluation.simulate import RefineSettings
+
+    with pytest.raises(ValueError, match=r"refine.dof=7: expected 20 or 45"):
+        RefineSettings(dof=7)
+    with pytest.raises(ValueError, match=r"unknown terms \['grip'\]"):
+        RefineSettings(without=("grip",))
+    with pytest.raises(ValueError, match=r"unknown keys \['speed'\]"):
+        RefineSettings.from_mapping({"speed": 1})
