@@ -96,13 +96,80 @@ def test_bundle_config_is_plain_yaml_with_format_and_template(setup):
     import yaml
 
     cfg = yaml.safe_load((setup["bundle"] / "config.yaml").read_text())
-    assert cfg["format"] == "hoe_train.bundle/1" and cfg["stage"] == 1
+    assert cfg["format"] == "hoe_train.bundle/2" and cfg["stage"] == 1
     assert cfg["net"]["decoder_channels"] == [32, 16, 8] and cfg["net"]["pretrained"] is None
     assert cfg["joint_regressor"] == {"n_dirs": 8, "hidden": 16}
-    w = torch.load(setup["bundle"] / "weights.pt", weights_only=True)
-    assert all(isinstance(v, torch.Tensor) for v in w.values())
+    assert "weights.safetensors" in cfg["files"] and not (setup["bundle"] / "weights.pt").exists()
     with np.load(setup["bundle"] / "hand_template.npz", allow_pickle=False) as z:
         assert z["radii"].shape == (16, 3) and z["rest_rotations"].shape == (16, 3, 3)
+
+
+def test_weights_are_safetensors_only(setup, monkeypatch):
+    """weights.safetensors reads with safetensors alone (NumPy, then torch), never through
+    torch.load or pickle, and holds exactly the net.* and joint_regressor.* weights."""
+    import pickle
+
+    import safetensors
+    import safetensors.torch
+
+    from hoe_train.export import FORMAT, load_bundle
+
+    path = setup["bundle"] / "weights.safetensors"
+    header_len = int.from_bytes(path.read_bytes()[:8], "little")  # the safetensors header
+    header = json.loads(path.read_bytes()[8:8 + header_len])
+    assert header["__metadata__"]["format"] == FORMAT
+    assert json.loads(header["__metadata__"]["source"])["checkpoint"] == str(
+        setup["ckpt"].resolve())
+
+    def no_unpickling(*a, **k):
+        raise AssertionError("unpickling while reading a bundle")
+
+    monkeypatch.setattr(torch, "load", no_unpickling)
+    for name in ("load", "loads", "Unpickler"):
+        monkeypatch.setattr(pickle, name, no_unpickling)
+    with safetensors.safe_open(str(path), framework="np") as f:
+        assert f.metadata()["format"] == FORMAT
+        np_keys = set(f.keys())
+    weights = safetensors.torch.load_file(path)
+    m = setup["module"]
+    expected = {f"net.{k}": v for k, v in m.net.state_dict().items()}
+    expected |= {f"joint_regressor.{k}": v for k, v in m.joint_regressor.state_dict().items()}
+    assert set(weights) == np_keys == set(expected)
+    for k, v in expected.items():
+        assert torch.equal(weights[k], v), k
+    load_bundle(setup["bundle"])  # the whole load unpickles nothing either
+
+
+def test_old_format_bundle_asks_for_a_reexport(setup, tmp_path):
+    """A format-1 bundle (weights.pt, torch.save) is refused with the folder, its format and
+    the way out named."""
+    import hashlib
+    import shutil
+
+    import safetensors.torch
+    import yaml
+
+    from hoe_train.export import BundleError, load_bundle
+
+    old = tmp_path / "old_bundle"
+    shutil.copytree(setup["bundle"], old)
+    weights = safetensors.torch.load_file(old / "weights.safetensors")
+    (old / "weights.safetensors").unlink()
+    torch.save(weights, old / "weights.pt")
+    cfg = yaml.safe_load((old / "config.yaml").read_text())
+    files = {k: v for k, v in cfg["files"].items() if k != "weights.safetensors"}
+    files["weights.pt"] = hashlib.sha256((old / "weights.pt").read_bytes()).hexdigest()
+    cfg.update(format="hoe_train.bundle/1", files=files)
+    (old / "config.yaml").write_text(yaml.safe_dump(cfg, sort_keys=False))
+    with pytest.raises(BundleError) as info:
+        load_bundle(old)
+    msg = str(info.value)
+    assert "old_bundle" in msg and "'hoe_train.bundle/1'" in msg and "weights.pt" in msg
+    assert "re-export" in msg and "hoe-export" in msg and "hoe_train.bundle/2" in msg
+    cfg["format"] = "something/9"
+    (old / "config.yaml").write_text(yaml.safe_dump(cfg, sort_keys=False))
+    with pytest.raises(BundleError, match="'format' is 'something/9'.*hoe-export"):
+        load_bundle(old)
 
 
 def test_torchscript_parity(setup):
@@ -171,7 +238,23 @@ def test_bad_inputs_are_named(setup, tmp_path):
         load_bundle(tmp_path / "nope")
     copy = tmp_path / "copy"
     shutil.copytree(setup["bundle"], copy)
-    with open(copy / "weights.pt", "ab") as f:
+    with open(copy / "weights.safetensors", "ab") as f:
         f.write(b"x")
-    with pytest.raises(BundleError, match="weights.pt.*sha256"):
+    with pytest.raises(BundleError, match="weights.safetensors.*sha256"):
+        load_bundle(copy)
+
+
+def test_corrupt_weights_are_refused_by_sha256(setup, tmp_path):
+    """One flipped byte inside a tensor keeps a valid safetensors file: only the sha256 check
+    catches it, and its message names the file."""
+    import shutil
+
+    from hoe_train.export import BundleError, load_bundle
+
+    copy = tmp_path / "copy"
+    shutil.copytree(setup["bundle"], copy)
+    data = bytearray((copy / "weights.safetensors").read_bytes())
+    data[-5] ^= 0xFF  # inside the last tensor's bytes, after the header
+    (copy / "weights.safetensors").write_bytes(bytes(data))
+    with pytest.raises(BundleError, match=r"file 'weights.safetensors' does not match its sha256"):
         load_bundle(copy)

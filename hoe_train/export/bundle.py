@@ -7,16 +7,21 @@ Layout of ``BUNDLE/`` (format :data:`FORMAT`):
   ``hand_template`` (file name and array shapes), ``source`` (the checkpoint, its epoch and
   step), ``files`` (sha256 of every other file, checked on load) and ``exports`` (per optional
   export its file, the largest absolute difference from PyTorch and the tolerance it passed).
-- ``weights.pt``: ``torch.save`` of a flat ``{name: tensor}`` dict (``net.*`` the
-  :class:`HOENet`, ``joint_regressor.*`` the :class:`JointRegressor`), loadable with
-  ``torch.load(weights_only=True)``. (safetensors would be used if it were a dependency; it is
-  not installed here.)
+- ``weights.safetensors``: a weights-only safetensors file (``safetensors.torch.save_file``) of
+  a flat ``{name: tensor}`` dict of contiguous CPU tensors (``net.*`` the :class:`HOENet`,
+  ``joint_regressor.*`` the :class:`JointRegressor`); no pickle, so ``safetensors`` alone reads
+  it (``safetensors.torch.load_file``, or ``safe_open`` with NumPy). Its metadata repeats
+  ``format`` and ``source`` (JSON of the config's ``source``).
 - ``hand_template.npz``: the :class:`HandTemplate` arrays (radii (16, 3) [m], rest_rotations
   (16, 3, 3), attach (16, 3), anchor (16, 3), object_offset (3,) [m]), read with
   ``allow_pickle=False``.
 - optional ``net.torchscript.pt`` (``torch.jit.trace``) and ``net.onnx`` (``torch.onnx.export``,
   needs the ``onnx`` package; parity checked with ``onnxruntime`` where installed). Each maps
   ImageNet-normalised images (B, 3, 256, 256) to the seven outputs of ``OUTPUT_KEYS``.
+
+Format history: ``hoe_train.bundle/1`` kept the weights in ``weights.pt`` (``torch.save``);
+``hoe_train.bundle/2`` keeps them in ``weights.safetensors``. :func:`load_bundle` reads the
+current format only and asks for a re-export (``hoe-export``) of an older bundle.
 
 Writes are atomic: everything goes to a hidden temporary folder beside ``BUNDLE`` that is
 renamed into place last, so an interrupted export leaves no folder that looks like a bundle.
@@ -27,18 +32,23 @@ from __future__ import annotations
 import dataclasses
 import datetime
 import hashlib
+import json
 import os
 import shutil
 import tempfile
 from pathlib import Path
 
 import numpy as np
+import safetensors.torch
 import torch
 import yaml
 
-__all__ = ["FORMAT", "BundleError", "TOLERANCE", "write_bundle", "load_bundle", "read_config"]
+__all__ = ["FORMAT", "WEIGHTS", "BundleError", "TOLERANCE", "write_bundle", "load_bundle",
+           "read_config"]
 
-FORMAT = "hoe_train.bundle/1"
+FORMAT = "hoe_train.bundle/2"
+WEIGHTS = "weights.safetensors"
+_OLD_FORMATS = {"hoe_train.bundle/1": "weights.pt"}  # format -> its weights file
 # Export parity: |exported - PyTorch| <= atol + rtol * |PyTorch| for every output element.
 TOLERANCE = {"atol": 1e-4, "rtol": 1e-4}
 _TEMPLATE_KEYS = ("radii", "rest_rotations", "attach", "anchor", "object_offset")
@@ -202,7 +212,11 @@ def write_bundle(checkpoint, out, *, onnx: bool = False, torchscript: bool = Fal
         weights = {f"net.{k}": v.detach().cpu().contiguous() for k, v in net.state_dict().items()}
         weights |= {f"joint_regressor.{k}": v.detach().cpu().contiguous()
                     for k, v in jr.state_dict().items()}
-        torch.save(weights, tmp / "weights.pt")
+        source = {"checkpoint": str(checkpoint.resolve()), "epoch": ckpt.get("epoch"),
+                  "global_step": ckpt.get("global_step"),
+                  "exported": datetime.datetime.now(datetime.UTC).isoformat()}
+        safetensors.torch.save_file(weights, tmp / WEIGHTS,
+                                    metadata={"format": FORMAT, "source": json.dumps(source)})
         template = default_template()
         np.savez(tmp / "hand_template.npz",
                  **{k: np.asarray(getattr(template, k), np.float64) for k in _TEMPLATE_KEYS})
@@ -218,9 +232,7 @@ def write_bundle(checkpoint, out, *, onnx: bool = False, torchscript: bool = Fal
                               "arrays": {k: list(np.shape(getattr(template, k)))
                                          for k in _TEMPLATE_KEYS}},
             "input": {"size": 256, "layout": "(B, 3, 256, 256) RGB, ImageNet-normalised"},
-            "source": {"checkpoint": str(checkpoint.resolve()), "epoch": ckpt.get("epoch"),
-                       "global_step": ckpt.get("global_step"),
-                       "exported": datetime.datetime.now(datetime.UTC).isoformat()},
+            "source": source,
             "exports": exports,
             "files": {p.name: _sha256(p) for p in sorted(tmp.iterdir())},
         }
@@ -256,7 +268,12 @@ def read_config(path) -> dict:
         raise BundleError(f"{cfg_path}: not valid YAML ({exc})") from exc
     if not isinstance(cfg, dict) or cfg.get("format") != FORMAT:
         got = cfg.get("format") if isinstance(cfg, dict) else type(cfg).__name__
-        raise BundleError(f"{cfg_path}: key 'format' is {got!r}, expected {FORMAT!r}")
+        if isinstance(got, str) and got in _OLD_FORMATS:
+            raise BundleError(f"bundle {str(path)!r}: format {got!r} ({_OLD_FORMATS[got]}) is "
+                              f"no longer read; this version reads {FORMAT!r} ({WEIGHTS}): "
+                              f"re-export it with hoe-export CKPT --out {path}")
+        raise BundleError(f"{cfg_path}: key 'format' is {got!r}, expected {FORMAT!r} "
+                          "(re-export with hoe-export)")
     for key in ("net", "joint_regressor", "files"):
         if not isinstance(cfg.get(key), dict):
             raise BundleError(f"{cfg_path}: key {key!r} missing or not a mapping")
@@ -273,8 +290,9 @@ def read_config(path) -> dict:
 
 def load_bundle(path, *, device: str | torch.device = "cpu"):
     """Load the bundle folder ``path`` as a :class:`~hoe_train.inference.predict.Predictor`
-    on ``device``. Needs neither Lightning nor Hydra: ``yaml.safe_load``,
-    ``torch.load(weights_only=True)`` and ``np.load(allow_pickle=False)`` only."""
+    on ``device``. Needs neither Lightning nor Hydra, and unpickles nothing: ``yaml.safe_load``,
+    ``safetensors.torch.load_file`` and ``np.load(allow_pickle=False)`` only. A bundle of an
+    older format raises BundleError asking for a re-export with ``hoe-export``."""
     from ..hand.model import HandModel
     from ..hand.template import HandTemplate
     from ..inference.predict import Predictor
@@ -289,7 +307,13 @@ def load_bundle(path, *, device: str | torch.device = "cpu"):
         jr = JointRegressor(**cfg["joint_regressor"])
     except (TypeError, KeyError, ValueError) as exc:
         raise BundleError(f"{path / 'config.yaml'}: bad 'net' or 'joint_regressor': {exc}") from exc
-    weights = torch.load(path / "weights.pt", map_location="cpu", weights_only=True)
+    if WEIGHTS not in cfg["files"]:
+        raise BundleError(f"{path / 'config.yaml'}: key 'files' does not list {WEIGHTS!r}")
+    try:
+        weights = safetensors.torch.load_file(path / WEIGHTS, device="cpu")
+    except Exception as exc:  # noqa: BLE001 - safetensors raises its own error types
+        raise BundleError(f"{path / WEIGHTS}: not a readable safetensors file "
+                          f"({type(exc).__name__}: {exc})") from exc
     with np.load(path / cfg["hand_template"]["file"], allow_pickle=False) as z:
         template = HandTemplate(**{k: np.asarray(z[k]) for k in _TEMPLATE_KEYS})
     net = HOENet(net_cfg)
@@ -298,6 +322,6 @@ def load_bundle(path, *, device: str | torch.device = "cpu"):
         jr.load_state_dict({k[16:]: v for k, v in weights.items()
                             if k.startswith("joint_regressor.")})
     except RuntimeError as exc:
-        raise BundleError(f"{path / 'weights.pt'}: does not match config.yaml: {exc}") from exc
+        raise BundleError(f"{path / WEIGHTS}: does not match config.yaml: {exc}") from exc
     jr.hand_model = HandModel(template)  # the bundle's template, not the installed default
     return Predictor(net, jr, HandModel(template), config=cfg, device=device)
