@@ -27,6 +27,12 @@ segments: 32          # tessellation of the ellipsoid hand's mesh (masks, inters
 runs:
   no_lin: null
   no_pretrain: null
+# Sim-to-real (paper Fig. 7): a CBF-form measurement file (scene_id, object_id, category, force_n,
+# cost or a `state` column naming the scene's hoe-refine JSON); null: not run.
+sim2real:
+  measurements: null
+  x: force            # Fig. 7's axes: cost against force
+  min_points: 3
 out: null             # null: the Hydra run folder
 
 hydra:

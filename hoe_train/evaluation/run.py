@@ -14,6 +14,11 @@ with its own seed) the first ``limit`` samples are evaluated:
   that override); the run's ``config.yaml`` is checked against the override, so a row cannot
   silently come from the wrong network.
 
+With ``sim2real.measurements`` (a CSV or JSON in the paper's CBF form, see
+:mod:`~hoe_train.evaluation.sim2real`) the sim-to-real analysis of Fig. 7 is added (costs of
+rows without one come from the scene JSON their ``state`` column names); ``tables=[]`` runs it
+alone.
+
 Outputs under ``out``: ``table{1,2,3}.md`` and ``.csv``, ``per_sample.npz`` (every metric per
 sample, keyed ``<table>/<dataset>/<column>/<metric>``), histograms of the per-sample metrics
 and the before/after refinement scatter (PNG), and ``summary.json``; each file is written
@@ -22,6 +27,7 @@ atomically, the tables last, so a failed run leaves no table that looks complete
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -179,9 +185,53 @@ def _refined(est, samples, gt, settings, joint_regressor, label: str):
     n = sum(s is not None for s in scenes)
     _log(f"{label}: refining {n} scenes (K={settings.iterations}, N={settings.samples}, "
          f"T={settings.steps}, {settings.backend}); {len(skipped)} left out")
-    if n == 0:
-        raise EvalError(f"{label}: no sample can be refined ({'; '.join(skipped[:3])})")
+    if n == 0:  # the row stays in its table, every cell counted missing ("-")
+        _log(f"{label}: WARNING no sample can be refined ({'; '.join(skipped[:3])})")
+        nan = np.full(len(est), np.nan)
+        return dataclasses.replace(est, ok=np.zeros(len(est), dtype=bool), dof=settings.dof,
+                                   joints=est.joints * np.nan, cost_before=nan,
+                                   cost_after=nan.copy(), terms_after={})
     return refine_estimates(est, scenes, settings, joint_regressor=joint_regressor)
+
+
+def _scene_cost(row, backend) -> float:
+    """The stability cost C (Eqs. 5-6, T = 120) of a measurement's reconstructed scene: its
+    ``state`` column names a ``hoe-refine`` input JSON holding the scene (the one whose name is
+    the row's scene_id, or its only scene)."""
+    from ..metrics.simulation import state_stability_cost
+    from ..physics.refine_io import InputError, load_scenes
+
+    ref = row.extra.get("state") or ""
+    where = f"sim2real scene {row.scene_id!r}"
+    if not ref:
+        raise EvalError(f"{where}: no cost and no 'state' column naming its scene JSON")
+    try:
+        scenes, _ = load_scenes(ref)
+    except (InputError, ValueError, OSError) as exc:
+        raise EvalError(f"{where}: state {ref!r}: {exc}") from exc
+    named = [s for s in scenes if s.name == row.scene_id]
+    if not named and len(scenes) != 1:
+        raise EvalError(f"{where}: state {ref!r} holds {len(scenes)} scenes, none named "
+                        f"{row.scene_id!r}")
+    return float(state_stability_cost((named or scenes)[:1], backend).total[0])
+
+
+def sim2real(cfg, out: Path, backend) -> list[Path]:
+    """The sim-to-real analysis (paper Fig. 7) of ``cfg.sim2real.measurements``: costs filled
+    from each row's scene where the file has none, then per category Pearson, Spearman and the
+    fitted slope, written as sim2real.md / .csv and the scatter PNG."""
+    from . import plots
+    from .sim2real import MeasurementError, analyse, fill_costs, read_measurements
+
+    path = cfg.sim2real.measurements
+    try:
+        rows = fill_costs(read_measurements(path), lambda r: _scene_cost(r, backend))
+        result = analyse(rows, x=str(cfg.sim2real.x), min_points=int(cfg.sim2real.min_points),
+                         source=str(path))
+    except (MeasurementError, ValueError, OSError) as exc:
+        raise EvalError(f"sim2real.measurements={str(path)!r}: {exc}") from exc
+    return [result.write_markdown(out / "sim2real.md"), result.write_csv(out / "sim2real.csv"),
+            plots.plot_sim2real(result, out / "sim2real.png")]
 
 
 def evaluate(cfg, out: Path) -> dict:
@@ -193,9 +243,10 @@ def evaluate(cfg, out: Path) -> dict:
     from .tables import plot_values, table1, table2, table3
 
     tables = sorted({int(t) for t in cfg.tables})
-    if not tables or any(t not in (1, 2, 3) for t in tables):
-        raise EvalError(f"tables={list(cfg.tables)}: expected some of [1, 2, 3]")
-    if not cfg.datasets:
+    if any(t not in (1, 2, 3) for t in tables) or not (tables or cfg.sim2real.measurements):
+        raise EvalError(f"tables={list(cfg.tables)}: expected some of [1, 2, 3] (or [] with "
+                        "sim2real.measurements)")
+    if tables and not cfg.datasets:
         raise EvalError("datasets: give at least one (name: folder, or name: builtin)")
     import torch
 
@@ -209,17 +260,20 @@ def evaluate(cfg, out: Path) -> dict:
         raise EvalError(f"ablations.rows: unknown {unknown}; defined: {sorted(defs)}")
     train_sets = [list(d.get("train") or []) for d in defs.values() if d.get("train")]
     out.mkdir(parents=True, exist_ok=True)
+    backend = MujocoBackend(PhysicsConfig(), threads=base.get("threads"))
+    written = sim2real(cfg, out, backend) if cfg.sim2real.measurements else []
+    if not tables:
+        return _finish(out, {"checkpoint": None, "tables": [str(p) for p in written]})
+    data = {name: load_samples(_dataset(name, value, cfg), cfg.limit)
+            for name, value in cfg.datasets.items()}
     work = out / ".work"
     main_ckpt = _checkpoint_of(cfg.checkpoint, "checkpoint", cfg.paths.output_dir, [],
                                train_sets)
     _log(f"network: {main_ckpt}")
     predictor = _predictor(main_ckpt, device, work)
-    backend = MujocoBackend(PhysicsConfig(), threads=base.get("threads"))
     full = _settings(base, {})
     seg = int(cfg.segments)
 
-    data = {name: load_samples(_dataset(name, value, cfg), cfg.limit)
-            for name, value in cfg.datasets.items()}
     per: dict[str, dict] = {}
     t1, t2 = {}, {}
     for name, samples in data.items():
@@ -284,15 +338,17 @@ def evaluate(cfg, out: Path) -> dict:
         if "sampler_cost_after" in c:
             plots.plot_refinement(c["sampler_cost_before"], c["sampler_cost_after"],
                                   out / f"refinement_{ds}.png")
-    written = []
     if t1:
         written += table1(t1).write(out)
     if t2:
         written += table2(t2).write(out)
     if t3_rows:
         written += table3(t3_rows, cfg.table3_dataset or next(iter(data))).write(out)
-    summary = {"checkpoint": str(main_ckpt), "device": device, "datasets": per,
-               "refine": base, "tables": [str(p) for p in written]}
+    return _finish(out, {"checkpoint": str(main_ckpt), "device": device, "datasets": per,
+                         "refine": base, "tables": [str(p) for p in written]})
+
+
+def _finish(out: Path, summary: dict) -> dict:
     from .sim2real import _write_atomic
 
     _write_atomic(out / "summary.json", json.dumps(summary, indent=2, default=str))
@@ -321,7 +377,7 @@ def main(cfg, out: Path) -> int:
         _log(str(exc))
         return 2
     for p in summary["tables"]:
-        if p.endswith(".md"):
+        if p.endswith(".md"):  # the tables and the sim-to-real summary
             print(Path(p).read_text())
     _log(f"wrote {', '.join(summary['tables'])}")
     return 0
