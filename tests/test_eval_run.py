@@ -135,3 +135,23 @@ def test_eval_py_sim2real_fills_costs_from_scenes_and_fits_each_category(tmp_pat
     proc = _run("eval.py", tmp_path, "tables=[]", f"sim2real.measurements={bad}",
                 f"out={tmp_path / 'bad'}", check=False)
     assert proc.returncode == 2 and "no cost and no 'state' column" in proc.stderr
+
+
+@pytest.mark.slow
+def test_a_training_ablation_without_its_run_is_reported_not_run(runs, tmp_path):
+    import shutil
+
+    plain = sorted(runs.glob("outputs/train/s2/*/checkpoints/last.ckpt"))[0].parent.parent
+    shutil.copytree(plain, tmp_path / "outputs" / "train" / "s2" / plain.name)
+    shutil.copytree(runs / "data", tmp_path / "data")
+    out = tmp_path / "eval"
+    proc = _run("eval.py", tmp_path, *TINY_EVAL, "tables=[3]", "ablations.rows=[no_lin,full]",
+                f"out={out}")
+    assert "table 3 no_lin: WARNING no stage-2 run" in proc.stderr
+    md = (out / "table3.md").read_text()
+    row = next(line for line in md.splitlines() if line.startswith("| w/o L_in"))
+    assert "not run: train.py stage=2 losses.weights.penetration=0" in row
+    assert row.count("| - ") == 4  # every cell missing, none invented
+    proc = _run("eval.py", tmp_path, *TINY_EVAL, "tables=[3]", "ablations.rows=[no_lin]",
+                "ablations.require_runs=true", f"out={tmp_path / 'strict'}", check=False)
+    assert proc.returncode == 2 and "runs.no_lin=None" in proc.stderr

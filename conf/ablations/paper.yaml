@@ -5,6 +5,9 @@
 # (object translation and rotation, hand pose and translation), C_R the physical part (force,
 # torque, contacts); the paper's "w/o C_stab" is read as "without C_R": only the state change
 # drives the sampler.
+# require_runs: a training ablation without its stage-2 run is an error (false: the row is
+# written as "not run" with the command that trains it).
+require_runs: false
 rows: [no_lin, no_pretrain, no_cs, no_contacts, no_force, no_torque, no_cstab, displacement,
        mesh_links, dof45, full]
 defs:

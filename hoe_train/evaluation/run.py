@@ -12,7 +12,8 @@ with its own seed) the first ``limit`` samples are evaluated:
   training ablations, the ``train`` override its network was trained with. Those networks are
   ``runs.<name>`` (a checkpoint, or null: the newest stage-2 run whose saved configuration has
   that override); the run's ``config.yaml`` is checked against the override, so a row cannot
-  silently come from the wrong network.
+  silently come from the wrong network. Where no such run exists the row is written as "not
+  run" with the command that trains it (``ablations.require_runs=true``: an error instead).
 
 With ``sim2real.measurements`` (a CSV or JSON in the paper's CBF form, see
 :mod:`~hoe_train.evaluation.sim2real`) the sim-to-real analysis of Fig. 7 is added (costs of
@@ -308,6 +309,16 @@ def evaluate(cfg, out: Path) -> dict:
         for key in rows:
             d = defs[key]
             overrides = list(d.get("train") or [])
+            how = (f"train.py stage=2 {' '.join(overrides)}; eval.py runs.{key}=CKPT"
+                   if overrides else d.get("override") or "")
+            if overrides and cfg.runs.get(key) is None and not cfg.ablations.require_runs \
+                    and find_run(cfg.paths.output_dir, overrides) is None:
+                # No network trained for this row yet: the row says so instead of failing
+                # the whole evaluation (ablations.require_runs=true makes it an error).
+                _log(f"table 3 {key}: WARNING no stage-2 run with {' '.join(overrides)}; "
+                     "the row is reported as not run")
+                t3_rows.append((key, str(d["label"]), f"not run: {how}", {}))
+                continue
             if overrides:
                 ck = _checkpoint_of(cfg.runs.get(key), f"runs.{key}", cfg.paths.output_dir,
                                     overrides, [])
@@ -320,8 +331,6 @@ def evaluate(cfg, out: Path) -> dict:
             est = _refined(nets[str(ck)], samples, gt, settings, p.joint_regressor,
                            f"table 3 {key}")
             m = _metrics(est, samples, gt, full, state=False, segments=seg, backend=backend)
-            how = (f"train.py stage=2 {' '.join(overrides)}; eval.py runs.{key}=CKPT"
-                   if overrides else d.get("override") or "")
             t3_rows.append((key, str(d["label"]), how, m))
 
     arrays = {}

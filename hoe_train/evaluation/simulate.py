@@ -63,7 +63,8 @@ class RefineSettings:
                    "'stability' or 'displacement'"),
                   ("links", self.links in ("ellipsoid", "mesh"), "'ellipsoid' or 'mesh'"),
                   ("object", self.object in ("mesh", "ellipsoid"), "'mesh' or 'ellipsoid'"),
-                  ("backend", self.backend in ("mujoco", "warp"), "'mujoco' or 'warp'"),
+                  ("backend", self.backend in ("auto", "mujoco", "warp"),
+                   "'auto', 'mujoco' or 'warp'"),
                   ("batch_scenes", int(self.batch_scenes) >= 1, "an integer >= 1")]
         for key in ("iterations", "samples", "steps"):
             checks.append((key, int(getattr(self, key)) >= 1, "an integer >= 1"))
@@ -97,15 +98,23 @@ class RefineSettings:
         return CostConfig(objective=self.objective, **{t: False for t in self.without})
 
     def backend_instance(self):
+        """The sampler's backend; "auto" is mujoco-warp on CUDA where torch sees a GPU, else
+        MuJoCo C on CPU threads."""
         from ..physics.config import PhysicsConfig
 
-        if self.backend == "mujoco":
+        backend, device = self.backend, self.device
+        if backend == "auto":
+            import torch
+
+            backend = "warp" if torch.cuda.is_available() else "mujoco"
+            device = device or ("cuda" if backend == "warp" else None)
+        if backend == "mujoco":
             from ..physics.backend_mujoco import MujocoBackend
 
             return MujocoBackend(PhysicsConfig(), threads=self.threads)
         from ..physics.backend_warp import WarpBackend
 
-        return WarpBackend(PhysicsConfig(), device=self.device)
+        return WarpBackend(PhysicsConfig(), device=device)
 
 
 @lru_cache(maxsize=64)

@@ -110,7 +110,7 @@ class Table:
             if self.notes:
                 row.append(f"`{esc(self.notes[key])}`" if self.notes.get(key) else "")
             lines.append("| " + " | ".join(row) + " |")
-        counts = sorted({c.count for r in self.cells.values() for c in r.values()})
+        counts = sorted({c.count for r in self.cells.values() for c in r.values() if c.count})
         lines += ["", f"Means over the samples with a value (counts {counts[0]}-{counts[-1]}; "
                       "the CSV has medians and counts per cell)." if counts else ""]
         if self.footer:
