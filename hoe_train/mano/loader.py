@@ -38,6 +38,7 @@ except ImportError:  # numpy 1.x
 
 __all__ = [
     "ManoModel",
+    "plain_pickle_global",
     "UnsafePickleError",
     "KNOWN_MD5",
     "N_VERTS",
@@ -216,7 +217,22 @@ _NUMPY_ALLOWED = {
 }
 
 
-_BUILTINS = {"object": object, "set": set, "frozenset": frozenset, "slice": slice}
+_BUILTINS = {"object": object, "set": set, "frozenset": frozenset, "slice": slice,
+             "complex": complex}
+
+
+def plain_pickle_global(module: str, name: str) -> Any | None:
+    """The whitelisted global ``module.name`` of a pickle of plain data (numpy arrays, dtypes
+    and scalars, inert builtin containers, ``_codecs.encode`` for Python-2 byte strings), or
+    None. Shared by the MANO loader and the dataset readers' unpicklers, so there is one
+    whitelist to audit."""
+    if module in _NUMPY_MODULES:
+        return _NUMPY_ALLOWED.get((module.rsplit(".", 1)[-1], name))
+    if module in ("__builtin__", "builtins"):
+        return _BUILTINS.get(name)
+    if module == "_codecs" and name == "encode":
+        return _codecs_encode
+    return None
 
 
 class _ManoUnpickler(pickle.Unpickler):
@@ -227,11 +243,10 @@ class _ManoUnpickler(pickle.Unpickler):
         self._path = path
 
     def find_class(self, module: str, name: str) -> Any:
-        if module in _NUMPY_MODULES:
-            key = (module.rsplit(".", 1)[-1], name)
-            if key in _NUMPY_ALLOWED:
-                return _NUMPY_ALLOWED[key]
-        elif module == "chumpy" or module.startswith("chumpy."):
+        plain = plain_pickle_global(module, name)
+        if plain is not None:
+            return plain
+        if module == "chumpy" or module.startswith("chumpy."):
             return _chumpy_stub(module, name)
         elif (module == "scipy.sparse" or module.startswith("scipy.sparse.")) and (
             name in _SPARSE_STUBS
@@ -239,10 +254,6 @@ class _ManoUnpickler(pickle.Unpickler):
             return _SPARSE_STUBS[name]
         elif module in ("copy_reg", "copyreg") and name == "_reconstructor":
             return _copyreg_reconstructor
-        elif module in ("__builtin__", "builtins") and name in _BUILTINS:
-            return _BUILTINS[name]  # inert containers chumpy state uses
-        elif module == "_codecs" and name == "encode":
-            return _codecs_encode
         raise UnsafePickleError(
             f"{self._path}: refusing to load {module}.{name} (not on the MANO pickle whitelist)"
         )

@@ -9,12 +9,9 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
-from hoe_train.mano.loader import _NUMPY_ALLOWED, _NUMPY_MODULES, UnsafePickleError, _codecs_encode
+from hoe_train.mano.loader import UnsafePickleError, plain_pickle_global
 
 from .frame import FrameError
-
-# The MANO loader's numpy whitelist plus inert builtin containers: what dataset pickles hold.
-_BUILTINS = {"set": set, "frozenset": frozenset, "slice": slice, "complex": complex}
 
 
 class FileProblem(Exception):
@@ -61,21 +58,17 @@ def read_image(frame_id: str, path: Path, mode: str = "RGB") -> np.ndarray:
 
 
 class _SafeUnpickler(pickle.Unpickler):
-    """Resolves numpy arrays, dtypes, scalars and inert builtins; refuses every other class."""
+    """Resolves what :func:`~hoe_train.mano.loader.plain_pickle_global` allows (numpy arrays,
+    dtypes, scalars, inert builtins): the MANO loader's whitelist; refuses every other class."""
 
     def __init__(self, file, what: str):
         super().__init__(file, encoding="latin1")
         self._what = what
 
     def find_class(self, module: str, name: str):
-        if module in _NUMPY_MODULES:
-            hit = _NUMPY_ALLOWED.get((module.rsplit(".", 1)[-1], name))
-            if hit is not None:
-                return hit
-        elif module in ("__builtin__", "builtins") and name in _BUILTINS:
-            return _BUILTINS[name]
-        elif module == "_codecs" and name == "encode":
-            return _codecs_encode
+        hit = plain_pickle_global(module, name)
+        if hit is not None:
+            return hit
         raise UnsafePickleError(f"{self._what}: refusing to load {module}.{name} (only numpy "
                                 "arrays and plain containers may appear in a dataset pickle)")
 
