@@ -11,6 +11,10 @@ mean update are this implementation's choice (the cross-entropy / MPPI family). 
 the lowest-cost sample seen, which is never worse than the estimate: the first iteration's
 sample 0 is the estimate itself. Failed rollouts (non-finite or exploded) cost inf, get zero
 weight and are counted.
+
+Random streams are per scene: scene i's draws come from ``SeedSequence(seed, spawn_key=(i,))``
+(the i-th child of ``SeedSequence(seed)``), i its index in the input (``scene_ids``), so a
+scene's result does not depend on which other scenes share its batch or its worker process.
 """
 
 from __future__ import annotations
@@ -57,13 +61,18 @@ def _terms(cost: StabilityCost, i: int) -> dict:
 
 def refine(scenes: Sequence[Scene], backend, config: SamplerConfig | None = None,
            cost_config: CostConfig | None = None,
-           progress: Callable[[int, np.ndarray], None] | None = None) -> list[RefineResult]:
+           progress: Callable[[int, np.ndarray], None] | None = None,
+           scene_ids: Sequence[int] | None = None) -> list[RefineResult]:
     """Refine every scene (one shared DoF form, ``config.dof``) with ``backend``.
 
     backend: a :class:`~hoe_train.physics.backend_mujoco.MujocoBackend` or
     :class:`~hoe_train.physics.backend_warp.WarpBackend`; all scenes' samples go into one
     rollout batch per iteration (S * N worlds). progress(k, best_costs (S,)) is called after
-    each iteration. Deterministic for ``config.seed`` and a deterministic backend.
+    each iteration. scene_ids (S,) non-negative ints, default 0..S-1: each scene's key into
+    the random streams (its index in the whole input when the input is refined in batches or
+    shards). Deterministic for ``config.seed``, the scene ids and a deterministic backend; a
+    scene's result does not depend on the other scenes of the batch (with a backend whose
+    worlds are independent, as MuJoCo C's are).
     """
     cfg = config or SamplerConfig()
     ccfg = cost_config or CostConfig()
@@ -80,7 +89,12 @@ def refine(scenes: Sequence[Scene], backend, config: SamplerConfig | None = None
               for s in scenes]
     n_scene, n = len(scenes), cfg.samples
     dim = 3 + cfg.dof
-    rng = np.random.default_rng(cfg.seed)
+    ids = list(range(n_scene)) if scene_ids is None else [int(i) for i in scene_ids]
+    if len(ids) != n_scene or min(ids) < 0 or len(set(ids)) != n_scene:
+        raise ValueError(f"refine: scene_ids must be {n_scene} distinct non-negative ints, "
+                         f"got {list(scene_ids)}")
+    rngs = [np.random.default_rng(np.random.SeedSequence(cfg.seed, spawn_key=(i,)))
+            for i in ids]
     gravity = backend.config.gravity
 
     mean_v = np.stack([s.vartheta for s in scenes])  # (S, D)
@@ -103,8 +117,10 @@ def refine(scenes: Sequence[Scene], backend, config: SamplerConfig | None = None
     history = np.full((cfg.iterations, n_scene, 3), np.inf)
 
     for k in range(cfg.iterations):
-        v = mean_v[:, None] + std_v[:, None] * rng.standard_normal((n_scene, n, dim))
-        t = mean_t[:, None] + std_t[:, None] * rng.standard_normal((n_scene, n, 3))
+        # Per scene: its pose draws, then its translation draws, from its own stream.
+        z = [(g.standard_normal((n, dim)), g.standard_normal((n, 3))) for g in rngs]
+        v = mean_v[:, None] + std_v[:, None] * np.stack([zv for zv, _ in z])
+        t = mean_t[:, None] + std_t[:, None] * np.stack([zt for _, zt in z])
         if k == 0:
             v[:, 0], t[:, 0] = mean_v, mean_t
         v = clamp_pose(v.reshape(-1, dim), cfg.dof)
