@@ -4,14 +4,23 @@
                [--iterations 30] [--samples 300] [--steps 120] [--dof 20|45] [--seed 0]
                [--objective stability|displacement] [--without TERM ...]
                [--object mesh|ellipsoid] [--links ellipsoid|mesh] [--batch-scenes 64]
-               [--limit N] [--threads T]
+               [--limit N] [--threads T] [--workers N|auto] [--devices cuda:0,cuda:1|all]
 
 INPUT is a JSON file of states or a canonical-format dataset folder (see ``refine_io.py``).
 The output JSON holds, per scene, the refined pose (vartheta, root translation, theta), the cost
 and each of its terms before and after, the per-iteration history, the contact points and forces
 of the refined state, and the run's settings. Scenes are refined in batches of
 ``--batch-scenes`` (all their samples in one backend launch). The file is written atomically at
-the end; an interrupted run writes nothing.
+the end; an interrupted run (Ctrl-C) or a failed one writes nothing.
+
+Several workers (``shard.py``): ``--workers N`` spawns N processes, each refining a contiguous
+shard of the scenes with the same settings and seed; the results are merged back into input
+order. Each scene draws from its own random stream (keyed by the seed and its input index), so
+a scene's result does not depend on ``--workers`` or ``--batch-scenes``. With ``--backend warp``
+on CUDA, ``--workers auto`` (or ``--devices all``) runs one process per visible GPU, each pinned
+to its card by CUDA_VISIBLE_DEVICES, and ``--devices cuda:0,cuda:2`` picks the cards; with
+MuJoCo C, N processes share the cores (``--threads`` each, default cores / N; ``auto``: one
+process on all cores). A worker's error fails the whole run with its message (exit code 1).
 
 ``--links mesh`` is the paper's Table 3 ablation "w/o Ellipsoids": the hand links collide with
 the convex hulls of mesh segments (a JSON scene's ``link_points``, else the smoothed
@@ -24,6 +33,7 @@ import argparse
 import dataclasses
 import sys
 import time
+from collections.abc import Callable
 
 __all__ = ["main", "build_parser"]
 
@@ -31,14 +41,38 @@ _TERMS = ("object_translation", "object_rotation", "hand_pose", "hand_translatio
           "torque", "contacts")
 
 
+def _flag(parse: Callable):
+    """An argparse ``type`` that shows ``parse``'s ValueError message as the flag's error."""
+
+    def convert(text: str):
+        try:
+            return parse(text)
+        except ValueError as exc:
+            raise argparse.ArgumentTypeError(str(exc)) from exc
+
+    convert.__name__ = parse.__name__
+    return convert
+
+
 def build_parser() -> argparse.ArgumentParser:
+    from .shard import parse_devices, parse_workers
+
     ap = argparse.ArgumentParser(prog="hoe-refine", description=__doc__.splitlines()[0])
     ap.add_argument("input", help="a JSON file of states or a canonical-format dataset folder")
     ap.add_argument("--out", required=True, help="the results JSON to write")
     ap.add_argument("--backend", choices=("mujoco", "warp"), default="mujoco",
                     help="mujoco: MuJoCo C on CPU threads; warp: mujoco-warp (CPU or CUDA)")
     ap.add_argument("--device", default=None, help="for --backend warp: cpu or cuda")
-    ap.add_argument("--threads", type=int, default=None, help="MuJoCo C threads (all cores)")
+    ap.add_argument("--threads", type=int, default=None,
+                    help="MuJoCo C threads per worker (default: the cores divided among the "
+                         "workers)")
+    ap.add_argument("--workers", type=_flag(parse_workers), default=None, metavar="N|auto",
+                    help="worker processes (default 1, or one per --devices entry); auto: one "
+                         "per visible GPU with --backend warp on CUDA, else 1")
+    ap.add_argument("--devices", type=_flag(parse_devices), default=None,
+                    metavar="cuda:0,cuda:1|all",
+                    help="for --backend warp: the GPUs to spread the scenes over, one worker "
+                         "process each (all: every visible GPU)")
     ap.add_argument("--iterations", type=int, default=30)
     ap.add_argument("--samples", type=int, default=300)
     ap.add_argument("--steps", type=int, default=120)
@@ -57,37 +91,40 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
-def _backend(args, physics):
-    if args.backend == "mujoco":
-        from .backend_mujoco import MujocoBackend
-
-        return MujocoBackend(physics, threads=args.threads)
-    from .backend_warp import WarpBackend
-
-    return WarpBackend(physics, device=args.device)
-
-
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    try:
+        return _run(args)
+    except KeyboardInterrupt:  # Ctrl-C: the workers are stopped, the output never written
+        print("hoe-refine: interrupted; nothing written", file=sys.stderr)
+        return 130
+
+
+def _run(args) -> int:
     from rich.console import Console
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
     from rich.table import Table
 
-    from .backend_mujoco import MujocoBackend, contact_points
+    from .backend_mujoco import MujocoBackend
+    from .backend_warp import WarpBackend
     from .config import CostConfig, PhysicsConfig, SamplerConfig
     from .refine_io import InputError, load_scenes, write_results
-    from .sampler import refine
     from .scene import vartheta_to_theta_np
+    from .shard import ShardError, make_jobs, merge, plan_workers, refine_shard, run_workers
 
     console = Console(stderr=True)
+    plan = dict(device=args.device, workers=args.workers, devices=args.devices,
+                threads=args.threads)
     try:
         sampler_cfg = SamplerConfig(iterations=args.iterations, samples=args.samples,
                                     steps=args.steps, dof=args.dof, seed=args.seed)
         cost_cfg = CostConfig(objective=args.objective, **{t: False for t in args.without})
         if args.batch_scenes < 1:
             raise ValueError(f"--batch-scenes must be >= 1, got {args.batch_scenes}")
+        plan_workers(args.backend, **plan)  # bad flags fail before the input is read
         scenes, skipped = load_scenes(args.input, dof=args.dof, object_mode=args.object_mode,
                                       limit=args.limit, links=args.links)
+        specs = plan_workers(args.backend, n_scenes=len(scenes) or None, **plan)
     except (InputError, ValueError) as exc:
         print(f"hoe-refine: {exc}", file=sys.stderr)
         return 2
@@ -96,26 +133,31 @@ def main(argv: list[str] | None = None) -> int:
               f"{'; '.join(skipped[:3])})", file=sys.stderr)
         return 2
     physics = PhysicsConfig()
-    backend = _backend(args, physics)
-    # Contacts of the refined states come from MuJoCo C, the reference engine, on one thread.
-    reference = backend if isinstance(backend, MujocoBackend) else MujocoBackend(physics,
-                                                                                 threads=1)
-    results, t0 = [], time.perf_counter()
-    batches = [scenes[i:i + args.batch_scenes] for i in range(0, len(scenes), args.batch_scenes)]
-    with Progress(TextColumn("[bold]refine[/bold] {task.description}"), BarColumn(),
-                  TextColumn("{task.completed}/{task.total} iterations"), TimeElapsedColumn(),
-                  console=console, transient=False) as bar:
-        task = bar.add_task(f"{len(scenes)} scenes", total=len(batches) * args.iterations)
-        for batch in batches:
-            results += refine(batch, backend, sampler_cfg, cost_cfg,
-                              progress=lambda k, best: bar.advance(task))
+    backend_name = MujocoBackend.name if args.backend == "mujoco" else WarpBackend.name
+    jobs = make_jobs(scenes, specs, sampler_cfg, cost_cfg, physics, args.batch_scenes)
+    t0 = time.perf_counter()
+    try:
+        with Progress(TextColumn("[bold]refine[/bold] {task.description}"), BarColumn(),
+                      TextColumn("{task.completed}/{task.total} iterations"),
+                      TimeElapsedColumn(), console=console, transient=False) as bar:
+            task = bar.add_task(f"{len(scenes)} scenes, {len(jobs)} worker"
+                                f"{'s' if len(jobs) > 1 else ''}",
+                                total=sum(j.n_batches for j in jobs) * args.iterations)
+            if len(jobs) == 1:
+                parts = [(refine_shard(jobs[0], progress=lambda: bar.advance(task)),
+                          time.perf_counter() - t0)]
+            else:
+                parts = run_workers(jobs, progress=lambda worker: bar.advance(task))
+    except ShardError as exc:
+        if exc.remote_traceback:
+            print(exc.remote_traceback.rstrip(), file=sys.stderr)
+        print(f"hoe-refine: {exc}; nothing written", file=sys.stderr)
+        return 1
     elapsed = time.perf_counter() - t0
+    merged = merge(len(scenes), [results for results, _ in parts])
 
     out_scenes = []
-    for scene, res in zip(scenes, results, strict=True):
-        contacts = contact_points(reference, scene, res.vartheta, res.translation, args.steps,
-                                  reset_distance=cost_cfg.reset_distance,
-                                  reset_angle=cost_cfg.reset_angle)
+    for scene, (_, res, contacts) in zip(scenes, merged, strict=True):
         out_scenes.append(dict(
             name=scene.name, vartheta=res.vartheta, translation=res.translation,
             theta=vartheta_to_theta_np(res.vartheta, args.dof),
@@ -126,16 +168,21 @@ def main(argv: list[str] | None = None) -> int:
             failed_rollouts=res.failed, resets=res.resets, object_position=res.object_pos,
             object_quaternion_wxyz=res.object_quat, contacts=contacts))
     payload = dict(
-        format="hoe_train.refine/1", input=str(args.input), backend=backend.name,
+        format="hoe_train.refine/1", input=str(args.input), backend=backend_name,
         links=args.links,
-        seconds=elapsed, sampler=dataclasses.asdict(sampler_cfg),
+        seconds=elapsed, scenes_per_second=len(scenes) / elapsed,
+        workers=[dict(worker=j.worker, device=j.spec.label, threads=j.spec.threads,
+                      scenes=len(j.indices), first_index=j.indices[0], seconds=sec)
+                 for j, (_, sec) in zip(jobs, parts, strict=True)],
+        sampler=dataclasses.asdict(sampler_cfg),
         cost=dataclasses.asdict(cost_cfg), physics=dataclasses.asdict(physics),
         frame="scene frame: camera axes (+y down), palm centre at the origin, metres, radians",
         skipped=skipped, scenes=out_scenes)
     write_results(args.out, payload)
 
     table = Table(title=f"hoe-refine: {len(scenes)} scenes in {elapsed:.1f} s "
-                        f"({backend.name}), {len(skipped)} skipped")
+                        f"({backend_name}, {len(jobs)} worker{'s' if len(jobs) > 1 else ''}), "
+                        f"{len(skipped)} skipped")
     for col in ("scene", "cost before", "cost after", "contacts", "failed rollouts"):
         table.add_column(col, justify="right")
     for s in out_scenes[:20]:

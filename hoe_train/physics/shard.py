@@ -1,0 +1,438 @@
+"""Spreading ``hoe-refine`` over worker processes: one per GPU, or several on the CPU.
+
+The scenes are split into contiguous shards by input index (:func:`split`); each worker refines
+its shard with the same sampler settings and seed (:func:`refine_shard`), in batches of
+``batch_scenes``, and the parent puts the per-scene results back into input order
+(:func:`merge`). The sampler draws every scene's samples from its own random stream, keyed by
+the scene's input index (see :mod:`~hoe_train.physics.sampler`), so a scene's result does not
+depend on the sharding or the batching (exactly so on MuJoCo C, whose worlds are independent;
+mujoco-warp on a GPU gathers contacts with atomics, so there it matches to float32 rounding).
+
+Workers are separate processes started with the "spawn" method (CUDA and Warp are not
+fork-safe). A GPU worker is pinned to its card by ``CUDA_VISIBLE_DEVICES`` in the environment
+it is started with, so the card is the only one its CUDA runtime, Warp and torch ever see (as
+"cuda:0"): no stray context or allocation lands on another card, whatever code takes the default
+device; a ``device="cuda:k"`` argument would leave all cards visible to every process. MuJoCo C
+workers share the cores: ``threads`` each, default the cores divided by the workers.
+
+:func:`run_workers` starts the workers, feeds ``progress`` one call per sampler iteration of
+any worker, and returns the shards' results; a worker that raises or dies fails the whole run
+(:class:`ShardError`, with the worker's message and traceback), and the other workers are
+stopped. Workers ignore SIGINT: on Ctrl-C the parent stops them and re-raises.
+
+A single worker runs in the calling process (:func:`refine_shard`), as ``hoe-refine`` always
+did.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import queue
+import signal
+import time
+import traceback
+from collections.abc import Callable, Iterable, Sequence
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from .config import CostConfig, PhysicsConfig, SamplerConfig
+from .sampler import RefineResult
+from .scene import Scene
+
+__all__ = ["WorkerSpec", "ShardJob", "SceneResult", "ShardError", "split", "merge",
+           "plan_workers", "parse_workers", "parse_devices", "make_jobs", "refine_shard",
+           "worker_main", "run_workers", "visible_cuda_count"]
+
+
+class WorkerSpec(NamedTuple):
+    """Where one worker runs: ``backend`` "mujoco" or "warp"; ``device`` the Warp device as the
+    worker sees it (None: Warp's default); ``threads`` MuJoCo C threads (None: all cores);
+    ``cuda_visible`` the CUDA_VISIBLE_DEVICES value it is started with (None: inherited);
+    ``label`` how messages name it (e.g. "cuda:1", "cpu")."""
+
+    backend: str
+    device: str | None
+    threads: int | None
+    cuda_visible: str | None
+    label: str
+
+
+@dataclasses.dataclass(frozen=True)
+class ShardJob:
+    """One worker's share: the scenes at input ``indices`` and how to refine them."""
+
+    worker: int
+    indices: tuple[int, ...]
+    scenes: tuple[Scene, ...]
+    spec: WorkerSpec
+    sampler: SamplerConfig
+    cost: CostConfig
+    physics: PhysicsConfig
+    batch_scenes: int
+    contacts: bool = True
+
+    def __post_init__(self):
+        if len(self.indices) != len(self.scenes):
+            raise ValueError(f"ShardJob: {len(self.indices)} indices for {len(self.scenes)} "
+                             "scenes")
+        if not (isinstance(self.batch_scenes, int) and self.batch_scenes >= 1):
+            raise ValueError(f"ShardJob: batch_scenes must be >= 1, got {self.batch_scenes!r}")
+
+    @property
+    def n_batches(self) -> int:
+        return -(-len(self.scenes) // self.batch_scenes)
+
+    def describe(self) -> str:
+        span = (f"scene {self.indices[0]}" if len(self.indices) == 1
+                else f"scenes {self.indices[0]}-{self.indices[-1]}" if self._contiguous()
+                else f"{len(self.indices)} scenes")
+        return f"worker {self.worker} ({self.spec.label}, {span})"
+
+    def _contiguous(self) -> bool:
+        return all(b == a + 1 for a, b in zip(self.indices[:-1], self.indices[1:], strict=True))
+
+
+class SceneResult(NamedTuple):
+    """One refined scene: its input ``index``, the sampler's result and (when asked) the
+    contacts of the refined state from MuJoCo C
+    (:func:`~hoe_train.physics.backend_mujoco.contact_points`)."""
+
+    index: int
+    result: RefineResult
+    contacts: list | None
+
+
+class ShardError(RuntimeError):
+    """A worker failed; the message names it and carries its error, ``remote_traceback`` the
+    worker's traceback (empty when it died without one)."""
+
+    def __init__(self, message: str, remote_traceback: str = ""):
+        super().__init__(message)
+        self.remote_traceback = remote_traceback
+
+
+# -- splitting and merging ----------------------------------------------------------------------
+
+def split(n: int, workers: int, strategy: str = "contiguous") -> list[list[int]]:
+    """The input indices 0..n-1 in ``min(workers, n)`` non-empty shards whose sizes differ by at
+    most one: "contiguous" runs (scenes of one object, often neighbours in a dataset, stay
+    together and share their batched launches on mujoco-warp) or "round_robin" (i, i + k, ...).
+    """
+    if not (isinstance(n, (int, np.integer)) and n >= 1):
+        raise ValueError(f"split: need at least one scene, got n={n!r}")
+    if not (isinstance(workers, (int, np.integer)) and workers >= 1):
+        raise ValueError(f"split: workers must be a positive integer, got {workers!r}")
+    k = min(int(workers), int(n))
+    if strategy == "contiguous":
+        return [a.tolist() for a in np.array_split(np.arange(n), k)]
+    if strategy == "round_robin":
+        return [list(range(i, n, k)) for i in range(k)]
+    raise ValueError(f"split: strategy must be 'contiguous' or 'round_robin', got {strategy!r}")
+
+
+def merge(n: int, parts: Iterable[Sequence[tuple[int, Any]]]) -> list:
+    """The per-scene items of ``parts`` (shards in any order, each a sequence of
+    ``(index, item)``, e.g. :class:`SceneResult`) as one list in input order 0..n-1; raises
+    ValueError on an index out of range, twice, or missing."""
+    out: list = [None] * n
+    seen = np.zeros(n, dtype=bool)
+    for part in parts:
+        for entry in part:
+            i = int(entry[0])
+            if not 0 <= i < n:
+                raise ValueError(f"merge: scene index {i} outside 0..{n - 1}")
+            if seen[i]:
+                raise ValueError(f"merge: scene index {i} returned twice")
+            seen[i] = True
+            out[i] = entry
+    if not seen.all():
+        missing = np.flatnonzero(~seen)
+        raise ValueError(f"merge: no result for scene indices {missing[:10].tolist()}"
+                         + (" ..." if len(missing) > 10 else ""))
+    return out
+
+
+# -- planning ---------------------------------------------------------------------------------
+
+def parse_workers(text: str) -> int | str:
+    """``--workers``: a positive integer or "auto"."""
+    if text.strip().lower() == "auto":
+        return "auto"
+    try:
+        n = int(text)
+    except ValueError:
+        n = 0
+    if n < 1:
+        raise ValueError(f"--workers must be a positive integer or 'auto', got {text!r}")
+    return n
+
+
+def parse_devices(text: str) -> list[int] | str:
+    """``--devices``: "all" or a comma-separated list of distinct CUDA devices ("cuda:0,cuda:1";
+    a bare index "1" is read as "cuda:1")."""
+    if text.strip().lower() == "all":
+        return "all"
+    out = []
+    for item in text.split(","):
+        item = item.strip().lower()
+        num = item[5:] if item.startswith("cuda:") else item
+        if not num.isdigit():
+            raise ValueError(f"--devices must be 'all' or a comma-separated list such as "
+                             f"'cuda:0,cuda:1', got {text!r} (bad entry {item!r})")
+        out.append(int(num))
+    if len(set(out)) != len(out):
+        raise ValueError(f"--devices lists a device twice: {text!r}")
+    return out
+
+
+def visible_cuda_count() -> int:
+    """The CUDA devices torch sees (0 without CUDA); creates no CUDA context."""
+    import torch
+
+    return int(torch.cuda.device_count()) if torch.cuda.is_available() else 0
+
+
+def _cuda_visible_entry(k: int) -> str:
+    """The CUDA_VISIBLE_DEVICES value that pins a child to the parent's device ``cuda:k``."""
+    current = os.environ.get("CUDA_VISIBLE_DEVICES")
+    if current is None:
+        return str(k)
+    entries = [e.strip() for e in current.split(",") if e.strip()]
+    if k >= len(entries):
+        raise ValueError(f"--devices: cuda:{k} is not among CUDA_VISIBLE_DEVICES={current!r}")
+    return entries[k]
+
+
+def _cores() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
+def plan_workers(backend: str, *, device: str | None = None, workers: int | str | None = None,
+                 devices: list[int] | str | None = None, threads: int | None = None,
+                 n_scenes: int | None = None, cuda_count: int | None = None,
+                 cores: int | None = None) -> list[WorkerSpec]:
+    """The workers of a run (one :class:`WorkerSpec` each; one spec: run in-process).
+
+    backend "mujoco": ``workers`` processes (None or "auto": 1, its threads already use every
+    core), each with ``threads`` MuJoCo C threads (default: the cores divided among them).
+    backend "warp" on CUDA (``devices`` given, or ``device`` None/"cuda..." with a GPU
+    visible): the GPUs are ``devices`` ("all": every visible one), else all visible GPUs
+    for ``device`` None/"cuda", else the one ``device`` names; ``workers`` None: one per listed
+    device when ``devices`` is given, else 1; "auto": one per GPU; N: N processes given the
+    GPUs in turn. backend "warp" on the CPU: ``workers`` processes (None/"auto": 1).
+    ``n_scenes`` caps the count (no empty shard). ``cuda_count`` and ``cores`` default to
+    what this machine has. Raises ValueError naming the flag (--workers, --devices, --device).
+    """
+    if workers is not None and workers != "auto" and not (isinstance(workers, int)
+                                                          and workers >= 1):
+        raise ValueError(f"--workers must be a positive integer or 'auto', got {workers!r}")
+    if threads is not None and not (isinstance(threads, int) and threads >= 1):
+        raise ValueError(f"--threads must be a positive integer, got {threads!r}")
+    cores = cores or _cores()
+    if backend == "mujoco":
+        if devices is not None:
+            raise ValueError("--devices needs --backend warp (MuJoCo C runs on the CPU; use "
+                             "--workers N)")
+        n = 1 if workers in (None, "auto") else workers
+        n = min(n, n_scenes) if n_scenes else n
+        if n == 1:
+            return [WorkerSpec("mujoco", None, threads, None, "cpu")]
+        per = threads or max(1, cores // n)
+        return [WorkerSpec("mujoco", None, per, None, f"cpu {per} threads") for _ in range(n)]
+    if backend != "warp":
+        raise ValueError(f"--backend must be mujoco or warp, got {backend!r}")
+
+    on_cpu = device is not None and device.strip().lower() == "cpu"
+    if devices is not None and on_cpu:
+        raise ValueError("--devices selects GPUs: it cannot go with --device cpu")
+    wants_cuda = devices is not None or (device is not None and not on_cpu)
+    if workers in (None, 1) and devices is None:
+        return [WorkerSpec("warp", device, None, None, device or "default device")]
+    count = visible_cuda_count() if cuda_count is None else cuda_count
+    if not on_cpu and (wants_cuda or count > 0):
+        if count == 0:
+            raise ValueError(f"{'--devices' if devices is not None else '--device'}: no CUDA "
+                             "device is visible (torch.cuda.device_count() is 0)")
+        if devices == "all" or (devices is None and device in (None, "cuda")):
+            gpus = list(range(count))
+        elif devices is not None:
+            gpus = list(devices)
+        else:
+            try:
+                gpus = parse_devices(device)
+            except ValueError:
+                gpus = []
+            if len(gpus) != 1:
+                raise ValueError(f"--device must be cpu, cuda or cuda:N, got {device!r} (use "
+                                 "--devices for several GPUs)")
+        bad = [g for g in gpus if g >= count]
+        if bad:
+            raise ValueError(f"--devices: cuda:{bad[0]} is not visible ({count} CUDA device"
+                             f"{'s' if count != 1 else ''}: cuda:0..cuda:{count - 1})")
+        n = len(gpus) if workers == "auto" or (workers is None) else workers
+        n = min(n, n_scenes) if n_scenes else n
+        if n == 1:
+            return [WorkerSpec("warp", f"cuda:{gpus[0]}", None, None, f"cuda:{gpus[0]}")]
+        return [WorkerSpec("warp", "cuda:0", None, _cuda_visible_entry(gpus[i % len(gpus)]),
+                           f"cuda:{gpus[i % len(gpus)]}") for i in range(n)]
+    n = 1 if workers in (None, "auto") else workers
+    n = min(n, n_scenes) if n_scenes else n
+    return [WorkerSpec("warp", "cpu", None, None, "cpu") for _ in range(n)]
+
+
+def make_jobs(scenes: Sequence[Scene], specs: Sequence[WorkerSpec], sampler: SamplerConfig,
+              cost: CostConfig, physics: PhysicsConfig, batch_scenes: int, *,
+              strategy: str = "contiguous", contacts: bool = True) -> list[ShardJob]:
+    """One :class:`ShardJob` per worker spec, the scenes split by :func:`split`."""
+    shards = split(len(scenes), len(specs), strategy)
+    return [ShardJob(w, tuple(idx), tuple(scenes[i] for i in idx), specs[w], sampler, cost,
+                     physics, batch_scenes, contacts) for w, idx in enumerate(shards)]
+
+
+# -- the work ---------------------------------------------------------------------------------
+
+def _backend(spec: WorkerSpec, physics: PhysicsConfig):
+    if spec.backend == "mujoco":
+        from .backend_mujoco import MujocoBackend
+
+        return MujocoBackend(physics, threads=spec.threads)
+    from .backend_warp import WarpBackend
+
+    return WarpBackend(physics, device=spec.device)
+
+
+def refine_shard(job: ShardJob, progress: Callable[[], None] | None = None
+                 ) -> list[SceneResult]:
+    """Refine ``job``'s scenes in this process: batches of ``job.batch_scenes`` scenes in shard
+    order, each scene's random stream keyed by its input index; then (``job.contacts``) each
+    refined state's contacts from MuJoCo C. ``progress()`` is called after every sampler
+    iteration. Returns one :class:`SceneResult` per scene, in shard order."""
+    from .backend_mujoco import MujocoBackend, contact_points
+    from .sampler import refine
+
+    backend = _backend(job.spec, job.physics)
+    # Contacts of the refined states come from MuJoCo C, the reference engine, on one thread.
+    reference = backend if isinstance(backend, MujocoBackend) else MujocoBackend(job.physics,
+                                                                                 threads=1)
+    step = None if progress is None else (lambda k, best: progress())
+    out: list[SceneResult] = []
+    for lo in range(0, len(job.scenes), job.batch_scenes):
+        batch = list(job.scenes[lo:lo + job.batch_scenes])
+        ids = job.indices[lo:lo + job.batch_scenes]
+        results = refine(batch, backend, job.sampler, job.cost, progress=step, scene_ids=ids)
+        for i, scene, res in zip(ids, batch, results, strict=True):
+            contacts = None
+            if job.contacts:
+                contacts = contact_points(reference, scene, res.vartheta, res.translation,
+                                          job.sampler.steps,
+                                          reset_distance=job.cost.reset_distance,
+                                          reset_angle=job.cost.reset_angle)
+            out.append(SceneResult(i, res, contacts))
+    return out
+
+
+def worker_main(job: ShardJob, events) -> None:
+    """A worker process's entry point: refine ``job`` and report on ``events`` (a
+    multiprocessing queue) ``("progress", worker)`` per iteration, then ``("done", worker,
+    results, seconds)`` or ``("error", worker, message, traceback)``."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C and stops us
+    if job.spec.cuda_visible is not None:  # already so from the parent; before any CUDA use
+        os.environ["CUDA_VISIBLE_DEVICES"] = job.spec.cuda_visible
+    t0 = time.perf_counter()
+    try:
+        results = refine_shard(job, progress=lambda: events.put(("progress", job.worker)))
+    except BaseException as exc:  # noqa: BLE001 - every failure goes to the parent
+        events.put(("error", job.worker, f"{type(exc).__name__}: {exc}",
+                    traceback.format_exc()))
+        events.close()
+        events.join_thread()
+        raise SystemExit(1) from None
+    events.put(("done", job.worker, results, time.perf_counter() - t0))
+    events.close()
+    events.join_thread()
+
+
+class _Env:
+    """Set (or leave) one environment variable for the duration of a ``with`` block."""
+
+    def __init__(self, key: str, value: str | None):
+        self.key, self.value, self.old = key, value, None
+
+    def __enter__(self):
+        self.old = os.environ.get(self.key)
+        if self.value is not None:
+            os.environ[self.key] = self.value
+
+    def __exit__(self, *exc):
+        if self.value is None:
+            return
+        if self.old is None:
+            os.environ.pop(self.key, None)
+        else:
+            os.environ[self.key] = self.old
+
+
+def run_workers(jobs: Sequence[ShardJob], progress: Callable[[int], None] | None = None, *,
+                poll_s: float = 0.2, target: Callable | None = None
+                ) -> list[tuple[list[SceneResult], float]]:
+    """Run each job in its own spawned process; returns per job (in ``jobs`` order) its
+    results and its seconds of work. ``progress(worker)`` is called once per sampler
+    iteration of any worker. A worker that raises or dies raises :class:`ShardError` here
+    (the first failure reported), after the other workers are stopped; so does Ctrl-C
+    (KeyboardInterrupt, re-raised). ``target`` replaces :func:`worker_main` (tests)."""
+    import multiprocessing as mp
+
+    ctx = mp.get_context("spawn")
+    events = ctx.Queue()
+    procs = []
+    target = target or worker_main
+    done: dict[int, tuple[list[SceneResult], float]] = {}
+    by_worker = {job.worker: job for job in jobs}
+    try:
+        for job in jobs:
+            p = ctx.Process(target=target, args=(job, events), daemon=True,
+                            name=f"hoe-refine-worker-{job.worker}")
+            with _Env("CUDA_VISIBLE_DEVICES", job.spec.cuda_visible):
+                p.start()
+            procs.append(p)
+        while len(done) < len(jobs):
+            try:
+                msg = events.get(timeout=poll_s)
+            except queue.Empty:
+                dead = [(job, p) for job, p in zip(jobs, procs, strict=True)
+                        if job.worker not in done and p.exitcode is not None]
+                if not dead:
+                    continue
+                try:  # a worker that exited has flushed its last message: read it first
+                    msg = events.get(timeout=1.0)
+                except queue.Empty:
+                    job, p = dead[0]
+                    raise ShardError(f"{job.describe()} died with exit code {p.exitcode} "
+                                     "before reporting a result") from None
+            kind, worker = msg[0], msg[1]
+            if kind == "progress":
+                if progress is not None:
+                    progress(worker)
+            elif kind == "done":
+                done[worker] = (msg[2], msg[3])
+            elif kind == "error":
+                raise ShardError(f"{by_worker[worker].describe()} failed: {msg[2]}", msg[3])
+        for p in procs:
+            p.join()
+        return [done[job.worker] for job in jobs]
+    finally:
+        for p in procs:
+            if p.is_alive():
+                p.terminate()
+        for p in procs:
+            p.join(timeout=10)
+            if p.is_alive():
+                p.kill()
+                p.join()
+        events.close()
+        events.cancel_join_thread()
