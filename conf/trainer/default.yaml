@@ -14,8 +14,11 @@ val_check_interval: 1.0
 limit_val_batches: 1.0
 num_sanity_val_steps: 1
 deterministic: false
+sync_batchnorm: false  # auto | true | false; see ddp.yaml (several processes only)
+lr_scaling: none       # none | linear | sqrt: optim.lr scaled to the global batch (see ddp.yaml)
 optim:
   lr: 1.0e-3
   weight_decay: 1.0e-4
   warmup_steps: 100
   final_ratio: 0.05
+  reference_batch: 32  # the global batch optim.lr is meant for (used by lr_scaling)

@@ -6,6 +6,15 @@ annotations stay NaN, and the loss masks them per sample. ``HOEDataModule`` mixe
 epoch draws ``epoch_size`` samples, a source with probability proportional to its weight, then a
 sample of it uniformly (with replacement, seeded), so small datasets are not drowned by large
 ones. Validation uses each source's own validation set, unaugmented.
+
+Under DDP (``world_size`` processes) every rank draws the same global sequence of an epoch
+(seeded by (seed, epoch)) and keeps every ``world_size``-th draw from its ``rank`` on, so the
+shares are disjoint, together they are the single-process draw (less its last
+``epoch_size mod world_size`` draws, so that every rank has as many), and step ``j`` of the
+ranks with per-rank batch ``b`` sees exactly the draws of step ``j`` of one process with batch
+``world_size * b``. A draw's augmentation depends on its global index only, not on the rank or
+the loader worker that makes it. Validation is strided the same way, without padding (so no
+sample counts twice; ranks may get one sample fewer).
 """
 
 from __future__ import annotations
@@ -21,8 +30,8 @@ from .augment import AugmentConfig, augment_sample
 from .schema import FIELDS
 from .shards import CanonicalDataset
 
-__all__ = ["TrainingSamples", "MixedSamples", "MixedSampler", "Source", "HOEDataModule",
-           "collate"]
+__all__ = ["TrainingSamples", "MixedSamples", "MixedSampler", "ShardSampler", "Source",
+           "HOEDataModule", "collate"]
 
 _TENSOR_FIELDS = tuple(FIELDS)
 
@@ -78,29 +87,61 @@ class MixedSamples(Dataset):
 class MixedSampler(torch.utils.data.Sampler):
     """Per epoch ``num_samples`` draws: a source with probability proportional to its weight,
     then one of its samples uniformly; the draws depend only on (seed, epoch). Lightning calls
-    :meth:`set_epoch` at every epoch (and wraps this sampler per rank under DDP)."""
+    :meth:`set_epoch` at every epoch.
+
+    rank, world_size: this process's share under DDP: the draws ``rank, rank + world_size,
+    ...`` of the epoch's global sequence, ``num_samples // world_size`` of them on every rank
+    (the last ``num_samples mod world_size`` draws are left out). Keys keep the global draw
+    index, so a draw is augmented alike whichever rank makes it.
+    """
 
     def __init__(self, sizes: Sequence[int], weights: Sequence[float], num_samples: int,
-                 seed: int = 0):
+                 seed: int = 0, *, rank: int = 0, world_size: int = 1):
+        if not 0 <= int(rank) < int(world_size):
+            raise ValueError(f"MixedSampler: rank {rank} outside world size {world_size}")
+        if int(num_samples) < int(world_size):
+            raise ValueError(f"MixedSampler: {num_samples} samples per epoch cannot be shared "
+                             f"by {world_size} ranks")
         self.sizes = [int(n) for n in sizes]
         w = np.asarray(weights, dtype=np.float64)
         self.p = w / w.sum()
         self.num_samples = int(num_samples)
         self.seed = int(seed)
+        self.rank = int(rank)
+        self.world_size = int(world_size)
         self.epoch = 0
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = int(epoch)
 
     def __len__(self) -> int:
-        return self.num_samples
+        return self.num_samples // self.world_size
 
     def __iter__(self):
         rng = np.random.default_rng((self.seed, self.epoch))
         src = rng.choice(len(self.sizes), size=self.num_samples, p=self.p)
         u = rng.random(self.num_samples)
-        for draw, (s, x) in enumerate(zip(src, u, strict=True)):
-            yield (int(s), int(x * self.sizes[s]), self.epoch, draw)
+        end = len(self) * self.world_size
+        for draw in range(self.rank, end, self.world_size):
+            s = src[draw]
+            yield (int(s), int(u[draw] * self.sizes[s]), self.epoch, draw)
+
+
+class ShardSampler(torch.utils.data.Sampler):
+    """Indices ``rank, rank + world_size, ...`` of ``range(n)``: a rank's share of an
+    evaluation set, every index on exactly one rank, no padding (unlike
+    ``DistributedSampler``, whose repeated samples would bias the metrics)."""
+
+    def __init__(self, n: int, *, rank: int = 0, world_size: int = 1):
+        if not 0 <= int(rank) < int(world_size):
+            raise ValueError(f"ShardSampler: rank {rank} outside world size {world_size}")
+        self.n, self.rank, self.world_size = int(n), int(rank), int(world_size)
+
+    def __len__(self) -> int:
+        return len(range(self.rank, self.n, self.world_size))
+
+    def __iter__(self):
+        return iter(range(self.rank, self.n, self.world_size))
 
 
 def collate(samples: Sequence[dict]) -> dict:
@@ -121,8 +162,12 @@ class Source:
 class HOEDataModule:
     """The datamodule (a plain class with Lightning's hooks, so it imports without Lightning).
 
-    sources: the mixed sources; batch_size per device; workers: loader processes;
-    epoch_size: samples drawn per epoch (default: the sum of the sources' sizes).
+    sources: the mixed sources; batch_size per device (per DDP rank: the global batch is
+    ``world_size * batch_size``); workers: loader processes (per rank); epoch_size: samples
+    drawn per epoch over all ranks (default: the sum of the sources' sizes). The loaders take
+    the rank and world size (``Trainer.global_rank``, ``Trainer.world_size``) and shard
+    themselves, so Lightning's sampler replacement must be off
+    (``Trainer(use_distributed_sampler=False)``) when ``world_size > 1``.
     """
 
     def __init__(self, sources: Sequence[Source], *, batch_size: int = 32, workers: int = 2,
@@ -153,18 +198,25 @@ class HOEDataModule:
             vals = [TrainingSamples(s.val, name=s.name) for s in self.sources if s.val]
             self._val = torch.utils.data.ConcatDataset(vals) if vals else None
 
-    def _loader(self, ds, sampler=None) -> DataLoader:
+    def _loader(self, ds, sampler, *, drop_last: bool) -> DataLoader:
         return DataLoader(ds, batch_size=self.batch_size, sampler=sampler, shuffle=False,
                           num_workers=self.workers, collate_fn=collate,
                           pin_memory=self.pin_memory, persistent_workers=self.workers > 0,
-                          drop_last=sampler is not None)
+                          drop_last=drop_last)
 
-    def train_dataloader(self) -> DataLoader:
+    def train_dataloader(self, *, rank: int = 0, world_size: int = 1) -> DataLoader:
+        """This rank's share of every epoch's draws, in batches of ``batch_size`` (an
+        incomplete last batch is dropped)."""
         self.setup()
         n = self.epoch_size or sum(self._sizes)
-        sampler = MixedSampler(self._sizes, [s.weight for s in self.sources], n, self.seed)
-        return self._loader(self._train, sampler=sampler)
+        sampler = MixedSampler(self._sizes, [s.weight for s in self.sources], n, self.seed,
+                               rank=rank, world_size=world_size)
+        return self._loader(self._train, sampler, drop_last=True)
 
-    def val_dataloader(self) -> DataLoader | list:
+    def val_dataloader(self, *, rank: int = 0, world_size: int = 1) -> DataLoader | list:
+        """This rank's share (:class:`ShardSampler`) of the validation sets, in order."""
         self.setup()
-        return self._loader(self._val) if self._val is not None else []
+        if self._val is None:
+            return []
+        sampler = ShardSampler(len(self._val), rank=rank, world_size=world_size)
+        return self._loader(self._val, sampler, drop_last=False)

@@ -150,8 +150,9 @@ def refine_estimates(est: Estimates, scenes: list, settings, *, joint_regressor=
     backend = settings.backend_instance()
     for lo in range(0, len(rows), settings.batch_scenes):
         chunk = rows[lo:lo + settings.batch_scenes]
+        # scene_ids: each row keeps its own random stream whatever chunk it is refined in.
         res = refine([scenes[i] for i in chunk], backend, settings.sampler(), settings.cost(),
-                     progress=progress)
+                     progress=progress, scene_ids=chunk)
         for i, r in zip(chunk, res, strict=True):
             theta[i] = vartheta_to_theta_np(r.vartheta, settings.dof)
             palm[i] = est.palm[i] + r.translation  # scene frame = camera axes, palm at origin

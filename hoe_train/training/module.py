@@ -6,11 +6,23 @@ and (beta, theta, phi), the frozen joint regressor gives X = J(beta, theta), and
 (stage 2), each logged on its own. Validation reports root-relative MPJPE [mm] (joints relative
 to the wrist), hand and object mask IoU of the pixel heads, the object-centre error [mm] of the
 regressed state, and writes a grid of predictions as a PNG (and to TensorBoard when it logs).
+
+Under DDP (``Trainer.world_size`` ranks, each with its own share of the data, see
+:mod:`hoe_train.data.datamodule`): the logged per-step train terms are their mean over the
+ranks (one all-reduce per step), i.e. the objective whose gradient DDP averages; validation
+sums every term and metric with its sample count on each rank and all-reduces the sums once per
+epoch, so the logged values are exact means over the whole validation set (whichever rank saw
+which sample, and also when a rank saw none) and equal on every rank (``ModelCheckpoint``
+monitors them); the prediction grid is written by rank zero only. The learning rate is
+``optim.lr`` scaled to the global batch (``world_size * batch_size``) by
+``optim.lr_scaling`` (:func:`scaled_lr`).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
+import sys
 from pathlib import Path
 
 import lightning as L
@@ -23,36 +35,89 @@ from ..losses.objective import LossWeights, StageLoss
 from ..models.joint_regressor import JointRegressor
 from ..models.network import HOENet, NetConfig, normalise
 
-__all__ = ["HOEModule", "OptimConfig"]
+__all__ = ["HOEModule", "LR_SCALING", "OptimConfig", "RankedData", "scaled_lr"]
 
 _HAS = {f: i for i, f in enumerate(FLAGS)}
+_VAL_METRICS = ("mpjpe_rr_mm", "hand_iou", "object_iou", "object_centre_mm")
+LR_SCALING = ("none", "linear", "sqrt")
 
 
 @dataclasses.dataclass(frozen=True)
 class OptimConfig:
-    """AdamW with a linear warm-up then cosine decay to ``lr * final_ratio`` over the run."""
+    """AdamW with a linear warm-up then cosine decay to ``lr * final_ratio`` over the run.
+
+    lr is the learning rate for a global batch of ``reference_batch`` samples; the run uses
+    ``scaled_lr(lr, lr_scaling, global_batch, reference_batch)`` (``lr_scaling`` "none": lr
+    as given, whatever the batch)."""
 
     lr: float = 1e-3
     weight_decay: float = 1e-4
     warmup_steps: int = 100
     final_ratio: float = 0.05
+    lr_scaling: str = "none"
+    reference_batch: int = 32
+
+    def __post_init__(self):
+        if self.lr_scaling not in LR_SCALING:
+            raise ValueError(f"lr_scaling={self.lr_scaling!r}: expected one of {LR_SCALING}")
+        if not int(self.reference_batch) > 0:
+            raise ValueError(f"reference_batch={self.reference_batch!r}: must be positive")
+
+
+def scaled_lr(lr: float, rule: str, global_batch: int, reference_batch: int) -> float:
+    """``lr`` (tuned for ``reference_batch``) for ``global_batch``: "none" keeps it, "linear"
+    multiplies it by ``global_batch / reference_batch`` (Goyal et al. 2017), "sqrt" by the
+    square root of that ratio (the rule often preferred for Adam-type optimisers)."""
+    ratio = int(global_batch) / int(reference_batch)
+    if rule == "none":
+        return float(lr)
+    if rule == "linear":
+        return float(lr) * ratio
+    if rule == "sqrt":
+        return float(lr) * math.sqrt(ratio)
+    raise ValueError(f"lr_scaling={rule!r}: expected one of {LR_SCALING}")
+
+
+class RankedData(L.LightningDataModule):
+    """A :class:`~hoe_train.data.datamodule.HOEDataModule` behind Lightning's datamodule hooks,
+    which Lightning calls once the processes are set up: the loaders get this rank's share
+    (``Trainer.global_rank`` of ``Trainer.world_size``). Use with
+    ``Trainer(use_distributed_sampler=False)``: the loaders shard themselves."""
+
+    def __init__(self, data):
+        super().__init__()
+        self.data = data
+
+    def train_dataloader(self):
+        return self.data.train_dataloader(rank=self.trainer.global_rank,
+                                          world_size=self.trainer.world_size)
+
+    def val_dataloader(self):
+        return self.data.val_dataloader(rank=self.trainer.global_rank,
+                                        world_size=self.trainer.world_size)
 
 
 class HOEModule(L.LightningModule):
     """stage 1 or 2; net: :class:`NetConfig`; weights: :class:`LossWeights`; joint_regressor:
     a trained :class:`JointRegressor` (frozen here); channels_last: NHWC images and weights
-    (faster convolutions on GPUs); grid_every: write the validation grid every n epochs."""
+    (faster convolutions on GPUs); grid_samples: validation samples in the prediction grid
+    (0: none); batch_size: the training batch per rank, for ``optim.lr_scaling``."""
 
     def __init__(self, *, stage: int, net: NetConfig, weights: LossWeights,
                  joint_regressor: JointRegressor, optim: OptimConfig | None = None,
-                 channels_last: bool = False, penetration: bool = True, grid_samples: int = 8):
+                 channels_last: bool = False, penetration: bool = True, grid_samples: int = 8,
+                 batch_size: int | None = None):
         super().__init__()
         self.optim = optim or OptimConfig()
+        if self.optim.lr_scaling != "none" and batch_size is None:
+            raise ValueError(f"HOEModule: lr_scaling={self.optim.lr_scaling!r} needs the "
+                             "per-rank batch_size")
         # Plain dicts: the checkpoint records the configuration readably (and loggers need it so).
         self.save_hyperparameters({
             "stage": int(stage), "net": dataclasses.asdict(net),
             "weights": dataclasses.asdict(weights), "optim": dataclasses.asdict(self.optim),
-            "channels_last": channels_last, "penetration": penetration})
+            "channels_last": channels_last, "penetration": penetration,
+            "batch_size": batch_size})
         self.stage = int(stage)
         self.net = HOENet(net)
         self.joint_regressor = joint_regressor.eval().requires_grad_(False)
@@ -61,7 +126,11 @@ class HOEModule(L.LightningModule):
         self.channels_last = channels_last
         self.hand_model = HandModel()
         self.grid_samples = grid_samples
+        self.batch_size = batch_size
         self._grid_batch = None
+        self._val_keys = [*(f"val/{k}" for k in (*self.loss.terms, "total")),
+                          *(f"val/{k}" for k in _VAL_METRICS)]
+        self._val_sums = None
         if channels_last:
             self.net = self.net.to(memory_format=torch.channels_last)
 
@@ -82,19 +151,34 @@ class HOEModule(L.LightningModule):
     def training_step(self, batch: dict, batch_idx: int):
         _, _, total, terms = self._shared(batch)
         bs = batch["image"].shape[0]
-        self.log_dict({f"train/{k}": v.detach() for k, v in terms.items()}, batch_size=bs,
+        names = list(terms)
+        # Mean over the ranks (one all-reduce; a no-op on one process): the loss of the global
+        # batch, as one process with it would log.
+        values = torch.stack([terms[k].detach().float() for k in names])
+        if self.trainer.world_size > 1:
+            values = self.trainer.strategy.reduce(values, reduce_op="mean")
+        logged = dict(zip(names, values, strict=True))
+        self.log_dict({f"train/{k}": v for k, v in logged.items()}, batch_size=bs,
                       on_step=True, on_epoch=False)
-        self.log("train/loss", total.detach(), prog_bar=True, batch_size=bs, on_step=True)
+        self.log("train/loss", logged["total"], prog_bar=True, batch_size=bs, on_step=True)
         return total
+
+    def on_validation_epoch_start(self) -> None:
+        # Per key: sum of value x samples, and samples (all-reduced at the epoch's end).
+        self._val_sums = torch.zeros(2, len(self._val_keys), device=self.device)
 
     def validation_step(self, batch: dict, batch_idx: int):
         out, joints, total, terms = self._shared(batch)
         bs = batch["image"].shape[0]
-        self.log_dict({f"val/{k}": v for k, v in terms.items()}, batch_size=bs, sync_dist=True)
+        pairs = {f"val/{k}": (v, bs) for k, v in terms.items()}
         for name, (value, n) in self._metrics(batch, out, joints).items():
-            if n > 0:
-                self.log(f"val/{name}", value, batch_size=n, sync_dist=True,
-                         prog_bar=name == "mpjpe_rr_mm")
+            pairs[f"val/{name}"] = (value, n)
+        if self._val_sums is None:  # validation_step called outside a Trainer's loop
+            self.on_validation_epoch_start()
+        values = torch.stack([pairs[k][0].detach().float().to(self.device)
+                              for k in self._val_keys])
+        counts = values.new_tensor([float(pairs[k][1]) for k in self._val_keys])
+        self._val_sums += torch.stack([values * counts, counts])
         if batch_idx == 0 and self.grid_samples:
             self._grid_batch = ({k: v[:self.grid_samples].detach() for k, v in batch.items()},
                                 {k: v[:self.grid_samples].detach().float()
@@ -136,11 +220,23 @@ class HOEModule(L.LightningModule):
         return m
 
     def on_validation_epoch_end(self) -> None:
-        if self._grid_batch is None or self.trainer.sanity_checking:
+        if self._val_sums is not None:
+            sums = self._val_sums
+            if self.trainer.world_size > 1:
+                sums = self.trainer.strategy.reduce(sums, reduce_op="sum")
+            self._val_sums = None
+            for key, (total, n) in zip(self._val_keys, sums.T.tolist(), strict=True):
+                if n > 0:  # a metric no validation sample has is left out, as before
+                    # Already the global value on every rank: "max" over equal values keeps it
+                    # exactly (and keeps Lightning from asking for sync_dist).
+                    self.log(key, total / n, prog_bar=key == "val/mpjpe_rr_mm",
+                             sync_dist=True, reduce_fx="max")
+        grid, self._grid_batch = self._grid_batch, None
+        if grid is None or self.trainer.sanity_checking or not self.trainer.is_global_zero:
             return
         from .grid import prediction_grid
 
-        batch, out = self._grid_batch
+        batch, out = grid
         img = prediction_grid(batch, out)
         log_dir = Path(self.trainer.default_root_dir)  # the run folder
         path = log_dir / "val_grid" / f"epoch{self.current_epoch:03d}.png"
@@ -152,14 +248,22 @@ class HOEModule(L.LightningModule):
             exp = getattr(logger, "experiment", None)
             if hasattr(exp, "add_image"):
                 exp.add_image("val/predictions", img, self.global_step, dataformats="HWC")
-        self._grid_batch = None
 
     # -- optimiser ---------------------------------------------------------------------------
 
     def configure_optimizers(self):
         o = self.optim
+        world = int(self.trainer.world_size)
+        lr = o.lr
+        if o.lr_scaling != "none":
+            global_batch = world * int(self.batch_size)
+            lr = scaled_lr(o.lr, o.lr_scaling, global_batch, o.reference_batch)
+            if self.trainer.is_global_zero:
+                print(f"HOEModule: learning rate {lr:.4g} = {o.lr:g} scaled {o.lr_scaling} to "
+                      f"the global batch {global_batch} ({world} rank(s) x {self.batch_size}; "
+                      f"reference batch {o.reference_batch})", file=sys.stderr)
         params = [p for p in self.net.parameters() if p.requires_grad]
-        opt = torch.optim.AdamW(params, lr=o.lr, weight_decay=o.weight_decay)
+        opt = torch.optim.AdamW(params, lr=lr, weight_decay=o.weight_decay)
         total = max(int(self.trainer.estimated_stepping_batches), 1)
         warm = min(o.warmup_steps, max(total // 10, 1))
 

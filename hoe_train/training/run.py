@@ -6,6 +6,31 @@
   checkpoint path or "latest" (the newest stage-1 run with a last.ckpt). ``resume`` continues an
   interrupted run of the same stage in its own folder.
 - ``task=joint_regressor``: fits J(beta, theta) on the hand model and saves it.
+
+Several GPUs: ``python train.py stage=2 trainer=ddp`` (``conf/trainer/ddp.yaml``) trains on all
+visible GPUs with Lightning's DDP strategy. Lightning starts the other ranks by running the same
+command again (with the parent's Hydra run folder), so every rank builds the same module from
+the same seed (``seed_everything`` just before the module; DDP also broadcasts rank zero's
+weights); rank zero alone generates missing data and fits a missing joint regressor, since the
+other ranks start only when it reaches ``Trainer.fit``. Each rank loads its own disjoint share
+of every epoch's draws and of the validation set (:mod:`hoe_train.data.datamodule`; Lightning's
+sampler replacement is off), so:
+
+- ``data.batch_size`` is per rank (Lightning's convention) and the global batch is
+  ``world_size x data.batch_size``; an epoch is still ``data.epoch_size`` draws in all, so it has
+  ``world_size`` times fewer steps, and ``data.loader_workers`` is per rank.
+- ``trainer.optim.lr`` is the learning rate for a global batch of
+  ``trainer.optim.reference_batch`` samples (default 32, the default ``data.batch_size``);
+  ``trainer.lr_scaling`` scales it to the actual global batch: ``none`` (the default on one
+  process), ``linear`` (lr x global / reference; the default of ``trainer=ddp``) or ``sqrt``.
+  The scaled rate is printed once at the start; warm-up and cosine decay apply to it. A resumed
+  run keeps the rates of its checkpoint.
+- ``trainer.sync_batchnorm``: ``auto`` (``trainer=ddp``: SyncBatchNorm on GPUs, so BatchNorm
+  sees the global batch as one process would) or true / false. SyncBatchNorm needs CUDA; on the
+  CPU every rank normalises with its own shard's statistics.
+- Logging and checkpoints: Lightning's loggers and ``ModelCheckpoint`` write on rank zero only;
+  the logged train losses are means over the ranks, the validation metrics exact means over the
+  whole validation set; ``config.yaml`` and the prediction grid are written by rank zero.
 """
 
 from __future__ import annotations
@@ -110,7 +135,7 @@ def _train(cfg: DictConfig, run_dir: Path) -> None:
     from ..data.datamodule import HOEDataModule
     from ..losses.objective import LossWeights
     from ..models.network import NetConfig
-    from .module import HOEModule, OptimConfig
+    from .module import HOEModule, OptimConfig, RankedData
 
     L.seed_everything(int(cfg.seed), workers=True, verbose=False)
     resume = _resume(cfg)
@@ -121,15 +146,33 @@ def _train(cfg: DictConfig, run_dir: Path) -> None:
     t = cfg.trainer
     precision = ("bf16-mixed" if gpu else "32-true") if t.precision == "auto" else t.precision
     channels_last = gpu if t.channels_last == "auto" else bool(t.channels_last)
+    sync_bn = t.get("sync_batchnorm", False)
+    if sync_bn == "auto":
+        sync_bn = gpu
+    elif not isinstance(sync_bn, bool):
+        raise ConfigError(f"trainer.sync_batchnorm={sync_bn!r}: expected auto, true or false")
+    elif sync_bn and not gpu:
+        raise ConfigError("trainer.sync_batchnorm=true: SyncBatchNorm needs CUDA devices; "
+                          "use auto or false on the CPU")
+    try:
+        optim = OptimConfig(**OmegaConf.to_container(t.optim),
+                            lr_scaling=str(t.get("lr_scaling", "none")))
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"trainer.lr_scaling / trainer.optim: {exc}") from exc
+    regressor = _joint_regressor(cfg)
 
     net = NetConfig(heatmap_size=int(cfg.model.heatmap_size), pretrained=cfg.model.pretrained,
                     decoder_channels=tuple(cfg.model.decoder_channels),
                     head_hidden=int(cfg.model.head_hidden), dropout=float(cfg.model.dropout))
     weights = LossWeights(**OmegaConf.to_container(cfg.losses.weights))
+    # Seeded again here: the initialisation must not depend on whether the joint regressor was
+    # fitted (which draws from the global generator) or loaded, so that every rank (and every
+    # later run) starts from the same weights.
+    L.seed_everything(int(cfg.seed), workers=True, verbose=False)
     module = HOEModule(stage=int(cfg.stage.number), net=net, weights=weights,
-                       joint_regressor=_joint_regressor(cfg),
-                       optim=OptimConfig(**OmegaConf.to_container(t.optim)),
-                       channels_last=channels_last, penetration=bool(cfg.losses.penetration))
+                       joint_regressor=regressor, optim=optim, channels_last=channels_last,
+                       penetration=bool(cfg.losses.penetration),
+                       batch_size=int(cfg.data.batch_size))
     if init is not None:
         state = torch.load(init, map_location="cpu", weights_only=False)["state_dict"]
         missing, unexpected = module.load_state_dict(state, strict=False)
@@ -161,11 +204,9 @@ def _train(cfg: DictConfig, run_dir: Path) -> None:
         loggers.append(CSVLogger(save_dir=str(run_dir), name="", version="csv"))
     if c.lr_monitor and loggers:
         callbacks.append(LearningRateMonitor(logging_interval="step"))
-    run_dir.mkdir(parents=True, exist_ok=True)
-    (run_dir / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))
-
     trainer = L.Trainer(
         accelerator=t.accelerator, devices=t.devices, strategy=t.strategy,
+        sync_batchnorm=sync_bn, use_distributed_sampler=False,  # the loaders shard themselves
         max_epochs=int(t.max_epochs), max_steps=int(t.max_steps), max_time=t.max_time,
         precision=precision,
         gradient_clip_val=float(t.gradient_clip_val), log_every_n_steps=int(t.log_every_n_steps),
@@ -173,11 +214,14 @@ def _train(cfg: DictConfig, run_dir: Path) -> None:
         num_sanity_val_steps=int(t.num_sanity_val_steps), deterministic=bool(t.deterministic),
         default_root_dir=str(run_dir), logger=loggers or False, callbacks=callbacks,
         enable_progress_bar=c.progress != "none", enable_model_summary=False)
-    trainer.fit(module, train_dataloaders=dm.train_dataloader(),
-                val_dataloaders=dm.val_dataloader(),
+    if trainer.is_global_zero:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        (run_dir / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))
+    trainer.fit(module, datamodule=RankedData(dm),
                 ckpt_path=str(resume) if resume is not None else None)
-    print(f"train.py: stage {cfg.stage.number} finished; checkpoints in {run_dir / 'checkpoints'}",
-          file=sys.stderr)
+    if trainer.is_global_zero:
+        print(f"train.py: stage {cfg.stage.number} finished; checkpoints in "
+              f"{run_dir / 'checkpoints'}", file=sys.stderr)
 
 
 def main(cfg: DictConfig, run_dir: Path) -> int:
