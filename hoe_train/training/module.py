@@ -13,7 +13,8 @@ ranks (one all-reduce per step), i.e. the objective whose gradient DDP averages;
 sums every term and metric with its sample count on each rank and all-reduces the sums once per
 epoch, so the logged values are exact means over the whole validation set (whichever rank saw
 which sample, and also when a rank saw none) and equal on every rank (``ModelCheckpoint``
-monitors them); the prediction grid is written by rank zero only. The learning rate is
+monitors them); the prediction grid is written by rank zero only, from its
+own share of the validation set. The learning rate is
 ``optim.lr`` scaled to the global batch (``world_size * batch_size``) by
 ``optim.lr_scaling`` (:func:`scaled_lr`).
 """
@@ -108,6 +109,8 @@ class HOEModule(L.LightningModule):
                  channels_last: bool = False, penetration: bool = True, grid_samples: int = 8,
                  batch_size: int | None = None):
         super().__init__()
+        if isinstance(optim, dict):  # as load_from_checkpoint passes the saved hparams
+            optim = OptimConfig(**optim)
         self.optim = optim or OptimConfig()
         if self.optim.lr_scaling != "none" and batch_size is None:
             raise ValueError(f"HOEModule: lr_scaling={self.optim.lr_scaling!r} needs the "
