@@ -136,26 +136,30 @@ class Predictor:
         masks = {k: (F.interpolate(out[f"{k}_mask"], size=(IMAGE_SIZE, IMAGE_SIZE),
                                    mode="bilinear", align_corners=False)[:, 0] > 0)
                  for k in ("hand", "object")}
+        # One device-to-host copy per batch tensor, then numpy slices: per-sample .cpu() calls
+        # were ~17 synchronising copies per image (4x the network's time at batch 64 on a GPU).
+        host = {k: v.cpu().numpy() for k, v in (
+            ("beta", out["beta"]), ("theta", out["theta"]), ("phi", out["phi"]),
+            ("centres", state.centres), ("radii", state.radii),
+            ("rotations", state.rotations), ("joints", joints), ("uv", uv), ("s", s),
+            ("t", t), ("ok", ok), ("hand_mask", masks["hand"]),
+            ("object_mask", masks["object"]),
+            ("image", (x.permute(0, 2, 3, 1) * 255 + 0.5).clamp(0, 255).to(torch.uint8)))}
         res = []
         for i in range(x.shape[0]):
-            n = {k: v[i].cpu().numpy() for k, v in out.items()
-                 if k in ("beta", "theta", "phi")}
-            r = dict(n, centres=state.centres[i].cpu().numpy(),
-                     radii=state.radii[i].cpu().numpy(),
-                     rotations=state.rotations[i].cpu().numpy(),
-                     joints_3d=joints[i].cpu().numpy(), joints_2d=uv[i, :21].cpu().numpy(),
-                     object_centre_2d=uv[i, 21].cpu().numpy(),
-                     weak_perspective={"s": float(s[i]), "t": t[i].cpu().numpy(),
-                                       "ok": bool(ok[i])},
-                     crop=crops[i], image=(x[i].permute(1, 2, 0).cpu().numpy() * 255 + 0.5
-                                           ).clip(0, 255).astype(np.uint8),
-                     hand_mask=masks["hand"][i].cpu().numpy(),
-                     object_mask=masks["object"][i].cpu().numpy(), palm_translation=None,
+            r = dict(beta=host["beta"][i], theta=host["theta"][i], phi=host["phi"][i],
+                     centres=host["centres"][i], radii=host["radii"][i],
+                     rotations=host["rotations"][i], joints_3d=host["joints"][i],
+                     joints_2d=host["uv"][i, :21], object_centre_2d=host["uv"][i, 21],
+                     weak_perspective={"s": float(host["s"][i]), "t": host["t"][i],
+                                       "ok": bool(host["ok"][i])},
+                     crop=crops[i], image=host["image"][i], hand_mask=host["hand_mask"][i],
+                     object_mask=host["object_mask"][i], palm_translation=None,
                      K_crop=None if k_crop is None else k_crop[i].numpy())
-            if k_crop is not None and bool(ok[i]):
+            if k_crop is not None and bool(host["ok"][i]):
                 k = k_crop[i].numpy()
-                z = 0.5 * (k[0, 0] + k[1, 1]) / float(s[i])
-                tu, tv = t[i].double().cpu().numpy()
+                z = 0.5 * (k[0, 0] + k[1, 1]) / float(host["s"][i])
+                tu, tv = host["t"][i].astype(np.float64)
                 r["palm_translation"] = np.array([(tu - k[0, 2]) * z / k[0, 0],
                                                   (tv - k[1, 2]) * z / k[1, 1], z])
             res.append(r)
