@@ -4,10 +4,8 @@ import json
 
 import numpy as np
 import pytest
-import torch
+from fixture_scenes import grasp_states
 
-from hoe_train.data.grasps import sample_grasps
-from hoe_train.data.objects import catalogue
 from hoe_train.physics.refine_cli import main
 from hoe_train.physics.refine_io import InputError, load_scenes
 
@@ -16,20 +14,8 @@ FAST = ["--iterations", "2", "--samples", "12", "--steps", "40", "--threads", "1
 
 @pytest.fixture(scope="module")
 def states(tmp_path_factory):
-    spec = {s.id: s for s in catalogue()}["C1"]
-    g = sample_grasps(torch.tensor([spec.size] * 2, dtype=torch.float64),
-                      generator=torch.Generator().manual_seed(3))
-    scenes = [dict(name=f"grasp{i}", beta=g.beta[i].tolist(), theta=g.theta[i].tolist(),
-                   phi=g.phi[i].tolist(),
-                   object=dict(mesh="catalogue:C1", mass=spec.mass, friction=spec.friction,
-                               rotation=g.object_rotation[i].tolist(),
-                               position=g.object_centre[i].tolist()))
-              for i in range(2)]
-    scenes.append(dict(name="ellipsoid", beta=g.beta[0].tolist(), theta=g.theta[0].tolist(),
-                       phi=g.phi[0].tolist()))
-    path = tmp_path_factory.mktemp("refine") / "states.json"
-    path.write_text(json.dumps({"scenes": scenes}))
-    return path
+    return grasp_states(tmp_path_factory.mktemp("refine") / "states.json", 2, 3,
+                        ellipsoid_at=2, ellipsoid_from=0)
 
 
 def test_json_in_results_out(states, tmp_path):

@@ -13,9 +13,8 @@ import time
 import numpy as np
 import pytest
 import torch
+from fixture_scenes import grasp_states
 
-from hoe_train.data.grasps import sample_grasps
-from hoe_train.data.objects import catalogue
 from hoe_train.physics import refine_io
 from hoe_train.physics.config import CostConfig, PhysicsConfig, SamplerConfig
 from hoe_train.physics.refine_cli import main
@@ -43,20 +42,8 @@ N_SCENES = 5
 @pytest.fixture(scope="module")
 def states(tmp_path_factory):
     """Five scenes: four mesh grasps of C1 and one ellipsoid object (two kinds of model)."""
-    spec = {s.id: s for s in catalogue()}["C1"]
-    g = sample_grasps(torch.tensor([spec.size] * 4, dtype=torch.float64),
-                      generator=torch.Generator().manual_seed(5))
-    scenes = [dict(name=f"grasp{i}", beta=g.beta[i].tolist(), theta=g.theta[i].tolist(),
-                   phi=g.phi[i].tolist(),
-                   object=dict(mesh="catalogue:C1", mass=spec.mass, friction=spec.friction,
-                               rotation=g.object_rotation[i].tolist(),
-                               position=g.object_centre[i].tolist()))
-              for i in range(4)]
-    scenes.insert(2, dict(name="ellipsoid", beta=g.beta[1].tolist(), theta=g.theta[1].tolist(),
-                          phi=g.phi[1].tolist()))
-    path = tmp_path_factory.mktemp("shard") / "states.json"
-    path.write_text(json.dumps({"scenes": scenes}))
-    return path
+    return grasp_states(tmp_path_factory.mktemp("shard") / "states.json", 4, 5,
+                        ellipsoid_at=2, ellipsoid_from=1)
 
 
 @pytest.fixture(scope="module")
