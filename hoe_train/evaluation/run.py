@@ -277,6 +277,7 @@ def evaluate(cfg, out: Path) -> dict:
 
     per: dict[str, dict] = {}
     t1, t2 = {}, {}
+    refined: dict = {}  # (dataset, checkpoint, settings) -> refined estimates, reused by Table 3
     for name, samples in data.items():
         if not samples:
             raise EvalError(f"datasets.{name}: no samples")
@@ -287,6 +288,7 @@ def evaluate(cfg, out: Path) -> dict:
         if 1 in tables:
             ref = _refined(net, samples, gt, full, predictor.joint_regressor,
                            f"table 1 {name}")
+            refined[(name, str(main_ckpt), full)] = ref
             t1[name] = {"network": _metrics(net, samples, gt, full, state=True,
                                             segments=seg, backend=backend),
                         "full": _metrics(ref, samples, gt, full, state=True, segments=seg,
@@ -328,8 +330,11 @@ def evaluate(cfg, out: Path) -> dict:
             if str(ck) not in nets:
                 nets[str(ck)] = network_estimates(p, samples, batch_size=int(cfg.batch_size))
             settings = _settings(base, dict(d.get("refine") or {}))
-            est = _refined(nets[str(ck)], samples, gt, settings, p.joint_regressor,
-                           f"table 3 {key}")
+            cached = (ds, str(ck), settings)
+            if cached not in refined:
+                refined[cached] = _refined(nets[str(ck)], samples, gt, settings,
+                                           p.joint_regressor, f"table 3 {key}")
+            est = refined[cached]
             m = _metrics(est, samples, gt, full, state=False, segments=seg, backend=backend)
             t3_rows.append((key, str(d["label"]), how, m))
 
