@@ -3,6 +3,7 @@
 #
 #   bash bench/gpu_runs.sh [GROUP...]   GROUP: synth physics physics_tests train quality
 #                                       quality_start quality_wait infer cuda_tests penetration
+#                                       multigpu multigpu_train multigpu_refine
 #                                       (default: synth physics); logs go to $OUT (or ./gpu_logs)
 #
 # Expects the Python packages the GPU machine lacks under /tmp/site (warp-lang, mujoco,
@@ -15,12 +16,31 @@
 # logging to /tmp/gpu_bg, so that correctness tests can share the machine in the same call and
 # quality_wait (a later call on the same warm machine) collects it; quality runs it in the
 # foreground instead (it needs a call of its own: at most 9 minutes of training fit one).
+#
+# multigpu (a machine of 2, 4 or 8 GPUs; counts above the visible GPUs are skipped with a note)
+# runs bench/ddp_scaling.py (stage-2 DDP images/s on 1, 2, 4, 8 GPUs) and then
+# bench/refine_scaling.py (hoe-refine scenes/s, mujoco-warp, one worker per GPU) in one call;
+# multigpu_train and multigpu_refine run one of them each. Budget of the 600 s: ddp_scaling
+# starts a fresh process group per count (start-up, 10 warm-up and 30 timed steps: about 20-40
+# s each, 100 s at most per count, 200 s in all). refine_scaling keeps the paper's settings
+# (K = 30, N = 300, T = 120), so --scenes is what fits: the synthetic scenes hold nearly one
+# object per scene at these sizes (the seed-0 set: 15 distinct objects in the first 16 scenes,
+# 25 in 32), mujoco-warp runs each object as its own launch at about 0.18 s per iteration of
+# 300 worlds on an H100 (bench/RESULTS.md, the development run), so 1 GPU needs about
+# objects x 30 x 0.18 s plus start-up: ~110 s for 16 scenes, ~175 s for 32; 2, 4 and 8 GPUs
+# take roughly 0.6, 0.35 and 0.25 of that, and the untimed warm-up's cold compile of
+# mujoco-warp's kernels 50-100 s. So multigpu refines 16 scenes (~350 s with the compile, limit
+# 350 s, 200 s per count) and multigpu_refine, in a call of its own, 32 (~500 s, limit 560 s).
+# These are estimates from one-GPU timings of another scene; the per-count lines in the logs
+# keep what finished if a step runs out.
 set -u
 out="${OUT:-gpu_logs}"
 mkdir -p "$out"
 export PYTHONPATH="/tmp/site:$PWD${PYTHONPATH:+:$PYTHONPATH}" PYTHONUNBUFFERED=1
 export WARP_CACHE_PATH="${WARP_CACHE_PATH:-/tmp/wcache}" MPLCONFIGDIR="${MPLCONFIGDIR:-/tmp/mpl}"
 minutes="${QUALITY_MINUTES:-15}"
+# NVLink multicast off in NCCL, PyTorch and NVSHMEM (the GPU machines' own setting; kept so here)
+export NCCL_NVLS_ENABLE=0 TORCH_SYMM_MEM_DISABLE_MULTICAST=1 NVSHMEM_DISABLE_NVLS=1
 bg=/tmp/gpu_bg
 groups=("$@")
 [ ${#groups[@]} -eq 0 ] && groups=(synth physics)
@@ -32,6 +52,16 @@ step() {  # step NAME TIMEOUT_S COMMAND...
   timeout "$limit" "$@" > "$out/$name.log" 2>&1
   echo "--- $name exit $? ($(date -u +%H:%M:%S))"
   tail -n 25 "$out/$name.log"
+}
+
+ddp_scaling() {  # the multi-GPU issue: training images/s on 1, 2, 4, 8 GPUs
+  step ddp_scaling 200 python3 bench/ddp_scaling.py --gpus 1 2 4 8 --batch 64 --warmup 10 \
+    --steps 30 --child-timeout 100
+}
+
+refine_scaling() {  # refine_scaling SCENES STEP_LIMIT_S PER_COUNT_LIMIT_S: scenes/s, same counts
+  step refine_scaling "$2" python3 bench/refine_scaling.py --gpus 1 2 4 8 --scenes "$1" \
+    --iterations 30 --samples 300 --steps 120 --run-timeout "$3" --out-dir /tmp/refine_scaling
 }
 
 nvidia-smi -L
@@ -82,7 +112,15 @@ for g in "${groups[@]}"; do
       step penetration_bench 240 python3 bench/penetration.py --variants tiled atomic
       step penetration_cuda_tests 120 python3 -m pytest -q -m cuda tests/test_penetration.py \
         -p no:cacheprovider ;;
+    multigpu)  # the multi-GPU issue, both scripts in one call (see the header for the budget)
+      ddp_scaling
+      refine_scaling 16 350 200 ;;
+    multigpu_train)
+      ddp_scaling ;;
+    multigpu_refine)  # a call of its own: twice the scenes
+      refine_scaling 32 560 330 ;;
     *) echo "unknown group $g (synth physics physics_tests train quality quality_start"\
-         "quality_wait infer cuda_tests penetration)"; exit 2 ;;
+         "quality_wait infer cuda_tests penetration multigpu multigpu_train"\
+         "multigpu_refine)"; exit 2 ;;
   esac
 done
