@@ -268,3 +268,28 @@ def test_bad_input_is_named():
         object_from_mesh(box, np.eye(3), np.zeros(3), mass=-1.0)
     with pytest.raises(ValueError, match="solref"):
         PhysicsConfig(solref=(0.001, 1.0))
+
+
+def test_a_scene_rolls_out_the_same_whatever_scenes_share_its_batch(tmp_path):
+    """Each scene is stepped with MjData of its own model: on this synthetic pair, scene 3
+    stepped with scene 1's data went NaN at the first step (inertia "too close to singular")."""
+    from hoe_train.data.default import ensure_synthetic
+    from hoe_train.physics.backend_mujoco import MujocoBackend
+    from hoe_train.physics.config import PhysicsConfig
+    from hoe_train.physics.refine_io import load_scenes
+
+    root = ensure_synthetic(tmp_path, 4, 0, hand_only=0.0, object_only=0.0, progress=False)
+    scenes, _ = load_scenes(root)
+    backend = MujocoBackend(PhysicsConfig(), threads=2)
+
+    def roll(batch):
+        v = np.stack([s.vartheta for s in batch])
+        t = np.stack([s.translation for s in batch])
+        return backend.rollout(batch, v, t, 60, scene_index=np.arange(len(batch)))
+
+    alone = roll([scenes[3]])
+    for batch in ([scenes[1], scenes[3]], [scenes[0], scenes[2], scenes[3]]):
+        mixed = roll(batch)
+        assert not mixed.failed.any()
+        np.testing.assert_array_equal(mixed.obj_pos[-1], alone.obj_pos[0])
+        np.testing.assert_array_equal(mixed.force[-1], alone.force[0])

@@ -130,8 +130,11 @@ class MujocoBackend:
         sensors = np.zeros((n_world, steps, SENSOR_DIM))
         reset = np.zeros((n_world, steps), dtype=bool)
         pool = self._rollout_pool()
-        datas = [mj.MjData(models[0]) for _ in range(self.threads)]
-        world_models = [models[i] for i in idx]
+        # One MjData per thread *per scene model*: an MjData made for one scene's model must
+        # not step another's (scenes differ in meshes and mass properties; stepping scene B
+        # with scene A's data gave NaN at the first step on a synthetic pair), so worlds are
+        # rolled out scene by scene, each with data of its own model.
+        datas: dict[int, list] = {}
 
         # Pending runs: (worlds, first step, initial states).
         pending = [(np.arange(n_world), 0, state0)]
@@ -142,8 +145,16 @@ class MujocoBackend:
                 continue
             ctrl = np.ascontiguousarray(np.broadcast_to(control[worlds, None], (len(worlds), n,
                                                                                control.shape[1])))
-            st, sd = pool.rollout([world_models[w] for w in worlds], datas, init, ctrl,
-                                  control_spec=cspec, nstep=n)
+            st = np.empty((len(worlds), n, nstate))
+            sd = np.empty((len(worlds), n, SENSOR_DIM))
+            for s_ in np.unique(idx[worlds]):
+                sel = idx[worlds] == s_
+                if s_ not in datas:
+                    datas[s_] = [mj.MjData(models[s_]) for _ in range(self.threads)]
+                st[sel], sd[sel] = pool.rollout([models[s_]] * int(sel.sum()), datas[s_],
+                                                np.ascontiguousarray(init[sel]),
+                                                np.ascontiguousarray(ctrl[sel]),
+                                                control_spec=cspec, nstep=n)
             states[worlds, first:] = st
             sensors[worlds, first:] = sd
             pos = st[..., q0 + lay.obj_qpos:q0 + lay.obj_qpos + 3]
