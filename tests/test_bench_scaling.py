@@ -76,8 +76,10 @@ def test_refine_scaling_cpu_smoke(tmp_path):
         assert lo <= hi
         _finite(sps_workers)
         _finite(eff)
-        assert not math.isnan(float(diff))  # the results check ran (its value is hoe-refine's)
-    assert float(rows[1][6]) == 1.0 and float(rows[1][7]) == 0.0
+        # MuJoCo C is deterministic and a scene's result does not depend on its worker or
+        # batch (this caught the shared-MjData bug of MujocoBackend.rollout): exactly 0.
+        assert float(diff) == 0.0, proc.stdout
+    assert float(rows[1][6]) == 1.0
     assert (tmp_path / "out" / "refine_mujoco_2.json").is_file()
 
 
