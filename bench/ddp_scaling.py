@@ -56,6 +56,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
+from _common import git_commit  # noqa: E402
 from train_step import _sync  # noqa: E402
 
 TARGET = 0.85  # scaling efficiency at 4 GPUs (the target)
@@ -252,14 +253,6 @@ def _run_count(args, n: int, data: Path, reg: Path, work: Path) -> dict | str:
     return "timed out" if rc is None else f"failed (exit {rc})"
 
 
-def _git_commit() -> str:
-    try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT,
-                              capture_output=True, text=True, timeout=10).stdout.strip() or "?"
-    except (OSError, subprocess.SubprocessError):
-        return "?"
-
-
 def _on_sigterm(signum, frame):
     raise SystemExit(128 + signum)  # unwinds through the waits, which stop their subprocess
 
@@ -294,7 +287,7 @@ def main(argv: list[str] | None = None) -> int:
     work = Path(args.work_dir or tempfile.mkdtemp(prefix="hoe_ddp_scaling_"))
     work.mkdir(parents=True, exist_ok=True)
     print(f"# ddp_scaling: {datetime.datetime.now(datetime.UTC):%Y-%m-%d %H:%M} UTC, commit "
-          f"{_git_commit()}, torch {torch.__version__}")
+          f"{git_commit()}, torch {torch.__version__}")
     print(f"# command: python bench/ddp_scaling.py {shlex.join(argv or sys.argv[1:])}")
     print(f"# stage 2, per-rank batch {args.batch}, {args.warmup} warm-up + {args.steps} timed "
           f"steps, {precision}, channels_last={cuda and not args.no_channels_last}, "

@@ -52,6 +52,9 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))
+
+from _common import git_commit  # noqa: E402
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -78,14 +81,6 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--run-timeout", type=float, default=600.0,
                     help="seconds one count's hoe-refine may take")
     return ap
-
-
-def _git_commit() -> str:
-    try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT,
-                              capture_output=True, text=True, timeout=10).stdout.strip() or "?"
-    except (OSError, subprocess.SubprocessError):
-        return "?"
 
 
 def _refine(args, data: Path, out: Path, placement: list[str], log: Path, *,
@@ -176,7 +171,7 @@ def main(argv: list[str] | None = None) -> int:
                   f"{args.scenes} workers")
 
     print(f"# refine_scaling: {datetime.datetime.now(datetime.UTC):%Y-%m-%d %H:%M} UTC, "
-          f"commit {_git_commit()}")
+          f"commit {git_commit()}")
     print(f"# command: python bench/refine_scaling.py {shlex.join(argv or sys.argv[1:])}")
     print(f"# hoe-refine --backend {args.backend}: {args.scenes} synthetic scenes (seed "
           f"{args.data_seed}), K={args.iterations} N={args.samples} T={args.steps}, "
