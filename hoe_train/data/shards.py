@@ -24,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..atomic import write_text
 from .schema import FIELDS, FLAGS, IMAGE_SIZE, SCHEMA_VERSION, STRINGS, SampleError, check_sample
 
 __all__ = ["DatasetError", "ShardWriter", "CanonicalDataset", "validate_dataset", "INDEX",
@@ -37,9 +38,7 @@ class DatasetError(ValueError):
 
 
 def _write_json_atomic(path: Path, data) -> None:
-    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")
-    tmp.write_text(json.dumps(data, indent=1))
-    os.replace(tmp, path)
+    write_text(path, json.dumps(data, indent=1))
 
 
 def _read_index(root: Path) -> dict:

@@ -11,14 +11,14 @@ imported only when a figure is built.
 from __future__ import annotations
 
 import math
-import os
 import re
 from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
 
-from .sim2real import CATEGORIES, Sim2RealResult, _temporary
+from ..atomic import atomic_open
+from .sim2real import CATEGORIES, Sim2RealResult
 
 __all__ = [
     "COST_LABEL",
@@ -52,15 +52,8 @@ def save_png(fig, path) -> Path:
     path = Path(path)
     if path.suffix.lower() != ".png":
         raise ValueError(f"{path}: expected a .png path")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = _temporary(path)
-    try:
-        with open(tmp, "xb") as f:
-            fig.savefig(f, format="png")
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    with atomic_open(path, "wb") as f:
+        fig.savefig(f, format="png")
     return path
 
 

@@ -36,6 +36,8 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from ..atomic import atomic_open, write_text
+
 __all__ = ["main", "EvalError", "find_run", "override_matches"]
 
 
@@ -345,7 +347,8 @@ def evaluate(cfg, out: Path) -> dict:
                 arrays |= {f"{tname}/{ds}/{col}/{k}": np.asarray(v) for k, v in m.items()}
     for key, _, _, m in t3_rows:
         arrays |= {f"table3/{key}/{k}": np.asarray(v) for k, v in m.items()}
-    _save_npz(out / "per_sample.npz", arrays)
+    with atomic_open(out / "per_sample.npz", "wb") as f:
+        np.savez(f, **arrays)
     for ds, cols in t1.items():
         plots.plot_histograms(plot_values(cols["full"]), out / f"histograms_{ds}.png")
         c = cols["full"]
@@ -363,25 +366,8 @@ def evaluate(cfg, out: Path) -> dict:
 
 
 def _finish(out: Path, summary: dict) -> dict:
-    from .sim2real import _write_atomic
-
-    _write_atomic(out / "summary.json", json.dumps(summary, indent=2, default=str))
+    write_text(out / "summary.json", json.dumps(summary, indent=2, default=str))
     return summary
-
-
-def _save_npz(path: Path, arrays: dict) -> None:
-    import os
-    import tempfile
-
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
-        with open(tmp, "wb") as f:
-            np.savez(f, **arrays)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def main(cfg, out: Path) -> int:

@@ -26,13 +26,13 @@ import dataclasses
 import io
 import json
 import math
-import os
-import secrets
 import warnings
 from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
+
+from ..atomic import write_text
 
 __all__ = [
     "CATEGORIES",
@@ -329,7 +329,7 @@ class Sim2RealResult:
         return "\n".join(lines) + "\n"
 
     def write_markdown(self, path) -> Path:
-        return _write_atomic(path, self.to_markdown())
+        return write_text(path, self.to_markdown())
 
     def write_csv(self, path) -> Path:
         buf = io.StringIO()
@@ -339,27 +339,7 @@ class Sim2RealResult:
         for row in rows:
             writer.writerow({k: "" if v is None else (format(v, ".10g") if isinstance(v, float)
                                                       else v) for k, v in row.items()})
-        return _write_atomic(path, buf.getvalue())
-
-
-def _temporary(path: Path) -> Path:
-    # A fresh name beside the target, opened with mode "x": the umask's usual permissions, not
-    # mkstemp's 0600, without touching the process-wide umask.
-    return path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
-
-
-def _write_atomic(path, text: str) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = _temporary(path)
-    try:
-        with open(tmp, "x", encoding="utf-8", newline="") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    return path
+        return write_text(path, buf.getvalue())
 
 
 def analyse(rows: list[Measurement], *, x: str = "force", min_points: int = 3,

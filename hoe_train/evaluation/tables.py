@@ -22,8 +22,8 @@ import math
 
 import numpy as np
 
+from ..atomic import write_text
 from ..metrics.pose import summarise
-from .sim2real import _write_atomic
 
 __all__ = ["METRICS", "Table", "table1", "table2", "table3", "plot_name", "plot_values"]
 
@@ -135,8 +135,8 @@ class Table:
         from pathlib import Path
 
         folder = Path(folder)
-        return (_write_atomic(folder / f"{self.name}.md", self.to_markdown()),
-                _write_atomic(folder / f"{self.name}.csv", self.to_csv()))
+        return (write_text(folder / f"{self.name}.md", self.to_markdown()),
+                write_text(folder / f"{self.name}.csv", self.to_csv()))
 
 
 def _metric_table(name: str, title: str, keys, columns: dict[str, dict], footer: str) -> Table:

@@ -21,12 +21,12 @@ palm centre at the origin, 2D in crop pixels of the 256 x 256 network input):
 from __future__ import annotations
 
 import io
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 import torch
+
+from ..atomic import write_bytes
 
 __all__ = ["JSON_FORMAT", "result_json", "write_json", "overlay", "write_png", "scene_glb",
            "write_glb"]
@@ -35,18 +35,6 @@ JSON_FORMAT = "hoe_train.inference/1"
 _BONES = [(0, 1), (1, 2), (2, 3), (3, 4), (0, 5), (5, 6), (6, 7), (7, 8), (0, 9), (9, 10),
           (10, 11), (11, 12), (0, 13), (13, 14), (14, 15), (15, 16), (0, 17), (17, 18),
           (18, 19), (19, 20)]
-
-
-def _atomic_bytes(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def result_json(result: dict, source: str | None = None) -> dict:
@@ -121,8 +109,7 @@ def write_png(result: dict, path) -> Path:
 
     buf = io.BytesIO()
     Image.fromarray(overlay(result)).save(buf, format="PNG")
-    _atomic_bytes(Path(path), buf.getvalue())
-    return Path(path)
+    return write_bytes(path, buf.getvalue())
 
 
 def scene_glb(result: dict, *, segments: int = 24):
@@ -162,5 +149,4 @@ def scene_glb(result: dict, *, segments: int = 24):
 
 def write_glb(result: dict, path, **kw) -> Path:
     """Write :func:`scene_glb` as binary glTF (.glb), atomically."""
-    _atomic_bytes(Path(path), scene_glb(result, **kw).export(file_type="glb"))
-    return Path(path)
+    return write_bytes(path, scene_glb(result, **kw).export(file_type="glb"))

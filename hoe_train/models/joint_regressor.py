@@ -24,8 +24,6 @@ Frames and units: points and joints in the state's frame (palm centre at the ori
 from __future__ import annotations
 
 import math
-import os
-import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -33,6 +31,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
+from ..atomic import atomic_open
 from ..geometry.ellipsoid import surface_points as _ellipsoid_surface_points
 from ..geometry.rotations import quaternion_to_axis_angle
 from ..geometry.sphere import sphere_directions
@@ -299,14 +298,8 @@ def save_joint_regressor(model: JointRegressor, path: str | Path) -> Path:
         "hidden": model.hidden,
         "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
     }
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            torch.save(payload, fh)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_open(path, "wb") as fh:
+        torch.save(payload, fh)
     return path
 
 

@@ -25,8 +25,6 @@ take the default segments, the smoothed ellipsoid-hand mesh split by nearest ell
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -211,14 +209,8 @@ def _jsonable(x):
 def write_results(path, payload: dict) -> None:
     """Write ``payload`` as JSON atomically: a temporary file in the same folder, renamed into
     place, so an interrupted run leaves no partial file. Non-finite floats become null."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(_jsonable(payload), f, indent=1)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    from ..atomic import atomic_open
+
+    with atomic_open(path, "w") as f:
+        json.dump(_jsonable(payload), f, indent=1)
 

@@ -33,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ...atomic import write_text
 from ..shards import INDEX, new_index, read_index, write_index, write_shard
 from .frame import Frame, FrameError
 from .registry import DatasetParser
@@ -299,11 +300,7 @@ def _commit(out: Path, index: dict, res: dict) -> None:
     for _, reason, _ in res["skipped"]:
         counts[reason] += 1
     if res["skipped"]:
-        (out / "convert").mkdir(exist_ok=True)
-        path = out / "convert" / f"chunk-{k:05d}.json"
-        tmp = path.with_name(f".{path.name}.tmp")
-        tmp.write_text(json.dumps(res["skipped"], indent=0))
-        os.replace(tmp, path)
+        write_text(out / "convert" / f"chunk-{k:05d}.json", json.dumps(res["skipped"], indent=0))
     chunks = index["convert"]["chunks"]
     chunks[str(k)] = {"shard": name, "count": res["count"], "frames": res["frames"],
                       "skipped": dict(counts)}
