@@ -87,9 +87,8 @@ def network_estimates(predictor, samples: list[dict], *, batch_size: int = 32) -
     uint8 and crop intrinsics ``K`` (3, 3) [px]) through ``predictor``
     (:class:`~hoe_train.inference.predict.Predictor`): beta, theta, phi regressed, the palm
     placed by the weak-perspective camera fitted to the predicted 2D joints and K (rows where
-    that fit fails are not ``ok``), joints J(beta, theta) + palm."""
-    from ..hand.model import HandModel
-
+    that fit fails are not ``ok``), joints J(beta, theta) + palm; the object E_0 as the
+    predictor posed it (with the bundle's template), moved by the palm."""
     images = np.stack([s["image"] for s in samples])
     K = np.stack([s["K"] for s in samples]).astype(np.float64)
     results = predictor.predict(images, K=K, batch_size=batch_size)
@@ -97,17 +96,11 @@ def network_estimates(predictor, samples: list[dict], *, batch_size: int = 32) -
     palm = np.stack([r["palm_translation"] if r["palm_translation"] is not None
                      else _nan(3) for r in results])
     ok = np.isfinite(palm).all(1)
-    beta = np.stack([r["beta"] for r in results]).astype(np.float64)
-    theta = np.stack([r["theta"] for r in results]).astype(np.float64)
-    phi = np.stack([r["phi"] for r in results]).astype(np.float64)
-    st = HandModel().double()(torch.as_tensor(beta), torch.as_tensor(theta),
-                              torch.as_tensor(phi), translation=torch.as_tensor(
-                                  np.nan_to_num(palm)))
-    joints = np.stack([r["joints_3d"] for r in results]).astype(np.float64) + palm[:, None]
+    get = lambda k: np.stack([r[k] for r in results]).astype(np.float64)  # noqa: E731
     mask = lambda a: np.where(ok.reshape(n, *[1] * (a.ndim - 1)), a, np.nan)  # noqa: E731
-    return Estimates(beta, theta, palm, mask(st.centres[:, 0].numpy()),
-                     mask(st.radii[:, 0].numpy()), mask(st.rotations[:, 0].numpy()), joints,
-                     ok)
+    return Estimates(get("beta"), get("theta"), palm, mask(get("centres")[:, 0] + palm),
+                     mask(get("radii")[:, 0]), mask(get("rotations")[:, 0]),
+                     get("joints_3d") + palm[:, None], ok)
 
 
 def gt_estimates(samples: list[dict]) -> Estimates:

@@ -169,7 +169,7 @@ def _metrics(est, samples, gt, settings, *, state: bool, segments: int, backend)
     from .simulate import contact_metrics, scenes_of
 
     # The metric scenes use the paper's hand (ellipsoid links) in the estimate's DoF form.
-    metric = _settings(settings.__dict__, {"links": "ellipsoid", "dof": est.dof})
+    metric = dataclasses.replace(settings, links="ellipsoid", dof=est.dof)
     scenes, _ = scenes_of(est, samples, metric, gt=gt, is_gt=est is gt)
     out = contact_metrics(est, samples, scenes, gt=gt, is_gt=est is gt, backend=backend,
                           segments=segments)
@@ -279,13 +279,17 @@ def evaluate(cfg, out: Path) -> dict:
 
     per: dict[str, dict] = {}
     t1, t2 = {}, {}
-    refined: dict = {}  # (dataset, checkpoint, settings) -> refined estimates, reused by Table 3
+    # Reused by Table 3: (dataset, checkpoint) -> network estimates, and with the sampler's
+    # settings -> their refinement.
+    nets: dict = {}
+    refined: dict = {}
     for name, samples in data.items():
         if not samples:
             raise EvalError(f"datasets.{name}: no samples")
         gt = gt_estimates(samples)
         if 1 in tables or 3 in tables:
             net = network_estimates(predictor, samples, batch_size=int(cfg.batch_size))
+            nets[(name, str(main_ckpt))] = net
             _log(f"{name}: {int(net.ok.sum())}/{len(net)} network estimates placed")
         if 1 in tables:
             ref = _refined(net, samples, gt, full, predictor.joint_regressor,
@@ -309,7 +313,6 @@ def evaluate(cfg, out: Path) -> dict:
         if ds not in data:
             raise EvalError(f"table3_dataset={ds!r}: not one of datasets {list(data)}")
         samples, gt = data[ds], gt_estimates(data[ds])
-        nets = {}
         for key in rows:
             d = defs[key]
             overrides = list(d.get("train") or [])
@@ -329,12 +332,13 @@ def evaluate(cfg, out: Path) -> dict:
                 p = _predictor(ck, device, work)
             else:
                 ck, p = main_ckpt, predictor
-            if str(ck) not in nets:
-                nets[str(ck)] = network_estimates(p, samples, batch_size=int(cfg.batch_size))
+            if (ds, str(ck)) not in nets:
+                nets[(ds, str(ck))] = network_estimates(p, samples,
+                                                        batch_size=int(cfg.batch_size))
             settings = _settings(base, dict(d.get("refine") or {}))
             cached = (ds, str(ck), settings)
             if cached not in refined:
-                refined[cached] = _refined(nets[str(ck)], samples, gt, settings,
+                refined[cached] = _refined(nets[(ds, str(ck))], samples, gt, settings,
                                            p.joint_regressor, f"table 3 {key}")
             est = refined[cached]
             m = _metrics(est, samples, gt, full, state=False, segments=seg, backend=backend)
