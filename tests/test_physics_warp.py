@@ -68,6 +68,16 @@ def cpu_backend():
     b.close()
 
 
+def _group_run(b, scenes, idx, steps):
+    """The cached run of the one batched launch of alike `scenes` (same mesh: one Model,
+    per-world fields), world w from scenes[idx[w]]: WarpBackend._run keys a group's run by its
+    members, its Model (which depends on the worlds per scene) and the world count."""
+    counts = tuple(int(c) for c in np.bincount(idx, minlength=len(scenes)))
+    members = tuple(id(s) for s in scenes)
+    group = b._groups[("group", members, counts)]
+    return b._runs[(members, id(group.model), len(idx), steps)]
+
+
 def _reset_steps(r, w):
     return np.flatnonzero(r.reset[w])
 
@@ -127,6 +137,8 @@ def test_matches_mujoco_cpu(scenes, reference, cpu_backend):
     assert r.force.dtype == np.float64 and r.contacts.shape == (5, STEPS)
     assert r.obj_quat.shape == (5, STEPS, 4) and r.hand_qpos.shape == (5, 20)
     _compare(r, reference, scenes)
+    # "held" and "away" share the cube's mesh: all five worlds ran as one graph-replayed group.
+    assert _group_run(cpu_backend, scenes, idx, STEPS).graph is not None
     # Momentum balance of the held cube (centre of mass at its frame origin), step by step:
     # m (p[t] - 2 p[t-1] + p[t-2]) / dt^2 = f_hand(t) + m g.
     held = scenes[0]
@@ -245,7 +257,10 @@ def test_matches_mujoco_cuda(scenes, reference):
         assert b.device.startswith("cuda") and b.graph
         r = b.rollout(list(scenes), v, t, STEPS, scene_index=idx)
         _compare(r, reference, scenes)
-        assert b._runs[(id(scenes[0]), 4, STEPS)].graph is not None
+        # "held" and "away" share the cube's mesh: all five worlds ran as one group, its
+        # loop captured as a CUDA graph.
+        assert len(b._runs) == 1
+        assert _group_run(b, scenes, idx, STEPS).graph is not None
         # The replayed graph repeats the rollout up to the GPU's contact ordering (atomics):
         # the same resets and trajectories; single steps' forces differ by a few per cent of
         # m g where contacts appear or vanish (measured on an H100), their ends agree.
