@@ -238,6 +238,18 @@ def test_visible_masks():
     assert obj.tolist() == [[[False, True, False], [False, True, False]]]
 
 
+def test_visible_masks_match_isin():
+    # The lookup table against torch.isin: ids beyond every set, the background id in a set,
+    # sets with ids that never occur or below -1, an empty set, int64 ids.
+    ids = torch.randint(-1, 25, (3, 17, 19), generator=torch.Generator().manual_seed(0))
+    for a, b in ((range(1, 17), (17,)), ((-1, 30), ()), ((-7, 4, 4), (0, 24))):
+        for got, want in zip(visible_masks(ids, a, b), (a, b), strict=True):
+            assert got.dtype == torch.bool and got.shape == ids.shape
+            assert torch.equal(got, torch.isin(ids, torch.tensor(list(want), dtype=ids.dtype)))
+        i32 = visible_masks(ids.to(torch.int32), a, b)
+        assert all(torch.equal(x, y) for x, y in zip(i32, visible_masks(ids, a, b), strict=True))
+
+
 def _good():
     c, r, rot = _scene(0, B=1, E=2)
     return dict(centres=c, radii=r, rotations=rot, K=_K(100.0, 16.0, 16.0), height=32, width=32)
