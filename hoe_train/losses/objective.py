@@ -129,8 +129,11 @@ class StageLoss(nn.Module):
 
     ``penetration=False`` drops L_in (its term is then reported as a constant 0). Other
     keywords: ``heatmap_sigma`` [grid px] of the gaussian targets, ``mask_sigma`` [grid px] of
-    the soft projected mask edge, ``projection_chunk`` (ellipsoids rasterised at a time, see
-    :func:`hoe_train.geometry.silhouette.soft_union`).
+    the soft projected mask edge, ``projection_chunk`` (ellipsoids rasterised at a time with
+    checkpointing, see :func:`hoe_train.geometry.silhouette.soft_union`; None, the default, draws
+    all 16 hand ellipsoids at once: on the 64 x 64 grid that is B x 16 x 4096 values per
+    intermediate, 17 MB at batch 64, and chunks of 4 cost about 800 more small operations per
+    step (forward, recomputation and backward) and 10-15 % of the loss's time on the CPU).
 
     The HandModel S(beta, theta, phi) (a submodule, moved by ``.to``) turns the predicted
     parameters into the 17 ellipsoids used by L_in and Pi.
@@ -146,7 +149,7 @@ class StageLoss(nn.Module):
         *,
         heatmap_sigma: float = 2.0,
         mask_sigma: float = 0.5,
-        projection_chunk: int | None = 4,
+        projection_chunk: int | None = None,
     ) -> None:
         super().__init__()
         if stage not in (1, 2):
