@@ -8,10 +8,14 @@
 #
 # Expects the Python packages the GPU machine lacks under /tmp/site (warp-lang, mujoco,
 # mujoco-warp and their small deps, hydra-core, omegaconf, antlr4, trimesh, manifold3d, rtree,
-# pytorch-kinematics, tensorboard, pytest): `bash ../shared/gpu/prepare-wheels.sh tensorboard
-# tensorboard-data-server pytest pluggy iniconfig matplotlib` packs them (check that each one's
-# own dependencies are there too), one device call per chunk. Each step has its own timeout so
-# that one slow step cannot eat the others' time; a failed step does not stop the rest.
+# pytorch-kinematics, safetensors, tensorboard, matplotlib, pytest). bench/gpu_pack.py carries
+# them in three calls of 62 MiB (xz members; see its docstring): the first call already unpacks
+# everything but warp (enough for `infer`), the second warp's CUDA library (enough for `synth`'s
+# benchmarks, `physics` and `train`: Warp then runs without its CPU compiler), the third
+# warp-clang (needed by the CUDA tests, which compare against Warp's CPU device). Expect a machine
+# to be taken back after any call: keep each call useful on its own. Each step has its own
+# timeout so that one slow step cannot eat the others' time; a failed step does not stop the
+# rest.
 # quality_start runs the 15-minute quality run (QUALITY_MINUTES) in the background, detached,
 # logging to /tmp/gpu_bg, so that correctness tests can share the machine in the same call and
 # quality_wait (a later call on the same warm machine) collects it; quality runs it in the
@@ -68,8 +72,10 @@ nvidia-smi -L
 python3 -c "import torch, warp; print('torch', torch.__version__, 'warp', warp.__version__)"
 for g in "${groups[@]}"; do
   case "$g" in
-    synth)  # issue 4
+    synth)  # issue 4: one process, then worker processes sharing the card (host-bound at 1)
       step synth_bench 90 python3 bench/synth.py --device cuda --workers 1 --n 4096
+      step synth_bench_workers 120 python3 bench/synth.py --device cuda --workers 8 \
+        --batch-size 64 --n 16384
       step synth_cuda_tests 100 python3 -m pytest -q -m cuda tests/test_render.py \
         tests/test_synthetic.py -p no:cacheprovider ;;
     physics)  # issue 5 (the first call compiles mujoco-warp's kernels: 50-100 s)
