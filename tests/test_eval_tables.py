@@ -98,6 +98,24 @@ def test_ground_truth_estimates_reproduce_the_stored_ellipsoids(samples):
         np.testing.assert_allclose(st.rotations[i].numpy(), s["rotations"], atol=2e-5)
 
 
+def test_state_of_poses_the_hand_with_the_estimates_template(samples):
+    # A bundle's template travels with its estimates: a hand template twice the default size
+    # gives twice the radii (beta scales the template's radii) and the same object.
+    import dataclasses
+
+    from hoe_train.evaluation.estimates import gt_estimates, state_of
+    from hoe_train.hand.template import default_template
+
+    est = gt_estimates(samples)
+    t = default_template()
+    big = dataclasses.replace(est, template=dataclasses.replace(t, radii=2 * t.radii))
+    a, b = state_of(est), state_of(big)
+    ok = est.ok
+    assert ok.any()
+    assert np.allclose(b.radii[ok, 1:].numpy(), 2 * a.radii[ok, 1:].numpy())
+    assert np.allclose(b.radii[ok, 0].numpy(), a.radii[ok, 0].numpy())
+
+
 def test_state_metrics_of_the_ground_truth(samples):
     from hoe_train.evaluation.estimates import gt_estimates, state_metrics
 

@@ -43,6 +43,8 @@ class Estimates:
     cost_before: np.ndarray | None = None  # (B,) the sampler's C at the estimate it refined
     cost_after: np.ndarray | None = None  # (B,) ... at its result (paper Eqs. 5-6)
     terms_after: dict | None = None  # term name -> (B,): each term of cost_after
+    # The HandTemplate that poses beta, theta (None: the default template), e.g. a bundle's.
+    template: object | None = None
 
     def __len__(self) -> int:
         return len(self.ok)
@@ -66,13 +68,13 @@ def _nan(*shape) -> np.ndarray:
 
 def state_of(est: Estimates, rows=None):
     """The :class:`EllipsoidState` (float64, camera frame; 0 the object, 1..16 the hand) of the
-    estimates ``rows`` (default all): the hand posed by HandModel at ``palm``, the object E_0 as
-    stored. NaN rows stay NaN."""
+    estimates ``rows`` (default all): the hand posed by HandModel (with ``est.template``) at
+    ``palm``, the object E_0 as stored. NaN rows stay NaN."""
     from ..hand.model import EllipsoidState, HandModel
 
     rows = np.arange(len(est)) if rows is None else np.asarray(rows)
     t = lambda a: torch.as_tensor(np.nan_to_num(a[rows]), dtype=torch.float64)  # noqa: E731
-    hand = HandModel().double()(t(est.beta), t(est.theta), translation=t(est.palm))
+    hand = HandModel(est.template).double()(t(est.beta), t(est.theta), translation=t(est.palm))
     bad = torch.as_tensor(~est.ok[rows])[:, None, None]
     centres = torch.cat((t(est.object_centre)[:, None], hand.centres[:, 1:]), 1)
     radii = torch.cat((t(est.object_radii)[:, None], hand.radii[:, 1:]), 1)
@@ -88,7 +90,8 @@ def network_estimates(predictor, samples: list[dict], *, batch_size: int = 32) -
     (:class:`~hoe_train.inference.predict.Predictor`): beta, theta, phi regressed, the palm
     placed by the weak-perspective camera fitted to the predicted 2D joints and K (rows where
     that fit fails are not ``ok``), joints J(beta, theta) + palm; the object E_0 as the
-    predictor posed it (with the bundle's template), moved by the palm."""
+    predictor posed it (with the bundle's template, which the estimates keep), moved by the
+    palm."""
     images = np.stack([s["image"] for s in samples])
     K = np.stack([s["K"] for s in samples]).astype(np.float64)
     results = predictor.predict(images, K=K, batch_size=batch_size)
@@ -100,7 +103,8 @@ def network_estimates(predictor, samples: list[dict], *, batch_size: int = 32) -
     mask = lambda a: np.where(ok.reshape(n, *[1] * (a.ndim - 1)), a, np.nan)  # noqa: E731
     return Estimates(get("beta"), get("theta"), palm, mask(get("centres")[:, 0] + palm),
                      mask(get("radii")[:, 0]), mask(get("rotations")[:, 0]),
-                     get("joints_3d") + palm[:, None], ok)
+                     get("joints_3d") + palm[:, None], ok,
+                     template=predictor.hand_model.template)
 
 
 def gt_estimates(samples: list[dict]) -> Estimates:
@@ -160,7 +164,7 @@ def refine_estimates(est: Estimates, scenes: list, settings, *, joint_regressor=
             dev = p.device if p is not None else torch.device("cpu")
             rel = joint_regressor(b.float().to(dev), th.float().to(dev)).double().cpu()
         else:
-            rel = HandModel().double()(b, th).joints
+            rel = HandModel(est.template).double()(b, th).joints
     joints = rel.numpy() + palm[:, None]
     ok = est.ok & np.isin(np.arange(len(est)), rows)
     joints = np.where(ok[:, None, None], joints, np.nan)
