@@ -239,15 +239,19 @@ def test_visible_masks():
 
 
 def test_visible_masks_match_isin():
-    # The lookup table against torch.isin: ids beyond every set, the background id in a set,
-    # sets with ids that never occur or below -1, an empty set, int64 ids.
-    ids = torch.randint(-1, 25, (3, 17, 19), generator=torch.Generator().manual_seed(0))
-    for a, b in ((range(1, 17), (17,)), ((-1, 30), ()), ((-7, 4, 4), (0, 24))):
+    # The lookup table against torch.isin: ids beyond every set and below -1 (to +-2^40), the
+    # background id in a set, sets with ids that never occur or below -1, an empty set, int32
+    # and int64 ids.
+    ids = torch.randint(-3, 25, (3, 17, 19), generator=torch.Generator().manual_seed(0))
+    ids[0, 0, :3] = torch.tensor([-(2**40), 2**40, 2**31 + 3])
+    for a, b in ((range(1, 17), (17,)), ((-1, 30), ()), ((-7, 4, 4), (0, 24)), ((-1,), (3,))):
         for got, want in zip(visible_masks(ids, a, b), (a, b), strict=True):
             assert got.dtype == torch.bool and got.shape == ids.shape
             assert torch.equal(got, torch.isin(ids, torch.tensor(list(want), dtype=ids.dtype)))
-        i32 = visible_masks(ids.to(torch.int32), a, b)
-        assert all(torch.equal(x, y) for x, y in zip(i32, visible_masks(ids, a, b), strict=True))
+        small = ids.clamp(-100, 100).to(torch.int32)
+        i32 = visible_masks(small, a, b)
+        want = visible_masks(small.long(), a, b)
+        assert all(torch.equal(x, y) for x, y in zip(i32, want, strict=True))
 
 
 def _good():

@@ -278,14 +278,15 @@ def visible_masks(ids: torch.Tensor, hand_ids, object_ids) -> tuple[torch.Tensor
     if ids.dtype.is_floating_point or ids.dtype == torch.bool:
         raise ValueError(f"visible_masks: ids must be an integer tensor, got {ids.dtype}")
     sets = [torch.as_tensor(s).reshape(-1).long().cpu() for s in (hand_ids, object_ids)]
-    # A lookup table over the ids (-1, the background, to the largest id asked for; larger ids
-    # land on a last False entry) read with one int32 index_select, instead of torch.isin: 7x
-    # faster on the CPU for a batch of 32 256x256 images (9 against 64 ms for the two sets).
+    # A lookup table over the ids (-1, the background, to the largest id asked for; smaller and
+    # larger ids land on a False entry at either end) read with one int32 index_select, instead
+    # of torch.isin: 7x faster on the CPU for a batch of 32 256x256 images (9 against 64 ms for
+    # the two sets).
     top = max([int(x.max()) for x in sets if x.numel()] + [-1])
-    lut = torch.zeros(2, top + 3, dtype=torch.bool)
+    lut = torch.zeros(2, top + 4, dtype=torch.bool)
     for k, x in enumerate(sets):
-        lut[k, x[(x >= -1) & (x <= top)] + 1] = True
-    flat = (ids.to(torch.int32) + 1).clamp_(0, top + 2).view(-1)
+        lut[k, x[(x >= -1) & (x <= top)] + 2] = True
+    flat = (ids.clamp(-2, top + 1) + 2).to(torch.int32).view(-1)
     lut = lut.to(ids.device)
     return tuple(lut[k].index_select(0, flat).view(ids.shape) for k in range(2))
 
