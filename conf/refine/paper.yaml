@@ -9,7 +9,7 @@ seed: 0
 objective: stability   # or displacement
 without: []            # cost terms switched off
 links: ellipsoid       # or mesh (hand links as mesh segments)
-object: mesh           # the reference mesh, or ellipsoid
+object: mesh           # the reference mesh (hull if convex, convex decomposition if not), hull, decompose or ellipsoid
 backend: auto
 device: null
 threads: null

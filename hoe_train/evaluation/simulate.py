@@ -24,6 +24,8 @@ from functools import lru_cache
 
 import numpy as np
 
+from ..physics.decompose import COLLISION, OBJECT_MODES
+
 __all__ = ["RefineSettings", "scenes_of", "contact_metrics", "TERMS", "object_mesh_of",
            "posed_object_mesh"]
 
@@ -38,7 +40,9 @@ class RefineSettings:
 
     objective: "stability" (C, Eqs. 5-6) or "displacement"; without: cost terms switched off
     (:data:`TERMS`); links: "ellipsoid" or "mesh" (hand links collide as mesh segments: the
-    "w/o Ellipsoids" row); object: "mesh" (the reference mesh) or "ellipsoid"; backend: "mujoco"
+    "w/o Ellipsoids" row); object: "mesh" (the reference mesh: its convex hull if convex, a
+    convex decomposition if not), "hull", "decompose" (always that) or "ellipsoid"; backend:
+    "mujoco"
     (MuJoCo C on ``threads`` CPU threads) or "warp" (mujoco-warp on ``device``);
     batch_scenes: scenes per sampler launch.
     """
@@ -62,7 +66,7 @@ class RefineSettings:
                   ("objective", self.objective in ("stability", "displacement"),
                    "'stability' or 'displacement'"),
                   ("links", self.links in ("ellipsoid", "mesh"), "'ellipsoid' or 'mesh'"),
-                  ("object", self.object in ("mesh", "ellipsoid"), "'mesh' or 'ellipsoid'"),
+                  ("object", self.object in OBJECT_MODES, " or ".join(map(repr, OBJECT_MODES))),
                   ("backend", self.backend in ("auto", "mujoco", "warp"),
                    "'auto', 'mujoco' or 'warp'"),
                   ("batch_scenes", int(self.batch_scenes) >= 1, "an integer >= 1")]
@@ -175,12 +179,13 @@ def scenes_of(est, samples: list[dict], settings: RefineSettings, *, gt=None,
         phys = bool(s["has"][FLAGS.index("object_physics")])
         mass = float(s["object_mass"]) if phys else None
         friction = float(s["object_friction"]) if phys else None
-        mesh = object_mesh_of(s) if settings.object == "mesh" else None
+        mesh = object_mesh_of(s) if settings.object != "ellipsoid" else None
         pose = _object_pose(s, est, i, gt, is_gt) if mesh is not None else None
         try:
             if pose is not None:
                 obj = object_from_mesh(mesh, pose[0], pose[1] - est.palm[i], mass=mass,
-                                       friction=friction, name=s["object_id"] or sid)
+                                       friction=friction, collision=COLLISION[settings.object],
+                                       name=s["object_id"] or sid)
             else:
                 obj = object_from_ellipsoid(est.object_radii[i], est.object_rotation[i],
                                             est.object_centre[i] - est.palm[i], mass=mass,

@@ -35,6 +35,8 @@ import sys
 import time
 from collections.abc import Callable
 
+from .decompose import OBJECT_MODES
+
 __all__ = ["main", "build_parser"]
 
 _TERMS = ("object_translation", "object_rotation", "hand_pose", "hand_translation", "force",
@@ -81,8 +83,10 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--objective", choices=("stability", "displacement"), default="stability")
     ap.add_argument("--without", nargs="*", default=[], choices=_TERMS, metavar="TERM",
                     help=f"cost terms to switch off (ablations): {', '.join(_TERMS)}")
-    ap.add_argument("--object", choices=("mesh", "ellipsoid"), default="mesh", dest="object_mode",
-                    help="collide with the object's mesh (convex hull) or its ellipsoid")
+    ap.add_argument("--object", choices=OBJECT_MODES, default="mesh", dest="object_mode",
+                    help="collide with the object's mesh (mesh: its convex hull if convex, "
+                         "else a V-HACD convex decomposition; hull or decompose: always that) "
+                         "or its ellipsoid")
     ap.add_argument("--links", choices=("ellipsoid", "mesh"), default="ellipsoid",
                     help="hand links collide with their ellipsoids, or with the convex hulls "
                          "of mesh segments (the paper's 'w/o Ellipsoids' ablation)")

@@ -29,6 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .decompose import COLLISION, OBJECT_MODES
 from .link_meshes import LINK_MODES
 from .scene import Scene, object_from_mesh, scene_from_state
 
@@ -101,15 +102,16 @@ def _scene_from_json(entry, where: str, dof: int, object_mode: str, links: str) 
     phi = _array(entry, "phi", (9,), where) if ("phi" in entry or not has_pose) else None
     hand = dict(dof=dof, name=name, links=links, link_points=_link_points(entry, links, where))
     try:
-        if "mesh" in obj_entry and object_mode == "mesh":
+        if "mesh" in obj_entry and object_mode != "ellipsoid":
             mesh = load_object_mesh(str(obj_entry["mesh"]), where)
+            collision = COLLISION[object_mode]
             if has_pose:
                 obj = object_from_mesh(mesh, _array(obj_entry, "rotation", (3, 3), where),
                                        _array(obj_entry, "position", (3,), where), mass=mass,
-                                       friction=friction, name=name)
+                                       friction=friction, collision=collision, name=name)
                 return scene_from_state(beta, theta, phi, obj=obj, **hand)
             return scene_from_state(beta, theta, phi, mesh=mesh, mass=mass, friction=friction,
-                                    **hand)
+                                    collision=collision, **hand)
         return scene_from_state(beta, theta, phi, mass=mass, friction=friction, **hand)
     except InputError:
         raise
@@ -151,11 +153,12 @@ def _load_canonical(path: Path, dof: int, object_mode: str, limit: int | None, l
         friction = float(s["object_friction"]) if phys else None
         where = f"{path} sample {sid!r}"
         try:
-            if object_mode == "mesh" and s["object_mesh"]:
+            if object_mode != "ellipsoid" and s["object_mesh"]:
                 obj = object_from_mesh(load_object_mesh(s["object_mesh"], where),
                                        s["object_rotation"].astype(np.float64),
                                        (s["object_centre_3d"] - s["palm_centre"]).astype(
                                            np.float64), mass=mass, friction=friction,
+                                       collision=COLLISION[object_mode],
                                        name=s["object_id"] or sid)
                 scenes.append(scene_from_state(s["beta"], s["theta"], s["phi"], obj=obj,
                                                dof=dof, name=sid, links=links))
@@ -173,11 +176,15 @@ def _load_canonical(path: Path, dof: int, object_mode: str, limit: int | None, l
 def load_scenes(path, *, dof: int = 20, object_mode: str = "mesh", limit: int | None = None,
                 links: str = "ellipsoid") -> tuple[list[Scene], list[str]]:
     """Scenes from a JSON file or a canonical-format folder; returns (scenes, skipped), the
-    latter one line per skipped sample with the reason. ``object_mode`` "mesh" or "ellipsoid"
-    (collide with the object's ellipsoid even where a mesh is known). ``links`` "ellipsoid"
-    or "mesh": the hand links' collision shapes (see the module docstring)."""
-    if object_mode not in ("mesh", "ellipsoid"):
-        raise InputError(f"object_mode must be 'mesh' or 'ellipsoid', got {object_mode!r}")
+    latter one line per skipped sample with the reason. ``object_mode``: where a mesh is known,
+    "mesh" collides with its hull if it is convex and with a convex decomposition if not,
+    "hull" always with the hull, "decompose" always with a decomposition
+    (:mod:`~hoe_train.physics.decompose`); "ellipsoid" collides with the object's ellipsoid
+    even where a mesh is known. ``links`` "ellipsoid" or "mesh": the hand links' collision
+    shapes (see the module docstring)."""
+    if object_mode not in COLLISION and object_mode != "ellipsoid":
+        raise InputError(f"object_mode must be one of {', '.join(OBJECT_MODES)}, got "
+                         f"{object_mode!r}")
     if links not in LINK_MODES:
         raise InputError(f"links must be one of {LINK_MODES}, got {links!r}")
     path = Path(path)

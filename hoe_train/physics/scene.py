@@ -96,13 +96,15 @@ def _check_friction(friction, where: str):
 
 def object_from_mesh(mesh, rotation, position, *, mass: float | None = None,
                      friction: float | None = None, density: float = DEFAULT_DENSITY,
-                     parts=None, name: str = "object") -> ObjectBody:
+                     parts=None, collision: str = "auto", name: str = "object") -> ObjectBody:
     """An object from a watertight mesh (trimesh.Trimesh) in its local frame [m].
 
     Mass properties come from the solid mesh: ``mass`` [kg] if given (the measured value), else
-    ``density`` [kg/m^3] times the volume. ``parts``: an optional convex decomposition (sequence
-    of (V_i, 3) vertex arrays, local frame) for a concave object; by default the engine collides
-    with the mesh's convex hull. Raises ValueError for a mesh without volume.
+    ``density`` [kg/m^3] times the volume. ``parts``: a given convex decomposition (sequence of
+    (V_i, 3) vertex arrays, local frame); without one, ``collision`` picks the collision shapes
+    (:func:`hoe_train.physics.decompose.collision_parts`): "auto" (the convex hull of a convex
+    mesh, a V-HACD decomposition of a concave one), "hull" or "decompose". Raises ValueError for
+    a mesh without volume.
     """
     import trimesh  # the mass properties; kept out of module import
 
@@ -117,7 +119,9 @@ def object_from_mesh(mesh, rotation, position, *, mass: float | None = None,
     mass = _check_mass(mass, where) if mass is not None else density * float(mesh.volume)
     inertia = np.asarray(mesh.moment_inertia, dtype=np.float64) * (mass / float(mesh.mass))
     if parts is None:
-        parts = (verts,)
+        from .decompose import collision_parts
+
+        parts = collision_parts(mesh, collision, name=name)
     else:
         parts = tuple(_finite(f"{where} part {i}", p, np.shape(p)) for i, p in enumerate(parts))
         if not parts or any(p.ndim != 2 or p.shape[1] != 3 or len(p) < 4 for p in parts):
@@ -191,13 +195,15 @@ class Scene:
 
 def scene_from_state(beta, theta, phi=None, *, obj: ObjectBody | None = None, mesh=None,
                      mass: float | None = None, friction: float | None = None, dof: int = 20,
-                     name: str = "scene", links: str = "ellipsoid", link_points=None) -> Scene:
+                     name: str = "scene", links: str = "ellipsoid", link_points=None,
+                     collision: str = "auto") -> Scene:
     """The scene of one estimated state S(beta, theta, phi) (paper "Scene initialization").
 
     beta (16, 3), theta (16, 3) [rad], phi (9,): one state as in :class:`HandModel`; the palm
     centre is the scene origin. The object is ``obj`` if given (its pose in the scene frame),
     else ``mesh`` (a trimesh in the object ellipsoid's local frame, as the object catalogue
-    builds them) placed at the pose phi gives, else the ellipsoid phi describes. theta becomes
+    builds them) placed at the pose phi gives (collision shapes: ``collision``, see
+    :func:`object_from_mesh`), else the ellipsoid phi describes. theta becomes
     the Euler form vartheta of ``dof`` (20: projected onto the anatomical hinges and clipped to
     their limits).
 
@@ -224,7 +230,8 @@ def scene_from_state(beta, theta, phi=None, *, obj: ObjectBody | None = None, me
         state = HandModel().double()(b, th, ph)
         rot, pos = state.rotations[0, 0].numpy(), state.centres[0, 0].numpy()
         if mesh is not None:
-            obj = object_from_mesh(mesh, rot, pos, mass=mass, friction=friction)
+            obj = object_from_mesh(mesh, rot, pos, mass=mass, friction=friction,
+                                   collision=collision, name=name)
         else:
             obj = object_from_ellipsoid(state.radii[0, 0].numpy(), rot, pos, mass=mass,
                                         friction=friction)
