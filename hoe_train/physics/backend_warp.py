@@ -27,6 +27,14 @@ iterations) only reset the Data, copy the new initial states and replay the grap
 captures graphs on CUDA and on CPU alike (on CPU the replay avoids Python's per-launch cost,
 about 25x faster).
 
+Why mujoco-warp itself and not Newton's SolverMuJoCo (../shared/reference/physics.md): that
+solver runs the same mujoco-warp underneath, behind a conversion from Newton's own model, and
+was slower there (0.26 s per 300-world iteration on an H200 against 0.17 s on an H100); the
+scenes here are already one MJCF, which MuJoCo compiles directly, and worlds that differ are
+batched per world or grouped by mesh as above. Newton's other solvers report wrong contact
+forces (XPBD 1.8x, VBD 3x m g) and its own ellipsoid contacts returned zero normals, so nothing
+in it serves this sampler better.
+
 mujoco-warp computes in float32; the results are returned as float64 numpy arrays. Conventions
 and fields are those of :mod:`hoe_train.physics.rollout` (shared with :class:`MujocoBackend`).
 
