@@ -75,8 +75,9 @@ def pack(out: Path, members: list[str], part_mb: float, first_mb: float) -> None
                         "size": size, "sha256": digest})
         offset += size
     first, rest = int(first_mb * 2**20), int(part_mb * 2**20)
-    if out.exists():
-        shutil.rmtree(out)
+    if first < 1 or rest < 1:
+        raise SystemExit(f"gpu_pack: part sizes must be positive, got --first-mb {first_mb} "
+                         f"and --part-mb {part_mb}")
     tmp = out.with_name(out.name + ".partial")
     if tmp.exists():
         shutil.rmtree(tmp)
@@ -104,6 +105,8 @@ def pack(out: Path, members: list[str], part_mb: float, first_mb: float) -> None
     manifest = {"members": entries, "parts": parts, "total": offset}
     for p in parts:
         (tmp / p["name"] / MANIFEST).write_text(json.dumps(manifest, indent=1))
+    if out.exists():  # the previous pack goes only once the new one is complete
+        shutil.rmtree(out)
     tmp.rename(out)
     for p in parts:
         print(f"{out}/{p['name']}: {p['size'] / 2**20:.1f} MiB "

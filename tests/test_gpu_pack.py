@@ -70,6 +70,9 @@ def test_bad_members_are_named(tmp_path):
         gpu_pack.pack(tmp_path / "o", [str(tmp_path / "a.zip")], 1.0, 1.0)
     with pytest.raises(SystemExit, match="does not exist"):
         gpu_pack.pack(tmp_path / "o", [str(tmp_path / "missing.tar.xz")], 1.0, 1.0)
+    (tmp_path / "c.tar.xz").write_bytes(b"x")
+    with pytest.raises(SystemExit, match="part sizes must be positive"):
+        gpu_pack.pack(tmp_path / "o", [str(tmp_path / "c.tar.xz")], 0.0, 1.0)
     (tmp_path / "b.so.xz").write_bytes(b"x")
     with pytest.raises(SystemExit, match="give FILE=DEST"):
         gpu_pack.pack(tmp_path / "o", [str(tmp_path / "b.so.xz")], 1.0, 1.0)
