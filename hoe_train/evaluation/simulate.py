@@ -42,8 +42,7 @@ class RefineSettings:
     (:data:`TERMS`); links: "ellipsoid" or "mesh" (hand links collide as mesh segments: the
     "w/o Ellipsoids" row); object: "mesh" (the reference mesh: its convex hull if convex, a
     convex decomposition if not), "hull", "decompose" (always that) or "ellipsoid"; backend:
-    "mujoco"
-    (MuJoCo C on ``threads`` CPU threads) or "warp" (mujoco-warp on ``device``);
+    "mujoco" (MuJoCo C on ``threads`` CPU threads) or "warp" (mujoco-warp on ``device``);
     batch_scenes: scenes per sampler launch.
     """
 
