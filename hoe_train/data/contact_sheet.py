@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image, ImageDraw
 
+from ..atomic import atomic_open
 from .schema import FLAGS
 
 __all__ = ["contact_sheet"]
@@ -56,8 +57,6 @@ def contact_sheet(samples, path, *, columns: int = 4) -> Path:
     for n, t in enumerate(tiles):
         sheet.paste(t, ((n % columns) * w, (n // columns) * h))
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    sheet.save(tmp, format="PNG")
-    tmp.replace(path)
+    with atomic_open(path, "wb") as f:
+        sheet.save(f, format="PNG")
     return path

@@ -182,7 +182,7 @@ def load_scenes(path, *, dof: int = 20, object_mode: str = "mesh", limit: int | 
     (:mod:`~hoe_train.physics.decompose`); "ellipsoid" collides with the object's ellipsoid
     even where a mesh is known. ``links`` "ellipsoid" or "mesh": the hand links' collision
     shapes (see the module docstring)."""
-    if object_mode not in COLLISION and object_mode != "ellipsoid":
+    if object_mode not in OBJECT_MODES:
         raise InputError(f"object_mode must be one of {', '.join(OBJECT_MODES)}, got "
                          f"{object_mode!r}")
     if links not in LINK_MODES:

@@ -30,6 +30,7 @@ import lightning as L
 import torch
 import torch.nn.functional as F
 
+from ..atomic import atomic_open
 from ..data.schema import FLAGS
 from ..hand.model import HandModel
 from ..losses.objective import LossWeights, StageLoss
@@ -243,10 +244,10 @@ class HOEModule(L.LightningModule):
         img = prediction_grid(batch, out)
         log_dir = Path(self.trainer.default_root_dir)  # the run folder
         path = log_dir / "val_grid" / f"epoch{self.current_epoch:03d}.png"
-        path.parent.mkdir(parents=True, exist_ok=True)
         from PIL import Image
 
-        Image.fromarray(img).save(path)
+        with atomic_open(path, "wb") as f:
+            Image.fromarray(img).save(f, format="PNG")
         for logger in self.loggers:
             exp = getattr(logger, "experiment", None)
             if hasattr(exp, "add_image"):

@@ -40,6 +40,8 @@ from pathlib import Path
 
 from omegaconf import DictConfig, OmegaConf
 
+from ..atomic import write_text
+
 __all__ = ["main", "latest_checkpoint", "ConfigError"]
 
 
@@ -215,8 +217,7 @@ def _train(cfg: DictConfig, run_dir: Path) -> None:
         default_root_dir=str(run_dir), logger=loggers or False, callbacks=callbacks,
         enable_progress_bar=c.progress != "none", enable_model_summary=False)
     if trainer.is_global_zero:
-        run_dir.mkdir(parents=True, exist_ok=True)
-        (run_dir / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))
+        write_text(run_dir / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True))
     trainer.fit(module, datamodule=RankedData(dm),
                 ckpt_path=str(resume) if resume is not None else None)
     if trainer.is_global_zero:
