@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import os
+import signal
 import subprocess
+import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -15,3 +18,37 @@ def git_commit() -> str:
                               capture_output=True, text=True, timeout=10).stdout.strip() or "?"
     except (OSError, subprocess.SubprocessError):
         return "?"
+
+
+def run_logged(cmd: list[str], env: dict, log: Path, timeout: float, *,
+               header: str | None = None) -> int | None:
+    """``cmd`` in a subprocess of its own process group, stdout and stderr into ``log`` (after
+    ``header``, when given); its exit code, or None when it ran past ``timeout`` seconds. The
+    whole group (the child's own workers or DDP ranks too) is killed on a timeout, Ctrl-C or
+    SIGTERM (with :func:`on_sigterm` installed)."""
+    with open(log, "w") as fh:
+        if header is not None:
+            fh.write(header)
+            fh.flush()
+        proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=fh, stderr=subprocess.STDOUT,
+                                start_new_session=True)
+        try:
+            return proc.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            return None
+        finally:
+            if proc.poll() is None:
+                os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait()
+
+
+def print_log_tail(label, why: str, log: Path, lines: int = 25) -> None:
+    """``# label: why; last lines of LOG:`` and the log's last ``lines`` lines, on stderr."""
+    print(f"# {label}: {why}; last lines of {log}:", file=sys.stderr)
+    for line in log.read_text(errors="replace").strip().splitlines()[-lines:]:
+        print(f"#   {line}", file=sys.stderr)
+
+
+def on_sigterm(signum, frame):
+    """A SIGTERM handler: unwinds through :func:`run_logged`'s wait, which kills its group."""
+    raise SystemExit(128 + signum)

@@ -44,7 +44,6 @@ import math
 import os
 import shlex
 import signal
-import subprocess
 import sys
 import tempfile
 import time
@@ -56,8 +55,10 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
-from _common import git_commit  # noqa: E402
+from _common import git_commit, on_sigterm, print_log_tail, run_logged  # noqa: E402
 from train_step import _sync  # noqa: E402
+
+from hoe_train.physics.shard import available_cores  # noqa: E402
 
 TARGET = 0.85  # scaling efficiency at 4 GPUs (the issue's target)
 # NVLink multicast stays off (the GPU machines' rule: it can take shared GPUs out of service);
@@ -96,13 +97,6 @@ def _parser() -> argparse.ArgumentParser:
     return ap
 
 
-def _cores() -> int:
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:
-        return os.cpu_count() or 1
-
-
 # -- one count (runs on every rank) -----------------------------------------------------------
 
 def _child(args) -> None:
@@ -117,7 +111,7 @@ def _child(args) -> None:
     n = int(args._child)
     cuda = args.device == "cuda"
     if not cuda:
-        torch.set_num_threads(max(1, _cores() // n))
+        torch.set_num_threads(max(1, available_cores() // n))
     precision = args.precision or ("bf16" if cuda else "fp32")
     channels_last = cuda and not args.no_channels_last
     sync_bn = cuda and n > 1 and not args.no_sync_bn
@@ -188,7 +182,7 @@ def _child(args) -> None:
         warmup=warmup, seconds=seconds, ms_per_step=seconds / args.steps * 1e3,
         images_per_second=images / seconds, precision=precision, channels_last=channels_last,
         sync_batchnorm=sync_bn, strategy="ddp" if n > 1 else "auto",
-        card=torch.cuda.get_device_name(0) if cuda else f"{_cores()} cpus",
+        card=torch.cuda.get_device_name(0) if cuda else f"{available_cores()} cpus",
         peak_memory_gib=(torch.cuda.max_memory_allocated() / 2**30) if cuda else None,
         torch=torch.__version__, lightning=L.__version__)
     Path(args._result).write_text(json.dumps(result))
@@ -227,34 +221,18 @@ def _run_count(args, n: int, data: Path, reg: Path, work: Path) -> dict | str:
     env.update({k: v for k, v in _NO_MULTICAST.items() if k not in env})
     env["PYTHONPATH"] = os.pathsep.join([str(ROOT), *filter(None, [env.get("PYTHONPATH")])])
     if args.device == "cpu":
-        env["OMP_NUM_THREADS"] = str(max(1, _cores() // n))
+        env["OMP_NUM_THREADS"] = str(max(1, available_cores() // n))
     t0 = time.perf_counter()
-    with open(log, "w") as fh:
-        proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=fh, stderr=subprocess.STDOUT,
-                                start_new_session=True)
-        try:
-            rc = proc.wait(timeout=args.child_timeout)
-        except subprocess.TimeoutExpired:
-            rc = None
-        finally:  # also on Ctrl-C or SIGTERM: the count's process group, its ranks too
-            if proc.poll() is None:
-                os.killpg(proc.pid, signal.SIGKILL)
-                proc.wait()
+    # On a timeout, Ctrl-C or SIGTERM: the count's process group, its ranks too, is killed.
+    rc = run_logged(cmd, env, log, args.child_timeout)
     wall = time.perf_counter() - t0
     if rc == 0 and result.is_file():
         out = json.loads(result.read_text())
         out["wall_seconds"] = wall
         return out
-    tail = log.read_text(errors="replace").strip().splitlines()[-25:]
     why = f"timed out after {args.child_timeout:.0f} s" if rc is None else f"exit {rc}"
-    print(f"# {n}: {why}; last lines of {log}:", file=sys.stderr)
-    for line in tail:
-        print(f"#   {line}", file=sys.stderr)
+    print_log_tail(n, why, log)
     return "timed out" if rc is None else f"failed (exit {rc})"
-
-
-def _on_sigterm(signum, frame):
-    raise SystemExit(128 + signum)  # unwinds through the waits, which stop their subprocess
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -266,7 +244,7 @@ def main(argv: list[str] | None = None) -> int:
     if args._child is not None:
         _child(args)
         return 0
-    signal.signal(signal.SIGTERM, _on_sigterm)
+    signal.signal(signal.SIGTERM, on_sigterm)
     cuda = args.device == "cuda"
     label = "GPUs" if cuda else "CPU processes"
     visible = torch.cuda.device_count() if cuda else None  # no CUDA context in the parent
@@ -277,8 +255,8 @@ def main(argv: list[str] | None = None) -> int:
         if cuda and n > visible:
             print(f"# note: skipping {n} GPUs: torch.cuda.device_count() is {visible}")
         else:
-            if not cuda and n > _cores():
-                print(f"# note: {n} CPU processes on {_cores()} cores")
+            if not cuda and n > available_cores():
+                print(f"# note: {n} CPU processes on {available_cores()} cores")
             counts.append(n)
     if not counts:
         print("# nothing to measure")

@@ -44,7 +44,6 @@ import math
 import os
 import shlex
 import signal
-import subprocess
 import sys
 import tempfile
 import time
@@ -54,7 +53,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
-from _common import git_commit  # noqa: E402
+from _common import git_commit, on_sigterm, print_log_tail, run_logged  # noqa: E402
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -97,26 +96,13 @@ def _refine(args, data: Path, out: Path, placement: list[str], log: Path, *,
         cmd += ["--limit", str(limit)]
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     env["PYTHONPATH"] = os.pathsep.join([str(ROOT), *filter(None, [env.get("PYTHONPATH")])])
-    with open(log, "w") as fh:
-        fh.write(f"$ {shlex.join(cmd)}\n")
-        fh.flush()
-        proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=fh, stderr=subprocess.STDOUT,
-                                start_new_session=True)
-        try:
-            return proc.wait(timeout=args.run_timeout)
-        except subprocess.TimeoutExpired:
-            return None
-        finally:  # also on Ctrl-C or SIGTERM: hoe-refine's process group, its workers too
-            if proc.poll() is None:
-                os.killpg(proc.pid, signal.SIGKILL)
-                proc.wait()
+    # On a timeout, Ctrl-C or SIGTERM: hoe-refine's process group, its workers too, is killed.
+    return run_logged(cmd, env, log, args.run_timeout, header=f"$ {shlex.join(cmd)}\n")
 
 
 def _report_failure(n, rc, log: Path, timeout: float) -> str:
     why = f"timed out after {timeout:.0f} s" if rc is None else f"failed (exit {rc})"
-    print(f"# {n}: {why}; last lines of {log}:", file=sys.stderr)
-    for line in log.read_text(errors="replace").strip().splitlines()[-25:]:
-        print(f"#   {line}", file=sys.stderr)
+    print_log_tail(n, why, log)
     return why
 
 
@@ -138,13 +124,9 @@ def _cost_diff(costs: list, base: list) -> tuple[float, list[str]]:
     return worst, differ
 
 
-def _on_sigterm(signum, frame):
-    raise SystemExit(128 + signum)  # unwinds through the waits, which stop their subprocess
-
-
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
-    signal.signal(signal.SIGTERM, _on_sigterm)
+    signal.signal(signal.SIGTERM, on_sigterm)
     warp = args.backend == "warp"
     label = "GPUs" if warp else "workers"
     wanted = args.gpus if warp else args.workers_list

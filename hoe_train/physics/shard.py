@@ -43,7 +43,7 @@ from .scene import Scene
 
 __all__ = ["WorkerSpec", "ShardJob", "SceneResult", "ShardError", "split", "merge",
            "plan_workers", "parse_workers", "parse_devices", "make_jobs", "refine_shard",
-           "worker_main", "run_workers", "visible_cuda_count"]
+           "worker_main", "run_workers", "visible_cuda_count", "available_cores"]
 
 
 class WorkerSpec(NamedTuple):
@@ -205,7 +205,8 @@ def _cuda_visible_entry(k: int) -> str:
     return entries[k]
 
 
-def _cores() -> int:
+def available_cores() -> int:
+    """The CPU cores this process may run on (its affinity mask on Linux)."""
     try:
         return len(os.sched_getaffinity(0))
     except AttributeError:  # not on Linux
@@ -233,7 +234,7 @@ def plan_workers(backend: str, *, device: str | None = None, workers: int | str 
         raise ValueError(f"--workers must be a positive integer or 'auto', got {workers!r}")
     if threads is not None and not (isinstance(threads, int) and threads >= 1):
         raise ValueError(f"--threads must be a positive integer, got {threads!r}")
-    cores = cores or _cores()
+    cores = cores or available_cores()
     if backend == "mujoco":
         if devices is not None:
             raise ValueError("--devices needs --backend warp (MuJoCo C runs on the CPU; use "
