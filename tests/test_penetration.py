@@ -100,6 +100,35 @@ def test_gradcheck():
         eps=1e-8, atol=1e-5, rtol=1e-5)
 
 
+def test_custom_operator_registration(gen):
+    """The op is a torch custom operator (so torch.compile keeps it in the graph): its schema,
+    fake (meta) kernel, autograd registration and traced forward and backward agree with the
+    eager op (torch.library.opcheck), and a compiled function around it traces as one graph
+    whose values and gradients are the eager ones (``validate=False``: the value check is a
+    host synchronisation, which breaks a graph)."""
+    from hoe_train.losses.penetration import _constants, _penetration_op
+
+    c, r, rot = _random_scene(gen, 2)
+    w, d = _constants(17, "both", True, 64, F64, c.device)
+    w = w.expand(2, 17, 17)
+    args = [x.clone().requires_grad_(True) for x in (c, r, rot)]
+    torch.library.opcheck(_penetration_op, (*args, w, d))
+
+    def f(c, r, rot):
+        return (penetration_loss(c * 1.1, r, rot, n_samples=64, validate=False) ** 2).sum()
+
+    explained = torch._dynamo.explain(f)(*args)
+    assert explained.graph_break_count == 0 and explained.graph_count == 1
+    compiled = torch.compile(f, backend="aot_eager", fullgraph=True)
+    want = f(*args)
+    grads = torch.autograd.grad(want, args)
+    got = compiled(*args)
+    torch.testing.assert_close(got, want)
+    for a, b in zip(torch.autograd.grad(got, args), grads, strict=True):
+        torch.testing.assert_close(a, b)
+    assert float(want.detach()) > 0
+
+
 def test_backward_twice_and_non_leaf_inputs(gen):
     c, r, rot = _random_scene(gen, 3)
     leaf = c.clone().requires_grad_(True)

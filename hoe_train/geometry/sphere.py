@@ -38,4 +38,16 @@ def sphere_directions(
     """(n, 3) unit vectors, near-uniform on the sphere; the same for every call with the same n."""
     if n < 1:
         raise ValueError(f"sphere_directions: n must be a positive count, got {n}")
+    if torch.compiler.is_compiling():
+        # Traced by torch.compile: the same lattice in torch ops (the compiler folds them into
+        # a constant); it cannot trace the cached numpy array.
+        return _fibonacci_torch(int(n), dtype, device)
     return torch.as_tensor(_fibonacci(int(n)).copy(), dtype=dtype, device=device)
+
+
+def _fibonacci_torch(n: int, dtype, device) -> torch.Tensor:
+    k = torch.arange(n, dtype=torch.float64, device=device)
+    z = 1.0 - (2.0 * k + 1.0) / n
+    rho = (1.0 - z * z).clamp_min(0.0).sqrt()
+    phi = k * (math.pi * (3.0 - math.sqrt(5.0)))
+    return torch.stack((rho * phi.cos(), rho * phi.sin(), z), -1).to(dtype)

@@ -62,7 +62,10 @@ def _pair_weights_cpu(n: int, pairs: str, exclude_adjacent: bool) -> torch.Tenso
 def pair_weights(n: int = N_ELLIPSOIDS, *, pairs: str = "both", exclude_adjacent: bool = True,
                  dtype: torch.dtype = torch.float32, device=None) -> torch.Tensor:
     """The (n, n) pair weights w_ij (0 or 1) of the loss: row i's points against ellipsoid j."""
-    return _pair_weights_cpu(n, pairs, exclude_adjacent).to(dtype=dtype, device=device)
+    # Traced by torch.compile, the cache is bypassed (the compiler folds the few ops into a
+    # constant); eager calls reuse it.
+    build = _pair_weights_cpu.__wrapped__ if torch.compiler.is_compiling() else _pair_weights_cpu
+    return build(n, pairs, exclude_adjacent).to(dtype=dtype, device=device)
 
 
 @functools.lru_cache(maxsize=32)
@@ -132,8 +135,9 @@ def _prepare(centres, radii, rotations, pairs, exclude_adjacent, pair_mask, redu
         raise ValueError(f"penetration_loss: reduction must be one of {_REDUCTIONS}, "
                          f"got {reduction!r}")
     batch, n = centres.shape[:2]
-    base, directions = _constants(n, pairs, exclude_adjacent, n_samples, centres.dtype,
-                                  centres.device)
+    constants = _constants.__wrapped__ if torch.compiler.is_compiling() else _constants
+    base, directions = constants(n, pairs, exclude_adjacent, n_samples, centres.dtype,
+                                 centres.device)
     return _weights(batch, n, base, pair_mask, centres), directions
 
 
@@ -168,30 +172,61 @@ def _launch(kernel_name: str, batch: int, n: int, n_points: int, tensors, device
     launch(kernel, dim, args, device, block_dim=_BLOCK_DIM)
 
 
-class _PenetrationFunction(torch.autograd.Function):
-    """Forward and backward are Warp launches; inputs are wrapped detached (environment note:
-    ``wp.from_torch(..., requires_grad=True)`` would allocate ``.grad`` and torch would add the
-    gradient a second time), and the gradients are our own fresh buffers."""
+# The op is a torch custom operator (forward and backward each one Warp launch) rather than an
+# autograd.Function: torch.compile then keeps it inside the graph instead of breaking the graph
+# around it (Dynamo cannot trace Warp's ctypes wrappers), so the losses around it fuse, and a
+# CUDA-graph capture of the loss covers it (the launches go to torch's current stream). Inputs
+# are wrapped detached (environment note: ``wp.from_torch(..., requires_grad=True)`` would
+# allocate ``.grad`` and torch would add the gradient a second time), and the gradients are our
+# own fresh buffers.
+@torch.library.custom_op("hoe_train::penetration", mutates_args=())
+def _penetration_op(centres: torch.Tensor, radii: torch.Tensor, rotations: torch.Tensor,
+                    weights: torch.Tensor, directions: torch.Tensor) -> torch.Tensor:
+    batch, n = centres.shape[:2]
+    c, r, rot = (t.detach().contiguous() for t in (centres, radii, rotations))
+    loss = torch.zeros(batch, dtype=centres.dtype, device=centres.device)
+    _launch("forward", batch, n, directions.shape[0], (c, r, rot, directions, weights, loss),
+            centres.device)
+    return loss
 
-    @staticmethod
-    def forward(ctx, centres, radii, rotations, weights, directions):
-        batch, n = centres.shape[:2]
-        c, r, rot = (t.detach().contiguous() for t in (centres, radii, rotations))
-        loss = torch.zeros(batch, dtype=centres.dtype, device=centres.device)
-        _launch("forward", batch, n, directions.shape[0], (c, r, rot, directions, weights, loss),
-                centres.device)
-        ctx.save_for_backward(c, r, rot, weights, directions)
-        return loss
 
-    @staticmethod
-    @torch.autograd.function.once_differentiable
-    def backward(ctx, grad_loss):
-        c, r, rot, weights, directions = ctx.saved_tensors
-        batch, n = c.shape[:2]
-        gc, gr, grot = torch.zeros_like(c), torch.zeros_like(r), torch.zeros_like(rot)
-        _launch("backward", batch, n, directions.shape[0],
-                (c, r, rot, directions, weights, grad_loss.contiguous(), gc, gr, grot), c.device)
-        return gc, gr, grot, None, None
+@_penetration_op.register_fake
+def _(centres, radii, rotations, weights, directions):
+    return centres.new_empty(centres.shape[0])
+
+
+@torch.library.custom_op("hoe_train::penetration_backward", mutates_args=())
+def _penetration_backward_op(centres: torch.Tensor, radii: torch.Tensor,
+                             rotations: torch.Tensor, weights: torch.Tensor,
+                             directions: torch.Tensor, grad_loss: torch.Tensor
+                             ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    c, r, rot = (t.detach().contiguous() for t in (centres, radii, rotations))
+    batch, n = c.shape[:2]
+    gc, gr, grot = torch.zeros_like(c), torch.zeros_like(r), torch.zeros_like(rot)
+    _launch("backward", batch, n, directions.shape[0],
+            (c, r, rot, directions, weights, grad_loss.contiguous(), gc, gr, grot), c.device)
+    return gc, gr, grot
+
+
+@_penetration_backward_op.register_fake
+def _(centres, radii, rotations, weights, directions, grad_loss):
+    return (torch.empty_like(centres, memory_format=torch.contiguous_format),
+            torch.empty_like(radii, memory_format=torch.contiguous_format),
+            torch.empty_like(rotations, memory_format=torch.contiguous_format))
+
+
+def _setup_context(ctx, inputs, output):
+    ctx.save_for_backward(*inputs)
+
+
+def _backward(ctx, grad_loss):
+    # Not differentiable again: the backward op has no autograd formula of its own, so a
+    # double backward through L_in raises instead of returning a wrong zero.
+    gc, gr, grot = _penetration_backward_op(*ctx.saved_tensors, grad_loss)
+    return gc, gr, grot, None, None
+
+
+_penetration_op.register_autograd(_backward, setup_context=_setup_context)
 
 
 def penetration_loss(
@@ -217,7 +252,7 @@ def penetration_loss(
     """
     weights, directions = _prepare(centres, radii, rotations, pairs, exclude_adjacent, pair_mask,
                                    reduction, n_samples, validate)
-    loss = _PenetrationFunction.apply(centres, radii, rotations, weights, directions)
+    loss = _penetration_op(centres, radii, rotations, weights, directions)
     return _reduce(loss, reduction)
 
 
