@@ -2,7 +2,8 @@
 
     python bench/train_step.py [--device cuda|cpu] [--batch 64] [--stage 2] [--steps 30]
                                [--precision bf16|fp32] [--no-channels-last]
-                               [--loader-seconds 0] [--workers 8]
+                               [--loader-seconds 0] [--workers 8] [--compile none|loss|step]
+                               [--compile-mode reduce-overhead]
 
 The batch is real synthetic data (generated once into a temporary folder, then repeated), moved
 to the device per step as training does. Rows: the bare ResNet18 encoder step (forward,
@@ -52,6 +53,10 @@ def main() -> None:
     ap.add_argument("--no-channels-last", action="store_true")
     ap.add_argument("--loader-seconds", type=float, default=0.0)
     ap.add_argument("--workers", type=int, default=min(8, os.cpu_count() or 1))
+    ap.add_argument("--compile", choices=("none", "loss", "step"), default="none",
+                    help="HOEModule's torch.compile of the loss (or the whole step)")
+    ap.add_argument("--compile-mode", default=None, help="torch.compile mode, e.g. "
+                    "reduce-overhead (CUDA graphs)")
     args = ap.parse_args()
     device = torch.device(args.device)
     precision = args.precision or ("bf16" if device.type == "cuda" else "fp32")
@@ -98,7 +103,8 @@ def main() -> None:
 
     reg = fit_joint_regressor(steps=0)[0]
     module = HOEModule(stage=args.stage, net=NetConfig(), weights=LossWeights(),
-                       joint_regressor=reg, channels_last=channels_last).to(device)
+                       joint_regressor=reg, channels_last=channels_last, compile=args.compile,
+                       compile_mode=args.compile_mode).to(device)
     mopt = torch.optim.AdamW(module.net.parameters(), lr=1e-4)
 
     def full_step(batch):
@@ -109,8 +115,15 @@ def main() -> None:
         total.backward()
         mopt.step()
 
+    if args.compile != "none":
+        t0 = time.perf_counter()
+        full_step(host)
+        _sync(device)
+        print(f"compilation (compile={args.compile}, mode={args.compile_mode}): "
+              f"{time.perf_counter() - t0:.1f} s")
     t = _time(lambda: full_step(host), args.steps, device)
-    print(f"full stage-{args.stage} step      : {t * 1e3:8.2f} ms  {args.batch / t:8.0f} images/s")
+    print(f"full stage-{args.stage} step      : {t * 1e3:8.2f} ms  {args.batch / t:8.0f} images/s"
+          f"  (compile={args.compile})")
 
     if args.loader_seconds > 0:
         dm = HOEDataModule([Source("s", str(tmp / "d"), None)], batch_size=args.batch,

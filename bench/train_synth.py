@@ -28,13 +28,14 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 
-def _train(out: Path, stage: int, minutes: float, n: int, batch: int) -> Path:
+def _train(out: Path, stage: int, minutes: float, n: int, batch: int,
+           compile_: str = "none") -> Path:
     env = dict(os.environ, HOE_ROOT=str(out))
     half = int(minutes * 60 / 2)
     cmd = [sys.executable, str(ROOT / "train.py"), f"stage={stage}", f"data.n={n}",
            f"data.batch_size={batch}", "data.loader_workers=8", "trainer.max_epochs=1000",
            f"trainer.max_time=00:00:{half // 60:02d}:{half % 60:02d}",
-           "callbacks.progress=none", "data.val_n=256"]
+           "callbacks.progress=none", "data.val_n=256", f"trainer.compile={compile_}"]
     subprocess.run(cmd, cwd=out, env=env, check=True)
     runs = sorted((out / "outputs" / "train" / f"s{stage}").glob("*/checkpoints/last.ckpt"),
                   key=lambda p: p.stat().st_mtime)
@@ -98,6 +99,8 @@ def main() -> None:
     ap.add_argument("--n", type=int, default=16384)
     ap.add_argument("--batch", type=int, default=64)
     ap.add_argument("--out", default=None)
+    ap.add_argument("--compile", choices=("none", "loss", "step"), default="none",
+                    help="trainer.compile of both stages (compilation counts against the time)")
     ap.add_argument("--heldout", type=int, default=512, help="held-out samples (seed 4242)")
     args = ap.parse_args()
     out = Path(args.out or tempfile.mkdtemp(prefix="hoe_train_synth_"))
@@ -120,7 +123,7 @@ def main() -> None:
     rows = {"initialisation": _evaluate(init, loader, device)}
     ckpts = []
     for stage in (1, 2):
-        ckpt = _train(out, stage, args.minutes, args.n, args.batch)
+        ckpt = _train(out, stage, args.minutes, args.n, args.batch, args.compile)
         ckpts.append(ckpt)
         module = HOEModule.load_from_checkpoint(ckpt, map_location="cpu", strict=False,
                                                 **_module_args(ckpt))
@@ -147,6 +150,7 @@ def _module_args(ckpt: Path) -> dict:
     return dict(net=NetConfig(**{**hp["net"], "decoder_channels": tuple(
                     hp["net"]["decoder_channels"])}),
                 weights=LossWeights(**hp["weights"]), optim=OptimConfig(**hp["optim"]),
+                compile="none",  # evaluation runs eagerly, whatever training compiled
                 joint_regressor=load_joint_regressor(run_root / "data" / "joint_regressor.pt"))
 
 

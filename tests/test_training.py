@@ -26,6 +26,7 @@ def _compose(overrides):
 @pytest.mark.parametrize("overrides", [
     ["stage=s1"], ["stage=s2"], ["trainer=ddp"], ["task=joint_regressor"],
     ["losses.weights.penetration=0", "losses.penetration=false"], ["resume=latest"],
+    ["trainer.compile=loss", "trainer.compile_mode=reduce-overhead"], ["trainer.compile=step"],
 ])
 def test_every_config_option_composes(overrides):
     cfg = _compose(overrides)
@@ -209,3 +210,49 @@ def test_resume_reproduces_the_uninterrupted_run(tiny_data, regressor, tmp_path)
     assert later and all(k in resumed for k in later)
     for k in later:
         assert resumed[k] == pytest.approx(full[k], rel=1e-4), (k, resumed[k], full[k])
+
+
+def test_compiled_loss_is_one_graph_and_matches_eager(tiny_data, regressor):
+    """trainer.compile=loss: the joint regressor and every stage-2 term (the Warp penetration op
+    included, as a custom operator) trace as one graph with no break, and the compiled step
+    gives the eager losses and gradients. aot_eager traces forward and backward as inductor
+    would, without generating code (inductor's CPU compile takes minutes on 2 cores)."""
+    from hoe_train.data.datamodule import TrainingSamples, collate
+    from hoe_train.losses.objective import LossWeights
+    from hoe_train.models.network import NetConfig
+    from hoe_train.training.module import HOEModule
+
+    ds = TrainingSamples(tiny_data)
+    batch = collate([ds[i] for i in range(4)])
+    batch["has"][1, 4:] = False  # a hand-only sample: the masking stays inside the graph
+    eager = _module(2, regressor)
+    torch.manual_seed(0)
+    compiled = HOEModule(stage=2, net=NetConfig(), weights=LossWeights(),
+                         joint_regressor=regressor, compile="loss", compile_backend="aot_eager")
+    compiled.load_state_dict(eager.state_dict())
+    with torch.no_grad():
+        out = eager(batch["image"])
+    explained = torch._dynamo.explain(eager._losses)(out, batch)
+    assert explained.graph_break_count == 0, [b.reason for b in explained.break_reasons]
+    assert explained.graph_count == 1
+    results = []
+    for m in (eager, compiled):
+        m.zero_grad()
+        _, _, total, terms = m._shared(batch)
+        total.backward()
+        grads = torch.cat([p.grad.flatten() for p in m.net.parameters() if p.grad is not None])
+        results.append((terms, grads))
+    (t_e, g_e), (t_c, g_c) = results
+    assert set(t_e) == set(t_c)
+    for k in t_e:
+        torch.testing.assert_close(t_c[k], t_e[k], rtol=1e-5, atol=1e-6, msg=k)
+    assert (g_c - g_e).norm() <= 1e-5 * g_e.norm()
+
+
+def test_bad_compile_option_is_named(tmp_path):
+    proc = _train_py(tmp_path, "trainer.compile=fast", check=False)
+    assert proc.returncode == 2 and "trainer.compile='fast'" in proc.stderr
+    with pytest.raises(ValueError, match="compile='fast'"):
+        from hoe_train.training.module import HOEModule
+
+        HOEModule(stage=1, net=None, weights=None, joint_regressor=None, compile="fast")

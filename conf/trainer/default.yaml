@@ -15,6 +15,12 @@ limit_val_batches: 1.0
 num_sanity_val_steps: 1
 deterministic: false
 sync_batchnorm: false  # auto | true | false; see ddp.yaml (several processes only)
+# torch.compile of the step: none | loss (joint regressor and every loss term, forward and
+# backward: eager, they are thousands of small kernels per step) | step (the network too).
+# compile_mode: torch.compile's mode (null: default; reduce-overhead adds CUDA graphs).
+compile: none
+compile_mode: null
+compile_backend: inductor
 lr_scaling: none       # none | linear | sqrt: optim.lr scaled to the global batch (see ddp.yaml)
 optim:
   lr: 1.0e-3

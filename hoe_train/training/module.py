@@ -37,11 +37,12 @@ from ..losses.objective import LossWeights, StageLoss
 from ..models.joint_regressor import JointRegressor
 from ..models.network import HOENet, NetConfig, normalise
 
-__all__ = ["HOEModule", "LR_SCALING", "OptimConfig", "RankedData", "scaled_lr"]
+__all__ = ["COMPILE", "HOEModule", "LR_SCALING", "OptimConfig", "RankedData", "scaled_lr"]
 
 _HAS = {f: i for i, f in enumerate(FLAGS)}
 _VAL_METRICS = ("mpjpe_rr_mm", "hand_iou", "object_iou", "object_centre_mm")
 LR_SCALING = ("none", "linear", "sqrt")
+COMPILE = ("none", "loss", "step")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -103,13 +104,24 @@ class HOEModule(L.LightningModule):
     """stage 1 or 2; net: :class:`NetConfig`; weights: :class:`LossWeights`; joint_regressor:
     a trained :class:`JointRegressor` (frozen here); channels_last: NHWC images and weights
     (faster convolutions on GPUs); grid_samples: validation samples in the prediction grid
-    (0: none); batch_size: the training batch per rank, for ``optim.lr_scaling``."""
+    (0: none); batch_size: the training batch per rank, for ``optim.lr_scaling``.
+
+    compile: ``"none"`` (eager), ``"loss"`` (``torch.compile`` of the joint regressor and every
+    loss term, forward and backward: in eager mode they are thousands of small kernels, see
+    bench/RESULTS.md) or ``"step"`` (the network too); compile_mode: ``torch.compile``'s mode
+    (None: its default; ``"reduce-overhead"`` adds CUDA graphs); compile_backend: its backend
+    (``"inductor"``; ``"aot_eager"`` traces without generating code, for tests). Compiled and
+    eager steps give the same losses up to float rounding (tested). The first steps of each
+    batch shape pay the compilation (minutes on a CPU)."""
 
     def __init__(self, *, stage: int, net: NetConfig, weights: LossWeights,
                  joint_regressor: JointRegressor, optim: OptimConfig | None = None,
                  channels_last: bool = False, penetration: bool = True, grid_samples: int = 8,
-                 batch_size: int | None = None):
+                 batch_size: int | None = None, compile: str = "none",
+                 compile_mode: str | None = None, compile_backend: str = "inductor"):
         super().__init__()
+        if compile not in COMPILE:
+            raise ValueError(f"HOEModule: compile={compile!r}: expected one of {COMPILE}")
         if isinstance(optim, dict):  # as load_from_checkpoint passes the saved hparams
             optim = OptimConfig(**optim)
         self.optim = optim or OptimConfig()
@@ -121,7 +133,8 @@ class HOEModule(L.LightningModule):
             "stage": int(stage), "net": dataclasses.asdict(net),
             "weights": dataclasses.asdict(weights), "optim": dataclasses.asdict(self.optim),
             "channels_last": channels_last, "penetration": penetration,
-            "batch_size": batch_size})
+            "batch_size": batch_size, "compile": compile, "compile_mode": compile_mode,
+            "compile_backend": compile_backend})
         self.stage = int(stage)
         self.net = HOENet(net)
         self.joint_regressor = joint_regressor.eval().requires_grad_(False)
@@ -135,6 +148,10 @@ class HOEModule(L.LightningModule):
         self._val_keys = [*(f"val/{k}" for k in (*self.loss.terms, "total")),
                           *(f"val/{k}" for k in _VAL_METRICS)]
         self._val_sums = None
+        self.compile = compile
+        self.compile_mode = compile_mode
+        self.compile_backend = compile_backend
+        self._compiled = None  # made on first use (torch.compile wraps lazily anyway)
         if channels_last:
             self.net = self.net.to(memory_format=torch.channels_last)
 
@@ -146,11 +163,31 @@ class HOEModule(L.LightningModule):
             x = x.contiguous(memory_format=torch.channels_last)
         return self.net(x)
 
-    def _shared(self, batch: dict):
-        out = self(batch["image"])
+    def _losses(self, out: dict, batch: dict):
         joints = self.joint_regressor(out["beta"].float(), out["theta"].float())
         total, terms = self.loss({k: v.float() for k, v in out.items()}, batch, joints)
-        return out, joints, total, terms
+        return joints, total, terms
+
+    def _step(self, batch: dict):
+        out = self(batch["image"])
+        return (out, *self._losses(out, batch))
+
+    def _shared(self, batch: dict):
+        if self.compile == "none":
+            return self._step(batch)
+        if self._compiled is None:
+            fn = self._step if self.compile == "step" else self._losses
+            self._compiled = torch.compile(fn, mode=self.compile_mode,
+                                           backend=self.compile_backend)
+        if self.compile == "step":
+            return self._compiled(batch)
+        out = self(batch["image"])
+        return (out, *self._compiled(out, batch))
+
+    def __getstate__(self):  # the compiled wrapper does not pickle; it is rebuilt on use
+        state = super().__getstate__()
+        state["_compiled"] = None
+        return state
 
     def training_step(self, batch: dict, batch_idx: int):
         _, _, total, terms = self._shared(batch)

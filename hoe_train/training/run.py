@@ -122,6 +122,20 @@ def _resume(cfg: DictConfig) -> Path | None:
                        cfg.stage.name, "")
 
 
+def _compile_args(t: DictConfig) -> dict:
+    from .module import COMPILE
+
+    value = str(t.get("compile", "none"))
+    if value not in COMPILE:
+        raise ConfigError(f"trainer.compile={value!r}: expected one of {COMPILE}")
+    mode = t.get("compile_mode", None)
+    modes = (None, "default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs")
+    if mode not in modes:
+        raise ConfigError(f"trainer.compile_mode={mode!r}: expected null or one of {modes[1:]}")
+    return {"compile": value, "compile_mode": mode,
+            "compile_backend": str(t.get("compile_backend", "inductor"))}
+
+
 def _train(cfg: DictConfig, run_dir: Path) -> None:
     import lightning as L
     import torch
@@ -161,6 +175,7 @@ def _train(cfg: DictConfig, run_dir: Path) -> None:
                             lr_scaling=str(t.get("lr_scaling", "none")))
     except (TypeError, ValueError) as exc:
         raise ConfigError(f"trainer.lr_scaling / trainer.optim: {exc}") from exc
+    compile_args = _compile_args(t)
     regressor = _joint_regressor(cfg)
 
     net = NetConfig(heatmap_size=int(cfg.model.heatmap_size), pretrained=cfg.model.pretrained,
@@ -174,7 +189,7 @@ def _train(cfg: DictConfig, run_dir: Path) -> None:
     module = HOEModule(stage=int(cfg.stage.number), net=net, weights=weights,
                        joint_regressor=regressor, optim=optim, channels_last=channels_last,
                        penetration=bool(cfg.losses.penetration),
-                       batch_size=int(cfg.data.batch_size))
+                       batch_size=int(cfg.data.batch_size), **compile_args)
     if init is not None:
         state = torch.load(init, map_location="cpu", weights_only=False)["state_dict"]
         missing, unexpected = module.load_state_dict(state, strict=False)
