@@ -212,7 +212,7 @@ def test_shade_range_light_and_background():
     img = shade(out, base_colours=base, light_dir=light, ambient=0.3, background=bg)
     assert img.dtype == torch.uint8 and img.shape == (2, 64, 64, 3)
     back = out.ids < 0
-    assert torch.equal(img[back], torch.from_numpy(bg)[back])
+    assert torch.equal(img[back], bg[back])
     # Facing the light at the sphere's centre: the full colour; lit from behind: ambient only.
     assert img[0, 31, 31].tolist() == [204, 102, 51]
     assert img[1, 31, 33].tolist() == [61, 31, 15]
@@ -225,8 +225,9 @@ def test_shade_range_light_and_background():
 def test_backgrounds_kinds_and_determinism():
     a = backgrounds(40, 32, 48, rng=np.random.default_rng(5))
     b = backgrounds(40, 32, 48, rng=np.random.default_rng(5))
-    assert a.dtype == np.uint8 and a.shape == (40, 32, 48, 3)
-    assert np.array_equal(a, b)
+    assert a.dtype == torch.uint8 and a.shape == (40, 32, 48, 3) and a.device.type == "cpu"
+    assert torch.equal(a, b)
+    a = a.numpy()
     spread = a.reshape(40, -1, 3).std(1).max(-1)
     assert (spread == 0).any() and (spread > 10).sum() > 10  # flat ones and textured ones
 

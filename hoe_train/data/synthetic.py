@@ -145,8 +145,8 @@ def generate_batch(seed: int, batch_index: int, batch_size: int,
     light = rng.normal(size=(batch_size, 3)) + np.array([0.0, -1.0, -2.0])
     light /= np.linalg.norm(light, axis=1, keepdims=True)
     images = shade(out, base_colours=np.clip(colours, 0, 1), light_dir=light,
-                   background=backgrounds(batch_size, IMAGE_SIZE, IMAGE_SIZE, rng=rng)
-                   ).cpu().numpy()
+                   background=backgrounds(batch_size, IMAGE_SIZE, IMAGE_SIZE, rng=rng,
+                                          device=device)).cpu().numpy()
 
     joints = state.joints.cpu().numpy()
     grasp_cpu = {k: getattr(grasp, k).cpu().numpy() for k in ("beta", "phi")}

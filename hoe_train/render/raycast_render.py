@@ -178,8 +178,8 @@ def shade(out: RenderOutput, *, base_colours, light_dir, ambient: float = 0.3, b
     with ``l`` the unit ``light_dir`` (B, 3), the direction *towards* the light in the camera
     frame (e.g. (0, 0, -1): a light at the camera). base_colours (B, E + 1, 3) in [0, 1], index
     E the mesh; ambient in [0, 1]. Background pixels (id -1) are ``background`` (B, H, W, 3)
-    uint8 (numpy or torch); None draws :func:`backgrounds` from ``rng`` (its only use here), or
-    black without one. Back faces (n . l < 0) get the ambient term alone.
+    uint8 (numpy or torch); None draws :func:`backgrounds` from ``rng`` (its only use here) on
+    the images' device, or black without one. Back faces (n . l < 0) get the ambient term alone.
     """
     fn = "shade"
     B, H, W = out.ids.shape
@@ -196,8 +196,8 @@ def shade(out: RenderOutput, *, base_colours, light_dir, ambient: float = 0.3, b
     if not 0.0 <= float(ambient) <= 1.0:
         raise ValueError(f"{fn}: ambient must be in [0, 1], got {ambient!r}")
     if background is None:
-        background = (backgrounds(B, H, W, rng=rng) if rng is not None
-                      else np.zeros((B, H, W, 3), np.uint8))
+        background = (backgrounds(B, H, W, rng=rng, device=base.device) if rng is not None
+                      else torch.zeros(B, H, W, 3, dtype=torch.uint8, device=base.device))
     bg = torch.as_tensor(background, device=base.device)
     if bg.dtype != torch.uint8:
         raise ValueError(f"{fn}: background must be uint8, got {bg.dtype}")
@@ -213,61 +213,74 @@ def shade(out: RenderOutput, *, base_colours, light_dir, ambient: float = 0.3, b
     return torch.where((out.ids >= 0)[..., None], img, bg)
 
 
-def _smooth_noise(n: int, H: int, W: int, cells: int, rng) -> np.ndarray:
-    """Value noise (n, H, W, 3) in [0, 1]: random colours on a (cells + 1)^2 lattice, smoothstep
-    interpolated, as two matrix products (separable weights) instead of per-pixel gathers."""
+def _smooth_noise(n: int, H: int, W: int, cells: int, rng, device) -> torch.Tensor:
+    """Value noise (n, H, W, 3) in [0, 1] on ``device``: random colours (drawn from ``rng``) on
+    a (cells + 1)^2 lattice, smoothstep interpolated, as two matrix products (separable
+    weights) instead of per-pixel gathers."""
     weights = []
     for size in (H, W):
-        g = (np.arange(size, dtype=np.float32) + 0.5) * (cells / size)
-        i = np.minimum(g.astype(np.int64), cells - 1)
+        g = (torch.arange(size, dtype=torch.float32, device=device) + 0.5) * (cells / size)
+        i = g.long().clamp_max(cells - 1)
         f = g - i
         f = f * f * (3.0 - 2.0 * f)
-        w = np.zeros((size, cells + 1), np.float32)
-        w[np.arange(size), i], w[np.arange(size), i + 1] = 1.0 - f, f
+        w = torch.zeros(size, cells + 1, device=device)
+        rows = torch.arange(size, device=device)
+        w[rows, i], w[rows, i + 1] = 1.0 - f, f
         weights.append(w)
-    lattice = rng.random((n, cells + 1, cells + 1, 3), dtype=np.float32)
-    rows = (weights[1] @ lattice).reshape(n, cells + 1, W * 3)  # (n, cells + 1, W, 3) along x
+    lattice = torch.from_numpy(rng.random((n, cells + 1, cells + 1, 3), dtype=np.float32))
+    lattice = lattice.to(device)
+    # (n, cells + 1, W, 3) along x, then along y
+    rows = torch.einsum("wj,nijc->niwc", weights[1], lattice).reshape(n, cells + 1, W * 3)
     return (weights[0] @ rows).reshape(n, H, W, 3)
 
 
-def backgrounds(B: int, H: int, W: int, *, rng: np.random.Generator) -> np.ndarray:
-    """B random backgrounds (B, H, W, 3) uint8: flat colours, linear gradients, smooth value
-    noise (two octaves), checkerboards and stripes at random angles and periods [px]."""
+def backgrounds(B: int, H: int, W: int, *, rng: np.random.Generator, device=None
+                ) -> torch.Tensor:
+    """B random backgrounds (B, H, W, 3) uint8 on ``device`` (default the CPU): flat colours,
+    linear gradients, smooth value noise (two octaves), checkerboards and stripes at random
+    angles and periods [px]. Every random number comes from ``rng`` (numpy, on the host) and
+    the pixels are computed on the device, so the images are the same on every device (up to
+    float32 rounding) and a GPU generator needs no host-side image work."""
     B, H, W = (_size("backgrounds", n, v) for n, v in (("B", B), ("H", H), ("W", W)))
     if not isinstance(rng, np.random.Generator):
         raise ValueError("backgrounds: rng must be a numpy.random.Generator")
+    device = torch.device("cpu") if device is None else torch.device(device)
     kind = rng.integers(0, 5, B)
-    out = np.empty((B, H, W, 3), np.float32)
-    y, x = np.arange(H, dtype=np.float32)[:, None], np.arange(W, dtype=np.float32)
+    out = torch.empty(B, H, W, 3, device=device)
+    y = torch.arange(H, dtype=torch.float32, device=device)[:, None]
+    x = torch.arange(W, dtype=torch.float32, device=device)
+
+    def host(a) -> torch.Tensor:
+        return torch.from_numpy(np.asarray(a, dtype=np.float32)).to(device)
+
     for k in range(5):
         idx = np.flatnonzero(kind == k)
         n = len(idx)
         if n == 0:
             continue
-        c0, c1 = rng.random((2, n, 1, 1, 3), dtype=np.float32)
-        cos, sin = (f(rng.uniform(0.0, 2.0 * np.pi, (n, 1, 1))).astype(np.float32)
-                    for f in (np.cos, np.sin))
+        c0, c1 = host(rng.random((2, n, 1, 1, 3), dtype=np.float32))
+        angle = rng.uniform(0.0, 2.0 * np.pi, (n, 1, 1))
+        cos, sin = host(np.cos(angle)), host(np.sin(angle))
         if k == 0:
-            out[idx] = c0
+            pattern = c0.expand(n, H, W, 3)
         elif k == 1:
             a = cos * x + sin * y  # (n, H, W) [px] along the gradient
-            lo = np.minimum(cos * (W - 1), 0) + np.minimum(sin * (H - 1), 0)
-            span = np.maximum(np.abs(cos) * (W - 1) + np.abs(sin) * (H - 1), 1e-6)
-            out[idx] = c0 + ((a - lo) / span)[..., None] * (c1 - c0)
+            lo = torch.clamp_max(cos * (W - 1), 0) + torch.clamp_max(sin * (H - 1), 0)
+            span = (cos.abs() * (W - 1) + sin.abs() * (H - 1)).clamp_min(1e-6)
+            pattern = c0 + ((a - lo) / span)[..., None] * (c1 - c0)
         elif k == 2:
             cells = int(rng.integers(2, 7))
-            out[idx] = (0.7 * _smooth_noise(n, H, W, cells, rng)
-                        + 0.3 * _smooth_noise(n, H, W, 3 * cells, rng))
+            pattern = (0.7 * _smooth_noise(n, H, W, cells, rng, device)
+                       + 0.3 * _smooth_noise(n, H, W, 3 * cells, rng, device))
         else:
-            period = rng.uniform(4.0, 0.25 * max(H, W), (n, 1, 1)).astype(np.float32)
-            odd = np.floor((cos * x + sin * y) / period).astype(np.int32)
+            period = host(rng.uniform(4.0, 0.25 * max(H, W), (n, 1, 1)))
+            odd = torch.floor((cos * x + sin * y) / period).int()
             if k == 3:
-                odd += np.floor((cos * y - sin * x) / period).astype(np.int32)
-            out[idx] = np.where((odd & 1).astype(bool)[..., None], c1, c0)
+                odd += torch.floor((cos * y - sin * x) / period).int()
+            pattern = torch.where((odd & 1).bool()[..., None], c1, c0)
+        out[torch.from_numpy(idx).to(device)] = pattern
     # Every pattern is a convex mix of colours in [0, 1], so no clipping is needed.
-    out *= 255.0
-    out += 0.5
-    return out.astype(np.uint8)
+    return out.mul_(255.0).add_(0.5).to(torch.uint8)
 
 
 def visible_masks(ids: torch.Tensor, hand_ids, object_ids) -> tuple[torch.Tensor, torch.Tensor]:
