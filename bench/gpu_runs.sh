@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Every GPU figure the open issues ask for, in groups that each fit one device call (600 s).
 #
-#   bash bench/gpu_runs.sh [GROUP...]   GROUP: synth physics physics_tests train quality
+#   bash bench/gpu_runs.sh [GROUP...]   GROUP: synth physics physics_tests train train_compile
+#                                       quality
 #                                       quality_start quality_wait infer cuda_tests penetration
 #                                       multigpu multigpu_train multigpu_refine
 #                                       (default: synth physics); logs go to $OUT (or ./gpu_logs)
@@ -72,10 +73,13 @@ nvidia-smi -L
 python3 -c "import torch, warp; print('torch', torch.__version__, 'warp', warp.__version__)"
 for g in "${groups[@]}"; do
   case "$g" in
-    synth)  # issue 4: one process, then worker processes sharing the card (host-bound at 1)
-      step synth_bench 90 python3 bench/synth.py --device cuda --workers 1 --n 4096
-      step synth_bench_workers 120 python3 bench/synth.py --device cuda --workers 8 \
-        --batch-size 64 --n 16384
+    synth)  # issue 4: batch sizes (the grasp sweeps are launch-bound at 32), then workers
+      step synth_bench 150 python3 bench/synth.py --device cuda --workers 1 --n 4096 \
+        --batch-size 256 --sweep 32 128 512 --profile
+      step synth_bench_w4 120 python3 bench/synth.py --device cuda --workers 4 \
+        --batch-size 256 --n 16384
+      step synth_bench_w8 120 python3 bench/synth.py --device cuda --workers 8 \
+        --batch-size 128 --n 16384
       step synth_cuda_tests 100 python3 -m pytest -q -m cuda tests/test_render.py \
         tests/test_synthetic.py -p no:cacheprovider ;;
     physics)  # issue 5 (the first call compiles mujoco-warp's kernels: 50-100 s)
@@ -88,6 +92,11 @@ for g in "${groups[@]}"; do
       step train_step 240 python3 bench/train_step.py --batch 64 --loader-seconds 120
       step train_cuda_tests 90 python3 -m pytest -q -m cuda tests/test_network.py tests/test_cuda.py \
         -p no:cacheprovider ;;
+    train_compile)  # issue 6: the step with the loss (then everything) under torch.compile
+      step loss_ops 150 python3 bench/loss_ops.py --device cuda --batch 64
+      step train_step_compile_loss 200 python3 bench/train_step.py --batch 64 --compile loss
+      step train_step_compile_step 240 python3 bench/train_step.py --batch 64 --compile step \
+        --compile-mode reduce-overhead ;;
     quality)  # issue 6, foreground
       step train_synth $((minutes * 60 + 240)) python3 bench/train_synth.py --minutes "$minutes" \
         --out /tmp/train_synth
@@ -125,7 +134,8 @@ for g in "${groups[@]}"; do
       ddp_scaling ;;
     multigpu_refine)  # a call of its own: twice the scenes
       refine_scaling 32 560 330 ;;
-    *) echo "unknown group $g (synth physics physics_tests train quality quality_start"\
+    *) echo "unknown group $g (synth physics physics_tests train train_compile quality"\
+         "quality_start"\
          "quality_wait infer cuda_tests penetration multigpu multigpu_train"\
          "multigpu_refine)"; exit 2 ;;
   esac

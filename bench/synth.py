@@ -1,6 +1,7 @@
 """Benchmark: the built-in synthetic dataset, samples per second end to end and per stage.
 
     python bench/synth.py [--n 256] [--workers 2] [--batch-size 32] [--device cpu|cuda]
+                          [--sweep 32 128 256] [--profile]
 
 With ``--device cuda`` grasps, kinematics and rendering run on the GPU (``generate_batch``'s
 device); shading, crops and shard writes stay on the host.
@@ -8,7 +9,11 @@ device); shading, crops and shard writes stay on the host.
 End to end is ``hoe-synth``'s writer (grasps, rendering, shading, checks, shard writes) into a
 temporary folder with the given number of worker processes. The stage rows time one batch in
 this process: grasp synthesis, the whole batch generation, and the ray-cast render alone (batch
-16, 256x256, 16 ellipsoids + a 2k-triangle mesh) on the chosen device.
+16, 256x256, 16 ellipsoids + a 2k-triangle mesh) on the chosen device. ``--sweep`` times the
+in-process batch generation at each batch size (on a GPU the grasp sweeps and the hand model are
+bound by kernel launches, so the time per sample falls with the batch); ``--profile`` prints
+where one batch's time goes, by the generator's named stages (``synth.*``) and by operation,
+host and device.
 """
 
 from __future__ import annotations
@@ -45,6 +50,9 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=os.cpu_count() or 1)
     ap.add_argument("--batch-size", type=int, default=32)
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    ap.add_argument("--sweep", type=int, nargs="*", default=[],
+                    help="batch sizes to time generate_batch at")
+    ap.add_argument("--profile", action="store_true")
     args = ap.parse_args()
     print(f"# synth bench: cpus={os.cpu_count()}, workers={args.workers}, device={args.device}")
     bs = args.batch_size
@@ -55,6 +63,12 @@ def main() -> None:
     print(f"grasps ({dev})      : {t / bs * 1e3:8.2f} ms per sample (batch {bs})")
     t = _best(lambda: generate_batch(0, 1, bs, device=dev), 2)
     print(f"generate_batch ({dev}): {t / bs * 1e3:8.2f} ms per sample (batch {bs}, one process)")
+    for size in args.sweep:
+        t = _best(lambda s=size: generate_batch(0, 1, s, device=dev), 2)
+        print(f"generate_batch ({dev}): {t / size * 1e3:8.2f} ms per sample (batch {size}, "
+              f"one process; {size / t:7.1f} samples/s)")
+    if args.profile:
+        _profile(bs, dev)
     if args.device == "cuda":
         import trimesh
 
@@ -82,6 +96,30 @@ def main() -> None:
                                   batch_size=bs, progress=False, device=dev)
     print(f"end to end        : {summary['samples_per_s']:8.1f} samples/s ({args.n} samples, "
           f"{args.workers} workers, {summary['seconds']:.1f} s)")
+
+
+def _profile(batch_size: int, device: str) -> None:
+    from torch.profiler import ProfilerActivity, profile
+
+    activities = [ProfilerActivity.CPU]
+    if device == "cuda":
+        activities.append(ProfilerActivity.CUDA)
+    with profile(activities=activities) as prof:
+        generate_batch(0, 2, batch_size, device=device)
+        if device == "cuda":
+            torch.cuda.synchronize()
+    table = prof.key_averages()
+    stages = sorted((e for e in table if e.key.startswith("synth.")),
+                    key=lambda e: -e.cpu_time_total)
+    wall = sum(e.cpu_time_total for e in stages)
+    print(f"profile of one batch of {batch_size} ({device}); stages (host time, includes waits "
+          "for the device):")
+    for e in stages:
+        print(f"  {e.key:22s} {e.cpu_time_total / 1e3:8.2f} ms  {e.count:3d} calls")
+    print(f"  {'(stages total)':22s} {wall / 1e3:8.2f} ms")
+    print(table.table(sort_by="self_cpu_time_total", row_limit=15))
+    if device == "cuda":
+        print(table.table(sort_by="self_cuda_time_total", row_limit=10))
 
 
 if __name__ == "__main__":

@@ -87,43 +87,49 @@ def generate_batch(seed: int, batch_index: int, batch_size: int,
     from ..render import backgrounds, crop_to_box, render, shade, visible_masks
 
     cfg = config or SynthConfig()
+    # Named ranges for torch.profiler (bench/synth.py --profile); they cost about a
+    # microsecond each when no profiler runs.
+    stage = torch.profiler.record_function
     rng = np.random.default_rng([seed, batch_index])
     gen = torch.Generator().manual_seed(int(rng.integers(2**62)))
     specs, meshes = _objects(cfg.n_random_objects)
     choice = rng.integers(len(specs), size=batch_size)
     sizes = torch.tensor(np.array([specs[i].size for i in choice]), dtype=F64)
-    grasp = sample_grasps(sizes, generator=gen, config=cfg.grasp, device=device)
+    with stage("synth.grasps"):
+        grasp = sample_grasps(sizes, generator=gen, config=cfg.grasp, device=device)
     kind = rng.choice(3, size=batch_size, p=[1 - cfg.hand_only - cfg.object_only,
                                               cfg.hand_only, cfg.object_only])
     # kind: 0 hand and object, 1 hand only, 2 object only
 
     rot = random_rotations(batch_size, gen, device)
-    dist = rng.uniform(*cfg.distance, size=batch_size)
-    lateral = rng.uniform(-0.15, 0.15, size=(batch_size, 2)) * dist[:, None]
-    palm = torch.tensor(np.concatenate((lateral, dist[:, None]), 1), dtype=F64, device=device)
-    theta = grasp.theta.clone()
-    theta[:, 0] = matrix_to_axis_angle(rot)
-    state = HandModel().to(device)(grasp.beta, theta, grasp.phi, translation=palm)
-    obj_rot = (rot @ grasp.object_rotation).cpu().numpy()
-    obj_pos = ((rot @ grasp.object_centre[..., None])[..., 0] + palm).cpu().numpy()
+    with stage("synth.pose_and_crop"):
+        dist = rng.uniform(*cfg.distance, size=batch_size)
+        lateral = rng.uniform(-0.15, 0.15, size=(batch_size, 2)) * dist[:, None]
+        palm = torch.tensor(np.concatenate((lateral, dist[:, None]), 1), dtype=F64, device=device)
+        theta = grasp.theta.clone()
+        theta[:, 0] = matrix_to_axis_angle(rot)
+        state = HandModel().to(device)(grasp.beta, theta, grasp.phi, translation=palm)
+        obj_rot = (rot @ grasp.object_rotation).cpu().numpy()
+        obj_pos = ((rot @ grasp.object_centre[..., None])[..., 0] + palm).cpu().numpy()
 
-    # The crop box: the projected hand surface and object mesh, for the parts that are drawn.
-    u = sphere_directions(48, dtype=F64, device=device)
-    hand_pts = (state.centres[:, 1:, None] + (u * state.radii[:, 1:, None])
-                @ state.rotations[:, 1:].transpose(-1, -2)).reshape(batch_size, -1, 3).cpu().numpy()
-    boxes = np.zeros((batch_size, 4))
-    for b in range(batch_size):
-        pts = []
-        if kind[b] != 2:
-            pts.append(hand_pts[b])
-        if kind[b] != 1:
-            verts = np.asarray(meshes[choice[b]].vertices)
-            pts.append(verts @ obj_rot[b].T + obj_pos[b])
-        uv = _project(np.concatenate(pts), FULL_IMAGE_K)
-        boxes[b] = np.concatenate((uv.min(0), uv.max(0)))
-    k_crop, _ = crop_to_box(torch.tensor(FULL_IMAGE_K).expand(batch_size, 3, 3),
-                            torch.tensor(boxes), IMAGE_SIZE, margin=cfg.margin)
-    k_crop = k_crop.numpy()
+        # The crop box: the projected hand surface and object mesh, for the parts drawn.
+        u = sphere_directions(48, dtype=F64, device=device)
+        hand_pts = (state.centres[:, 1:, None] + (u * state.radii[:, 1:, None])
+                    @ state.rotations[:, 1:].transpose(-1, -2)).reshape(batch_size, -1, 3)
+        hand_pts = hand_pts.cpu().numpy()
+        boxes = np.zeros((batch_size, 4))
+        for b in range(batch_size):
+            pts = []
+            if kind[b] != 2:
+                pts.append(hand_pts[b])
+            if kind[b] != 1:
+                verts = np.asarray(meshes[choice[b]].vertices)
+                pts.append(verts @ obj_rot[b].T + obj_pos[b])
+            uv = _project(np.concatenate(pts), FULL_IMAGE_K)
+            boxes[b] = np.concatenate((uv.min(0), uv.max(0)))
+        k_crop, _ = crop_to_box(torch.tensor(FULL_IMAGE_K).expand(batch_size, 3, 3),
+                                torch.tensor(boxes), IMAGE_SIZE, margin=cfg.margin)
+        k_crop = k_crop.numpy()
 
     keep = torch.ones(batch_size, 17, dtype=torch.bool)
     keep[:, 0] = False  # the object is drawn as its mesh, not its ellipsoid
@@ -133,52 +139,57 @@ def generate_batch(seed: int, batch_index: int, batch_size: int,
     poses = torch.eye(4, dtype=F64).repeat(batch_size, 1, 1)
     poses[:, :3, :3] = torch.tensor(obj_rot)
     poses[:, :3, 3] = torch.tensor(obj_pos)
-    out = render(state.centres.float(), state.radii.float(), state.rotations.float(),
-                 torch.tensor(k_crop, dtype=torch.float32, device=device), IMAGE_SIZE,
-                 IMAGE_SIZE, meshes=mesh_list, mesh_poses=poses.to(device), ellipsoid_mask=keep)
-    hand_mask, object_mask = (m.cpu().numpy() for m in visible_masks(out.ids, range(1, 17),
-                                                                     [17]))
+    with stage("synth.render"):
+        out = render(state.centres.float(), state.radii.float(), state.rotations.float(),
+                     torch.tensor(k_crop, dtype=torch.float32, device=device), IMAGE_SIZE,
+                     IMAGE_SIZE, meshes=mesh_list, mesh_poses=poses.to(device),
+                     ellipsoid_mask=keep)
+        hand_mask, object_mask = (m.cpu().numpy() for m in visible_masks(out.ids, range(1, 17),
+                                                                         [17]))
     colours = np.empty((batch_size, 18, 3))
     skin = _SKIN[rng.integers(len(_SKIN), size=batch_size)]
     colours[:] = skin[:, None] * rng.uniform(0.92, 1.05, size=(batch_size, 18, 1))
     colours[:, 0] = colours[:, 17] = rng.uniform(0.05, 0.95, size=(batch_size, 3))
     light = rng.normal(size=(batch_size, 3)) + np.array([0.0, -1.0, -2.0])
     light /= np.linalg.norm(light, axis=1, keepdims=True)
-    images = shade(out, base_colours=np.clip(colours, 0, 1), light_dir=light,
-                   background=backgrounds(batch_size, IMAGE_SIZE, IMAGE_SIZE, rng=rng,
-                                          device=device)).cpu().numpy()
+    with stage("synth.shade"):
+        images = shade(out, base_colours=np.clip(colours, 0, 1), light_dir=light,
+                       background=backgrounds(batch_size, IMAGE_SIZE, IMAGE_SIZE, rng=rng,
+                                              device=device)).cpu().numpy()
 
-    joints = state.joints.cpu().numpy()
-    grasp_cpu = {k: getattr(grasp, k).cpu().numpy() for k in ("beta", "phi")}
-    theta, palm = theta.cpu().numpy(), palm.cpu().numpy()
-    ellipsoids = {k: getattr(state, k).cpu().numpy() for k in ("centres", "radii", "rotations")}
-    samples = []
-    for b in range(batch_size):
-        s = empty_sample()
-        spec = specs[choice[b]]
-        s.update(image=images[b], K=k_crop[b],
-                 sample_id=f"synth-{seed}-{batch_index:06d}-{b:04d}", source="synthetic")
-        has = np.zeros(len(FLAGS), dtype=bool)
-        rows = []
-        if kind[b] != 2:
-            s.update(joints_3d=joints[b], joints_2d=_project(joints[b], k_crop[b]),
-                     beta=grasp_cpu["beta"][b], theta=theta[b], palm_centre=palm[b],
-                     hand_mask=hand_mask[b])
-            has[[FLAGS.index(f) for f in ("hand_3d", "hand_2d", "hand_mask",
-                                          "hand_ellipsoids")]] = True
-            rows += list(range(1, 17))
-        if kind[b] != 1:
-            s.update(object_centre_3d=obj_pos[b], object_centre_2d=_project(obj_pos[b],
-                                                                             k_crop[b]),
-                     object_rotation=obj_rot[b], phi=grasp_cpu["phi"][b],
-                     object_mask=object_mask[b],
-                     object_mass=spec.mass, object_friction=spec.friction,
-                     object_id=spec.id, object_mesh=f"catalogue:{spec.id}")
-            has[[FLAGS.index(f) for f in ("object_pose", "object_mask",
-                                          "object_physics")]] = True
-            rows.append(0)
-        for name, full in ellipsoids.items():
-            s[name][rows] = full[b][rows]
-        s["has"] = has
-        samples.append(s)
+    with stage("synth.samples"):
+        joints = state.joints.cpu().numpy()
+        grasp_cpu = {k: getattr(grasp, k).cpu().numpy() for k in ("beta", "phi")}
+        theta, palm = theta.cpu().numpy(), palm.cpu().numpy()
+        ellipsoids = {k: getattr(state, k).cpu().numpy()
+                      for k in ("centres", "radii", "rotations")}
+        samples = []
+        for b in range(batch_size):
+            s = empty_sample()
+            spec = specs[choice[b]]
+            s.update(image=images[b], K=k_crop[b],
+                     sample_id=f"synth-{seed}-{batch_index:06d}-{b:04d}", source="synthetic")
+            has = np.zeros(len(FLAGS), dtype=bool)
+            rows = []
+            if kind[b] != 2:
+                s.update(joints_3d=joints[b], joints_2d=_project(joints[b], k_crop[b]),
+                         beta=grasp_cpu["beta"][b], theta=theta[b], palm_centre=palm[b],
+                         hand_mask=hand_mask[b])
+                has[[FLAGS.index(f) for f in ("hand_3d", "hand_2d", "hand_mask",
+                                              "hand_ellipsoids")]] = True
+                rows += list(range(1, 17))
+            if kind[b] != 1:
+                s.update(object_centre_3d=obj_pos[b], object_centre_2d=_project(obj_pos[b],
+                                                                                 k_crop[b]),
+                         object_rotation=obj_rot[b], phi=grasp_cpu["phi"][b],
+                         object_mask=object_mask[b],
+                         object_mass=spec.mass, object_friction=spec.friction,
+                         object_id=spec.id, object_mesh=f"catalogue:{spec.id}")
+                has[[FLAGS.index(f) for f in ("object_pose", "object_mask",
+                                              "object_physics")]] = True
+                rows.append(0)
+            for name, full in ellipsoids.items():
+                s[name][rows] = full[b][rows]
+            s["has"] = has
+            samples.append(s)
     return samples
