@@ -2,6 +2,7 @@
 resuming, and the loss masking of hand-only batches."""
 
 import csv
+import functools
 import os
 import subprocess
 import sys
@@ -256,3 +257,60 @@ def test_bad_compile_option_is_named(tmp_path):
         from hoe_train.training.module import HOEModule
 
         HOEModule(stage=1, net=None, weights=None, joint_regressor=None, compile="fast")
+
+
+def test_training_loss_makes_no_host_to_device_copy(tiny_data, regressor, monkeypatch):
+    """A warm stage-2 loss step (network outputs -> joint regressor -> every term, forward and
+    backward) builds no tensor from host data on the device and reads nothing back: on a GPU
+    each such copy synchronises the stream, so the host could not queue kernels ahead. Run on
+    the meta device, where a value read fails and a host-to-device copy shows as an operation
+    mixing host and meta tensors (or a tensor constructed from Python data on meta)."""
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    from hoe_train.data.datamodule import TrainingSamples, collate
+
+    ds = TrainingSamples(tiny_data)
+    batch = collate([ds[i] for i in range(4)])
+    batch["has"][1, 4:] = False
+    m = _module(2, regressor)
+    with torch.no_grad():
+        out = m(batch["image"])
+    meta = torch.device("meta")
+    m = m.to(meta)
+    out = {k: v.to(meta).requires_grad_() for k, v in out.items()}
+    batch = {k: v.to(meta) for k, v in batch.items()}
+    _, total, _ = m._losses(out, batch)  # warm: per-device constants are made once
+    total.backward()
+    copies = []
+
+    class Watch(TorchDispatchMode):
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            tensors = [a for a in (*args, *(kwargs or {}).values())
+                       if isinstance(a, torch.Tensor)]
+            host = [t for t in tensors if t.device.type == "cpu" and t.dim() > 0]
+            if host and any(t.device.type == "meta" for t in tensors):
+                copies.append(str(func))
+            result = func(*args, **(kwargs or {}))
+            if func is torch.ops.aten._to_copy.default and host:
+                copies.append(str(func))
+            return result
+
+    def constructor(original):
+        def wrapped(data, *a, **kw):
+            result = original(data, *a, **kw)
+            if isinstance(result, torch.Tensor) and result.device.type == "meta" and not (
+                    isinstance(data, torch.Tensor) and data.device.type == "meta"):
+                copies.append(original.__name__)
+            return result
+        return wrapped
+
+    monkeypatch.setattr(torch, "tensor", constructor(torch.tensor))
+    monkeypatch.setattr(torch, "as_tensor", constructor(torch.as_tensor))
+    new_tensor = torch.Tensor.new_tensor
+    monkeypatch.setattr(torch.Tensor, "new_tensor",
+                        lambda self, data, *a, **kw: constructor(
+                            functools.partial(new_tensor, self))(data, *a, **kw))
+    with Watch():
+        _, total, _ = m._losses(out, batch)
+        total.backward()
+    assert copies == []

@@ -75,12 +75,39 @@ class GraspBatch:
 
 def _uniform(gen, shape, lo, hi, device=None):
     # Random numbers always come from the CPU generator, so that a seed gives the same grasps
-    # on every device.
-    return (lo + (hi - lo) * torch.rand(shape, generator=gen, dtype=F64)).to(device)
+    # on every device. non_blocking: a copy from pageable memory that does not wait for the
+    # GPU's queue (a blocking one synchronises the stream, and the sweeps launch thousands of
+    # small kernels that would stop overlapping with the host).
+    return (lo + (hi - lo) * torch.rand(shape, generator=gen, dtype=F64)).to(
+        device, non_blocking=True)
 
 
 def _normal(gen, shape, device=None):
-    return torch.randn(shape, generator=gen, dtype=F64).to(device)
+    return torch.randn(shape, generator=gen, dtype=F64).to(device, non_blocking=True)
+
+
+@functools.lru_cache(maxsize=8)
+def _hand_model(device: torch.device) -> HandModel:
+    """The default-template hand model on ``device``, made once (its buffers would be copied
+    to the device at every call otherwise). Shared: only called, never modified."""
+    return HandModel().to(device)
+
+
+@functools.lru_cache(maxsize=8)
+def _indices(device: torch.device) -> dict:
+    """Index tensors of the sweeps on ``device``: indexing a device tensor with a Python list
+    copies the list to the device (a stream synchronisation) at every use."""
+    flex = _flex_index()
+    put = functools.partial(torch.tensor, dtype=torch.long, device=device)
+    out = {"spread": put([3 + i for i, h in enumerate(hinges(20)) if h.axis == 2]),
+           "flex": put(list(flex.values()))}
+    for level in range(3):
+        joints = [chain[level] for chain in FINGERS.values()]
+        moving = [list(chain[level:]) for chain in FINGERS.values()]
+        out[level] = {"cols": put([flex[k] for k in joints]), "moving": moving,
+                      "links": put([k + 1 for chain in moving for k in chain])}
+    out["up"] = torch.tensor([0.0, 0.0, 1.0], dtype=F64, device=device)
+    return out
 
 
 def random_rotations(n: int, gen: torch.Generator, device=None) -> torch.Tensor:
@@ -105,10 +132,10 @@ def _flex_index() -> dict[int, int]:
     return {h.link: 3 + n for n, h in enumerate(hinges(20)) if h.axis == 1}
 
 
-def _min_e(model, beta, vartheta, links, obj, directions) -> torch.Tensor:
-    """min over the surface samples of ``links`` of E_object: (N, len(links)); < 0 = contact."""
+def _min_e(model, beta, vartheta, sel, obj, directions) -> torch.Tensor:
+    """min over the surface samples of the ellipsoids ``sel`` (L,) (hand link k is ellipsoid
+    k + 1) of E_object: (N, L); < 0 = contact."""
     state = model(beta, vartheta_to_theta(vartheta, 20))
-    sel = [k + 1 for k in links]  # hand link k is ellipsoid k + 1
     c, r, rot = state.centres[:, sel], state.radii[:, sel], state.rotations[:, sel]
     oc, o_r, orot = (x[:, None] for x in obj)
     # Map each segment's unit sphere straight into the object's unit-sphere coordinates,
@@ -122,13 +149,11 @@ def _min_e(model, beta, vartheta, links, obj, directions) -> torch.Tensor:
 
 def _sweep(model, beta, vartheta, level, obj, directions, cfg) -> torch.Tensor:
     """Close the ``level``-th joint (0 MCP/CMC, 1 PIP/MCP, 2 DIP/IP) of all five fingers."""
-    flex = _flex_index()
     dev = beta.device
     lo, hi = joint_limits(20, dtype=F64, device=dev)
     n = beta.shape[0]
-    joints = [chain[level] for chain in FINGERS.values()]
-    cols = [flex[k] for k in joints]
-    moving = [list(chain[level:]) for chain in FINGERS.values()]
+    ix = _indices(dev)[level]
+    cols, moving = ix["cols"], ix["moving"]
     start, stop = lo[cols].expand(n, -1).clone(), hi[cols].expand(n, -1).clone()
     contact_any = torch.zeros(n, len(cols), dtype=torch.bool, device=dev)
     for steps in (cfg.coarse_steps, cfg.fine_steps):
@@ -137,8 +162,7 @@ def _sweep(model, beta, vartheta, level, obj, directions, cfg) -> torch.Tensor:
         cand = vartheta[:, None].repeat(1, steps, 1)  # (N, S, 23)
         cand[:, :, cols] = angles.transpose(1, 2)
         flat = cand.reshape(n * steps, -1)
-        links = [k for chain in moving for k in chain]
-        e = _min_e(model, beta.repeat_interleave(steps, 0), flat, links,
+        e = _min_e(model, beta.repeat_interleave(steps, 0), flat, ix["links"],
                    tuple(x.repeat_interleave(steps, 0) for x in obj), directions)
         e = e.view(n, steps, -1)
         # per finger: the closest approach of its moving segments at each candidate angle
@@ -171,12 +195,12 @@ def _one_round(n, model, obj_size, cfg, gen, directions) -> GraspBatch:
     lo, hi = joint_limits(20, dtype=F64, device=dev)
     s = _uniform(gen, (n, 1, 1), -cfg.shape_scale, cfg.shape_scale, dev)
     beta = s + cfg.shape_noise * _normal(gen, (n, 16, 3), dev)
-    t = model.template
-    palm_r = torch.tensor(t.radii[0], dtype=F64, device=dev) * torch.exp(beta[:, 0])
+    palm_r = model.radii[0].to(F64) * torch.exp(beta[:, 0])
 
     obj_r = obj_size / 2
     obj_rot = random_rotations(n, gen, dev)
-    normal = torch.tensor([0.0, 0.0, 1.0], dtype=F64, device=dev)
+    ix = _indices(dev)
+    normal = ix["up"]
     support = ((obj_rot.transpose(-1, -2) @ normal) * obj_r).norm(dim=-1)  # half-extent along z
     centre = torch.stack((_uniform(gen, (n,), *cfg.offset_x, dev),
                           _uniform(gen, (n,), *cfg.offset_y, dev),
@@ -184,12 +208,12 @@ def _one_round(n, model, obj_size, cfg, gen, directions) -> GraspBatch:
     obj = (centre, obj_r, obj_rot)
 
     vartheta = torch.zeros(n, 23, dtype=F64, device=dev)
-    spread = [3 + i for i, h in enumerate(hinges(20)) if h.axis == 2]
+    spread = ix["spread"]
     vartheta[:, spread] = lo[spread] + (hi[spread] - lo[spread]) * _uniform(
         gen, (n, len(spread)), 0.3, 0.7, dev)
     for level in range(3):
         vartheta = _sweep(model, beta, vartheta, level, obj, directions, cfg)
-    flex = list(_flex_index().values())
+    flex = ix["flex"]
     vartheta[:, flex] += cfg.pose_noise * _normal(gen, (n, len(flex)), dev)
     vartheta[:, 3:] = torch.maximum(torch.minimum(vartheta[:, 3:], hi[3:]), lo[3:])
     theta = vartheta_to_theta(vartheta, 20)
@@ -202,7 +226,7 @@ def _one_round(n, model, obj_size, cfg, gen, directions) -> GraspBatch:
     # of the hand model reads it back), so that the ground truth is unique.
     c_r, c_rot = disambiguate_axes(obj_r, obj_rot, palm_r, state.rotations[:, 1])
     phi = torch.cat((torch.log(c_r / palm_r), matrix_to_axis_angle(c_rot),
-                     centre - torch.tensor(t.object_offset, dtype=F64, device=dev)), -1)
+                     centre - model.object_offset.to(F64)), -1)
     return GraspBatch(beta, theta, phi, vartheta, obj_r, obj_rot, centre, depth)
 
 
@@ -221,7 +245,7 @@ def sample_grasps(object_sizes: torch.Tensor, *, generator: torch.Generator,
     if sizes.ndim != 2 or sizes.shape[1] != 3 or not (sizes > 0).all():
         raise ValueError(f"object_sizes must be (N, 3) positive extents [m], got "
                          f"{tuple(sizes.shape)}")
-    model = HandModel().to(device)
+    model = _hand_model(device)
     directions = sphere_directions(cfg.contact_points, dtype=F64, device=device)
     todo = torch.arange(sizes.shape[0], device=device)
     result: GraspBatch | None = None

@@ -35,14 +35,23 @@ def sphere_directions(
     dtype: torch.dtype = torch.float32,
     device: torch.device | str | None = None,
 ) -> torch.Tensor:
-    """(n, 3) unit vectors, near-uniform on the sphere; the same for every call with the same n."""
+    """(n, 3) unit vectors, near-uniform on the sphere; the same for every call with the same n.
+
+    The tensor is cached per (n, dtype, device) and shared between callers: read it, never
+    write it in place. (A fresh copy on a GPU at every call was a host-to-device transfer,
+    which synchronises the stream, in every training step.)"""
     if n < 1:
         raise ValueError(f"sphere_directions: n must be a positive count, got {n}")
     if torch.compiler.is_compiling():
         # Traced by torch.compile: the same lattice in torch ops (the compiler folds them into
         # a constant); it cannot trace the cached numpy array.
         return _fibonacci_torch(int(n), dtype, device)
-    return torch.as_tensor(_fibonacci(int(n)).copy(), dtype=dtype, device=device)
+    return _cached(int(n), dtype, torch.device("cpu") if device is None else torch.device(device))
+
+
+@functools.lru_cache(maxsize=32)
+def _cached(n: int, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+    return torch.as_tensor(_fibonacci(n).copy(), dtype=dtype, device=device)
 
 
 def _fibonacci_torch(n: int, dtype, device) -> torch.Tensor:

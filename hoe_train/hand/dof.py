@@ -110,10 +110,26 @@ def vartheta_dim(dof: int) -> int:
 def joint_limits(dof: int, *, dtype=torch.float32, device=None
                  ) -> tuple[torch.Tensor, torch.Tensor]:
     """Lower and upper limits (3 + dof,) [rad] of vartheta; the root only to [-pi, pi]."""
+    lo, hi = _limits(dof, dtype, torch.device("cpu") if device is None else torch.device(device))
+    return lo.clone(), hi.clone()  # a device copy, not a host-to-device one
+
+
+@functools.lru_cache(maxsize=16)
+def _limits(dof: int, dtype: torch.dtype, device: torch.device):
+    # Made once per device: built from Python lists on a GPU at every call, they were a
+    # host-to-device copy (which synchronises the stream) each time.
     hs = ROOT_HINGES + hinges(dof)
-    lo = torch.tensor([h.lower for h in hs], dtype=dtype, device=device)
-    hi = torch.tensor([h.upper for h in hs], dtype=dtype, device=device)
-    return lo, hi
+    return (torch.tensor([h.lower for h in hs], dtype=dtype, device=device),
+            torch.tensor([h.upper for h in hs], dtype=dtype, device=device))
+
+
+@functools.lru_cache(maxsize=16)
+def _device_index(dof: int, device: torch.device) -> tuple[torch.Tensor, torch.Tensor,
+                                                          torch.Tensor]:
+    """:func:`_index` on ``device``: (flat slot in the (15 * 3) Euler buffer, link - 1, slot)."""
+    links, slots = _index(dof)
+    return tuple(torch.as_tensor(a, device=device) for a in ((links - 1) * 3 + slots,
+                                                             links - 1, slots))
 
 
 @functools.lru_cache(maxsize=2)
@@ -135,9 +151,8 @@ def _check_vartheta(vartheta: torch.Tensor, dof: int) -> None:
 def vartheta_to_theta(vartheta: torch.Tensor, dof: int) -> torch.Tensor:
     """vartheta (B, 3 + dof) [rad] -> theta (B, 16, 3) axis-angle [rad] (exact)."""
     _check_vartheta(vartheta, dof)
-    links, slots = _index(dof)
+    flat = _device_index(dof, vartheta.device)[0]
     # Scatter into a flat (B, 15 * 3) buffer out of place, so autograd reaches vartheta.
-    flat = torch.as_tensor((links - 1) * 3 + slots, device=vartheta.device)
     euler = vartheta.new_zeros(vartheta.shape[0], (N_LINKS - 1) * 3).index_copy(
         1, flat, vartheta[:, 3:]).view(-1, N_LINKS - 1, 3)
     root = euler_to_matrix(vartheta[:, None, :3], ROOT_ORDER)
@@ -155,8 +170,8 @@ def theta_to_vartheta(theta: torch.Tensor, dof: int, *, clamp: bool = True) -> t
     mats = axis_angle_to_matrix(theta)
     root = matrix_to_euler(mats[:, 0], ROOT_ORDER)
     euler = matrix_to_euler(mats[:, 1:], JOINT_ORDER)
-    links, slots = _index(dof)
-    out = torch.cat((root, euler[:, torch.as_tensor(links - 1), torch.as_tensor(slots)]), 1)
+    _, link, slot = _device_index(dof, euler.device)
+    out = torch.cat((root, euler[:, link, slot]), 1)
     return clamp_vartheta(out, dof) if clamp else out
 
 

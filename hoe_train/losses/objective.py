@@ -101,7 +101,7 @@ class LossWeights:
 
 def _masked_mean(x: torch.Tensor, ok: torch.Tensor) -> torch.Tensor:
     """Mean of ``x`` over the entries where ``ok`` (same shape); 0 with zero gradient if none."""
-    total = torch.where(ok, x, torch.zeros((), dtype=x.dtype, device=x.device)).sum()
+    total = torch.where(ok, x, 0.0).sum()
     return total / ok.sum().clamp(min=1).to(x.dtype)
 
 
@@ -115,7 +115,9 @@ def _clean(x: torch.Tensor, ok: torch.Tensor, fill=0.0) -> torch.Tensor:
     """``x`` where ``ok`` (broadcast over trailing dims), else ``fill``: NaN-free."""
     ok = ok.reshape(*ok.shape, *([1] * (x.dim() - ok.dim())))
     ok = ok & torch.isfinite(x)
-    return torch.where(ok, x, torch.as_tensor(fill, dtype=x.dtype, device=x.device))
+    # A Python scalar, not a tensor made on the device: that would be a host-to-device copy,
+    # which synchronises the CUDA stream, at every call.
+    return torch.where(ok, x, float(fill))
 
 
 def _float(x: torch.Tensor) -> torch.Tensor:
@@ -173,6 +175,9 @@ class StageLoss(nn.Module):
                              persistent=False)
         self.register_buffer("_mutual_pairs", is_hand[:, None] ^ is_hand[None, :],
                              persistent=False)
+        # phi's centre offset (the last three) is compared in cm
+        self.register_buffer("_phi_scale", torch.tensor([1.0] * 6 + [CM_PER_M] * 3),
+                             persistent=False)
 
     # ------------------------------------------------------------------------------------------
     def forward(
@@ -192,7 +197,10 @@ class StageLoss(nn.Module):
         float32 (or the outputs' float64) with autocast disabled: the Warp penetration op and
         the silhouette algebra need full precision.
         """
-        with torch.autocast(device_type=out["beta"].device.type, enabled=False):
+        kind = out["beta"].device.type
+        if not torch.amp.is_autocast_available(kind):  # e.g. the meta device (shape checks)
+            return self._forward(out, batch, joints)
+        with torch.autocast(device_type=kind, enabled=False):
             return self._forward(out, batch, joints)
 
     def _forward(self, out, batch, joints):
@@ -248,8 +256,7 @@ class StageLoss(nn.Module):
         # --- stage 2 (Eq. 5) ------------------------------------------------------------------
         if self.stage == 2:
             ok = flag["object_pose"] & _finite(g["phi"], 1)
-            scale = phi.new_tensor([1.0] * 6 + [CM_PER_M] * 3)
-            err = ((phi - _clean(g["phi"], ok)) * scale).square().sum(-1)
+            err = ((phi - _clean(g["phi"], ok)) * self._phi_scale.to(phi.dtype)).square().sum(-1)
             terms["phi"] = _masked_mean(err, ok)
             terms["projection"] = self._projection(state, g, flag, palm, palm_ok)
 

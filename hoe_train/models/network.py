@@ -34,6 +34,7 @@ dtype checks, so it runs under ``torch.autocast`` (bf16) and with ``channels_las
 from __future__ import annotations
 
 import dataclasses
+import functools
 from pathlib import Path
 
 import torch
@@ -65,6 +66,14 @@ _ENCODER_CHANNELS = (64, 128, 256, 512)  # layer1 .. layer4 of ResNet18 (strides
 _N_PARAMS = N_LINKS * 3 * 2 + PHI_DIM  # beta, theta, phi flattened: 48 + 48 + 9 = 105
 
 
+@functools.lru_cache(maxsize=8)
+def _imagenet_stats(device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+    # Made once per device: a tensor built from Python lists on a GPU is a host-to-device copy,
+    # which synchronises the stream, at every step. Shared: never modified in place.
+    return (torch.tensor(IMAGENET_MEAN, device=device).view(3, 1, 1),
+            torch.tensor(IMAGENET_STD, device=device).view(3, 1, 1))
+
+
 def normalise(images: torch.Tensor) -> torch.Tensor:
     """RGB images -> ImageNet-normalised float32 (B, 3, H, W) network input.
 
@@ -86,8 +95,7 @@ def normalise(images: torch.Tensor) -> torch.Tensor:
         x = x.float()
     else:
         raise ValueError(f"normalise: images must be uint8 or floating point, got {x.dtype}")
-    mean = torch.tensor(IMAGENET_MEAN, device=x.device).view(3, 1, 1)
-    std = torch.tensor(IMAGENET_STD, device=x.device).view(3, 1, 1)
+    mean, std = _imagenet_stats(x.device)
     return ((x - mean) / std).contiguous()
 
 
