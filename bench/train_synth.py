@@ -26,6 +26,9 @@ import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+# Generation batch and processes: large batches on the GPU, where batches of 32 are bound by
+# kernel launches; one process (several processes sharing the card are not yet measured).
+GEN_BATCH, GEN_WORKERS = (256, 1) if torch.cuda.is_available() else (32, 1)
 
 
 def _train(out: Path, stage: int, minutes: float, n: int, batch: int,
@@ -35,7 +38,9 @@ def _train(out: Path, stage: int, minutes: float, n: int, batch: int,
     cmd = [sys.executable, str(ROOT / "train.py"), f"stage={stage}", f"data.n={n}",
            f"data.batch_size={batch}", "data.loader_workers=8", "trainer.max_epochs=1000",
            f"trainer.max_time=00:00:{half // 60:02d}:{half % 60:02d}",
-           "callbacks.progress=none", "data.val_n=256", f"trainer.compile={compile_}"]
+           "callbacks.progress=none", "data.val_n=256", f"trainer.compile={compile_}",
+           # generation: stage 1 makes the sets, stage 2 reuses them
+           f"data.gen_batch_size={GEN_BATCH}", f"data.workers={GEN_WORKERS}"]
     subprocess.run(cmd, cwd=out, env=env, check=True)
     runs = sorted((out / "outputs" / "train" / f"s{stage}").glob("*/checkpoints/last.ckpt"),
                   key=lambda p: p.stat().st_mtime)
@@ -115,7 +120,7 @@ def main() -> None:
     from hoe_train.training.module import HOEModule
 
     held = ensure_synthetic(out / "data" / "heldout", args.heldout, 4242, progress=False,
-                            device="auto")
+                            device="auto", batch_size=GEN_BATCH, workers=GEN_WORKERS)
     loader = HOEDataModule([Source("held", str(held), str(held))], batch_size=64,
                            workers=4).val_dataloader()
     init = HOEModule(stage=2, net=NetConfig(), weights=LossWeights(),

@@ -142,3 +142,13 @@ def test_cuda_generation_matches_cpu():
         np.testing.assert_allclose(b["K"], a["K"], rtol=1e-5)
         for m in ("hand_mask", "object_mask"):
             assert (a[m] == b[m]).mean() > 0.995, m
+
+
+def test_default_data_are_keyed_by_generation_batch(tmp_path):
+    from hoe_train.data.default import ensure_synthetic
+
+    a = ensure_synthetic(tmp_path, n=3, seed=2, progress=False)
+    b = ensure_synthetic(tmp_path, n=3, seed=2, progress=False, batch_size=2)
+    assert a != b and validate_dataset(b) == 3
+    with pytest.raises(ValueError, match="batch_size"):
+        ensure_synthetic(tmp_path, n=3, seed=2, progress=False, batch_size=0)

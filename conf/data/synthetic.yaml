@@ -10,6 +10,8 @@ hand_only: 0.1
 object_only: 0.1
 workers: 1          # generation processes (first use only)
 device: auto        # generation device: cpu, cuda[:k] or auto (CUDA when present)
+gen_batch_size: 32  # generation batch; the data depend on it (part of the cache key); on a GPU
+                    # 256 is several times faster
 loader_workers: 2   # DataLoader processes
 batch_size: 32
 epoch_size: null    # samples drawn per epoch (null: the training set's size)

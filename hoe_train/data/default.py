@@ -18,14 +18,19 @@ _STAMP = "synthetic.json"
 
 def ensure_synthetic(cache_dir, n: int = 2048, seed: int = 0, *, workers: int = 1,
                      hand_only: float = 0.1, object_only: float = 0.1,
-                     progress: bool = True, device: str = "cpu") -> Path:
+                     progress: bool = True, device: str = "cpu", batch_size: int = 32) -> Path:
     """The folder of a synthetic dataset with these settings under ``cache_dir``: reused when it
     exists and validates, else generated. Generation goes to a hidden temporary folder renamed
     into place at the end, so an interrupted run never leaves a dataset that looks complete.
 
     device: where grasps and rendering run ("cpu", "cuda[:k]", or "auto": CUDA when torch sees
     one). The cache is keyed by the settings only: the random draws come from CPU generators,
-    so both devices make the same grasps (up to float rounding)."""
+    so both devices make the same grasps (up to float rounding). batch_size: the generation
+    batch; the samples depend on it (each batch draws from its own seed), so it is part of the
+    key; on a GPU 256 is several times faster than the default 32, whose kernel launches
+    dominate."""
+    if int(batch_size) < 1:
+        raise ValueError(f"ensure_synthetic: batch_size must be >= 1, got {batch_size!r}")
     if device == "auto":
         import torch
 
@@ -33,8 +38,9 @@ def ensure_synthetic(cache_dir, n: int = 2048, seed: int = 0, *, workers: int = 
     from .synth_cli import write_synthetic
 
     params = {"schema_version": SCHEMA_VERSION, "n": n, "seed": seed, "hand_only": hand_only,
-              "object_only": object_only}
-    name = f"synthetic-v{SCHEMA_VERSION}-n{n}-seed{seed}-h{hand_only:g}-o{object_only:g}"
+              "object_only": object_only, "batch_size": int(batch_size)}
+    name = (f"synthetic-v{SCHEMA_VERSION}-n{n}-seed{seed}-h{hand_only:g}-o{object_only:g}"
+            f"-b{int(batch_size)}")
     root = Path(cache_dir) / name
     if (root / _STAMP).is_file():
         try:
@@ -46,7 +52,8 @@ def ensure_synthetic(cache_dir, n: int = 2048, seed: int = 0, *, workers: int = 
     tmp = root.with_name(f".{name}.{uuid.uuid4().hex}.tmp")
     try:
         write_synthetic(tmp, n, seed=seed, workers=workers, hand_only=hand_only,
-                        object_only=object_only, progress=progress, device=device)
+                        object_only=object_only, progress=progress, device=device,
+                        batch_size=int(batch_size))
         (tmp / _STAMP).write_text(json.dumps(params))
         tmp.rename(root)
     except BaseException:

@@ -148,7 +148,7 @@ class HOEModule(L.LightningModule):
         self._val_keys = [*(f"val/{k}" for k in (*self.loss.terms, "total")),
                           *(f"val/{k}" for k in _VAL_METRICS)]
         self._val_sums = None
-        self.compile = compile
+        self.compile_target = compile  # not self.compile: that is nn.Module's compile method
         self.compile_mode = compile_mode
         self.compile_backend = compile_backend
         self._compiled = None  # made on first use (torch.compile wraps lazily anyway)
@@ -173,13 +173,13 @@ class HOEModule(L.LightningModule):
         return (out, *self._losses(out, batch))
 
     def _shared(self, batch: dict):
-        if self.compile == "none":
+        if self.compile_target == "none":
             return self._step(batch)
         if self._compiled is None:
-            fn = self._step if self.compile == "step" else self._losses
+            fn = self._step if self.compile_target == "step" else self._losses
             self._compiled = torch.compile(fn, mode=self.compile_mode,
                                            backend=self.compile_backend)
-        if self.compile == "step":
+        if self.compile_target == "step":
             return self._compiled(batch)
         out = self(batch["image"])
         return (out, *self._compiled(out, batch))

@@ -86,7 +86,8 @@ def _sources(cfg: DictConfig):
         raise ConfigError(f"data.name={d.name!r}: only the built-in 'synthetic' source exists "
                           "so far (the converters add the public datasets)")
     kw = {"workers": int(d.workers), "hand_only": float(d.hand_only),
-          "object_only": float(d.object_only), "device": str(d.get("device", "auto"))}
+          "object_only": float(d.object_only), "device": str(d.get("device", "auto")),
+          "batch_size": int(d.get("gen_batch_size", 32))}
     train = ensure_synthetic(d.cache_dir, int(d.n), int(d.seed), **kw)
     val = ensure_synthetic(d.cache_dir, int(d.val_n), int(d.val_seed), **kw)
     return [Source("synthetic", str(train), str(val), float(d.weight))]
