@@ -52,3 +52,26 @@ def print_log_tail(label, why: str, log: Path, lines: int = 25) -> None:
 def on_sigterm(signum, frame):
     """A SIGTERM handler: unwinds through :func:`run_logged`'s wait, which kills its group."""
     raise SystemExit(128 + signum)
+
+
+def sync(device) -> None:
+    """Wait for ``device``'s queued work (CUDA); nothing on the CPU."""
+    import torch
+
+    if torch.device(device).type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def seconds_per_call(fn, calls: int, device, *, warmup: int = 3) -> float:
+    """Mean wall seconds of ``fn()`` over ``calls`` calls after ``warmup`` untimed ones, the
+    device's queue drained before and after the timed calls."""
+    import time
+
+    for _ in range(warmup):
+        fn()
+    sync(device)
+    t0 = time.perf_counter()
+    for _ in range(calls):
+        fn()
+    sync(device)
+    return (time.perf_counter() - t0) / calls

@@ -24,6 +24,9 @@ import torch
 from torch.utils._python_dispatch import TorchDispatchMode
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from _common import seconds_per_call, sync  # noqa: E402
 
 
 class _Count(TorchDispatchMode):
@@ -39,21 +42,6 @@ class _Count(TorchDispatchMode):
         if not view:
             self.ops[str(func.overloadpacket.__name__)] += 1
         return out
-
-
-def _sync(device):
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
-
-
-def _time(fn, device, repeats=5) -> float:
-    fn()
-    _sync(device)
-    t0 = time.perf_counter()
-    for _ in range(repeats):
-        fn()
-    _sync(device)
-    return (time.perf_counter() - t0) / repeats
 
 
 def main() -> None:
@@ -89,7 +77,7 @@ def main() -> None:
         torch.autograd.grad(total, leaves, allow_unused=True)
 
     print(f"# loss-ops bench: {device}, batch {args.batch}, stage 2, torch {torch.__version__}")
-    eager_ms = _time(lambda: step(module._losses), device) * 1e3
+    eager_ms = seconds_per_call(lambda: step(module._losses), 5, device, warmup=1) * 1e3
     with _Count() as count:
         step(module._losses)
     print(f"eager   : {sum(count.ops.values()):6d} kernel-launching aten ops per loss forward "
@@ -104,10 +92,10 @@ def main() -> None:
     metrics.reset()
     t0 = time.perf_counter()
     step(compiled)
-    _sync(device)
+    sync(device)
     compile_s = time.perf_counter() - t0
     kernels = metrics.generated_kernel_count
-    compiled_ms = _time(lambda: step(compiled), device) * 1e3
+    compiled_ms = seconds_per_call(lambda: step(compiled), 5, device, warmup=1) * 1e3
     # What the compiled graphs still call as aten operations (matmuls, the custom op's own
     # allocations, ...): the profiler's outermost aten events. (A dispatch mode, as used for
     # eager, would make torch.compile fall back to eager.)

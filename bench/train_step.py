@@ -25,22 +25,9 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-
-def _sync(device):
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
-
-
-def _time(fn, steps: int, device) -> float:
-    for _ in range(3):
-        fn()
-    _sync(device)
-    t0 = time.perf_counter()
-    for _ in range(steps):
-        fn()
-    _sync(device)
-    return (time.perf_counter() - t0) / steps
+from _common import seconds_per_call, sync  # noqa: E402
 
 
 def main() -> None:
@@ -98,7 +85,7 @@ def main() -> None:
         loss.backward()
         opt.step()
 
-    t = _time(enc_step, args.steps, device)
+    t = seconds_per_call(enc_step, args.steps, device)
     print(f"bare ResNet18 step      : {t * 1e3:8.2f} ms  {args.batch / t:8.0f} images/s")
 
     reg = fit_joint_regressor(steps=0)[0]
@@ -118,10 +105,10 @@ def main() -> None:
     if args.compile != "none":
         t0 = time.perf_counter()
         full_step(host)
-        _sync(device)
+        sync(device)
         print(f"compilation (compile={args.compile}, mode={args.compile_mode}): "
               f"{time.perf_counter() - t0:.1f} s")
-    t = _time(lambda: full_step(host), args.steps, device)
+    t = seconds_per_call(lambda: full_step(host), args.steps, device)
     print(f"full stage-{args.stage} step      : {t * 1e3:8.2f} ms  {args.batch / t:8.0f} images/s"
           f"  (compile={args.compile})")
 
@@ -136,7 +123,7 @@ def main() -> None:
         for batch in dm.train_dataloader():
             s0 = time.perf_counter()
             full_step(batch)
-            _sync(device)
+            sync(device)
             busy += time.perf_counter() - s0
             seen += args.batch
             if time.perf_counter() - t0 > args.loader_seconds:
