@@ -259,9 +259,9 @@ def test_bad_compile_option_is_named(tmp_path):
         HOEModule(stage=1, net=None, weights=None, joint_regressor=None, compile="fast")
 
 
-def test_training_loss_makes_no_host_to_device_copy(tiny_data, regressor, monkeypatch):
-    """A warm stage-2 loss step (network outputs -> joint regressor -> every term, forward and
-    backward) builds no tensor from host data on the device and reads nothing back: on a GPU
+def test_training_step_makes_no_host_to_device_copy(tiny_data, regressor, monkeypatch):
+    """A warm stage-2 step (network, joint regressor, every loss term, forward and backward)
+    builds no tensor from host data on the device and reads nothing back: on a GPU
     each such copy synchronises the stream, so the host could not queue kernels ahead. Run on
     the meta device, where a value read fails and a host-to-device copy shows as an operation
     mixing host and meta tensors (or a tensor constructed from Python data on meta)."""
@@ -272,14 +272,10 @@ def test_training_loss_makes_no_host_to_device_copy(tiny_data, regressor, monkey
     ds = TrainingSamples(tiny_data)
     batch = collate([ds[i] for i in range(4)])
     batch["has"][1, 4:] = False
-    m = _module(2, regressor)
-    with torch.no_grad():
-        out = m(batch["image"])
     meta = torch.device("meta")
-    m = m.to(meta)
-    out = {k: v.to(meta).requires_grad_() for k, v in out.items()}
+    m = _module(2, regressor).to(meta)
     batch = {k: v.to(meta) for k, v in batch.items()}
-    _, total, _ = m._losses(out, batch)  # warm: per-device constants are made once
+    *_, total, _ = m._step(batch)  # warm: per-device constants are made once
     total.backward()
     copies = []
 
@@ -311,6 +307,6 @@ def test_training_loss_makes_no_host_to_device_copy(tiny_data, regressor, monkey
                         lambda self, data, *a, **kw: constructor(
                             functools.partial(new_tensor, self))(data, *a, **kw))
     with Watch():
-        _, total, _ = m._losses(out, batch)
+        *_, total, _ = m._step(batch)
         total.backward()
     assert copies == []
