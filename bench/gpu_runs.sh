@@ -2,7 +2,7 @@
 # Every GPU figure the open issues ask for, in groups that each fit one device call (600 s).
 #
 #   bash bench/gpu_runs.sh [GROUP...]   GROUP: synth physics physics_tests train train_compile
-#                                       quality
+#                                       train_compile_step quality
 #                                       quality_start quality_wait infer cuda_tests penetration
 #                                       multigpu multigpu_train multigpu_refine
 #                                       (default: synth physics); logs go to $OUT (or ./gpu_logs)
@@ -92,10 +92,11 @@ for g in "${groups[@]}"; do
       step train_step 240 python3 bench/train_step.py --batch 64 --loader-seconds 120
       step train_cuda_tests 90 python3 -m pytest -q -m cuda tests/test_network.py tests/test_cuda.py \
         -p no:cacheprovider ;;
-    train_compile)  # issue 6: the step with the loss (then everything) under torch.compile
+    train_compile)  # issue 6: the step with the loss under torch.compile (about 6 minutes)
       step loss_ops 150 python3 bench/loss_ops.py --device cuda --batch 64
-      step train_step_compile_loss 200 python3 bench/train_step.py --batch 64 --compile loss
-      step train_step_compile_step 240 python3 bench/train_step.py --batch 64 --compile step \
+      step train_step_compile_loss 200 python3 bench/train_step.py --batch 64 --compile loss ;;
+    train_compile_step)  # issue 6: the whole step compiled, with CUDA graphs
+      step train_step_compile_step 300 python3 bench/train_step.py --batch 64 --compile step \
         --compile-mode reduce-overhead ;;
     quality)  # issue 6, foreground
       step train_synth $((minutes * 60 + 240)) python3 bench/train_synth.py --minutes "$minutes" \
@@ -134,7 +135,8 @@ for g in "${groups[@]}"; do
       ddp_scaling ;;
     multigpu_refine)  # a call of its own: twice the scenes
       refine_scaling 32 560 330 ;;
-    *) echo "unknown group $g (synth physics physics_tests train train_compile quality"\
+    *) echo "unknown group $g (synth physics physics_tests train train_compile"\
+         "train_compile_step quality"\
          "quality_start"\
          "quality_wait infer cuda_tests penetration multigpu multigpu_train"\
          "multigpu_refine)"; exit 2 ;;

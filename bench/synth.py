@@ -67,8 +67,6 @@ def main() -> None:
         t = _best(lambda s=size: generate_batch(0, 1, s, device=dev), 2)
         print(f"generate_batch ({dev}): {t / size * 1e3:8.2f} ms per sample (batch {size}, "
               f"one process; {size / t:7.1f} samples/s)")
-    if args.profile:
-        _profile(bs, dev)
     if args.device == "cuda":
         import trimesh
 
@@ -96,6 +94,8 @@ def main() -> None:
                                   batch_size=bs, progress=False, device=dev)
     print(f"end to end        : {summary['samples_per_s']:8.1f} samples/s ({args.n} samples, "
           f"{args.workers} workers, {summary['seconds']:.1f} s)")
+    if args.profile:  # last: a diagnostic, after every figure
+        _profile(bs, dev)
 
 
 def _profile(batch_size: int, device: str) -> None:
@@ -119,7 +119,7 @@ def _profile(batch_size: int, device: str) -> None:
     print(f"  {'(stages total)':22s} {wall / 1e3:8.2f} ms")
     print(table.table(sort_by="self_cpu_time_total", row_limit=15))
     if device == "cuda":
-        print(table.table(sort_by="self_cuda_time_total", row_limit=10))
+        print(table.table(sort_by="self_device_time_total", row_limit=10))
 
 
 if __name__ == "__main__":
