@@ -55,8 +55,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
-from _common import git_commit, on_sigterm, print_log_tail, run_logged  # noqa: E402
-from train_step import _sync  # noqa: E402
+from _common import git_commit, on_sigterm, print_log_tail, run_logged, sync  # noqa: E402
 
 from hoe_train.physics.shard import available_cores  # noqa: E402
 
@@ -144,9 +143,9 @@ def _child(args) -> None:
             self.t0 = self.t1 = None
 
         def _mark(self, trainer, pl_module):
-            _sync(pl_module.device)
+            sync(pl_module.device)
             trainer.strategy.barrier("ddp_scaling")
-            _sync(pl_module.device)
+            sync(pl_module.device)
             return time.perf_counter()
 
         def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx):
