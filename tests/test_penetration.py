@@ -127,6 +127,11 @@ def test_custom_operator_registration(gen):
     for a, b in zip(torch.autograd.grad(got, args), grads, strict=True):
         torch.testing.assert_close(a, b)
     assert float(want.detach()) > 0
+    # Once differentiable: a double backward raises instead of returning a silent zero.
+    (gc,) = torch.autograd.grad(penetration_loss(*args, n_samples=64).sum(), args[0],
+                                create_graph=True)
+    with pytest.raises(RuntimeError, match="no autograd formula"):
+        gc.sum().backward()
 
 
 def test_backward_twice_and_non_leaf_inputs(gen):
