@@ -228,7 +228,7 @@ def _smooth_noise(n: int, H: int, W: int, cells: int, rng, device) -> torch.Tens
         w[rows, i], w[rows, i + 1] = 1.0 - f, f
         weights.append(w)
     lattice = torch.from_numpy(rng.random((n, cells + 1, cells + 1, 3), dtype=np.float32))
-    lattice = lattice.to(device)
+    lattice = lattice.to(device, non_blocking=True)
     # (n, cells + 1, W, 3) along x, then along y
     rows = torch.einsum("wj,nijc->niwc", weights[1], lattice).reshape(n, cells + 1, W * 3)
     return (weights[0] @ rows).reshape(n, H, W, 3)
@@ -251,7 +251,9 @@ def backgrounds(B: int, H: int, W: int, *, rng: np.random.Generator, device=None
     x = torch.arange(W, dtype=torch.float32, device=device)
 
     def host(a) -> torch.Tensor:
-        return torch.from_numpy(np.asarray(a, dtype=np.float32)).to(device)
+        # non_blocking: from pageable memory the copy is staged at once, without the blocking
+        # copy's wait for the GPU's queue (a stream synchronisation per call)
+        return torch.from_numpy(np.asarray(a, dtype=np.float32)).to(device, non_blocking=True)
 
     for k in range(5):
         idx = np.flatnonzero(kind == k)
@@ -278,7 +280,7 @@ def backgrounds(B: int, H: int, W: int, *, rng: np.random.Generator, device=None
             if k == 3:
                 odd += torch.floor((cos * y - sin * x) / period).int()
             pattern = torch.where((odd & 1).bool()[..., None], c1, c0)
-        out[torch.from_numpy(idx).to(device)] = pattern
+        out[torch.from_numpy(idx).to(device, non_blocking=True)] = pattern
     # Every pattern is a convex mix of colours in [0, 1], so no clipping is needed.
     return out.mul_(255.0).add_(0.5).to(torch.uint8)
 
