@@ -26,6 +26,7 @@ import functools
 
 import torch
 
+from ..constant_cache import constant_cache
 from ..geometry.fitting import disambiguate_axes
 from ..geometry.rotations import matrix_to_axis_angle, quaternion_to_matrix
 from ..geometry.sphere import sphere_directions
@@ -93,7 +94,7 @@ def _hand_model(device: torch.device) -> HandModel:
     return HandModel().to(device)
 
 
-@functools.lru_cache(maxsize=8)
+@constant_cache(maxsize=8)
 def _indices(device: torch.device) -> dict:
     """Index tensors of the sweeps on ``device``: indexing a device tensor with a Python list
     copies the list to the device (a stream synchronisation) at every use."""

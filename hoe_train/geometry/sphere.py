@@ -13,6 +13,8 @@ import math
 import numpy as np
 import torch
 
+from ..constant_cache import constant_cache
+
 __all__ = ["N_SURFACE_SAMPLES", "sphere_directions"]
 
 N_SURFACE_SAMPLES = 872
@@ -49,7 +51,7 @@ def sphere_directions(
     return _cached(int(n), dtype, torch.device("cpu") if device is None else torch.device(device))
 
 
-@functools.lru_cache(maxsize=32)
+@constant_cache(maxsize=32)
 def _cached(n: int, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
     return torch.as_tensor(_fibonacci(n).copy(), dtype=dtype, device=device)
 

@@ -24,6 +24,7 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
+from ..constant_cache import constant_cache
 from ..geometry.rotations import (
     axis_angle_to_matrix,
     euler_to_matrix,
@@ -114,16 +115,14 @@ def joint_limits(dof: int, *, dtype=torch.float32, device=None
     return lo.clone(), hi.clone()  # a device copy, not a host-to-device one
 
 
-@functools.lru_cache(maxsize=16)
+@constant_cache(maxsize=16)
 def _limits(dof: int, dtype: torch.dtype, device: torch.device):
-    # Made once per device: built from Python lists on a GPU at every call, they were a
-    # host-to-device copy (which synchronises the stream) each time.
     hs = ROOT_HINGES + hinges(dof)
     return (torch.tensor([h.lower for h in hs], dtype=dtype, device=device),
             torch.tensor([h.upper for h in hs], dtype=dtype, device=device))
 
 
-@functools.lru_cache(maxsize=16)
+@constant_cache(maxsize=16)
 def _device_index(dof: int, device: torch.device) -> tuple[torch.Tensor, torch.Tensor,
                                                           torch.Tensor]:
     """:func:`_index` on ``device``: (flat slot in the (15 * 3) Euler buffer, link - 1, slot)."""

@@ -24,10 +24,9 @@ temporaries (21 GiB at batch 1024).
 
 from __future__ import annotations
 
-import functools
-
 import torch
 
+from ..constant_cache import constant_cache
 from ..geometry.sphere import N_SURFACE_SAMPLES, sphere_directions
 from ..hand.topology import ADJACENT_PAIRS, N_ELLIPSOIDS, N_LINKS, OBJECT
 from ..warp_runtime import launch
@@ -38,7 +37,7 @@ PAIRS = ("self", "mutual", "both")
 _REDUCTIONS = ("none", "sum", "mean")
 
 
-@functools.lru_cache(maxsize=16)
+@constant_cache(maxsize=16)
 def _pair_weights_cpu(n: int, pairs: str, exclude_adjacent: bool) -> torch.Tensor:
     if pairs not in PAIRS:
         raise ValueError(f"pairs must be one of {PAIRS}, got {pairs!r}")
@@ -62,13 +61,10 @@ def _pair_weights_cpu(n: int, pairs: str, exclude_adjacent: bool) -> torch.Tenso
 def pair_weights(n: int = N_ELLIPSOIDS, *, pairs: str = "both", exclude_adjacent: bool = True,
                  dtype: torch.dtype = torch.float32, device=None) -> torch.Tensor:
     """The (n, n) pair weights w_ij (0 or 1) of the loss: row i's points against ellipsoid j."""
-    # Traced by torch.compile, the cache is bypassed (the compiler folds the few ops into a
-    # constant); eager calls reuse it.
-    build = _pair_weights_cpu.__wrapped__ if torch.compiler.is_compiling() else _pair_weights_cpu
-    return build(n, pairs, exclude_adjacent).to(dtype=dtype, device=device)
+    return _pair_weights_cpu(n, pairs, exclude_adjacent).to(dtype=dtype, device=device)
 
 
-@functools.lru_cache(maxsize=32)
+@constant_cache(maxsize=32)
 def _constants(n: int, pairs: str, exclude_adjacent: bool, n_samples: int, dtype, device):
     """Pair weights and surface directions on the inputs' device, made once per combination:
     copying them there at every call would cost a host-to-device transfer each step. Both are
@@ -135,9 +131,8 @@ def _prepare(centres, radii, rotations, pairs, exclude_adjacent, pair_mask, redu
         raise ValueError(f"penetration_loss: reduction must be one of {_REDUCTIONS}, "
                          f"got {reduction!r}")
     batch, n = centres.shape[:2]
-    constants = _constants.__wrapped__ if torch.compiler.is_compiling() else _constants
-    base, directions = constants(n, pairs, exclude_adjacent, n_samples, centres.dtype,
-                                 centres.device)
+    base, directions = _constants(n, pairs, exclude_adjacent, n_samples, centres.dtype,
+                                  centres.device)
     return _weights(batch, n, base, pair_mask, centres), directions
 
 

@@ -34,7 +34,6 @@ dtype checks, so it runs under ``torch.autocast`` (bf16) and with ``channels_las
 from __future__ import annotations
 
 import dataclasses
-import functools
 from pathlib import Path
 
 import torch
@@ -42,6 +41,7 @@ import torch.nn.functional as F
 import torchvision
 from torch import nn
 
+from ..constant_cache import constant_cache
 from ..hand.model import PHI_DIM
 from ..hand.topology import N_LINKS
 
@@ -66,10 +66,8 @@ _ENCODER_CHANNELS = (64, 128, 256, 512)  # layer1 .. layer4 of ResNet18 (strides
 _N_PARAMS = N_LINKS * 3 * 2 + PHI_DIM  # beta, theta, phi flattened: 48 + 48 + 9 = 105
 
 
-@functools.lru_cache(maxsize=8)
+@constant_cache(maxsize=8)
 def _imagenet_stats(device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
-    # Made once per device: a tensor built from Python lists on a GPU is a host-to-device copy,
-    # which synchronises the stream, at every step. Shared: never modified in place.
     return (torch.tensor(IMAGENET_MEAN, device=device).view(3, 1, 1),
             torch.tensor(IMAGENET_STD, device=device).view(3, 1, 1))
 
