@@ -29,6 +29,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from _common import seconds_per_call, sync  # noqa: E402
 
+from hoe_train.training.module import COMPILE  # noqa: E402
+
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -40,7 +42,7 @@ def main() -> None:
     ap.add_argument("--no-channels-last", action="store_true")
     ap.add_argument("--loader-seconds", type=float, default=0.0)
     ap.add_argument("--workers", type=int, default=min(8, os.cpu_count() or 1))
-    ap.add_argument("--compile", choices=("none", "loss", "step"), default="none",
+    ap.add_argument("--compile", choices=COMPILE, default="none",
                     help="HOEModule's torch.compile of the loss (or the whole step)")
     ap.add_argument("--compile-mode", default=None, help="torch.compile mode, e.g. "
                     "reduce-overhead (CUDA graphs)")

@@ -26,9 +26,12 @@ import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-# Generation batch and processes: large batches on the GPU, where batches of 32 are bound by
-# kernel launches; one process (several processes sharing the card are not yet measured).
-GEN_BATCH, GEN_WORKERS = (256, 1) if torch.cuda.is_available() else (32, 1)
+
+from hoe_train.training.module import COMPILE  # noqa: E402
+
+# The generation batch: large on the GPU, where batches of 32 are bound by kernel launches (one
+# generating process; several sharing the card are not yet measured).
+GEN_BATCH = 256 if torch.cuda.is_available() else 32
 
 
 def _train(out: Path, stage: int, minutes: float, n: int, batch: int,
@@ -40,7 +43,7 @@ def _train(out: Path, stage: int, minutes: float, n: int, batch: int,
            f"trainer.max_time=00:00:{half // 60:02d}:{half % 60:02d}",
            "callbacks.progress=none", "data.val_n=256", f"trainer.compile={compile_}",
            # generation: stage 1 makes the sets, stage 2 reuses them
-           f"data.gen_batch_size={GEN_BATCH}", f"data.workers={GEN_WORKERS}"]
+           f"data.gen_batch_size={GEN_BATCH}"]
     subprocess.run(cmd, cwd=out, env=env, check=True)
     runs = sorted((out / "outputs" / "train" / f"s{stage}").glob("*/checkpoints/last.ckpt"),
                   key=lambda p: p.stat().st_mtime)
@@ -104,7 +107,7 @@ def main() -> None:
     ap.add_argument("--n", type=int, default=16384)
     ap.add_argument("--batch", type=int, default=64)
     ap.add_argument("--out", default=None)
-    ap.add_argument("--compile", choices=("none", "loss", "step"), default="none",
+    ap.add_argument("--compile", choices=COMPILE, default="none",
                     help="trainer.compile of both stages (compilation counts against the time)")
     ap.add_argument("--heldout", type=int, default=512, help="held-out samples (seed 4242)")
     args = ap.parse_args()
@@ -120,7 +123,7 @@ def main() -> None:
     from hoe_train.training.module import HOEModule
 
     held = ensure_synthetic(out / "data" / "heldout", args.heldout, 4242, progress=False,
-                            device="auto", batch_size=GEN_BATCH, workers=GEN_WORKERS)
+                            device="auto", batch_size=GEN_BATCH)
     loader = HOEDataModule([Source("held", str(held), str(held))], batch_size=64,
                            workers=4).val_dataloader()
     init = HOEModule(stage=2, net=NetConfig(), weights=LossWeights(),
