@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Every GPU figure the open issues ask for, in groups that each fit one device call (600 s).
 #
-#   bash bench/gpu_runs.sh [GROUP...]   GROUP: synth physics physics_tests train train_compile
+#   bash bench/gpu_runs.sh [GROUP...]   GROUP: synth synth_tests physics physics_tests train
+#                                       train_compile
 #                                       train_compile_step quality
 #                                       quality_start quality_wait infer cuda_tests penetration
 #                                       multigpu multigpu_train multigpu_refine
@@ -21,6 +22,7 @@
 # logging to /tmp/gpu_bg, so that correctness tests can share the machine in the same call and
 # quality_wait (a later call on the same warm machine) collects it; quality runs it in the
 # foreground instead (it needs a call of its own: at most 9 minutes of training fit one).
+# QUALITY_GEN_WORKERS (default 1) sets the generation processes of the quality run's data.
 #
 # multigpu (a machine of 2, 4 or 8 GPUs; counts above the visible GPUs are skipped with a note)
 # runs bench/ddp_scaling.py (stage-2 DDP images/s on 1, 2, 4, 8 GPUs) and then
@@ -79,7 +81,8 @@ for g in "${groups[@]}"; do
       step synth_bench_w4 120 python3 bench/synth.py --device cuda --workers 4 \
         --batch-size 256 --n 16384
       step synth_bench_w8 120 python3 bench/synth.py --device cuda --workers 8 \
-        --batch-size 128 --n 16384
+        --batch-size 128 --n 16384 ;;
+    synth_tests)  # issue 4: needs warp-clang (the tests compare against Warp's CPU device)
       step synth_cuda_tests 100 python3 -m pytest -q -m cuda tests/test_render.py \
         tests/test_synthetic.py -p no:cacheprovider ;;
     physics)  # issue 5 (the first call compiles mujoco-warp's kernels: 50-100 s)
@@ -100,7 +103,7 @@ for g in "${groups[@]}"; do
         --compile-mode reduce-overhead ;;
     quality)  # issue 6, foreground
       step train_synth $((minutes * 60 + 240)) python3 bench/train_synth.py --minutes "$minutes" \
-        --out /tmp/train_synth
+        --gen-workers "${QUALITY_GEN_WORKERS:-1}" --out /tmp/train_synth
       cp /tmp/train_synth/learning_curves.png "$out/" 2>/dev/null ;;
     quality_start)  # issue 6, detached; collect with quality_wait
       rm -rf "$bg" && mkdir -p "$bg"
@@ -135,7 +138,7 @@ for g in "${groups[@]}"; do
       ddp_scaling ;;
     multigpu_refine)  # a call of its own: twice the scenes
       refine_scaling 32 560 330 ;;
-    *) echo "unknown group $g (synth physics physics_tests train train_compile"\
+    *) echo "unknown group $g (synth synth_tests physics physics_tests train train_compile"\
          "train_compile_step quality"\
          "quality_start"\
          "quality_wait infer cuda_tests penetration multigpu multigpu_train"\

@@ -1,7 +1,7 @@
 """Quality run: stage 1 then stage 2 on the synthetic data, evaluated on held-out samples.
 
     python bench/train_synth.py [--minutes 15] [--n 16384] [--batch 64] [--out DIR]
-                                [--heldout 512]
+                                [--heldout 512] [--gen-workers 1]
 
 Runs ``train.py stage=1`` and then ``stage=2`` (each for half of ``--minutes`` of wall time,
 Lightning's ``max_time``) on ``--n`` synthetic training samples, under ``DIR`` (default a
@@ -35,7 +35,7 @@ GEN_BATCH = 256 if torch.cuda.is_available() else 32
 
 
 def _train(out: Path, stage: int, minutes: float, n: int, batch: int,
-           compile_: str = "none") -> Path:
+           compile_: str = "none", gen_workers: int = 1) -> Path:
     env = dict(os.environ, HOE_ROOT=str(out))
     half = int(minutes * 60 / 2)
     cmd = [sys.executable, str(ROOT / "train.py"), f"stage={stage}", f"data.n={n}",
@@ -43,7 +43,7 @@ def _train(out: Path, stage: int, minutes: float, n: int, batch: int,
            f"trainer.max_time=00:00:{half // 60:02d}:{half % 60:02d}",
            "callbacks.progress=none", "data.val_n=256", f"trainer.compile={compile_}",
            # generation: stage 1 makes the sets, stage 2 reuses them
-           f"data.gen_batch_size={GEN_BATCH}"]
+           f"data.gen_batch_size={GEN_BATCH}", f"data.workers={gen_workers}"]
     subprocess.run(cmd, cwd=out, env=env, check=True)
     runs = sorted((out / "outputs" / "train" / f"s{stage}").glob("*/checkpoints/last.ckpt"),
                   key=lambda p: p.stat().st_mtime)
@@ -110,6 +110,9 @@ def main() -> None:
     ap.add_argument("--compile", choices=COMPILE, default="none",
                     help="trainer.compile of both stages (compilation counts against the time)")
     ap.add_argument("--heldout", type=int, default=512, help="held-out samples (seed 4242)")
+    ap.add_argument("--gen-workers", type=int, default=1,
+                    help="generation processes for the training and held-out sets (the data "
+                         "do not depend on it)")
     args = ap.parse_args()
     out = Path(args.out or tempfile.mkdtemp(prefix="hoe_train_synth_"))
     out.mkdir(parents=True, exist_ok=True)
@@ -123,7 +126,8 @@ def main() -> None:
     from hoe_train.training.module import HOEModule
 
     held = ensure_synthetic(out / "data" / "heldout", args.heldout, 4242, progress=False,
-                            device="auto", batch_size=GEN_BATCH)
+                            device="auto", batch_size=GEN_BATCH,
+                            workers=args.gen_workers)
     loader = HOEDataModule([Source("held", str(held), str(held))], batch_size=64,
                            workers=4).val_dataloader()
     init = HOEModule(stage=2, net=NetConfig(), weights=LossWeights(),
@@ -131,7 +135,8 @@ def main() -> None:
     rows = {"initialisation": _evaluate(init, loader, device)}
     ckpts = []
     for stage in (1, 2):
-        ckpt = _train(out, stage, args.minutes, args.n, args.batch, args.compile)
+        ckpt = _train(out, stage, args.minutes, args.n, args.batch, args.compile,
+                      args.gen_workers)
         ckpts.append(ckpt)
         module = HOEModule.load_from_checkpoint(ckpt, map_location="cpu", strict=False,
                                                 **_module_args(ckpt))
