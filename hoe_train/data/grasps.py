@@ -34,7 +34,8 @@ from ..hand.dof import hinges, joint_limits, vartheta_to_theta
 from ..hand.model import HandModel
 from ..hand.topology import FINGERS
 
-__all__ = ["GraspConfig", "GraspBatch", "sample_grasps", "max_penetration_depth"]
+__all__ = ["GraspConfig", "GraspBatch", "sample_grasps", "max_penetration_depth",
+           "shared_hand_model"]
 
 F64 = torch.float64
 
@@ -88,7 +89,7 @@ def _normal(gen, shape, device=None):
 
 
 @functools.lru_cache(maxsize=8)
-def _hand_model(device: torch.device) -> HandModel:
+def shared_hand_model(device: torch.device) -> HandModel:
     """The default-template hand model on ``device``, made once (its buffers would be copied
     to the device at every call otherwise). Shared: only called, never modified."""
     return HandModel().to(device)
@@ -246,7 +247,7 @@ def sample_grasps(object_sizes: torch.Tensor, *, generator: torch.Generator,
     if sizes.ndim != 2 or sizes.shape[1] != 3 or not (sizes > 0).all():
         raise ValueError(f"object_sizes must be (N, 3) positive extents [m], got "
                          f"{tuple(sizes.shape)}")
-    model = _hand_model(device)
+    model = shared_hand_model(device)
     directions = sphere_directions(cfg.contact_points, dtype=F64, device=device)
     todo = torch.arange(sizes.shape[0], device=device)
     result: GraspBatch | None = None

@@ -29,7 +29,7 @@ import torch
 
 from ..geometry.rotations import matrix_to_axis_angle
 from ..geometry.sphere import sphere_directions
-from .grasps import GraspConfig, _hand_model, random_rotations, sample_grasps
+from .grasps import GraspConfig, random_rotations, sample_grasps, shared_hand_model
 from .objects import ObjectSpec, catalogue, object_mesh
 from .schema import FLAGS, IMAGE_SIZE, empty_sample
 
@@ -107,7 +107,7 @@ def generate_batch(seed: int, batch_index: int, batch_size: int,
         palm = torch.tensor(np.concatenate((lateral, dist[:, None]), 1), dtype=F64, device=device)
         theta = grasp.theta.clone()
         theta[:, 0] = matrix_to_axis_angle(rot)
-        state = _hand_model(torch.device(device))(grasp.beta, theta, grasp.phi,
+        state = shared_hand_model(torch.device(device))(grasp.beta, theta, grasp.phi,
                                                   translation=palm)
         obj_rot = (rot @ grasp.object_rotation).cpu().numpy()
         obj_pos = ((rot @ grasp.object_centre[..., None])[..., 0] + palm).cpu().numpy()
