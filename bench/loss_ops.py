@@ -60,8 +60,9 @@ def main() -> None:
     from hoe_train.training.module import HOEModule
 
     with tempfile.TemporaryDirectory() as tmp:
+        # generated on the benchmarked device: a GPU machine may lack Warp's CPU compiler
         write_synthetic(Path(tmp) / "d", args.batch, seed=3, batch_size=args.batch,
-                        progress=False)
+                        progress=False, device=str(device))
         ds = TrainingSamples(Path(tmp) / "d")
         batch = collate([ds[i] for i in range(len(ds))])
     batch = {k: v.to(device) for k, v in batch.items()}
