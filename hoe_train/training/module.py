@@ -37,7 +37,8 @@ from ..losses.objective import LossWeights, StageLoss
 from ..models.joint_regressor import JointRegressor
 from ..models.network import HOENet, NetConfig, normalise
 
-__all__ = ["COMPILE", "HOEModule", "LR_SCALING", "OptimConfig", "RankedData", "scaled_lr"]
+__all__ = ["COMPILE", "HOEModule", "LR_SCALING", "OptimConfig", "RankedData", "lr_factor",
+           "scaled_lr"]
 
 _HAS = {f: i for i, f in enumerate(FLAGS)}
 _VAL_METRICS = ("mpjpe_rr_mm", "hand_iou", "object_iou", "object_centre_mm")
@@ -48,6 +49,10 @@ COMPILE = ("none", "loss", "step")
 @dataclasses.dataclass(frozen=True)
 class OptimConfig:
     """AdamW with a linear warm-up then cosine decay to ``lr * final_ratio`` over the run.
+
+    "The run" ends at whichever limit comes first: the trainer's estimated steps
+    (``max_steps`` or ``max_epochs``), or its ``max_time`` (the decay then follows the training
+    time spent, see :func:`lr_factor`), so a time-limited run anneals before it is stopped.
 
     lr is the learning rate for a global batch of ``reference_batch`` samples; the run uses
     ``scaled_lr(lr, lr_scaling, global_batch, reference_batch)`` (``lr_scaling`` "none": lr
@@ -65,6 +70,34 @@ class OptimConfig:
             raise ValueError(f"lr_scaling={self.lr_scaling!r}: expected one of {LR_SCALING}")
         if not int(self.reference_batch) > 0:
             raise ValueError(f"reference_batch={self.reference_batch!r}: must be positive")
+
+
+def lr_factor(step: int, total: int, warm: int, final_ratio: float,
+              time_fraction: float | None = None) -> float:
+    """The learning-rate multiplier after ``step`` optimiser steps: linear warm-up over the
+    first ``warm`` steps, then cosine decay from 1 to ``final_ratio`` as the run's progress goes
+    from 0 to 1. Progress is the larger of the steps done after warm-up over the ``total -
+    warm`` planned, and ``time_fraction`` (the share of ``max_time`` spent; None when the run
+    has no time limit), clipped to 1."""
+    if step < warm:
+        return (step + 1) / warm
+    t = (step - warm) / max(total - warm, 1)
+    if time_fraction is not None:
+        t = max(t, time_fraction)
+    t = min(t, 1.0)
+    return final_ratio + (1 - final_ratio) * 0.5 * (1 + math.cos(math.pi * t))
+
+
+def _time_fraction(trainer) -> float | None:
+    """The share of ``Trainer(max_time=...)`` spent in training so far (Lightning's Timer
+    callback, which also restores the time spent before a resume), or None without a limit."""
+    from lightning.pytorch.callbacks import Timer
+
+    for cb in trainer.callbacks:
+        if isinstance(cb, Timer) and cb.time_remaining() is not None:
+            spent = cb.time_elapsed()
+            return min(spent / max(spent + cb.time_remaining(), 1e-9), 1.0)
+    return None
 
 
 def scaled_lr(lr: float, rule: str, global_batch: int, reference_batch: int) -> float:
@@ -308,12 +341,10 @@ class HOEModule(L.LightningModule):
         total = max(int(self.trainer.estimated_stepping_batches), 1)
         warm = min(o.warmup_steps, max(total // 10, 1))
 
+        trainer = self.trainer
+
         def factor(step: int) -> float:
-            if step < warm:
-                return (step + 1) / warm
-            t = min((step - warm) / max(total - warm, 1), 1.0)
-            return o.final_ratio + (1 - o.final_ratio) * 0.5 * (1 + torch.cos(
-                torch.tensor(t * torch.pi)).item())
+            return lr_factor(step, total, warm, o.final_ratio, _time_fraction(trainer))
 
         sched = torch.optim.lr_scheduler.LambdaLR(opt, factor)
         return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
