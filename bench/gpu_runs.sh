@@ -94,10 +94,12 @@ for g in "${groups[@]}"; do
     train)  # issue 6
       step train_step 240 python3 bench/train_step.py --batch 64 --loader-seconds 120
       step train_cuda_tests 90 python3 -m pytest -q -m cuda tests/test_network.py tests/test_cuda.py \
-        -p no:cacheprovider ;;
-    train_compile)  # issue 6: the step with the loss under torch.compile (about 6 minutes)
+        tests/test_datamodule.py -p no:cacheprovider ;;
+    train_compile)  # issue 6: the step with the loss under torch.compile, fed by the loader
+      # (compilation 66-161 s, then 30 steps and 120 s with the DataLoader; about 8 minutes)
       step loss_ops 150 python3 bench/loss_ops.py --device cuda --batch 64
-      step train_step_compile_loss 200 python3 bench/train_step.py --batch 64 --compile loss ;;
+      step train_step_compile_loss 330 python3 bench/train_step.py --batch 64 --compile loss \
+        --loader-seconds 120 ;;
     train_compile_step)  # issue 6: the whole step compiled, with CUDA graphs
       step train_step_compile_step 300 python3 bench/train_step.py --batch 64 --compile step \
         --compile-mode reduce-overhead ;;
@@ -126,7 +128,7 @@ for g in "${groups[@]}"; do
     cuda_tests)  # issues 4, 5, 6 in one pytest (shares the machine with quality_start's run)
       step all_cuda_tests 420 python3 -m pytest -q -m cuda tests/test_render.py \
         tests/test_synthetic.py tests/test_physics_warp.py tests/test_network.py tests/test_cuda.py \
-        -p no:cacheprovider ;;
+        tests/test_datamodule.py -p no:cacheprovider ;;
     penetration)  # issue 3 follow-up
       step penetration_bench 240 python3 bench/penetration.py --variants tiled atomic
       step penetration_cuda_tests 120 python3 -m pytest -q -m cuda tests/test_penetration.py \

@@ -3,14 +3,16 @@
     python bench/train_step.py [--device cuda|cpu] [--batch 64] [--stage 2] [--steps 30]
                                [--precision bf16|fp32] [--no-channels-last]
                                [--loader-seconds 0] [--workers 8] [--compile none|loss|step]
-                               [--compile-mode reduce-overhead]
+                               [--compile-mode reduce-overhead] [--augment-on device|loader]
 
 The batch is real synthetic data (generated once into a temporary folder, then repeated), moved
 to the device per step as training does. Rows: the bare ResNet18 encoder step (forward,
 backward, Adam) as the anchor, then the full stage-1 or stage-2 step of ``HOEModule``. With
 ``--loader-seconds S`` it also runs the real DataLoader (workers, augmentation) for S seconds
 feeding the full step, and reports the GPU's busy share: the time inside the step over the
-wall time, so a value below 0.9 means the data pipeline is the bottleneck.
+wall time, so a value below 0.9 means the data pipeline is the bottleneck. ``--augment-on``
+(default: device on a GPU, as ``train.py``'s ``data.augment_on=auto``) says whether the
+augmentation runs in the loader workers or batched inside the step.
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from _common import seconds_per_call, sync  # noqa: E402
 
+from hoe_train.data.datamodule import AUGMENT_ON  # noqa: E402
 from hoe_train.training.module import COMPILE  # noqa: E402
 
 
@@ -41,6 +44,8 @@ def main() -> None:
     ap.add_argument("--precision", choices=("bf16", "fp32"), default=None)
     ap.add_argument("--no-channels-last", action="store_true")
     ap.add_argument("--loader-seconds", type=float, default=0.0)
+    ap.add_argument("--augment-on", choices=AUGMENT_ON, default=None,
+                    help="default: device on a GPU, loader on the CPU")
     ap.add_argument("--workers", type=int, default=min(8, os.cpu_count() or 1))
     ap.add_argument("--compile", choices=COMPILE, default="none",
                     help="HOEModule's torch.compile of the loss (or the whole step)")
@@ -115,12 +120,13 @@ def main() -> None:
           f"  (compile={args.compile})")
 
     if args.loader_seconds > 0:
-        dm = HOEDataModule([Source("s", str(tmp / "d"), None)], batch_size=args.batch,
-                           workers=args.workers, epoch_size=10**7,
-                           pin_memory=device.type == "cuda")
         from hoe_train.data.augment import AugmentConfig
 
-        dm.augment = AugmentConfig()
+        augment_on = args.augment_on or ("device" if device.type == "cuda" else "loader")
+        dm = HOEDataModule([Source("s", str(tmp / "d"), None)], batch_size=args.batch,
+                           workers=args.workers, epoch_size=10**7,
+                           pin_memory=device.type == "cuda", augment=AugmentConfig(),
+                           augment_on=augment_on)
         busy, seen, t0 = 0.0, 0, time.perf_counter()
         for batch in dm.train_dataloader():
             s0 = time.perf_counter()
@@ -131,7 +137,8 @@ def main() -> None:
             if time.perf_counter() - t0 > args.loader_seconds:
                 break
         wall = time.perf_counter() - t0
-        print(f"with the DataLoader ({args.workers} workers): {seen / wall:8.0f} images/s, "
+        print(f"with the DataLoader ({args.workers} workers, augmentation on the {augment_on}): "
+              f"{seen / wall:8.0f} images/s, "
               f"step busy share {busy / wall:.2f} over {wall:.0f} s")
 
 

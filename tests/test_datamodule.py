@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from hoe_train.data.augment import AugmentConfig, augment_sample
+from hoe_train.data.augment import AUG_KEYS, AugmentConfig, apply_augmentation, augment_sample
 from hoe_train.data.datamodule import HOEDataModule, MixedSampler, Source, TrainingSamples
 from hoe_train.data.schema import FLAGS
 from hoe_train.hand.model import HandModel
@@ -87,3 +87,67 @@ def test_batches(synth):
     assert len(list(dm.val_dataloader())) == 3
     with pytest.raises(ValueError, match="weight"):
         HOEDataModule([Source("x", str(synth), None, weight=0.0)])
+
+
+def _dm(synth, augment_on):
+    return HOEDataModule([Source("synthetic", str(synth), str(synth))], batch_size=6, workers=0,
+                         augment=AugmentConfig(p_geometric=0.7), epoch_size=12, seed=2,
+                         augment_on=augment_on)
+
+
+def test_device_augmentation_gives_the_loaders_samples(synth):
+    """augment_on="device": the loader only draws the parameters; applied to the batch they give
+    the loader-side augmentation of the same draws (to rounding of the warped pixels)."""
+    rest = HandModel().rest_rotations[0].float()
+    loader = list(_dm(synth, "loader").train_dataloader())
+    device = list(_dm(synth, "device").train_dataloader())
+    assert len(loader) == len(device) == 2
+    geometric = 0
+    for a, pending in zip(loader, device, strict=True):
+        assert set(AUG_KEYS) <= set(pending) and not set(AUG_KEYS) & set(a)
+        geometric += int(pending["aug_geometric"].sum())
+        b = apply_augmentation(pending, rest)
+        assert b.keys() == a.keys() and AUG_KEYS[0] in pending  # the input is not consumed
+        for k in a:
+            if a[k].dtype == torch.bool:
+                assert torch.equal(a[k], b[k]), k
+            elif k == "image":
+                diff = (a[k].int() - b[k].int()).abs()
+                assert diff.max() <= 2 and diff.float().mean() < 1e-3
+            else:
+                torch.testing.assert_close(b[k], a[k], atol=1e-4, rtol=1e-5, equal_nan=True)
+    assert 0 < geometric < 12  # both kinds of sample were in the batches
+
+
+def test_device_augmentation_runs_in_float32_under_autocast(synth):
+    rest = HandModel().rest_rotations[0].float()
+    pending = next(iter(_dm(synth, "device").train_dataloader()))
+    plain = apply_augmentation(pending, rest)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        auto = apply_augmentation(pending, rest)
+    for k in plain:
+        assert auto[k].dtype == plain[k].dtype, k
+        torch.testing.assert_close(auto[k], plain[k], equal_nan=True, atol=0, rtol=0)
+
+
+def test_bad_augment_on_is_named(synth):
+    with pytest.raises(ValueError, match="augment_on='gpu'"):
+        _dm(synth, "gpu")
+    with pytest.raises(ValueError, match="augment_on='gpu'"):
+        TrainingSamples(synth, augment_on="gpu")
+
+
+@pytest.mark.cuda
+def test_device_augmentation_on_cuda_matches_cpu(synth):
+    rest = HandModel().rest_rotations[0].float()
+    pending = next(iter(_dm(synth, "device").train_dataloader()))
+    cpu = apply_augmentation(pending, rest)
+    gpu = apply_augmentation({k: v.cuda() for k, v in pending.items()}, rest.cuda())
+    for k in cpu:
+        if k == "image":
+            assert (cpu[k].int() - gpu[k].cpu().int()).abs().max() <= 2
+        elif cpu[k].dtype == torch.bool:
+            assert (cpu[k] != gpu[k].cpu()).float().mean() < 1e-3, k
+        else:
+            torch.testing.assert_close(gpu[k].cpu(), cpu[k], atol=1e-4, rtol=1e-5,
+                                       equal_nan=True)

@@ -1,6 +1,7 @@
 """Two-stage training: configurations, `python train.py stage=1|2` end to end, overfitting,
 resuming, and the loss masking of hand-only batches."""
 
+import copy
 import csv
 import functools
 import os
@@ -28,6 +29,7 @@ def _compose(overrides):
     ["stage=s1"], ["stage=s2"], ["trainer=ddp"], ["task=joint_regressor"],
     ["losses.weights.penetration=0", "losses.penetration=false"], ["resume=latest"],
     ["trainer.compile=loss", "trainer.compile_mode=reduce-overhead"], ["trainer.compile=step"],
+    ["data.augment_on=device"], ["data.augment_on=loader"],
 ])
 def test_every_config_option_composes(overrides):
     cfg = _compose(overrides)
@@ -250,6 +252,11 @@ def test_compiled_loss_is_one_graph_and_matches_eager(tiny_data, regressor):
     assert (g_c - g_e).norm() <= 1e-5 * g_e.norm()
 
 
+def test_bad_augment_on_is_named(tmp_path):
+    proc = _train_py(tmp_path, "data.augment_on=gpu", check=False)
+    assert proc.returncode == 2 and "data.augment_on='gpu'" in proc.stderr
+
+
 def test_bad_compile_option_is_named(tmp_path):
     proc = _train_py(tmp_path, "trainer.compile=fast", check=False)
     assert proc.returncode == 2 and "trainer.compile='fast'" in proc.stderr
@@ -259,23 +266,27 @@ def test_bad_compile_option_is_named(tmp_path):
         HOEModule(stage=1, net=None, weights=None, joint_regressor=None, compile="fast")
 
 
-def test_training_step_makes_no_host_to_device_copy(tiny_data, regressor, monkeypatch):
-    """A warm stage-2 step (network, joint regressor, every loss term, forward and backward)
-    builds no tensor from host data on the device and reads nothing back: on a GPU
-    each such copy synchronises the stream, so the host could not queue kernels ahead. Run on
-    the meta device, where a value read fails and a host-to-device copy shows as an operation
-    mixing host and meta tensors (or a tensor constructed from Python data on meta)."""
+@pytest.mark.parametrize("augment_on", ["loader", "device"])
+def test_training_step_makes_no_host_to_device_copy(tiny_data, regressor, monkeypatch,
+                                                    augment_on):
+    """A warm stage-2 step (network, joint regressor, every loss term, forward and backward;
+    with augment_on="device" also the batch's augmentation) builds no tensor from host data on
+    the device and reads nothing back: on a GPU each such copy synchronises the stream, so the
+    host could not queue kernels ahead. Run on the meta device, where a value read fails and a
+    host-to-device copy shows as an operation mixing host and meta tensors (or a tensor
+    constructed from Python data on meta)."""
     from torch.utils._python_dispatch import TorchDispatchMode
 
+    from hoe_train.data.augment import AugmentConfig
     from hoe_train.data.datamodule import TrainingSamples, collate
 
-    ds = TrainingSamples(tiny_data)
-    batch = collate([ds[i] for i in range(4)])
+    ds = TrainingSamples(tiny_data, augment=AugmentConfig(), augment_on=augment_on)
+    batch = collate([ds[(i, 0, i)] for i in range(4)])
     batch["has"][1, 4:] = False
     meta = torch.device("meta")
-    m = _module(2, regressor).to(meta)
+    m = _module(2, copy.deepcopy(regressor)).to(meta)  # not the shared fixture's
     batch = {k: v.to(meta) for k, v in batch.items()}
-    *_, total, _ = m._step(batch)  # warm: per-device constants are made once
+    *_, total, _ = m._shared(batch)  # warm: per-device constants are made once
     total.backward()
     copies = []
 
@@ -307,6 +318,29 @@ def test_training_step_makes_no_host_to_device_copy(tiny_data, regressor, monkey
                         lambda self, data, *a, **kw: constructor(
                             functools.partial(new_tensor, self))(data, *a, **kw))
     with Watch():
-        *_, total, _ = m._step(batch)
+        *_, total, _ = m._shared(batch)
         total.backward()
     assert copies == []
+
+
+def test_step_applies_pending_augmentation(tiny_data, regressor):
+    """A batch whose augmentation is left to the device (augment_on="device") gives the step
+    the losses of the batch augmented in the loader."""
+    from hoe_train.data.augment import AugmentConfig
+    from hoe_train.data.datamodule import TrainingSamples, collate
+
+    def batch(augment_on):
+        ds = TrainingSamples(tiny_data, augment=AugmentConfig(p_geometric=1.0), seed=4,
+                             augment_on=augment_on)
+        return collate([ds[(i, 0, i)] for i in range(4)])
+
+    m = _module(2, regressor).eval()
+    with torch.no_grad():
+        _, _, loader_total, loader_terms = m._shared(batch("loader"))
+        _, _, device_total, device_terms = m._shared(batch("device"))
+        _, _, plain_total, _ = m._shared(collate([TrainingSamples(tiny_data)[i]
+                                                   for i in range(4)]))
+    torch.testing.assert_close(device_total, loader_total, rtol=2e-3, atol=1e-4)
+    for k in loader_terms:
+        torch.testing.assert_close(device_terms[k], loader_terms[k], rtol=5e-3, atol=1e-4)
+    assert not torch.isclose(plain_total, loader_total, rtol=1e-2)  # augmentation took effect

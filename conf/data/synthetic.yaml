@@ -16,6 +16,8 @@ loader_workers: 2   # DataLoader processes
 batch_size: 32
 epoch_size: null    # samples drawn per epoch (null: the training set's size)
 weight: 1.0         # mixing weight of this source
+augment_on: auto    # where augmentation runs: loader (the DataLoader workers), device (batched on
+                    # the training device), auto (device on a GPU, loader on the CPU)
 augment:
   rotation: 0.5236  # [rad], +-30 degrees
   scale: 1.15

@@ -7,6 +7,11 @@ epoch draws ``epoch_size`` samples, a source with probability proportional to it
 sample of it uniformly (with replacement, seeded), so small datasets are not drowned by large
 ones. Validation uses each source's own validation set, unaugmented.
 
+Augmentation runs in the loader workers (``augment_on="loader"``) or on the training device
+(``"device"``): the workers then only draw each sample's parameters and the batch carries them
+(``aug_*`` keys, :mod:`hoe_train.data.augment`) to :class:`~hoe_train.training.module.HOEModule`,
+which applies them batched before its step. The same draw gets the same parameters either way.
+
 Under DDP (``world_size`` processes) every rank draws the same global sequence of an epoch
 (seeded by (seed, epoch)) and keeps every ``world_size``-th draw from its ``rank`` on, so the
 shares are disjoint, together they are the single-process draw (less its last
@@ -26,12 +31,14 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset
 
-from .augment import AugmentConfig, augment_sample
+from .augment import AugmentConfig, augment_sample, draw_augmentation
 from .schema import FIELDS
 from .shards import CanonicalDataset
 
 __all__ = ["TrainingSamples", "MixedSamples", "MixedSampler", "ShardSampler", "Source",
-           "HOEDataModule", "collate"]
+           "HOEDataModule", "collate", "AUGMENT_ON"]
+
+AUGMENT_ON = ("loader", "device")
 
 _TENSOR_FIELDS = tuple(FIELDS)
 
@@ -39,10 +46,16 @@ _TENSOR_FIELDS = tuple(FIELDS)
 class TrainingSamples(Dataset):
     """One canonical dataset as training tensors. ``__getitem__`` takes an index, or a key
     ``(index, epoch, draw)`` from :class:`MixedSampler`: the augmentation of that draw comes
-    from rng((seed, epoch, draw)), so a run (and a resumed run) sees the same samples."""
+    from rng((seed, epoch, draw)), so a run (and a resumed run) sees the same samples.
+    augment_on: "loader" applies it here, "device" only attaches the drawn parameters (the
+    ``aug_*`` keys) for :func:`~hoe_train.data.augment.apply_augmentation`."""
 
     def __init__(self, root, *, augment: AugmentConfig | None = None, seed: int = 0,
-                 name: str = ""):
+                 name: str = "", augment_on: str = "loader"):
+        if augment_on not in AUGMENT_ON:
+            raise ValueError(f"TrainingSamples: augment_on={augment_on!r}: expected one of "
+                             f"{AUGMENT_ON}")
+        self.augment_on = augment_on
         self.root = root
         self.data = CanonicalDataset(root)
         self.augment = augment
@@ -59,7 +72,10 @@ class TrainingSamples(Dataset):
         # Copies: the shards are read-only memory maps, and torch wants writable memory.
         s = {k: torch.from_numpy(np.array(raw[k])) for k in _TENSOR_FIELDS}
         s["image"] = s["image"].permute(2, 0, 1).contiguous()  # (3, H, W) uint8
-        if self.augment is not None:
+        if self.augment is not None and self.augment_on == "device":
+            s.update(draw_augmentation(self.augment,
+                                       np.random.default_rng((self.seed, epoch, draw))))
+        elif self.augment is not None:
             if self._rest_palm is None:
                 from ..hand.template import default_template
 
@@ -167,12 +183,18 @@ class HOEDataModule:
     drawn per epoch over all ranks (default: the sum of the sources' sizes). The loaders take
     the rank and world size (``Trainer.global_rank``, ``Trainer.world_size``) and shard
     themselves, so Lightning's sampler replacement must be off
-    (``Trainer(use_distributed_sampler=False)``) when ``world_size > 1``.
+    (``Trainer(use_distributed_sampler=False)``) when ``world_size > 1``. augment_on:
+    "loader" or "device" (see the module docstring; with "device" the training batches must
+    go through :func:`~hoe_train.data.augment.apply_augmentation`, as ``HOEModule`` does).
     """
 
     def __init__(self, sources: Sequence[Source], *, batch_size: int = 32, workers: int = 2,
                  epoch_size: int | None = None, augment: AugmentConfig | None = None,
-                 seed: int = 0, pin_memory: bool = False):
+                 seed: int = 0, pin_memory: bool = False, augment_on: str = "loader"):
+        if augment_on not in AUGMENT_ON:
+            raise ValueError(f"HOEDataModule: augment_on={augment_on!r}: expected one of "
+                             f"{AUGMENT_ON}")
+        self.augment_on = augment_on
         if not sources:
             raise ValueError("HOEDataModule: no training sources given")
         for s in sources:
@@ -192,7 +214,8 @@ class HOEDataModule:
     def setup(self, stage: str | None = None) -> None:
         if self._train is None:
             parts = [TrainingSamples(s.train, augment=self.augment, seed=self.seed + 7919 * i,
-                                     name=s.name) for i, s in enumerate(self.sources)]
+                                     name=s.name, augment_on=self.augment_on)
+                     for i, s in enumerate(self.sources)]
             self._train = MixedSamples(parts)
             self._sizes = [len(p) for p in parts]
             vals = [TrainingSamples(s.val, name=s.name) for s in self.sources if s.val]

@@ -31,6 +31,8 @@ import torch
 import torch.nn.functional as F
 
 from ..atomic import atomic_open
+from ..constant_cache import constant_cache
+from ..data.augment import apply_augmentation, has_pending_augmentation
 from ..data.schema import FLAGS
 from ..hand.model import HandModel
 from ..losses.objective import LossWeights, StageLoss
@@ -98,6 +100,16 @@ def _time_fraction(trainer) -> float | None:
             spent = cb.time_elapsed()
             return min(spent / max(spent + cb.time_remaining(), 1e-9), 1.0)
     return None
+
+
+@constant_cache(maxsize=8)
+def _rest_palm(device: torch.device) -> torch.Tensor:
+    """The template's palm rest rotation (3, 3) on ``device``, which device-side augmentation
+    needs (made once: a copy to the device per step would synchronise the stream)."""
+    from ..hand.template import default_template
+
+    return torch.tensor(default_template().rest_rotations[0], dtype=torch.float32,
+                        device=device)
 
 
 def scaled_lr(lr: float, rule: str, global_batch: int, reference_batch: int) -> float:
@@ -206,6 +218,8 @@ class HOEModule(L.LightningModule):
         return (out, *self._losses(out, batch))
 
     def _shared(self, batch: dict):
+        if has_pending_augmentation(batch):  # HOEDataModule(augment_on="device")
+            batch = apply_augmentation(batch, _rest_palm(self.device))
         if self.compile_target == "none":
             return self._step(batch)
         if self._compiled is None:

@@ -149,7 +149,7 @@ def _train(cfg: DictConfig, run_dir: Path) -> None:
     from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
 
     from ..data.augment import AugmentConfig
-    from ..data.datamodule import HOEDataModule
+    from ..data.datamodule import AUGMENT_ON, HOEDataModule
     from ..losses.objective import LossWeights
     from ..models.network import NetConfig
     from .module import HOEModule, OptimConfig, RankedData
@@ -177,6 +177,12 @@ def _train(cfg: DictConfig, run_dir: Path) -> None:
     except (TypeError, ValueError) as exc:
         raise ConfigError(f"trainer.lr_scaling / trainer.optim: {exc}") from exc
     compile_args = _compile_args(t)
+    augment_on = str(cfg.data.get("augment_on", "auto"))
+    if augment_on not in ("auto", *AUGMENT_ON):
+        raise ConfigError(f"data.augment_on={augment_on!r}: expected auto, "
+                          f"{' or '.join(AUGMENT_ON)}")
+    if augment_on == "auto":  # on a GPU the warps would cap the loader workers
+        augment_on = "device" if gpu else "loader"
     regressor = _joint_regressor(cfg)
 
     net = NetConfig(heatmap_size=int(cfg.model.heatmap_size), pretrained=cfg.model.pretrained,
@@ -204,7 +210,7 @@ def _train(cfg: DictConfig, run_dir: Path) -> None:
     dm = HOEDataModule(_sources(cfg), batch_size=int(d.batch_size),
                        workers=int(d.loader_workers), epoch_size=d.epoch_size,
                        augment=AugmentConfig(**OmegaConf.to_container(d.augment)),
-                       seed=int(cfg.seed), pin_memory=gpu)
+                       seed=int(cfg.seed), pin_memory=gpu, augment_on=augment_on)
 
     c = cfg.callbacks
     callbacks = [ModelCheckpoint(dirpath=run_dir / "checkpoints", monitor=c.checkpoint.monitor,
