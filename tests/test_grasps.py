@@ -58,3 +58,42 @@ def test_bad_sizes_and_exhausted_rounds():
     with pytest.raises(RuntimeError, match="still exceed max_penetration"):
         sample_grasps(SIZES[:4], generator=gen,
                       config=GraspConfig(max_penetration=-1.0, max_rounds=2))
+
+
+def test_retries_keep_each_samples_object_and_pass(monkeypatch):
+    """Rejected samples are redrawn as several candidates each; the one kept is a passing
+    candidate of the same sample (its own object), and the wide retry rounds need fewer rounds
+    than one candidate each."""
+    from hoe_train.data import grasps as grasps_mod
+
+    sizes = torch.linspace(0.03, 0.09, 48, dtype=torch.float64)[:, None].repeat(1, 3)
+    sizes[:, 2] *= 1.5  # distinct objects per row
+    cfg = GraspConfig(max_penetration=0.002)  # strict: many retries
+    rounds = {}
+
+    def run(config, key):
+        original = grasps_mod._one_round
+        rounds[key] = []
+
+        def counted(n, *a, **kw):
+            rounds[key].append(n)
+            return original(n, *a, **kw)
+
+        monkeypatch.setattr(grasps_mod, "_one_round", counted)
+        out = sample_grasps(sizes, generator=torch.Generator().manual_seed(3), config=config)
+        monkeypatch.setattr(grasps_mod, "_one_round", original)
+        return out
+
+    g = run(cfg, "wide")
+    torch.testing.assert_close(g.object_radii, sizes / 2, rtol=0, atol=0)
+    assert g.penetration.max() <= 0.002
+    s = HandModel()(g.beta, g.theta, g.phi)  # each row's phi still describes its own object
+    torch.testing.assert_close(ellipsoid_matrix(s.radii[:, 0], s.rotations[:, 0]),
+                               ellipsoid_matrix(g.object_radii, g.object_rotation))
+    run(GraspConfig(max_penetration=0.002, retry_candidates=1), "narrow")
+    # the same first round (same draws); then several candidates per rejected sample
+    assert rounds["wide"][0] == rounds["narrow"][0] == len(sizes)
+    assert rounds["wide"][1] >= 2 * rounds["narrow"][1] > 0
+    assert len(rounds["wide"]) < len(rounds["narrow"])
+    with pytest.raises(ValueError, match="retry_share"):
+        GraspConfig(retry_share=0.0)

@@ -28,7 +28,8 @@ def ensure_synthetic(cache_dir, n: int = 2048, seed: int = 0, *, workers: int = 
     so both devices make the same grasps (up to float rounding). batch_size: the generation
     batch; the samples depend on it (each batch draws from its own seed), so it is part of the
     key; on a GPU 256 is several times faster than the default 32, whose kernel launches
-    dominate."""
+    dominate. The generator's version (``synthetic.GENERATOR_VERSION``) is part of the key too,
+    so a cache made by an older generator is not taken for this one's."""
     if int(batch_size) < 1:
         raise ValueError(f"ensure_synthetic: batch_size must be >= 1, got {batch_size!r}")
     if device == "auto":
@@ -36,11 +37,13 @@ def ensure_synthetic(cache_dir, n: int = 2048, seed: int = 0, *, workers: int = 
 
         device = "cuda" if torch.cuda.is_available() else "cpu"
     from .synth_cli import write_synthetic
+    from .synthetic import GENERATOR_VERSION
 
-    params = {"schema_version": SCHEMA_VERSION, "n": n, "seed": seed, "hand_only": hand_only,
-              "object_only": object_only, "batch_size": int(batch_size)}
-    name = (f"synthetic-v{SCHEMA_VERSION}-n{n}-seed{seed}-h{hand_only:g}-o{object_only:g}"
-            f"-b{int(batch_size)}")
+    params = {"schema_version": SCHEMA_VERSION, "generator_version": GENERATOR_VERSION, "n": n,
+              "seed": seed, "hand_only": hand_only, "object_only": object_only,
+              "batch_size": int(batch_size)}
+    name = (f"synthetic-v{SCHEMA_VERSION}-g{GENERATOR_VERSION}-n{n}-seed{seed}-h{hand_only:g}"
+            f"-o{object_only:g}-b{int(batch_size)}")
     root = Path(cache_dir) / name
     if (root / _STAMP).is_file():
         try:

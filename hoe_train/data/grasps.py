@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 
 import torch
 
@@ -55,6 +56,20 @@ class GraspConfig:
     fine_steps: int = 6
     contact_points: int = 48  # surface samples per segment for the contact tests
     max_rounds: int = 20  # resampling rounds for rejected samples
+    # Candidates per rejected sample in each later round (the first that passes is kept): up
+    # to retry_candidates, as many as keep a round within retry_share of the batch's rows. On
+    # a GPU a round costs about the same at 3 rows as at 256 (it is bound by kernel launches),
+    # so fewer, wider retry rounds are faster; on a CPU the rows cost compute, hence the cap.
+    retry_candidates: int = 8
+    retry_share: float = 0.5
+
+    def __post_init__(self):
+        if int(self.retry_candidates) < 1 or int(self.max_rounds) < 1:
+            raise ValueError(f"GraspConfig: retry_candidates ({self.retry_candidates}) and "
+                             f"max_rounds ({self.max_rounds}) must be >= 1")
+        if not 0 < self.retry_share <= 1:
+            raise ValueError(f"GraspConfig: retry_share must be in (0, 1], got "
+                             f"{self.retry_share}")
 
 
 @dataclasses.dataclass
@@ -238,7 +253,10 @@ def sample_grasps(object_sizes: torch.Tensor, *, generator: torch.Generator,
     computed on ``device`` (default: that of ``object_sizes``) from the CPU ``generator``.
 
     Rejected samples (too deep) are redrawn with the same object until all pass or
-    ``config.max_rounds`` is reached, which raises ``RuntimeError`` naming how many failed.
+    ``config.max_rounds`` is reached, which raises ``RuntimeError`` naming how many failed;
+    after the first round each rejected sample gets up to ``config.retry_candidates``
+    candidates (see :class:`GraspConfig`) and keeps the first that passes. The number of
+    candidates depends only on the counts, so the grasps are the same on every device.
     """
     cfg = config or GraspConfig()
     sizes = torch.as_tensor(object_sizes, dtype=F64)
@@ -252,13 +270,19 @@ def sample_grasps(object_sizes: torch.Tensor, *, generator: torch.Generator,
     todo = torch.arange(sizes.shape[0], device=device)
     result: GraspBatch | None = None
     for _ in range(cfg.max_rounds):
-        batch = _one_round(len(todo), model, sizes[todo], cfg, generator, directions)
-        ok = batch.penetration <= cfg.max_penetration
+        k = 1 if result is None else max(1, min(int(cfg.retry_candidates), math.ceil(
+            cfg.retry_share * sizes.shape[0] / len(todo))))
+        rows = todo.repeat_interleave(k)  # candidates of one sample are adjacent
+        batch = _one_round(len(rows), model, sizes[rows], cfg, generator, directions)
+        passed = (batch.penetration <= cfg.max_penetration).view(-1, k)
+        ok = passed.any(1)
         if result is None:
             result = batch  # rows that failed are overwritten by later rounds
         else:
+            first = passed.float().argmax(1)  # the first candidate that passes
+            pick = (torch.arange(len(todo), device=device) * k + first)[ok]
             for f in dataclasses.fields(GraspBatch):
-                getattr(result, f.name)[todo[ok]] = getattr(batch, f.name)[ok]
+                getattr(result, f.name)[todo[ok]] = getattr(batch, f.name)[pick]
         todo = todo[~ok]
         if len(todo) == 0:
             return result

@@ -33,7 +33,11 @@ from .grasps import GraspConfig, random_rotations, sample_grasps, shared_hand_mo
 from .objects import ObjectSpec, catalogue, object_mesh
 from .schema import FLAGS, IMAGE_SIZE, empty_sample
 
-__all__ = ["SynthConfig", "generate_batch", "FULL_IMAGE_K"]
+__all__ = ["SynthConfig", "generate_batch", "FULL_IMAGE_K", "GENERATOR_VERSION"]
+
+# Raised whenever the same settings and seed give other samples (part of the default data's
+# cache key, hoe_train.data.default). 2: rejected grasps retried with several candidates each.
+GENERATOR_VERSION = 2
 
 F64 = torch.float64
 # DexYCB's colour cameras: about 615 px focal length at 640x480.
