@@ -152,3 +152,50 @@ def test_default_data_are_keyed_by_generation_batch(tmp_path):
     assert a != b and validate_dataset(b) == 3
     with pytest.raises(ValueError, match="batch_size"):
         ensure_synthetic(tmp_path, n=3, seed=2, progress=False, batch_size=0)
+
+
+def test_a_write_error_stops_the_job_and_leaves_only_complete_shards(tmp_path, monkeypatch):
+    """The shards are written by a thread beside generation: an error there reaches the caller
+    (the generation stops soon after) and the shard in progress is not written."""
+    import hoe_train.data.synthetic as synthetic
+    from hoe_train.data.schema import SampleError
+    from hoe_train.data.shards import ShardWriter
+
+    made = []
+    real_batch, real_add = synthetic.generate_batch, ShardWriter.add
+    monkeypatch.setattr(synthetic, "generate_batch",
+                        lambda *a, **k: made.append(a[1]) or real_batch(*a, **k))
+
+    def add(self, sample):
+        if sample["sample_id"].endswith("000003-0000"):  # batch 3: after shard 0 (batches 0, 1)
+            raise SampleError(f"sample {sample['sample_id']!r}: broken on purpose")
+        real_add(self, sample)
+
+    monkeypatch.setattr(ShardWriter, "add", add)
+    with pytest.raises(SampleError, match="broken on purpose"):
+        write_synthetic(tmp_path / "ds", 40, seed=2, batch_size=2, shard_size=4,
+                        progress=False)
+    assert validate_dataset(tmp_path / "ds") == 4  # shard 0 only; shard 1 was in progress
+    assert sorted(p.name for p in (tmp_path / "ds").iterdir()) == ["index.json", "shard-00000"]
+    assert len(made) < 20  # stopped early, not after generating everything
+
+
+def test_an_interrupted_generation_leaves_only_complete_shards(tmp_path, monkeypatch):
+    import hoe_train.data.synthetic as synthetic
+
+    real_batch = synthetic.generate_batch
+
+    def dying(seed, index, *a, **k):
+        if index == 3:
+            raise KeyboardInterrupt
+        return real_batch(seed, index, *a, **k)
+
+    monkeypatch.setattr(synthetic, "generate_batch", dying)
+    with pytest.raises(KeyboardInterrupt):
+        write_synthetic(tmp_path / "ds", 40, seed=2, batch_size=2, shard_size=4,
+                        progress=False)
+    # batches 0-1 make shard 0, unless the interrupt came before the writer thread reached
+    # them (queued batches are dropped); batch 2 never makes a shard
+    n = validate_dataset(tmp_path / "ds")
+    names = sorted(p.name for p in (tmp_path / "ds").iterdir())
+    assert (n, names) in ((4, ["index.json", "shard-00000"]), (0, ["index.json"]))

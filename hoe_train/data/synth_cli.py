@@ -4,15 +4,19 @@
               [--hand-only 0.1] [--object-only 0.1] [--device cpu|cuda] [--contact-sheet PNG]
 
 Batches are generated in parallel worker processes and written in batch order, so the dataset
-is the same for a seed whatever the number of workers. An interrupted run leaves only complete
-shards (see ``shards.py``); the output folder must not already hold a dataset.
+is the same for a seed whatever the number of workers. With one worker the batches are made in
+this process; either way a writer thread checks and writes them while the next ones are made.
+An interrupted run leaves only complete shards (see ``shards.py``); the output folder must not
+already hold a dataset.
 """
 
 from __future__ import annotations
 
 import argparse
 import multiprocessing as mp
+import queue
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -36,6 +40,69 @@ def _batch(args):
     seed, index, size, hand_only, object_only, device = args
     return generate_batch(seed, index, size, SynthConfig(hand_only=hand_only,
                                                          object_only=object_only), device=device)
+
+
+class _Background:
+    """Runs ``consume(item)`` for each :meth:`put` item in one thread, in order, at most
+    ``depth`` items behind. An error in ``consume`` is raised in the caller at its next
+    :meth:`put` or at the exit; an error in the caller stops the thread after its current item
+    (what was queued is dropped). Generation on a GPU is bound by the host issuing kernels, and
+    the shard writes (schema checks, copies, file writes) would otherwise wait for it and it
+    for them."""
+
+    _END = object()
+
+    def __init__(self, consume, depth: int = 2):
+        self._consume = consume
+        self._queue: queue.Queue = queue.Queue(maxsize=depth)
+        self._error: BaseException | None = None
+        self._abort = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="hoe-synth-writer", daemon=True)
+
+    def _run(self) -> None:
+        while True:
+            item = self._queue.get()
+            if item is self._END or self._abort.is_set():
+                return
+            try:
+                self._consume(item)
+            except BaseException as e:  # handed to the caller
+                self._error = e
+                return
+
+    def _check(self) -> None:
+        if self._error is not None:
+            raise self._error
+
+    def put(self, item) -> None:
+        while True:
+            self._check()
+            try:
+                self._queue.put(item, timeout=0.1)
+                return
+            except queue.Full:
+                if not self._thread.is_alive():
+                    self._check()
+                    raise RuntimeError("hoe-synth: the writer thread stopped") from None
+
+    def __enter__(self) -> _Background:
+        self._thread.start()
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is not None:
+            self._abort.set()
+            while True:  # unblock the thread if it waits for an item
+                try:
+                    self._queue.get_nowait()
+                except queue.Empty:
+                    break
+            self._queue.put(self._END)
+            self._thread.join()
+            return
+        self.put(self._END)
+        self._thread.join()
+        self._check()
 
 
 def write_synthetic(out, n: int, *, seed: int = 0, workers: int = 1, batch_size: int = 32,
@@ -73,7 +140,8 @@ def write_synthetic(out, n: int, *, seed: int = 0, workers: int = 1, batch_size:
                 "[progress.description]{task.description}", BarColumn(), MofNCompleteColumn(),
                 TimeRemainingColumn(), disable=not progress) as bar:
             task = bar.add_task("hoe-synth", total=n)
-            for samples in results:
+
+            def consume(samples: list[dict]) -> None:  # in the writer thread
                 for s in samples:
                     writer.add(s)
                     key = ("hand_and_object" if s["has"][hand] and s["has"][obj]
@@ -82,6 +150,10 @@ def write_synthetic(out, n: int, *, seed: int = 0, workers: int = 1, batch_size:
                     if len(first) < 16:
                         first.append(s)
                 bar.advance(task, len(samples))
+
+            with _Background(consume) as background:
+                for samples in results:
+                    background.put(samples)
     finally:
         if pool:
             pool.terminate()
