@@ -27,11 +27,12 @@ import functools
 import numpy as np
 import torch
 
+from ..constant_cache import constant_cache
 from ..geometry.rotations import matrix_to_axis_angle
 from ..geometry.sphere import sphere_directions
 from .grasps import GraspConfig, random_rotations, sample_grasps, shared_hand_model
 from .objects import ObjectSpec, catalogue, object_mesh
-from .schema import FLAGS, IMAGE_SIZE, empty_sample
+from .schema import FIELDS, FLAGS, IMAGE_SIZE, empty_sample
 
 __all__ = ["SynthConfig", "generate_batch", "FULL_IMAGE_K", "GENERATOR_VERSION"]
 
@@ -76,6 +77,21 @@ def _objects(n_random: int) -> tuple[tuple[ObjectSpec, ...], tuple]:
     return specs, tuple(object_mesh(s) for s in specs)
 
 
+@constant_cache(maxsize=4)
+def _full_k(device: torch.device) -> torch.Tensor:
+    return torch.tensor(FULL_IMAGE_K, dtype=F64, device=device)
+
+
+_HAND_FLAGS = [FLAGS.index(f) for f in ("hand_3d", "hand_2d", "hand_mask", "hand_ellipsoids")]
+_OBJECT_FLAGS = [FLAGS.index(f) for f in ("object_pose", "object_mask", "object_physics")]
+
+
+def _project_each(points: np.ndarray, k: np.ndarray) -> np.ndarray:
+    """(B, N, 3) camera-frame points [m], (B, 3, 3) intrinsics -> (B, N, 2) pixels."""
+    uvw = np.einsum("bij,bnj->bni", k, points)
+    return uvw[..., :2] / uvw[..., 2:]
+
+
 def _project(points: np.ndarray, k: np.ndarray) -> np.ndarray:
     """(..., 3) camera-frame points [m] -> (..., 2) pixels."""
     uvw = points @ k.T
@@ -116,21 +132,25 @@ def generate_batch(seed: int, batch_index: int, batch_size: int,
         obj_rot = (rot @ grasp.object_rotation).cpu().numpy()
         obj_pos = ((rot @ grasp.object_centre[..., None])[..., 0] + palm).cpu().numpy()
 
-        # The crop box: the projected hand surface and object mesh, for the parts drawn.
+        # The crop box: the projected hand surface and object mesh, for the parts drawn. The
+        # hand's on the device, the objects' per distinct mesh of the batch (not per sample:
+        # at the batch sizes a GPU wants, a Python loop over the samples costs more than the
+        # kernels).
         u = sphere_directions(48, dtype=F64, device=device)
         hand_pts = (state.centres[:, 1:, None] + (u * state.radii[:, 1:, None])
-                    @ state.rotations[:, 1:].transpose(-1, -2)).reshape(batch_size, -1, 3)
-        hand_pts = hand_pts.cpu().numpy()
-        boxes = np.zeros((batch_size, 4))
-        for b in range(batch_size):
-            pts = []
-            if kind[b] != 2:
-                pts.append(hand_pts[b])
-            if kind[b] != 1:
-                verts = np.asarray(meshes[choice[b]].vertices)
-                pts.append(verts @ obj_rot[b].T + obj_pos[b])
-            uv = _project(np.concatenate(pts), FULL_IMAGE_K)
-            boxes[b] = np.concatenate((uv.min(0), uv.max(0)))
+                    @ state.rotations[:, 1:].transpose(-1, -2))
+        uvw = hand_pts.reshape(batch_size, -1, 3) @ _full_k(torch.device(device)).T
+        uv = uvw[..., :2] / uvw[..., 2:]
+        hand_box = torch.cat((uv.amin(1), uv.amax(1)), -1).cpu().numpy()
+        boxes = np.where((kind != 2)[:, None], hand_box, [np.inf, np.inf, -np.inf, -np.inf])
+        with_object = kind != 1
+        for m in np.unique(choice[with_object]):
+            rows = np.flatnonzero(with_object & (choice == m))
+            verts = np.asarray(meshes[m].vertices)
+            uv = _project(np.einsum("bij,vj->bvi", obj_rot[rows], verts) + obj_pos[rows, None],
+                          FULL_IMAGE_K)
+            boxes[rows, :2] = np.minimum(boxes[rows, :2], uv.min(1))
+            boxes[rows, 2:] = np.maximum(boxes[rows, 2:], uv.max(1))
         k_crop, _ = crop_to_box(torch.tensor(FULL_IMAGE_K).expand(batch_size, 3, 3),
                                 torch.tensor(boxes), IMAGE_SIZE, margin=cfg.margin)
         k_crop = k_crop.numpy()
@@ -165,35 +185,35 @@ def generate_batch(seed: int, batch_index: int, batch_size: int,
         joints = state.joints.cpu().numpy()
         grasp_cpu = {k: getattr(grasp, k).cpu().numpy() for k in ("beta", "phi")}
         theta, palm = theta.cpu().numpy(), palm.cpu().numpy()
-        ellipsoids = {k: getattr(state, k).cpu().numpy()
-                      for k in ("centres", "radii", "rotations")}
+        # Batched where they can be: the per-sample loop below only picks rows.
+        joints_2d = _project_each(joints, k_crop)
+        centre_2d = _project_each(obj_pos[:, None], k_crop)[:, 0]
+        drawn = np.ones((batch_size, 17), dtype=bool)  # ellipsoid rows annotated per sample
+        drawn[kind == 2, 1:] = False
+        drawn[kind == 1, 0] = False
+        ellipsoids = {k: np.where(drawn.reshape(batch_size, 17, *(1,) * (v.ndim - 2)),
+                                  v, np.nan).astype(FIELDS[k][0])
+                      for k, v in ((k, getattr(state, k).cpu().numpy())
+                                   for k in ("centres", "radii", "rotations"))}
+        has = np.zeros((batch_size, len(FLAGS)), dtype=bool)
+        has[np.ix_(kind != 2, _HAND_FLAGS)] = True
+        has[np.ix_(kind != 1, _OBJECT_FLAGS)] = True
         samples = []
         for b in range(batch_size):
             s = empty_sample()
             spec = specs[choice[b]]
             s.update(image=images[b], K=k_crop[b],
-                     sample_id=f"synth-{seed}-{batch_index:06d}-{b:04d}", source="synthetic")
-            has = np.zeros(len(FLAGS), dtype=bool)
-            rows = []
+                     sample_id=f"synth-{seed}-{batch_index:06d}-{b:04d}", source="synthetic",
+                     has=has[b], **{name: full[b] for name, full in ellipsoids.items()})
             if kind[b] != 2:
-                s.update(joints_3d=joints[b], joints_2d=_project(joints[b], k_crop[b]),
+                s.update(joints_3d=joints[b], joints_2d=joints_2d[b],
                          beta=grasp_cpu["beta"][b], theta=theta[b], palm_centre=palm[b],
                          hand_mask=hand_mask[b])
-                has[[FLAGS.index(f) for f in ("hand_3d", "hand_2d", "hand_mask",
-                                              "hand_ellipsoids")]] = True
-                rows += list(range(1, 17))
             if kind[b] != 1:
-                s.update(object_centre_3d=obj_pos[b], object_centre_2d=_project(obj_pos[b],
-                                                                                 k_crop[b]),
+                s.update(object_centre_3d=obj_pos[b], object_centre_2d=centre_2d[b],
                          object_rotation=obj_rot[b], phi=grasp_cpu["phi"][b],
                          object_mask=object_mask[b],
                          object_mass=spec.mass, object_friction=spec.friction,
                          object_id=spec.id, object_mesh=f"catalogue:{spec.id}")
-                has[[FLAGS.index(f) for f in ("object_pose", "object_mask",
-                                              "object_physics")]] = True
-                rows.append(0)
-            for name, full in ellipsoids.items():
-                s[name][rows] = full[b][rows]
-            s["has"] = has
             samples.append(s)
     return samples
