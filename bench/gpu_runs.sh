@@ -75,13 +75,14 @@ nvidia-smi -L
 python3 -c "import torch, warp; print('torch', torch.__version__, 'warp', warp.__version__)"
 for g in "${groups[@]}"; do
   case "$g" in
-    synth)  # issue 4: batch sizes (the grasp sweeps are launch-bound at 32), then workers
-      step synth_bench 150 python3 bench/synth.py --device cuda --workers 1 --n 4096 \
-        --batch-size 256 --sweep 32 128 512 --profile
-      step synth_bench_w4 120 python3 bench/synth.py --device cuda --workers 4 \
-        --batch-size 256 --n 16384
-      step synth_bench_w8 120 python3 bench/synth.py --device cuda --workers 8 \
-        --batch-size 128 --n 16384 ;;
+    synth)  # issue 4: one process (several CUDA contexts time-slice the card: 4 and 8 workers
+      # were slower than 1 on 2026-12-13), batch sizes 256-1024, then 2 workers once more
+      step synth_bench 150 python3 bench/synth.py --device cuda --workers 1 --n 8192 \
+        --batch-size 512 --sweep 256 1024 --profile
+      step synth_bench_b1024 120 python3 bench/synth.py --device cuda --workers 1 \
+        --batch-size 1024 --n 16384
+      step synth_bench_w2 120 python3 bench/synth.py --device cuda --workers 2 \
+        --batch-size 512 --n 16384 ;;
     synth_tests)  # issue 4: needs warp-clang (the tests compare against Warp's CPU device)
       step synth_cuda_tests 100 python3 -m pytest -q -m cuda tests/test_render.py \
         tests/test_synthetic.py -p no:cacheprovider ;;

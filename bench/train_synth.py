@@ -29,9 +29,9 @@ sys.path.insert(0, str(ROOT))
 
 from hoe_train.training.module import COMPILE  # noqa: E402
 
-# The generation batch: large on the GPU, where batches of 32 are bound by kernel launches (one
-# generating process; several sharing the card are not yet measured).
-GEN_BATCH = 256 if torch.cuda.is_available() else 32
+# The generation batch: large on the GPU, where generation is bound by the host issuing
+# kernels, so a batch costs about the same at 256 and 512 (bench/RESULTS.md).
+GEN_BATCH = 512 if torch.cuda.is_available() else 32
 
 
 def _train(out: Path, stage: int, minutes: float, n: int, batch: int,
