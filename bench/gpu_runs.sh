@@ -22,7 +22,9 @@
 # logging to /tmp/gpu_bg, so that correctness tests can share the machine in the same call and
 # quality_wait (a later call on the same warm machine) collects it; quality runs it in the
 # foreground instead (it needs a call of its own: at most 9 minutes of training fit one).
-# QUALITY_GEN_WORKERS (default 1) sets the generation processes of the quality run's data.
+# QUALITY_GEN_WORKERS (default 1) sets the generation processes of the quality run's data,
+# QUALITY_COMPILE (default loss: 1.9x the eager step on the H200, compiled in 66-161 s, which
+# count against the run's time) its trainer.compile.
 #
 # multigpu (a machine of 2, 4 or 8 GPUs; counts above the visible GPUs are skipped with a note)
 # runs bench/ddp_scaling.py (stage-2 DDP images/s on 1, 2, 4, 8 GPUs) and then
@@ -46,6 +48,7 @@ mkdir -p "$out"
 export PYTHONPATH="/tmp/site:$PWD${PYTHONPATH:+:$PYTHONPATH}" PYTHONUNBUFFERED=1
 export WARP_CACHE_PATH="${WARP_CACHE_PATH:-/tmp/wcache}" MPLCONFIGDIR="${MPLCONFIGDIR:-/tmp/mpl}"
 minutes="${QUALITY_MINUTES:-15}"
+quality_compile="${QUALITY_COMPILE:-loss}"  # trainer.compile of the quality run (none: eager)
 # NVLink multicast off in NCCL, PyTorch and NVSHMEM (the GPU machines' own setting; kept so here)
 export NCCL_NVLS_ENABLE=0 TORCH_SYMM_MEM_DISABLE_MULTICAST=1 NVSHMEM_DISABLE_NVLS=1
 bg=/tmp/gpu_bg
@@ -106,12 +109,13 @@ for g in "${groups[@]}"; do
         --compile-mode reduce-overhead ;;
     quality)  # issue 6, foreground
       step train_synth $((minutes * 60 + 240)) python3 bench/train_synth.py --minutes "$minutes" \
-        --gen-workers "${QUALITY_GEN_WORKERS:-1}" --out /tmp/train_synth
+        --gen-workers "${QUALITY_GEN_WORKERS:-1}" --compile "$quality_compile" --out /tmp/train_synth
       cp /tmp/train_synth/learning_curves.png "$out/" 2>/dev/null ;;
     quality_start)  # issue 6, detached; collect with quality_wait
       rm -rf "$bg" && mkdir -p "$bg"
       setsid nohup bash -c "timeout $((minutes * 60 + 300)) python3 bench/train_synth.py \
-        --minutes $minutes --out /tmp/train_synth > $bg/train_synth.log 2>&1; echo \$? > $bg/rc" \
+        --minutes $minutes --compile $quality_compile --out /tmp/train_synth \
+        > $bg/train_synth.log 2>&1; echo \$? > $bg/rc" \
         < /dev/null > /dev/null 2>&1 &
       echo "quality run started in the background ($minutes min), log $bg/train_synth.log" ;;
     quality_wait)  # waits at most QUALITY_WAIT_S (default 540) for quality_start's run

@@ -250,6 +250,13 @@ def test_compiled_loss_is_one_graph_and_matches_eager(tiny_data, regressor):
     for k in t_e:
         torch.testing.assert_close(t_c[k], t_e[k], rtol=1e-5, atol=1e-6, msg=k)
     assert (g_c - g_e).norm() <= 1e-5 * g_e.norm()
+    # validation (no gradients, as under Lightning's inference mode) stays eager: no second
+    # trace of the graphs for it
+    fresh = HOEModule(stage=2, net=NetConfig(), weights=LossWeights(),
+                      joint_regressor=regressor, compile="loss", compile_backend="aot_eager")
+    with torch.inference_mode():
+        fresh._shared(batch)
+    assert fresh._compiled is None
 
 
 def test_bad_augment_on_is_named(tmp_path):

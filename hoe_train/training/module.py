@@ -220,7 +220,10 @@ class HOEModule(L.LightningModule):
     def _shared(self, batch: dict):
         if has_pending_augmentation(batch):  # HOEDataModule(augment_on="device")
             batch = apply_augmentation(batch, _rest_palm(self.device))
-        if self.compile_target == "none":
+        if self.compile_target == "none" or not torch.is_grad_enabled():
+            # Validation and inference run eagerly: Lightning validates under inference mode,
+            # which would make torch.compile trace the graphs a second time (a minute or more
+            # per process on a GPU) for a small share of the time.
             return self._step(batch)
         if self._compiled is None:
             fn = self._step if self.compile_target == "step" else self._losses
