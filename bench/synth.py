@@ -47,13 +47,17 @@ def _best(fn, repeats: int) -> float:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=256)
-    ap.add_argument("--workers", type=int, default=os.cpu_count() or 1)
+    ap.add_argument("--workers", type=int, default=None,
+                    help="generation processes (default: 1 on a GPU, whose contexts would "
+                         "time-slice the card, else the CPU count)")
     ap.add_argument("--batch-size", type=int, default=32)
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     ap.add_argument("--sweep", type=int, nargs="*", default=[],
                     help="batch sizes to time generate_batch at")
     ap.add_argument("--profile", action="store_true")
     args = ap.parse_args()
+    if args.workers is None:
+        args.workers = 1 if args.device.startswith("cuda") else os.cpu_count() or 1
     print(f"# synth bench: cpus={os.cpu_count()}, workers={args.workers}, device={args.device}")
     bs = args.batch_size
     sizes = torch.full((bs, 3), 0.06, dtype=torch.float64)
