@@ -149,6 +149,31 @@ def _crop_scene():
     return (centres, radii, rotations), dict(meshes=[mesh, None], mesh_poses=poses)
 
 
+def test_cpu_batch_split_over_threads_equals_one_launch(monkeypatch):
+    """On the CPU a batch is launched in chunks from several threads (one per torch thread):
+    the images are bit-identical to one launch, whatever the split, meshes or not."""
+    g = torch.Generator().manual_seed(0)
+    b = 7
+    c = torch.zeros(b, 17, 3)
+    c[..., 2] = 0.5
+    c[..., :2] = 0.03 * torch.randn(b, 17, 2, generator=g)
+    r = 0.005 + 0.01 * torch.rand(b, 17, 3, generator=g)
+    rot = axis_angle_to_matrix(torch.randn(b, 17, 3, generator=g))
+    k = torch.tensor([[300.0, 0, 31.5], [0, 300.0, 31.5], [0, 0, 1]])
+    mesh = trimesh.creation.capsule(height=0.06, radius=0.03, count=[12, 12])
+    poses = torch.eye(4).repeat(b, 1, 1)
+    poses[:, 2, 3] = 0.45 + 0.01 * torch.arange(b)
+    kw = dict(meshes=[mesh if i % 3 else None for i in range(b)], mesh_poses=poses)
+    outs = []
+    for threads in (1, 2, 3):
+        monkeypatch.setattr(torch, "get_num_threads", lambda n=threads: n)
+        outs.append(render(c, r, rot, k, 64, 64, **kw))
+    for other in outs[1:]:
+        for a, o in zip(outs[0], other, strict=True):
+            assert torch.equal(a, o)
+    assert (outs[0].ids >= 0).any() and (outs[0].ids == 17).any()  # ellipsoids and meshes hit
+
+
 def test_crop_at_scale_one_equals_cropped_full_render():
     scene, kw = _crop_scene()
     K = _K(300.0, 64.0, 60.0)

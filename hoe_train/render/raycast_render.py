@@ -15,6 +15,9 @@ gives the intrinsics that render a square crop directly, without resampling.
 from __future__ import annotations
 
 import operator
+import os
+import threading
+from concurrent.futures import ThreadPoolExecutor
 from typing import NamedTuple
 
 import numpy as np
@@ -162,12 +165,50 @@ def render(centres, radii, rotations, K, height, width, *, meshes=None, mesh_pos
     types = (wp.mat33f, wp.mat33f, wp.vec3f, wp.vec4f, None, wp.mat33f, wp.vec3f)
     if E == 0:  # Warp takes no empty vector arrays; primitive 0 is then the mesh
         f32[1:3] = [torch.zeros(B, 1, 3, 3, device=device), torch.zeros(B, 1, 3, device=device)]
-    f32 = [wp.from_torch(t, dtype=d) for t, d in zip(f32, types, strict=True)]
-    inputs = [*f32[:5], wp.from_torch(cand), wp.from_torch(count), E, _TILE, run,
-              wp.from_torch(mesh_ids, dtype=wp.uint64), *f32[5:], wp.from_torch(out.depth),
-              wp.from_torch(out.ids), wp.from_torch(out.normals, dtype=wp.vec3f)]
-    launch(render_kernel, (B, height, -(-width // run)), inputs, device)
+    per_image = [*f32, cand, count, mesh_ids, out.depth, out.ids, out.normals]
+    dtypes = [*types, None, None, wp.uint64, None, None, wp.vec3f]
+
+    def launch_images(lo: int, hi: int) -> None:
+        a = [wp.from_torch(t[lo:hi], dtype=d) for t, d in zip(per_image, dtypes, strict=True)]
+        inputs = [*a[:5], a[7], a[8], E, _TILE, run, a[9], *a[5:7], *a[10:]]
+        launch(render_kernel, (hi - lo, height, -(-width // run)), inputs, device)
+
+    chunks = _cpu_chunks(B) if device.type == "cpu" else [(0, B)]
+    if len(chunks) == 1:
+        launch_images(0, B)
+    else:
+        _parallel(render_kernel, device, launch_images, chunks)
     return out
+
+
+# Warp runs a CPU launch on one thread, but releases the GIL while it runs, so the images of a
+# batch are split over torch's intra-op thread count and launched from that many threads (1.7-
+# 1.9x on 2 cores, bench/RESULTS.md); with one torch thread (e.g. in hoe-synth's worker
+# processes, which already fill the cores) a batch stays one launch.
+_POOL: ThreadPoolExecutor | None = None
+_LOADED: set = set()
+_LOCK = threading.Lock()
+
+
+def _cpu_chunks(B: int) -> list[tuple[int, int]]:
+    n = max(1, min(torch.get_num_threads(), B))
+    edges = [round(i * B / n) for i in range(n + 1)]
+    return [(lo, hi) for lo, hi in zip(edges[:-1], edges[1:], strict=True) if hi > lo]
+
+
+def _parallel(kernel, device: torch.device, fn, chunks) -> None:
+    global _POOL
+    key = (kernel.key, str(device))
+    with _LOCK:
+        if key not in _LOADED:  # the first launch compiles or loads the module: alone
+            fn(*chunks[0])
+            _LOADED.add(key)
+            chunks = chunks[1:]
+        if _POOL is None:
+            _POOL = ThreadPoolExecutor(max_workers=os.cpu_count() or 1,
+                                       thread_name_prefix="hoe-render")
+    for f in [_POOL.submit(fn, lo, hi) for lo, hi in chunks]:
+        f.result()
 
 
 def shade(out: RenderOutput, *, base_colours, light_dir, ambient: float = 0.3, background=None,
