@@ -174,6 +174,33 @@ def test_cpu_batch_split_over_threads_equals_one_launch(monkeypatch):
     assert (outs[0].ids >= 0).any() and (outs[0].ids == 17).any()  # ellipsoids and meshes hit
 
 
+_FORKED_RENDER = """
+import os, torch
+from hoe_train.render import render
+torch.set_num_threads(2)
+c = torch.zeros(4, 17, 3); c[..., 2] = 0.5
+r = torch.full((4, 17, 3), 0.01); rot = torch.eye(3).expand(4, 17, 3, 3).contiguous()
+k = torch.tensor([[300.0, 0, 31.5], [0, 300.0, 31.5], [0, 0, 1]])
+render(c, r, rot, k, 64, 64); render(c, r, rot, k, 64, 64)  # the parent's pool is running
+pid = os.fork()
+if pid == 0:
+    torch.set_num_threads(2)
+    os._exit(0 if (render(c, r, rot, k, 64, 64).ids >= 0).any() else 3)
+print("child exit", os.waitstatus_to_exitcode(os.waitpid(pid, 0)[1]))
+"""
+
+
+def test_threaded_cpu_render_works_in_a_forked_child():
+    """A forked process (e.g. a DataLoader worker) has none of its parent's render threads; it
+    must make its own instead of waiting on the parent's forever."""
+    import subprocess
+    import sys
+
+    proc = subprocess.run([sys.executable, "-c", _FORKED_RENDER], capture_output=True,
+                          text=True, timeout=120)
+    assert "child exit 0" in proc.stdout, proc.stderr[-2000:]
+
+
 def test_crop_at_scale_one_equals_cropped_full_render():
     scene, kw = _crop_scene()
     K = _K(300.0, 64.0, 60.0)

@@ -190,6 +190,14 @@ _LOADED: set = set()
 _LOCK = threading.Lock()
 
 
+def _forget_pool() -> None:  # a forked child has none of the parent's threads
+    global _POOL, _LOCK
+    _POOL, _LOCK = None, threading.Lock()
+
+
+os.register_at_fork(after_in_child=_forget_pool)
+
+
 def _cpu_chunks(B: int) -> list[tuple[int, int]]:
     n = max(1, min(torch.get_num_threads(), B))
     edges = [round(i * B / n) for i in range(n + 1)]
