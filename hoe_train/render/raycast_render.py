@@ -182,9 +182,10 @@ def render(centres, radii, rotations, K, height, width, *, meshes=None, mesh_pos
 
 
 # Warp runs a CPU launch on one thread, but releases the GIL while it runs, so the images of a
-# batch are split over torch's intra-op thread count and launched from that many threads (1.7-
-# 1.9x on 2 cores, bench/RESULTS.md); with one torch thread (e.g. in hoe-synth's worker
-# processes, which already fill the cores) a batch stays one launch.
+# batch are split over torch's intra-op thread count and launched from that many threads (the
+# render 1.7-1.9x faster on 2 cores; the generator's figures are in bench/RESULTS.md); with one
+# torch thread (e.g. in hoe-synth's worker processes, which already fill the cores) a batch
+# stays one launch.
 _POOL: ThreadPoolExecutor | None = None
 _LOADED: set = set()
 _LOCK = threading.Lock()
