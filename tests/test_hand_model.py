@@ -140,6 +140,29 @@ def test_bad_input_is_named(model):
         model(beta, theta[:1], phi)
 
 
+def test_pose_from_matrices_equals_forward(gen, model):
+    """HandModel.pose takes the joint rotations as matrices (as the hinge form gives them):
+    the same state as forward with their axis-angle, and gradients reach vartheta."""
+    from hoe_train.hand.dof import vartheta_to_matrices
+
+    lo, hi = joint_limits(20, dtype=torch.float64)
+    v = lo + (hi - lo) * torch.rand(5, 23, generator=gen, dtype=torch.float64)
+    v[:, :3] = torch.rand(5, 3, generator=gen, dtype=torch.float64) - 0.5
+    beta, _, phi = _random_state(gen, 5, model)
+    t = torch.randn(5, 3, generator=gen, dtype=torch.float64)
+    a = model(beta, vartheta_to_theta(v, 20), phi, translation=t)
+    v.requires_grad_()
+    b = model.pose(beta, vartheta_to_matrices(v, 20), phi, translation=t)
+    for x, y in zip(a, b, strict=True):
+        torch.testing.assert_close(y, x, atol=1e-12, rtol=0)
+    b.centres.sum().backward()
+    assert v.grad is not None and v.grad[:, 3:].abs().sum() > 0
+    with pytest.raises(ValueError, match=r"joint_rotations must have shape \(B, 16, 3, 3\)"):
+        model.pose(beta, vartheta_to_theta(v, 20))
+    with pytest.raises(ValueError, match="batch"):
+        model.pose(beta[:2], vartheta_to_matrices(v, 20))
+
+
 def test_float32_and_module_to(model):
     m32 = HandModel()
     s = m32(*m32.zeros(3))

@@ -31,7 +31,7 @@ from ..constant_cache import constant_cache
 from ..geometry.fitting import disambiguate_axes
 from ..geometry.rotations import matrix_to_axis_angle, quaternion_to_matrix
 from ..geometry.sphere import sphere_directions
-from ..hand.dof import hinges, joint_limits, vartheta_to_theta
+from ..hand.dof import hinges, joint_limits, vartheta_to_matrices, vartheta_to_theta
 from ..hand.model import HandModel
 from ..hand.topology import FINGERS
 
@@ -152,7 +152,7 @@ def _flex_index() -> dict[int, int]:
 def _min_e(model, beta, vartheta, sel, obj, directions) -> torch.Tensor:
     """min over the surface samples of the ellipsoids ``sel`` (L,) (hand link k is ellipsoid
     k + 1) of E_object: (N, L); < 0 = contact."""
-    state = model(beta, vartheta_to_theta(vartheta, 20))
+    state = model.pose(beta, vartheta_to_matrices(vartheta, 20))  # no axis-angle round trip
     c, r, rot = state.centres[:, sel], state.radii[:, sel], state.rotations[:, sel]
     oc, o_r, orot = (x[:, None] for x in obj)
     # Map each segment's unit sphere straight into the object's unit-sphere coordinates,

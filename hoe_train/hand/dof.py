@@ -39,6 +39,7 @@ __all__ = [
     "joint_limits",
     "vartheta_dim",
     "vartheta_to_theta",
+    "vartheta_to_matrices",
     "theta_to_vartheta",
     "clamp_vartheta",
     "ROOT_HINGES",
@@ -147,15 +148,21 @@ def _check_vartheta(vartheta: torch.Tensor, dof: int) -> None:
         )
 
 
-def vartheta_to_theta(vartheta: torch.Tensor, dof: int) -> torch.Tensor:
-    """vartheta (B, 3 + dof) [rad] -> theta (B, 16, 3) axis-angle [rad] (exact)."""
+def vartheta_to_matrices(vartheta: torch.Tensor, dof: int) -> torch.Tensor:
+    """vartheta (B, 3 + dof) [rad] -> the 16 joint rotations (B, 16, 3, 3), ``exp(theta_k)``
+    (for :meth:`HandModel.pose <hoe_train.hand.model.HandModel.pose>`)."""
     _check_vartheta(vartheta, dof)
     flat = _device_index(dof, vartheta.device)[0]
     # Scatter into a flat (B, 15 * 3) buffer out of place, so autograd reaches vartheta.
     euler = vartheta.new_zeros(vartheta.shape[0], (N_LINKS - 1) * 3).index_copy(
         1, flat, vartheta[:, 3:]).view(-1, N_LINKS - 1, 3)
     root = euler_to_matrix(vartheta[:, None, :3], ROOT_ORDER)
-    return matrix_to_axis_angle(torch.cat((root, euler_to_matrix(euler, JOINT_ORDER)), 1))
+    return torch.cat((root, euler_to_matrix(euler, JOINT_ORDER)), 1)
+
+
+def vartheta_to_theta(vartheta: torch.Tensor, dof: int) -> torch.Tensor:
+    """vartheta (B, 3 + dof) [rad] -> theta (B, 16, 3) axis-angle [rad] (exact)."""
+    return matrix_to_axis_angle(vartheta_to_matrices(vartheta, dof))
 
 
 def theta_to_vartheta(theta: torch.Tensor, dof: int, *, clamp: bool = True) -> torch.Tensor:

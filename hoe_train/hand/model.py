@@ -111,11 +111,33 @@ class HandModel(nn.Module):
         if phi is None:
             phi = beta.new_zeros(batch, PHI_DIM)
         _check("phi", phi, (PHI_DIM,))
-        t_radii, t_rest, t_attach, t_anchor, t_offset = self._buffers_like(beta)
-        radii = t_radii * torch.exp(beta)  # (B, 16, 3)
         # One Rodrigues call for the 16 joints and the object's offset rotation.
         mats = axis_angle_to_matrix(torch.cat((theta, phi[:, None, 3:6]), 1))  # (B, 17, 3, 3)
-        local = t_rest @ mats[:, :N_LINKS]
+        return self._pose(beta, mats[:, :N_LINKS], mats[:, N_LINKS], phi, translation)
+
+    def pose(self, beta: torch.Tensor, joint_rotations: torch.Tensor,
+             phi: torch.Tensor | None = None, *,
+             translation: torch.Tensor | None = None) -> EllipsoidState:
+        """:meth:`forward` with the 16 joint rotations given as matrices (B, 16, 3, 3) (each
+        ``exp(theta_k)``) instead of axis-angle: for callers that build them from another
+        parameterisation (e.g. the hinge angles of :mod:`hoe_train.hand.dof`), which would
+        otherwise convert to axis-angle only for this to convert back."""
+        _check("beta", beta, (N_LINKS, 3))
+        _check("joint_rotations", joint_rotations, (N_LINKS, 3, 3))
+        if beta.shape[0] != joint_rotations.shape[0]:
+            raise ValueError(f"HandModel: beta has batch {beta.shape[0]}, joint_rotations "
+                             f"{joint_rotations.shape[0]}")
+        if phi is None:
+            phi = beta.new_zeros(beta.shape[0], PHI_DIM)
+        _check("phi", phi, (PHI_DIM,))
+        return self._pose(beta, joint_rotations, axis_angle_to_matrix(phi[:, 3:6]), phi,
+                          translation)
+
+    def _pose(self, beta, joint_rots, obj_offset_rot, phi, translation) -> EllipsoidState:
+        batch = beta.shape[0]
+        t_radii, t_rest, t_attach, t_anchor, t_offset = self._buffers_like(beta)
+        radii = t_radii * torch.exp(beta)  # (B, 16, 3)
+        local = t_rest @ joint_rots
 
         palm_rot = local[:, 0]
         palm_ctr = beta.new_zeros(batch, 3) if translation is None else translation
@@ -143,7 +165,7 @@ class HandModel(nn.Module):
         joints = all_joints[:, self._openpose]
 
         obj_radii = radii[:, 0] * torch.exp(phi[:, 0:3])
-        obj_rot = palm_rot @ mats[:, N_LINKS]
+        obj_rot = palm_rot @ obj_offset_rot
         obj_ctr = palm_ctr + _apply(palm_rot, t_offset + phi[:, 6:9])
         return EllipsoidState(
             torch.cat((obj_ctr[:, None], centres), 1),
