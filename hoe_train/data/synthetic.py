@@ -86,15 +86,10 @@ _HAND_FLAGS = [FLAGS.index(f) for f in ("hand_3d", "hand_2d", "hand_mask", "hand
 _OBJECT_FLAGS = [FLAGS.index(f) for f in ("object_pose", "object_mask", "object_physics")]
 
 
-def _project_each(points: np.ndarray, k: np.ndarray) -> np.ndarray:
-    """(B, N, 3) camera-frame points [m], (B, 3, 3) intrinsics -> (B, N, 2) pixels."""
-    uvw = np.einsum("bij,bnj->bni", k, points)
-    return uvw[..., :2] / uvw[..., 2:]
-
-
 def _project(points: np.ndarray, k: np.ndarray) -> np.ndarray:
-    """(..., 3) camera-frame points [m] -> (..., 2) pixels."""
-    uvw = points @ k.T
+    """(..., N, 3) camera-frame points [m], intrinsics (3, 3) or per image (..., 3, 3) ->
+    (..., N, 2) pixels."""
+    uvw = points @ np.swapaxes(k, -1, -2)
     return uvw[..., :2] / uvw[..., 2:]
 
 
@@ -186,8 +181,8 @@ def generate_batch(seed: int, batch_index: int, batch_size: int,
         grasp_cpu = {k: getattr(grasp, k).cpu().numpy() for k in ("beta", "phi")}
         theta, palm = theta.cpu().numpy(), palm.cpu().numpy()
         # Batched where they can be: the per-sample loop below only picks rows.
-        joints_2d = _project_each(joints, k_crop)
-        centre_2d = _project_each(obj_pos[:, None], k_crop)[:, 0]
+        joints_2d = _project(joints, k_crop)
+        centre_2d = _project(obj_pos[:, None], k_crop)[:, 0]
         drawn = np.ones((batch_size, 17), dtype=bool)  # ellipsoid rows annotated per sample
         drawn[kind == 2, 1:] = False
         drawn[kind == 1, 0] = False
