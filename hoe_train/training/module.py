@@ -31,7 +31,6 @@ import torch
 import torch.nn.functional as F
 
 from ..atomic import atomic_open
-from ..constant_cache import constant_cache
 from ..data.augment import apply_augmentation, has_pending_augmentation
 from ..data.schema import FLAGS
 from ..hand.model import HandModel
@@ -100,16 +99,6 @@ def _time_fraction(trainer) -> float | None:
             spent = cb.time_elapsed()
             return min(spent / max(spent + cb.time_remaining(), 1e-9), 1.0)
     return None
-
-
-@constant_cache(maxsize=8)
-def _rest_palm(device: torch.device) -> torch.Tensor:
-    """The template's palm rest rotation (3, 3) on ``device``, which device-side augmentation
-    needs (made once: a copy to the device per step would synchronise the stream)."""
-    from ..hand.template import default_template
-
-    return torch.tensor(default_template().rest_rotations[0], dtype=torch.float32,
-                        device=device)
 
 
 def scaled_lr(lr: float, rule: str, global_batch: int, reference_batch: int) -> float:
@@ -219,7 +208,8 @@ class HOEModule(L.LightningModule):
 
     def _shared(self, batch: dict):
         if has_pending_augmentation(batch):  # HOEDataModule(augment_on="device")
-            batch = apply_augmentation(batch, _rest_palm(self.device))
+            # the palm's rest rotation from the module's own hand model, already on the device
+            batch = apply_augmentation(batch, self.hand_model.rest_rotations[0].float())
         if self.compile_target == "none" or not torch.is_grad_enabled():
             # Validation and inference run eagerly: Lightning validates under inference mode,
             # which would make torch.compile trace the graphs a second time (a minute or more
