@@ -1,12 +1,22 @@
 """The canonical sample format: schema checks, atomic sharded writes, reading and validation."""
 
+import itertools
 import json
 
 import numpy as np
 import pytest
 import torch
 
-from hoe_train.data.schema import FLAGS, SampleError, check_sample, empty_sample
+from hoe_train.data.schema import (
+    FIELDS,
+    FLAGS,
+    STRINGS,
+    SampleError,
+    check_columns,
+    check_sample,
+    check_samples,
+    empty_sample,
+)
 from hoe_train.data.shards import (
     INDEX,
     CanonicalDataset,
@@ -73,7 +83,7 @@ def test_round_trip_in_shards(tmp_path):
         ds[5]
 
 
-@pytest.mark.parametrize("change, message", [
+BAD = [
     (lambda s: s.update(joints_3d=s["joints_3d"] * 1000), "joints_3d must be in metres"),
     (lambda s: s.update(radii=s["radii"] * 1000), "radii must be in"),
     (lambda s: s["joints_2d"].__setitem__((0, 0), np.nan), "joints_2d has NaN"),
@@ -84,12 +94,103 @@ def test_round_trip_in_shards(tmp_path):
     (lambda s: s.update(object_rotation=2 * np.eye(3)), "object_rotation must be a proper"),
     (lambda s: s.pop("sample_id"), "missing field"),
     (lambda s: s.update(phi=np.full(9, np.nan)), "phi has NaN"),
-])
+    (lambda s: s.update(sample_id=""), "sample_id must not be empty"),
+    (lambda s: s["rotations"].__setitem__(5, np.diag([1.0, 1.0, -1.0])), "proper rotation"),
+    (lambda s: s.update(object_friction=2.5), "object_friction in"),
+]
+
+
+@pytest.mark.parametrize("change, message", BAD)
 def test_check_sample_names_the_problem(change, message):
     s = _sample(0)
     change(s)
     with pytest.raises(SampleError, match=message):
         check_sample(s, where="sample 's0000'")
+
+
+@pytest.mark.parametrize("change, message", BAD)
+def test_batched_checks_name_the_bad_sample_as_check_sample_does(change, message):
+    """check_samples (and check_columns under it) find the same problem in a batch and name the
+    sample that has it, not the first one."""
+    samples = [_sample(k) for k in range(3)]
+    change(samples[1])
+    with pytest.raises(SampleError, match=message) as e:
+        check_samples(samples)
+    assert "'s0001'" in str(e.value) or "sample_id" in message or "missing" in message
+
+
+def _columns(samples: list[dict]) -> dict:
+    cols = {f: np.stack([np.asarray(s[f]) for s in samples]) for f in FIELDS}
+    cols.update({f: [s[f] for s in samples] for f in STRINGS})
+    return cols
+
+
+def test_batched_rules_agree_with_check_sample_near_every_bound():
+    """The batched rules are check_sample's rules: over values on both sides of each bound and
+    tolerance (and NaN) in samples with random annotation flags, check_columns refuses exactly
+    the samples that check_sample refuses, with the same message."""
+    rng = np.random.default_rng(0)
+    base = [_sample(0), _sample(1, hand=False), _sample(2, obj=False)]
+    eps = [0.0, 0.5e-4, 0.7e-4, 0.9e-4, 1.05e-4, 1.2e-4, 1e-3]
+    changes = [
+        lambda s, e: s.update(object_mass=np.float32(1e-5) * (1 - e)),
+        lambda s, e: s.update(object_mass=50.0 + e),
+        lambda s, e: s.update(object_friction=2.0 + e),
+        lambda s, e: s.update(object_friction=-e),
+        lambda s, e: s["radii"].__setitem__((3, 1), 1e-4 - e * 1e-4),
+        lambda s, e: s["radii"].__setitem__((0, 2), 1.0 + e),
+        lambda s, e: s["rotations"].__setitem__(7, np.diag([1.0 + e, 1.0, 1.0])),
+        lambda s, e: s.update(object_rotation=np.diag([1.0, 1.0, 1.0 + e])),
+        # a uniform scale: orthonormal within tolerance while the determinant is not (3e/2)
+        lambda s, e: s["rotations"].__setitem__(7, s["rotations"][7] * (1 + e / 2)),
+        lambda s, e: s.update(object_rotation=s["object_rotation"] * (1 + e / 2)),
+        lambda s, e: s["K"].__setitem__((2, 2), 1.0 + e * 100),
+        lambda s, e: s["joints_3d"].__setitem__((4, 2), -e),
+        lambda s, e: s["joints_3d"].__setitem__((4, 0), 10.0 + e * 1e4),
+        lambda s, e: s["centres"].__setitem__((int(rng.integers(17)), 0), np.nan),
+        lambda s, e: s["theta"].__setitem__((2, 1), np.nan),
+        lambda s, e: s["phi"].__setitem__(3, np.inf),
+    ]
+    refused = 0
+    for change, e, b in itertools.product(changes, eps, base):
+        s = {k: (v.copy() if isinstance(v, np.ndarray) else v) for k, v in b.items()}
+        change(s, e)
+        try:
+            check_sample(s, where="x")
+            expected = None
+        except SampleError as err:
+            expected = str(err)
+        if expected is None:
+            check_columns(_columns([s]), where=lambda i: "x")
+            continue
+        refused += 1
+        with pytest.raises(SampleError) as got:
+            check_columns(_columns([s]), where=lambda i: "x")
+        assert str(got.value) == expected
+    assert 40 < refused < len(changes) * len(eps) * 2  # both sides of the bounds were exercised
+
+
+def test_batched_writes_equal_sample_by_sample_writes(tmp_path):
+    """add_many and add_columns, with batches that straddle shard boundaries, write the same
+    shards as add."""
+    samples = [_sample(k, hand=k != 3, obj=k != 1) for k in range(7)]
+    with ShardWriter(tmp_path / "one", shard_size=3) as w:
+        for s in samples:
+            w.add(s)
+    with ShardWriter(tmp_path / "many", shard_size=3) as w:
+        w.add_many(samples[:2])
+        w.add_columns(_columns(samples[2:6]))
+        w.add(samples[6])
+    assert validate_dataset(tmp_path / "many") == 7
+    a, b = CanonicalDataset(tmp_path / "one"), CanonicalDataset(tmp_path / "many")
+    assert a.index["shards"] == b.index["shards"]
+    for k in range(7):
+        for name, value in a[k].items():
+            np.testing.assert_array_equal(b[k][name], value, err_msg=name)
+    with ShardWriter(tmp_path / "dup") as w:
+        w.add_columns(_columns(samples[:2]))
+        with pytest.raises(SampleError, match="'s0001'.*already written"):
+            w.add_many(samples[1:3])
 
 
 def test_object_only_sample_needs_no_phi():
@@ -110,20 +211,20 @@ def test_interrupted_writes_leave_only_complete_shards(tmp_path, monkeypatch):
     assert sorted(p.name for p in root.iterdir()) == [INDEX, "shard-00000"]
     # a crash in the middle of writing a shard's files
     calls = {"n": 0}
-    real_save = np.save
+    real_header = np.lib.format.write_array_header_1_0
 
-    def failing_save(path, arr):
+    def failing_header(f, d):  # the shard's fifth file
         calls["n"] += 1
         if calls["n"] == 5:
             raise OSError("disk full")
-        real_save(path, arr)
+        real_header(f, d)
 
-    monkeypatch.setattr(np, "save", failing_save)
+    monkeypatch.setattr(np.lib.format, "write_array_header_1_0", failing_header)
     with pytest.raises(OSError, match="disk full"):
         with ShardWriter(root, shard_size=2, resume=True) as w:
             w.add(_sample(10))
             w.add(_sample(11))
-    monkeypatch.setattr(np, "save", real_save)
+    monkeypatch.setattr(np.lib.format, "write_array_header_1_0", real_header)
     assert sorted(p.name for p in root.iterdir()) == [INDEX, "shard-00000"]
     assert validate_dataset(root) == 2
     with ShardWriter(root, shard_size=2, resume=True) as w:  # resuming continues the numbering

@@ -162,16 +162,17 @@ def test_a_write_error_stops_the_job_and_leaves_only_complete_shards(tmp_path, m
     from hoe_train.data.shards import ShardWriter
 
     made = []
-    real_batch, real_add = synthetic.generate_batch, ShardWriter.add
-    monkeypatch.setattr(synthetic, "generate_batch",
+    real_batch, real_add = synthetic.generate_columns, ShardWriter.add_columns
+    monkeypatch.setattr(synthetic, "generate_columns",
                         lambda *a, **k: made.append(a[1]) or real_batch(*a, **k))
 
-    def add(self, sample):
-        if sample["sample_id"].endswith("000003-0000"):  # batch 3: after shard 0 (batches 0, 1)
-            raise SampleError(f"sample {sample['sample_id']!r}: broken on purpose")
-        real_add(self, sample)
+    def add(self, columns):
+        first = columns["sample_id"][0]
+        if first.endswith("000003-0000"):  # batch 3: after shard 0 (batches 0, 1)
+            raise SampleError(f"sample {first!r}: broken on purpose")
+        real_add(self, columns)
 
-    monkeypatch.setattr(ShardWriter, "add", add)
+    monkeypatch.setattr(ShardWriter, "add_columns", add)
     with pytest.raises(SampleError, match="broken on purpose"):
         write_synthetic(tmp_path / "ds", 40, seed=2, batch_size=2, shard_size=4,
                         progress=False)
@@ -183,14 +184,14 @@ def test_a_write_error_stops_the_job_and_leaves_only_complete_shards(tmp_path, m
 def test_an_interrupted_generation_leaves_only_complete_shards(tmp_path, monkeypatch):
     import hoe_train.data.synthetic as synthetic
 
-    real_batch = synthetic.generate_batch
+    real_batch = synthetic.generate_columns
 
     def dying(seed, index, *a, **k):
         if index == 3:
             raise KeyboardInterrupt
         return real_batch(seed, index, *a, **k)
 
-    monkeypatch.setattr(synthetic, "generate_batch", dying)
+    monkeypatch.setattr(synthetic, "generate_columns", dying)
     with pytest.raises(KeyboardInterrupt):
         write_synthetic(tmp_path / "ds", 40, seed=2, batch_size=2, shard_size=4,
                         progress=False)

@@ -31,7 +31,7 @@ from __future__ import annotations
 import numpy as np
 
 __all__ = ["SCHEMA_VERSION", "IMAGE_SIZE", "FIELDS", "STRINGS", "FLAGS", "FLAG_FIELDS",
-           "SampleError", "empty_sample", "check_sample"]
+           "SampleError", "empty_sample", "check_sample", "check_columns", "check_samples"]
 
 SCHEMA_VERSION = 2  # 2: object_rotation (the mesh frame's pose)
 IMAGE_SIZE = 256
@@ -174,3 +174,118 @@ def check_sample(sample: dict, *, where: str = "sample") -> dict:
             raise SampleError(f"{where}: object_mass must be in {_MASS} kg and object_friction "
                               f"in {_FRICTION}, got {m:.4g} kg and {f:.4g}")
     return out
+
+
+def _rotation_ok(rot: np.ndarray, det_strict: bool) -> np.ndarray:
+    """(..., 3, 3) -> (...,) bool: orthonormal with determinant 1, to check_sample's
+    tolerances (``np.allclose`` elementwise, atol 1e-4; the determinant as ``np.allclose``, or
+    strictly within 1e-4 with ``det_strict``, as check_sample has it for object_rotation)."""
+    rot = rot.astype(np.float64)
+    ortho = np.isclose(rot @ np.swapaxes(rot, -1, -2), np.eye(3), atol=1e-4).all((-1, -2))
+    det = np.linalg.det(rot)
+    return ortho & ((np.abs(det - 1.0) < 1e-4) if det_strict else np.isclose(det, 1.0, atol=1e-4))
+
+
+def _bad_rows(columns: dict) -> np.ndarray:
+    """(N,) bool: the rows of stacked, coerced ``columns`` that break one of check_sample's
+    value rules (the shapes and dtypes are checked before). The same rules, batched: a writer
+    of thousands of samples per second cannot afford a Python pass over each."""
+    has = columns["has"]
+    n = len(has)
+    present = {f: has[:, i] for i, f in enumerate(FLAGS)}
+    bad = np.array([s == "" for s in columns["sample_id"]], dtype=bool).reshape(n)
+    k = columns["K"].astype(np.float64)
+    bad |= ~(np.isfinite(k).all((1, 2)) & (k[:, 0, 0] > 0) & (k[:, 1, 1] > 0)
+             & np.isclose(k[:, 2], (0.0, 0.0, 1.0)).all(1))
+    for flag, fields in FLAG_FIELDS.items():
+        for name in fields:
+            if FIELDS[name][0].kind == "f":
+                finite = np.isfinite(columns[name].reshape(n, -1)).all(1)
+                bad |= present[flag] & ~finite
+    both = present["object_pose"] & present["hand_ellipsoids"]
+    bad |= both & ~np.isfinite(columns["phi"]).all(1)
+    joints = columns["joints_3d"]
+    with np.errstate(invalid="ignore"):
+        off = (joints[..., 2] <= 0).any(1) | (np.abs(joints).max((1, 2)) > _MAX_DISTANCE)
+    bad |= present["hand_3d"] & off
+    rows = np.zeros((n, 17), dtype=bool)  # the ellipsoids each sample vouches for
+    rows[:, 0] = present["object_pose"]
+    rows[:, 1:] = present["hand_ellipsoids"][:, None]
+    r = columns["radii"]
+    with np.errstate(invalid="ignore"):
+        ok = (np.isfinite(columns["centres"]).all(-1) & np.isfinite(r).all(-1)
+              & (r >= _RADIUS[0]).all(-1) & (r <= _RADIUS[1]).all(-1)
+              & _rotation_ok(columns["rotations"], False))
+    bad |= (rows & ~ok).any(1)
+    with np.errstate(invalid="ignore"):
+        bad |= present["object_pose"] & ~_rotation_ok(columns["object_rotation"], True)
+        # float64, as check_sample compares them (Python floats), not float32
+        m = columns["object_mass"].astype(np.float64)
+        f = columns["object_friction"].astype(np.float64)
+        physical = (_MASS[0] <= m) & (m <= _MASS[1]) & (_FRICTION[0] <= f) & (f <= _FRICTION[1])
+    bad |= present["object_physics"] & ~physical
+    return bad
+
+
+def check_columns(columns: dict, *, where=None) -> dict:
+    """:func:`check_sample` for N samples stacked field by field: ``columns`` maps each array
+    field to an (N, *shape) array and each string field to a list of N strings.
+
+    Returns the columns coerced to the schema's dtypes (arrays already of the right dtype are
+    not copied); raises :class:`SampleError` with check_sample's message for the first bad
+    sample, named by ``where(i)`` (default: its sample_id).
+    """
+    missing = [k for k in (*FIELDS, *STRINGS) if k not in columns]
+    if missing:
+        raise SampleError(f"{where(0) if where else 'samples'}: missing field(s) {missing}")
+    n = len(columns["sample_id"])
+    where = where or (lambda i: f"sample {columns['sample_id'][i]!r}")
+
+    def row(i: int) -> dict:
+        return {**{f: columns[f][i] for f in FIELDS}, **{s: columns[s][i] for s in STRINGS}}
+
+    out = {}
+    for name, (dtype, shape) in FIELDS.items():
+        value = np.asarray(columns[name])
+        if (value.shape != (n, *shape) or (dtype.kind == "b" and value.dtype.kind not in "bui")
+                or (name == "image" and value.dtype != np.uint8)):
+            for i in range(n):  # the sample and message check_sample gives
+                check_sample(row(i), where=where(i))
+            raise SampleError(f"{where(0)}: {name} must be {dtype} of shape (N, *{shape}) with "
+                              f"N = {n}, got {value.dtype} {value.shape}")
+        out[name] = value.astype(dtype, copy=False)
+    for name in STRINGS:
+        values = list(columns[name])
+        if len(values) != n or not all(isinstance(v, str) for v in values):
+            for i in range(min(n, len(values))):
+                check_sample(row(i), where=where(i))
+            raise SampleError(f"{where(0)}: {name} must be a list of {n} strings")
+        out[name] = values
+    bad = np.flatnonzero(_bad_rows(out))
+    for i in bad:
+        check_sample(row(int(i)), where=where(int(i)))  # raises with the rule broken
+    if len(bad):  # the batched rules and check_sample disagree: a bug here, not in the data
+        raise RuntimeError(f"check_columns flagged {where(int(bad[0]))} but check_sample "
+                           "passes it")
+    return out
+
+
+def check_samples(samples: list[dict], *, where=None) -> dict:
+    """:func:`check_columns` for a list of sample dicts: the samples stacked and checked as
+    one batch. Returns the coerced columns; raises :class:`SampleError` naming the first bad
+    sample (``where(i)``, default its sample_id)."""
+    if not samples:
+        raise ValueError("check_samples: no samples")
+    where = where or (lambda i: f"sample {samples[i].get('sample_id', '?')!r}")
+    flags = [f for f, (dtype, _) in FIELDS.items() if dtype.kind == "b"]
+    for i, s in enumerate(samples):
+        # per sample what stacking would hide: missing fields, shapes, and the dtypes that
+        # check_sample requires (a float image among uint8 ones would make the column float)
+        if any(k not in s for k in (*FIELDS, *STRINGS)) or any(
+                np.shape(s[f]) != shape for f, (_, shape) in FIELDS.items()) or any(
+                np.asarray(s[f]).dtype.kind not in "bui" for f in flags) or (
+                np.asarray(s["image"]).dtype != np.uint8):
+            check_sample(s, where=where(i))
+    columns = {f: np.stack([np.asarray(s[f]) for s in samples]) for f in FIELDS}
+    columns.update({f: [s[f] for s in samples] for f in STRINGS})
+    return check_columns(columns, where=where)

@@ -25,7 +25,17 @@ from pathlib import Path
 import numpy as np
 
 from ..atomic import write_text
-from .schema import FIELDS, FLAGS, IMAGE_SIZE, SCHEMA_VERSION, STRINGS, SampleError, check_sample
+from .schema import (
+    FIELDS,
+    FLAGS,
+    IMAGE_SIZE,
+    SCHEMA_VERSION,
+    STRINGS,
+    SampleError,
+    check_columns,
+    check_sample,
+    check_samples,
+)
 
 __all__ = ["DatasetError", "ShardWriter", "CanonicalDataset", "validate_dataset", "INDEX",
            "new_index", "read_index", "write_index", "write_shard"]
@@ -92,15 +102,15 @@ def write_shard(root, name: str, samples: list[dict], *, staged: bool = False) -
     root = Path(root)
     if not samples:
         raise ValueError(f"write_shard: shard {name!r} needs at least one sample")
-    checked = [check_sample(s, where=f"sample {s.get('sample_id', '?')!r}") for s in samples]
-    ids = [s["sample_id"] for s in checked]
+    columns = check_samples(samples)
+    ids = columns["sample_id"]
     if len(set(ids)) != len(ids):
         dup = sorted({i for i in ids if ids.count(i) > 1})
         raise ValueError(f"write_shard: shard {name!r} repeats sample_id(s) {dup[:5]}")
     final = root / name
     if final.exists():
         raise DatasetError(f"{final}: exists already; remove it or write elsewhere")
-    tmp = _write_arrays(root, name, checked)
+    tmp = _write_arrays(root, name, [columns])
     if staged:
         return tmp
     try:
@@ -111,20 +121,47 @@ def write_shard(root, name: str, samples: list[dict], *, staged: bool = False) -
     return final
 
 
-def _write_arrays(root: Path, name: str, checked: list[dict]) -> Path:
-    """Checked samples as one shard in a new hidden temporary folder of ``root`` (returned);
-    nothing is left behind if writing fails."""
+def _write_arrays(root: Path, name: str, chunks: list[dict]) -> Path:
+    """Checked column chunks (each array field (n_i, ...), each string field a list of n_i) as
+    one shard of their rows in order, in a new hidden temporary folder of ``root`` (returned);
+    nothing is left behind if writing fails. Each ``.npy`` file is its header and then the
+    chunks' bytes one after the other, so the chunks are never concatenated in memory (at a
+    GPU generator's rates, a copy of every image costs as much as the write)."""
     tmp = root / f".{name}.{uuid.uuid4().hex}.tmp"
     tmp.mkdir(parents=True)
+    n = sum(len(c["sample_id"]) for c in chunks)
     try:
-        for field in FIELDS:
-            np.save(tmp / f"{field}.npy", np.stack([s[field] for s in checked]))
-        (tmp / "strings.json").write_text(json.dumps({k: [s[k] for s in checked]
+        for field, (dtype, shape) in FIELDS.items():
+            with open(tmp / f"{field}.npy", "wb") as f:
+                np.lib.format.write_array_header_1_0(
+                    f, {"descr": np.lib.format.dtype_to_descr(dtype), "fortran_order": False,
+                        "shape": (n, *shape)})
+                for c in chunks:
+                    f.write(memoryview(np.ascontiguousarray(c[field], dtype=dtype)).cast("B"))
+        (tmp / "strings.json").write_text(json.dumps({k: [v for c in chunks for v in c[k]]
                                                       for k in STRINGS}))
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return tmp
+
+
+def _take(chunks: list[dict], n: int) -> tuple[list[dict], list[dict]]:
+    """The chunks holding the first ``n`` rows of a list of column chunks (the last one split
+    if need be), and the chunks left."""
+    head, rest, got = [], list(chunks), 0
+    while got < n:
+        c = rest.pop(0)
+        m = len(c["sample_id"])
+        if got + m > n:  # split this chunk
+            k = n - got
+            head.append({f: v[:k] for f, v in c.items()})
+            rest.insert(0, {f: v[k:] for f, v in c.items()})
+            m = k
+        else:
+            head.append(c)
+        got += m
+    return head, rest
 
 
 class ShardWriter:
@@ -152,38 +189,66 @@ class ShardWriter:
             self.index = {"schema_version": SCHEMA_VERSION, "image_size": IMAGE_SIZE,
                           "flags": list(FLAGS), "source": source, "shards": []}
             _write_json_atomic(self.root / INDEX, self.index)
-        self._buffer: list[dict] = []
+        self._chunks: list[dict] = []  # checked columns, waiting for a full shard
+        self._buffered = 0
         self._ids = set()
 
     def add(self, sample: dict) -> None:
         """Check ``sample`` against the schema and buffer it; a full buffer becomes a shard."""
         where = f"sample {sample.get('sample_id', '?')!r}"
         checked = check_sample(sample, where=where)
-        if checked["sample_id"] in self._ids:
-            raise SampleError(f"{where}: sample_id already written in this run")
-        self._ids.add(checked["sample_id"])
-        self._buffer.append(checked)
-        if len(self._buffer) >= self.shard_size:
-            self.flush()
+        columns = {f: checked[f][None] for f in FIELDS}
+        columns.update({s: [checked[s]] for s in STRINGS})
+        self._buffer_columns(columns, lambda i: where)
+
+    def add_many(self, samples: list[dict]) -> None:
+        """:meth:`add` for a list of samples, checked as one batch (``check_samples``)."""
+        if samples:
+            self._buffer_columns(check_samples(samples), None)
+
+    def add_columns(self, columns: dict) -> None:
+        """:meth:`add` for samples stacked field by field (``check_columns``'s input: each
+        array field (N, *shape), each string field a list of N); the arrays are kept, not
+        copied, when they have the schema's dtypes: do not change them afterwards."""
+        self._buffer_columns(check_columns(columns), None)
+
+    def _buffer_columns(self, columns: dict, where) -> None:
+        ids = columns["sample_id"]
+        fresh = set(ids)
+        if len(fresh) != len(ids) or not fresh.isdisjoint(self._ids):
+            seen = set(self._ids)
+            for i, sid in enumerate(ids):
+                if sid in seen:
+                    name = where(i) if where else f"sample {sid!r}"
+                    raise SampleError(f"{name}: sample_id already written in this run")
+                seen.add(sid)
+        self._ids |= fresh
+        self._chunks.append(columns)
+        self._buffered += len(ids)
+        while self._buffered >= self.shard_size:
+            self._write_shard(self.shard_size)
 
     def flush(self) -> None:
         """Write the buffered samples as one shard (nothing if the buffer is empty)."""
-        if not self._buffer:
-            return
+        if self._buffered:
+            self._write_shard(self._buffered)
+
+    def _write_shard(self, n: int) -> None:
         name = f"shard-{len(self.index['shards']):05d}"
         final = self.root / name
         if final.exists():
             raise DatasetError(f"{final}: exists but is not in the index (left by another "
                                "writer?); remove it or write elsewhere")
-        tmp = _write_arrays(self.root, name, self._buffer)
+        head, rest = _take(self._chunks, n)
+        tmp = _write_arrays(self.root, name, head)
         try:
             os.replace(tmp, final)
         except BaseException:
             shutil.rmtree(tmp, ignore_errors=True)
             raise
-        self.index["shards"].append({"name": name, "count": len(self._buffer)})
+        self.index["shards"].append({"name": name, "count": n})
         _write_json_atomic(self.root / INDEX, self.index)
-        self._buffer = []
+        self._chunks, self._buffered = rest, self._buffered - n
 
     def close(self) -> None:
         self.flush()
@@ -195,7 +260,7 @@ class ShardWriter:
         if exc_type is None:
             self.close()
         else:
-            self._buffer = []  # an interrupted shard is never written
+            self._chunks, self._buffered = [], 0  # an interrupted shard is never written
 
 
 class CanonicalDataset:
@@ -265,16 +330,16 @@ def validate_dataset(root) -> int:
         for s in STRINGS:
             if len(strings.get(s, [])) != count:
                 raise DatasetError(f"{folder / 'strings.json'}: '{s}' must list {count} values")
-        for j in range(count):
-            sample = {f: arrays[f][j] for f in FIELDS}
-            sample.update({s: strings[s][j] for s in STRINGS})
-            where = f"{folder.name}[{j}] (sample_id {sample['sample_id']!r})"
-            try:
-                check_sample(sample, where=where)
-            except SampleError as e:
-                raise DatasetError(str(e)) from e
-            if sample["sample_id"] in seen:
-                raise DatasetError(f"{where}: duplicate sample_id")
-            seen.add(sample["sample_id"])
+        def where(j: int, folder=folder, strings=strings) -> str:
+            return f"{folder.name}[{j}] (sample_id {strings['sample_id'][j]!r})"
+
+        try:  # batched over the shard (the image and masks are not read: no rule needs them)
+            check_columns({**arrays, **{s: strings[s] for s in STRINGS}}, where=where)
+        except SampleError as e:
+            raise DatasetError(str(e)) from e
+        for j, sid in enumerate(strings["sample_id"]):
+            if sid in seen:
+                raise DatasetError(f"{where(j)}: duplicate sample_id")
+            seen.add(sid)
         total += count
     return total

@@ -35,11 +35,12 @@ def _warm() -> None:
 
 
 def _batch(args):
-    from .synthetic import SynthConfig, generate_batch
+    from .synthetic import SynthConfig, generate_columns
 
     seed, index, size, hand_only, object_only, device = args
-    return generate_batch(seed, index, size, SynthConfig(hand_only=hand_only,
-                                                         object_only=object_only), device=device)
+    return generate_columns(seed, index, size, SynthConfig(hand_only=hand_only,
+                                                           object_only=object_only),
+                            device=device)
 
 
 class _Background:
@@ -141,19 +142,19 @@ def write_synthetic(out, n: int, *, seed: int = 0, workers: int = 1, batch_size:
                 TimeRemainingColumn(), disable=not progress) as bar:
             task = bar.add_task("hoe-synth", total=n)
 
-            def consume(samples: list[dict]) -> None:  # in the writer thread
-                for s in samples:
-                    writer.add(s)
-                    key = ("hand_and_object" if s["has"][hand] and s["has"][obj]
-                           else "hand_only" if s["has"][hand] else "object_only")
-                    counts[key] += 1
-                    if len(first) < 16:
-                        first.append(s)
-                bar.advance(task, len(samples))
+            def consume(columns: dict) -> None:  # in the writer thread
+                writer.add_columns(columns)  # checked as one batch
+                has = columns["has"]
+                counts["hand_and_object"] += int((has[:, hand] & has[:, obj]).sum())
+                counts["hand_only"] += int((has[:, hand] & ~has[:, obj]).sum())
+                counts["object_only"] += int((~has[:, hand]).sum())
+                for b in range(min(16 - len(first), len(has))):
+                    first.append({name: v[b] for name, v in columns.items()})
+                bar.advance(task, len(has))
 
             with _Background(consume) as background:
-                for samples in results:
-                    background.put(samples)
+                for columns in results:
+                    background.put(columns)
     finally:
         if pool:
             pool.terminate()

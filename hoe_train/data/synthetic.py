@@ -32,9 +32,10 @@ from ..geometry.rotations import matrix_to_axis_angle
 from ..geometry.sphere import sphere_directions
 from .grasps import GraspConfig, random_rotations, sample_grasps, shared_hand_model
 from .objects import ObjectSpec, catalogue, object_mesh
-from .schema import FIELDS, FLAGS, IMAGE_SIZE, empty_sample
+from .schema import FIELDS, FLAGS, IMAGE_SIZE
 
-__all__ = ["SynthConfig", "generate_batch", "FULL_IMAGE_K", "GENERATOR_VERSION"]
+__all__ = ["SynthConfig", "generate_batch", "generate_columns", "FULL_IMAGE_K",
+           "GENERATOR_VERSION"]
 
 # Raised whenever the same settings and seed give other samples (part of the default data's
 # cache key, hoe_train.data.default). 2: rejected grasps retried with several candidates each.
@@ -95,7 +96,17 @@ def _project(points: np.ndarray, k: np.ndarray) -> np.ndarray:
 
 def generate_batch(seed: int, batch_index: int, batch_size: int,
                    config: SynthConfig | None = None, *, device="cpu") -> list[dict]:
-    """``batch_size`` canonical samples, the same for the same (seed, batch_index). Grasps,
+    """``batch_size`` canonical samples, the same for the same (seed, batch_index): the rows of
+    :func:`generate_columns` (views of its arrays)."""
+    cols = generate_columns(seed, batch_index, batch_size, config, device=device)
+    return [{name: v[b] for name, v in cols.items()} for b in range(batch_size)]
+
+
+def generate_columns(seed: int, batch_index: int, batch_size: int,
+                     config: SynthConfig | None = None, *, device="cpu") -> dict:
+    """``batch_size`` canonical samples, the same for the same (seed, batch_index), stacked
+    field by field: each array field of the schema as a (batch_size, *shape) array of its
+    dtype, each string field a list (what :meth:`ShardWriter.add_columns` takes). Grasps,
     kinematics and rendering run on ``device``; the random draws come from CPU generators, so
     the scenes do not depend on it."""
     from ..render import backgrounds, crop_to_box, render, shade, visible_masks
@@ -177,38 +188,38 @@ def generate_batch(seed: int, batch_index: int, batch_size: int,
                                               device=device)).cpu().numpy()
 
     with stage("synth.samples"):
+        # Stacked field by field (the canonical schema's columns); absent parts NaN / empty.
+        cols = {"image": images, "K": k_crop.astype(np.float32)}
+        cols.update({name: np.full((batch_size, *shape), np.nan if dtype.kind == "f" else 0,
+                                   dtype)
+                     for name, (dtype, shape) in FIELDS.items() if name not in cols})
+        hand_rows, obj_rows = kind != 2, kind != 1
         joints = state.joints.cpu().numpy()
-        grasp_cpu = {k: getattr(grasp, k).cpu().numpy() for k in ("beta", "phi")}
-        theta, palm = theta.cpu().numpy(), palm.cpu().numpy()
-        # Batched where they can be: the per-sample loop below only picks rows.
-        joints_2d = _project(joints, k_crop)
-        centre_2d = _project(obj_pos[:, None], k_crop)[:, 0]
+        hand_values = {"joints_3d": joints, "joints_2d": _project(joints, k_crop),
+                       "beta": grasp.beta.cpu().numpy(), "theta": theta.cpu().numpy(),
+                       "palm_centre": palm.cpu().numpy(), "hand_mask": hand_mask}
+        for name, v in hand_values.items():
+            cols[name][hand_rows] = v[hand_rows]
+        spec_rows = [specs[i] for i in choice]
+        obj_values = {"object_centre_3d": obj_pos,
+                      "object_centre_2d": _project(obj_pos[:, None], k_crop)[:, 0],
+                      "object_rotation": obj_rot, "phi": grasp.phi.cpu().numpy(),
+                      "object_mask": object_mask,
+                      "object_mass": np.array([s.mass for s in spec_rows]),
+                      "object_friction": np.array([s.friction for s in spec_rows])}
+        for name, v in obj_values.items():
+            cols[name][obj_rows] = v[obj_rows]
         drawn = np.ones((batch_size, 17), dtype=bool)  # ellipsoid rows annotated per sample
         drawn[kind == 2, 1:] = False
         drawn[kind == 1, 0] = False
-        ellipsoids = {k: np.where(drawn.reshape(batch_size, 17, *(1,) * (v.ndim - 2)),
-                                  v, np.nan).astype(FIELDS[k][0])
-                      for k, v in ((k, getattr(state, k).cpu().numpy())
-                                   for k in ("centres", "radii", "rotations"))}
-        has = np.zeros((batch_size, len(FLAGS)), dtype=bool)
-        has[np.ix_(kind != 2, _HAND_FLAGS)] = True
-        has[np.ix_(kind != 1, _OBJECT_FLAGS)] = True
-        samples = []
-        for b in range(batch_size):
-            s = empty_sample()
-            spec = specs[choice[b]]
-            s.update(image=images[b], K=k_crop[b],
-                     sample_id=f"synth-{seed}-{batch_index:06d}-{b:04d}", source="synthetic",
-                     has=has[b], **{name: full[b] for name, full in ellipsoids.items()})
-            if kind[b] != 2:
-                s.update(joints_3d=joints[b], joints_2d=joints_2d[b],
-                         beta=grasp_cpu["beta"][b], theta=theta[b], palm_centre=palm[b],
-                         hand_mask=hand_mask[b])
-            if kind[b] != 1:
-                s.update(object_centre_3d=obj_pos[b], object_centre_2d=centre_2d[b],
-                         object_rotation=obj_rot[b], phi=grasp_cpu["phi"][b],
-                         object_mask=object_mask[b],
-                         object_mass=spec.mass, object_friction=spec.friction,
-                         object_id=spec.id, object_mesh=f"catalogue:{spec.id}")
-            samples.append(s)
-    return samples
+        for name in ("centres", "radii", "rotations"):
+            v = getattr(state, name).cpu().numpy()
+            cols[name][drawn] = v[drawn]
+        cols["has"][np.ix_(hand_rows, _HAND_FLAGS)] = True
+        cols["has"][np.ix_(obj_rows, _OBJECT_FLAGS)] = True
+        cols["sample_id"] = [f"synth-{seed}-{batch_index:06d}-{b:04d}" for b in range(batch_size)]
+        cols["source"] = ["synthetic"] * batch_size
+        cols["object_id"] = [s.id if o else "" for s, o in zip(spec_rows, obj_rows)]
+        cols["object_mesh"] = [f"catalogue:{s.id}" if o else "" for s, o in zip(spec_rows,
+                                                                                    obj_rows)]
+    return cols
