@@ -79,13 +79,13 @@ python3 -c "import torch, warp; print('torch', torch.__version__, 'warp', warp._
 for g in "${groups[@]}"; do
   case "$g" in
     synth)  # issue 4: one process (several CUDA contexts time-slice the card: 4 and 8 workers
-      # were slower than 1 on 2026-12-13), batch sizes 256-1024, then 2 workers once more
+      # were slower than 1 on 2026-12-13), end to end at batch sizes 512-2048
       step synth_bench 150 python3 bench/synth.py --device cuda --workers 1 --n 8192 \
-        --batch-size 512 --sweep 256 1024 --profile
+        --batch-size 512 --sweep 256 1024 2048 --profile
       step synth_bench_b1024 120 python3 bench/synth.py --device cuda --workers 1 \
         --batch-size 1024 --n 16384
-      step synth_bench_w2 120 python3 bench/synth.py --device cuda --workers 2 \
-        --batch-size 512 --n 16384 ;;
+      step synth_bench_b2048 120 python3 bench/synth.py --device cuda --workers 1 \
+        --batch-size 2048 --n 16384 ;;
     synth_tests)  # issue 4: needs warp-clang (the tests compare against Warp's CPU device)
       step synth_cuda_tests 100 python3 -m pytest -q -m cuda tests/test_render.py \
         tests/test_synthetic.py -p no:cacheprovider ;;

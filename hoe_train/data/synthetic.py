@@ -219,7 +219,7 @@ def generate_columns(seed: int, batch_index: int, batch_size: int,
         cols["has"][np.ix_(obj_rows, _OBJECT_FLAGS)] = True
         cols["sample_id"] = [f"synth-{seed}-{batch_index:06d}-{b:04d}" for b in range(batch_size)]
         cols["source"] = ["synthetic"] * batch_size
-        cols["object_id"] = [s.id if o else "" for s, o in zip(spec_rows, obj_rows)]
-        cols["object_mesh"] = [f"catalogue:{s.id}" if o else "" for s, o in zip(spec_rows,
-                                                                                    obj_rows)]
+        ids = [s.id if o else "" for s, o in zip(spec_rows, obj_rows, strict=True)]
+        cols["object_id"] = ids
+        cols["object_mesh"] = [f"catalogue:{i}" if i else "" for i in ids]
     return cols
