@@ -94,6 +94,18 @@ def _project(points: np.ndarray, k: np.ndarray) -> np.ndarray:
     return uvw[..., :2] / uvw[..., 2:]
 
 
+def _to_host(*tensors: torch.Tensor) -> list[np.ndarray]:
+    """The tensors as numpy arrays, from a GPU with one synchronisation for all of them.
+    ``non_blocking=True`` makes torch copy a CUDA tensor into page-locked memory (its caching
+    host allocator, so the buffers are reused): the copies into pageable memory ran at about
+    1.4 GB/s, 122 ms of the 167 ms of GPU time of a batch of 512 on an H100 (bench/RESULTS.md)."""
+    host = [t.to("cpu", non_blocking=True) for t in tensors]
+    cuda = [t.device for t in tensors if t.is_cuda]
+    for d in set(cuda):
+        torch.cuda.current_stream(d).synchronize()
+    return [h.numpy() for h in host]
+
+
 def generate_batch(seed: int, batch_index: int, batch_size: int,
                    config: SynthConfig | None = None, *, device="cpu") -> list[dict]:
     """``batch_size`` canonical samples, the same for the same (seed, batch_index): the rows of
@@ -135,8 +147,8 @@ def generate_columns(seed: int, batch_index: int, batch_size: int,
         theta[:, 0] = matrix_to_axis_angle(rot)
         state = shared_hand_model(torch.device(device))(grasp.beta, theta, grasp.phi,
                                                   translation=palm)
-        obj_rot = (rot @ grasp.object_rotation).cpu().numpy()
-        obj_pos = ((rot @ grasp.object_centre[..., None])[..., 0] + palm).cpu().numpy()
+        obj_rot_t = rot @ grasp.object_rotation
+        obj_pos_t = (rot @ grasp.object_centre[..., None])[..., 0] + palm
 
         # The crop box: the projected hand surface and object mesh, for the parts drawn. The
         # hand's on the device, the objects' per distinct mesh of the batch (not per sample:
@@ -147,7 +159,8 @@ def generate_columns(seed: int, batch_index: int, batch_size: int,
                     @ state.rotations[:, 1:].transpose(-1, -2))
         uvw = hand_pts.reshape(batch_size, -1, 3) @ _full_k(torch.device(device)).T
         uv = uvw[..., :2] / uvw[..., 2:]
-        hand_box = torch.cat((uv.amin(1), uv.amax(1)), -1).cpu().numpy()
+        obj_rot, obj_pos, hand_box = _to_host(obj_rot_t, obj_pos_t,
+                                              torch.cat((uv.amin(1), uv.amax(1)), -1))
         boxes = np.where((kind != 2)[:, None], hand_box, [np.inf, np.inf, -np.inf, -np.inf])
         with_object = kind != 1
         for m in np.unique(choice[with_object]):
@@ -174,8 +187,7 @@ def generate_columns(seed: int, batch_index: int, batch_size: int,
                      torch.tensor(k_crop, dtype=torch.float32, device=device), IMAGE_SIZE,
                      IMAGE_SIZE, meshes=mesh_list, mesh_poses=poses.to(device),
                      ellipsoid_mask=keep)
-        hand_mask, object_mask = (m.cpu().numpy() for m in visible_masks(out.ids, range(1, 17),
-                                                                         [17]))
+        masks = visible_masks(out.ids, range(1, 17), [17])
     colours = np.empty((batch_size, 18, 3))
     skin = _SKIN[rng.integers(len(_SKIN), size=batch_size)]
     colours[:] = skin[:, None] * rng.uniform(0.92, 1.05, size=(batch_size, 18, 1))
@@ -185,25 +197,26 @@ def generate_columns(seed: int, batch_index: int, batch_size: int,
     with stage("synth.shade"):
         images = shade(out, base_colours=np.clip(colours, 0, 1), light_dir=light,
                        background=backgrounds(batch_size, IMAGE_SIZE, IMAGE_SIZE, rng=rng,
-                                              device=device)).cpu().numpy()
+                                              device=device))
 
     with stage("synth.samples"):
+        (images, hand_mask, object_mask, joints, beta, theta, palm, phi, centres, radii,
+         rotations) = _to_host(images, *masks, state.joints, grasp.beta, theta, palm, grasp.phi,
+                               state.centres, state.radii, state.rotations)
         # Stacked field by field (the canonical schema's columns); absent parts NaN / empty.
         cols = {"image": images, "K": k_crop.astype(np.float32)}
         cols.update({name: np.full((batch_size, *shape), np.nan if dtype.kind == "f" else 0,
                                    dtype)
                      for name, (dtype, shape) in FIELDS.items() if name not in cols})
         hand_rows, obj_rows = kind != 2, kind != 1
-        joints = state.joints.cpu().numpy()
         hand_values = {"joints_3d": joints, "joints_2d": _project(joints, k_crop),
-                       "beta": grasp.beta.cpu().numpy(), "theta": theta.cpu().numpy(),
-                       "palm_centre": palm.cpu().numpy(), "hand_mask": hand_mask}
+                       "beta": beta, "theta": theta, "palm_centre": palm, "hand_mask": hand_mask}
         for name, v in hand_values.items():
             cols[name][hand_rows] = v[hand_rows]
         spec_rows = [specs[i] for i in choice]
         obj_values = {"object_centre_3d": obj_pos,
                       "object_centre_2d": _project(obj_pos[:, None], k_crop)[:, 0],
-                      "object_rotation": obj_rot, "phi": grasp.phi.cpu().numpy(),
+                      "object_rotation": obj_rot, "phi": phi,
                       "object_mask": object_mask,
                       "object_mass": np.array([s.mass for s in spec_rows]),
                       "object_friction": np.array([s.friction for s in spec_rows])}
@@ -212,8 +225,7 @@ def generate_columns(seed: int, batch_index: int, batch_size: int,
         drawn = np.ones((batch_size, 17), dtype=bool)  # ellipsoid rows annotated per sample
         drawn[kind == 2, 1:] = False
         drawn[kind == 1, 0] = False
-        for name in ("centres", "radii", "rotations"):
-            v = getattr(state, name).cpu().numpy()
+        for name, v in (("centres", centres), ("radii", radii), ("rotations", rotations)):
             cols[name][drawn] = v[drawn]
         cols["has"][np.ix_(hand_rows, _HAND_FLAGS)] = True
         cols["has"][np.ix_(obj_rows, _OBJECT_FLAGS)] = True
