@@ -144,6 +144,24 @@ def test_cuda_generation_matches_cpu():
             assert (a[m] == b[m]).mean() > 0.995, m
 
 
+@pytest.mark.cuda
+def test_cuda_copies_to_host_equal_blocking_copies(monkeypatch):
+    """The batch's results come off the GPU as non-blocking copies into page-locked memory
+    with one synchronisation: the same bytes as a blocking ``.cpu()`` per tensor (a missing
+    synchronisation would read buffers still being written)."""
+    import hoe_train.data.synthetic as synthetic
+
+    a = synthetic.generate_columns(3, 0, 64, device="cuda")
+    monkeypatch.setattr(synthetic, "_to_host", lambda *ts: [t.cpu().numpy() for t in ts])
+    b = synthetic.generate_columns(3, 0, 64, device="cuda")
+    assert a.keys() == b.keys()
+    for name, value in a.items():
+        if isinstance(value, list):
+            assert value == b[name], name
+        else:
+            np.testing.assert_array_equal(value, b[name], err_msg=name)
+
+
 def test_default_data_are_keyed_by_generation_batch(tmp_path):
     from hoe_train.data.default import ensure_synthetic
 
