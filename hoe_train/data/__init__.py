@@ -1,7 +1,16 @@
 """Data: the canonical sample format every source writes (``schema``, ``shards``), the object
 catalogue of the synthetic dataset (``objects``) and its grasp synthesis (``grasps``)."""
 
-from .schema import FIELDS, FLAGS, SCHEMA_VERSION, SampleError, check_sample, empty_sample
+from .schema import (
+    FIELDS,
+    FLAGS,
+    SCHEMA_VERSION,
+    SampleError,
+    check_columns,
+    check_sample,
+    check_samples,
+    empty_sample,
+)
 from .shards import CanonicalDataset, DatasetError, ShardWriter, validate_dataset
 
 __all__ = [
@@ -12,7 +21,9 @@ __all__ = [
     "DatasetError",
     "SampleError",
     "ShardWriter",
+    "check_columns",
     "check_sample",
+    "check_samples",
     "empty_sample",
     "validate_dataset",
 ]
