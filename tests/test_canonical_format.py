@@ -125,6 +125,25 @@ def _columns(samples: list[dict]) -> dict:
     return cols
 
 
+def test_check_columns_refuses_columns_of_unequal_length():
+    cols = _columns([_sample(k) for k in range(3)])
+    cols["radii"] = cols["radii"][:2]
+    with pytest.raises(SampleError, match="radii has 2 rows, sample_id 3"):
+        check_columns(cols)
+    cols = _columns([_sample(k) for k in range(3)])
+    cols["object_id"] = cols["object_id"][:1]
+    with pytest.raises(SampleError, match="object_id has 1 rows"):
+        check_columns(cols)
+    cols = _columns([_sample(k) for k in range(3)])
+    cols["object_mass"] = np.float32(0.1)  # one value for all: not a column
+    with pytest.raises(SampleError, match="object_mass has None rows"):
+        check_columns(cols)
+    cols = _columns([_sample(k) for k in range(3)])
+    cols["source"] = ["test", 7, "test"]
+    with pytest.raises(SampleError, match="'s0001': source must be a string"):
+        check_columns(cols)
+
+
 def test_batched_rules_agree_with_check_sample_near_every_bound():
     """The batched rules are check_sample's rules: over values on both sides of each bound and
     tolerance (and NaN) in samples with random annotation flags, check_columns refuses exactly

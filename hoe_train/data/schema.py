@@ -239,6 +239,14 @@ def check_columns(columns: dict, *, where=None) -> dict:
     if missing:
         raise SampleError(f"{where(0) if where else 'samples'}: missing field(s) {missing}")
     n = len(columns["sample_id"])
+    for name in (*FIELDS, *STRINGS):  # whole columns first: the rows below need them all
+        try:
+            rows = len(columns[name])
+        except TypeError:  # a scalar
+            rows = None
+        if rows != n:
+            raise SampleError(f"columns: {name} has {rows} rows, sample_id {n} (each field "
+                              "must hold one entry per sample)")
     where = where or (lambda i: f"sample {columns['sample_id'][i]!r}")
 
     def row(i: int) -> dict:
@@ -256,10 +264,10 @@ def check_columns(columns: dict, *, where=None) -> dict:
         out[name] = value.astype(dtype, copy=False)
     for name in STRINGS:
         values = list(columns[name])
-        if len(values) != n or not all(isinstance(v, str) for v in values):
-            for i in range(min(n, len(values))):
+        if not all(isinstance(v, str) for v in values):
+            for i in range(n):
                 check_sample(row(i), where=where(i))
-            raise SampleError(f"{where(0)}: {name} must be a list of {n} strings")
+            raise SampleError(f"{where(0)}: {name} must hold strings")
         out[name] = values
     bad = np.flatnonzero(_bad_rows(out))
     for i in bad:
