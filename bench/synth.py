@@ -3,8 +3,9 @@
     python bench/synth.py [--n 256] [--workers 2] [--batch-size 32] [--device cpu|cuda]
                           [--sweep 32 128 256] [--profile]
 
-With ``--device cuda`` grasps, kinematics and rendering run on the GPU (``generate_batch``'s
-device); shading, crops and shard writes stay on the host.
+With ``--device cuda`` grasps, kinematics, rendering, backgrounds and shading run on the GPU
+(``generate_batch``'s device); the objects' crop boxes, the sample assembly and the shard
+writes (in a thread beside generation) stay on the host.
 
 End to end is ``hoe-synth``'s writer (grasps, rendering, shading, checks, shard writes) into a
 temporary folder with the given number of worker processes. The stage rows time one batch in
