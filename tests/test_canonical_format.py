@@ -97,6 +97,15 @@ BAD = [
     (lambda s: s.update(sample_id=""), "sample_id must not be empty"),
     (lambda s: s["rotations"].__setitem__(5, np.diag([1.0, 1.0, -1.0])), "proper rotation"),
     (lambda s: s.update(object_friction=2.5), "object_friction in"),
+    # float32(1e-5) is below the 1e-5 kg bound, though a float32 comparison calls them equal
+    (lambda s: s.update(object_mass=np.float32(1e-5)), "object_mass must be in"),
+    (lambda s: s["radii"].__setitem__((3, 0), 1.5), "radii must be in"),
+    # orthonormal within 1e-4, determinants 1 + 1.05e-4 and 1 + 1.35e-4: the object's rule is
+    # strict (< 1e-4), the ellipsoids' that of np.isclose (<= 1e-4 + 1e-5)
+    (lambda s: s.update(object_rotation=s["object_rotation"] * (1 + 0.35e-4)),
+     "object_rotation must be a proper"),
+    (lambda s: s["rotations"].__setitem__(4, s["rotations"][4] * (1 + 0.45e-4)),
+     "rotations of the present ellipsoids"),
 ]
 
 

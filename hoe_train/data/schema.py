@@ -92,10 +92,6 @@ def empty_sample() -> dict:
     return out
 
 
-def _present(has: np.ndarray, flag: str) -> bool:
-    return bool(has[FLAGS.index(flag)])
-
-
 def check_sample(sample: dict, *, where: str = "sample") -> dict:
     """Coerce ``sample`` to the schema's dtypes and check shapes, units and ranges.
 
@@ -120,111 +116,88 @@ def check_sample(sample: dict, *, where: str = "sample") -> dict:
         if not isinstance(sample[name], str):
             raise SampleError(f"{where}: {name} must be a string, got {type(sample[name])}")
         out[name] = sample[name]
-    if not out["sample_id"]:
-        raise SampleError(f"{where}: sample_id must not be empty")
-    k = out["K"].astype(np.float64)
-    if not (np.isfinite(k).all() and k[0, 0] > 0 and k[1, 1] > 0
-            and np.allclose(k[2], (0.0, 0.0, 1.0))):
-        raise SampleError(f"{where}: K must be a pinhole intrinsic matrix with fx, fy > 0 and "
-                          f"last row (0, 0, 1), got {k.tolist()}")
-    has = out["has"]
-    for flag, fields in FLAG_FIELDS.items():
-        for name in fields:
-            if FIELDS[name][0].kind == "f" and _present(has, flag):
-                if not np.isfinite(out[name]).all():
-                    raise SampleError(f"{where}: {name} has NaN or inf although '{flag}' is "
-                                      "present")
-    # phi is the object relative to the palm (Eq. 2): defined only when both are annotated, so an
-    # object-only frame of a real dataset (DexYCB's no-hand frames) keeps its pose without it.
-    if _present(has, "object_pose") and _present(has, "hand_ellipsoids"):
-        if not np.isfinite(out["phi"]).all():
-            raise SampleError(f"{where}: phi has NaN or inf although 'object_pose' and "
-                              "'hand_ellipsoids' are present")
-    if _present(has, "hand_3d"):
-        z = out["joints_3d"][:, 2]
-        if (z <= 0).any() or np.abs(out["joints_3d"]).max() > _MAX_DISTANCE:
-            raise SampleError(f"{where}: joints_3d must be in metres in front of the camera "
-                              f"(0 < z, |x| < {_MAX_DISTANCE} m); got z in "
-                              f"[{z.min():.4g}, {z.max():.4g}] (millimetres?)")
-    if _present(has, "hand_ellipsoids") or _present(has, "object_pose"):
-        rows = ([0] if _present(has, "object_pose") else []) + (
-            list(range(1, 17)) if _present(has, "hand_ellipsoids") else [])
-        r = out["radii"][rows]
-        if not np.isfinite(out["centres"][rows]).all() or not np.isfinite(r).all():
-            raise SampleError(f"{where}: centres and radii of the present ellipsoids must be "
-                              "finite")
-        if (r < _RADIUS[0]).any() or (r > _RADIUS[1]).any():
-            raise SampleError(f"{where}: radii must be in [{_RADIUS[0]}, {_RADIUS[1]}] m, got "
-                              f"[{r.min():.4g}, {r.max():.4g}] (millimetres?)")
-        rot = out["rotations"][rows].astype(np.float64)
-        eye = rot @ rot.transpose(0, 2, 1)
-        if not (np.allclose(eye, np.eye(3), atol=1e-4)
-                and np.allclose(np.linalg.det(rot), 1.0, atol=1e-4)):
-            raise SampleError(f"{where}: rotations of the present ellipsoids must be proper "
-                              "rotation matrices")
-    if _present(has, "object_pose"):
-        rot = out["object_rotation"].astype(np.float64)
-        if not (np.allclose(rot @ rot.T, np.eye(3), atol=1e-4)
-                and abs(np.linalg.det(rot) - 1.0) < 1e-4):
-            raise SampleError(f"{where}: object_rotation must be a proper rotation matrix, got "
-                              f"{rot.tolist()}")
-    if _present(has, "object_physics"):
-        m, f = float(out["object_mass"]), float(out["object_friction"])
-        if not (_MASS[0] <= m <= _MASS[1]) or not (_FRICTION[0] <= f <= _FRICTION[1]):
-            raise SampleError(f"{where}: object_mass must be in {_MASS} kg and object_friction "
-                              f"in {_FRICTION}, got {m:.4g} kg and {f:.4g}")
+    _check_values({k: (v[None] if k in FIELDS else [v]) for k, v in out.items()},
+                  lambda i: where)
     return out
 
 
 def _rotation_ok(rot: np.ndarray, det_strict: bool) -> np.ndarray:
-    """(..., 3, 3) -> (...,) bool: orthonormal with determinant 1, to check_sample's
-    tolerances (``np.allclose`` elementwise, atol 1e-4; the determinant as ``np.allclose``, or
-    strictly within 1e-4 with ``det_strict``, as check_sample has it for object_rotation)."""
+    """(..., 3, 3) -> (...,) bool: orthonormal (R R^T within atol 1e-4 of I, elementwise, as
+    ``np.isclose``) with determinant 1 (within ``np.isclose``'s atol 1e-4, or strictly within
+    1e-4 with ``det_strict``, the object_rotation rule), in float64."""
     rot = rot.astype(np.float64)
     ortho = np.isclose(rot @ np.swapaxes(rot, -1, -2), np.eye(3), atol=1e-4).all((-1, -2))
     det = np.linalg.det(rot)
     return ortho & ((np.abs(det - 1.0) < 1e-4) if det_strict else np.isclose(det, 1.0, atol=1e-4))
 
 
-def _bad_rows(columns: dict) -> np.ndarray:
-    """(N,) bool: the rows of stacked, coerced ``columns`` that break one of check_sample's
-    value rules (the shapes and dtypes are checked before). The same rules, batched: a writer
-    of thousands of samples per second cannot afford a Python pass over each."""
+def _check_values(columns: dict, where) -> None:
+    """The value rules of the schema (units, ranges, finiteness of what is present), over N
+    samples stacked and coerced field by field (check_sample's is N = 1); raises
+    :class:`SampleError` for the first sample that breaks one, named by ``where(i)``, with the
+    first rule it breaks in the order below. Batched, because a writer of thousands of samples
+    per second cannot afford a Python pass over each; one implementation for one sample and
+    for many, so the two cannot disagree."""
     has = columns["has"]
     n = len(has)
     present = {f: has[:, i] for i, f in enumerate(FLAGS)}
-    bad = np.array([s == "" for s in columns["sample_id"]], dtype=bool).reshape(n)
+    rules = []  # (N,) bool of the rows breaking a rule, and its message for row i
+
+    def rule(bad, message) -> None:
+        rules.append((np.asarray(bad, dtype=bool).reshape(n), message))
+
+    rule([s == "" for s in columns["sample_id"]], lambda i: "sample_id must not be empty")
     k = columns["K"].astype(np.float64)
-    bad |= ~(np.isfinite(k).all((1, 2)) & (k[:, 0, 0] > 0) & (k[:, 1, 1] > 0)
-             & np.isclose(k[:, 2], (0.0, 0.0, 1.0)).all(1))
+    rule(~(np.isfinite(k).all((1, 2)) & (k[:, 0, 0] > 0) & (k[:, 1, 1] > 0)
+           & np.isclose(k[:, 2], (0.0, 0.0, 1.0)).all(1)),
+         lambda i: "K must be a pinhole intrinsic matrix with fx, fy > 0 and last row "
+                   f"(0, 0, 1), got {k[i].tolist()}")
     for flag, fields in FLAG_FIELDS.items():
         for name in fields:
             if FIELDS[name][0].kind == "f":
-                finite = np.isfinite(columns[name].reshape(n, -1)).all(1)
-                bad |= present[flag] & ~finite
-    both = present["object_pose"] & present["hand_ellipsoids"]
-    bad |= both & ~np.isfinite(columns["phi"]).all(1)
+                rule(present[flag] & ~np.isfinite(columns[name].reshape(n, -1)).all(1),
+                     lambda i, name=name, flag=flag:
+                         f"{name} has NaN or inf although '{flag}' is present")
+    # phi is the object relative to the palm (Eq. 2): defined only when both are annotated, so an
+    # object-only frame of a real dataset (DexYCB's no-hand frames) keeps its pose without it.
+    rule(present["object_pose"] & present["hand_ellipsoids"]
+         & ~np.isfinite(columns["phi"]).all(1),
+         lambda i: "phi has NaN or inf although 'object_pose' and 'hand_ellipsoids' are present")
     joints = columns["joints_3d"]
+    z = joints[..., 2]
     with np.errstate(invalid="ignore"):
-        off = (joints[..., 2] <= 0).any(1) | (np.abs(joints).max((1, 2)) > _MAX_DISTANCE)
-    bad |= present["hand_3d"] & off
+        rule(present["hand_3d"] & ((z <= 0).any(1) | (np.abs(joints).max((1, 2)) > _MAX_DISTANCE)),
+             lambda i: "joints_3d must be in metres in front of the camera (0 < z, |x| < "
+                       f"{_MAX_DISTANCE} m); got z in [{z[i].min():.4g}, {z[i].max():.4g}] "
+                       "(millimetres?)")
     rows = np.zeros((n, 17), dtype=bool)  # the ellipsoids each sample vouches for
     rows[:, 0] = present["object_pose"]
     rows[:, 1:] = present["hand_ellipsoids"][:, None]
     r = columns["radii"]
+    rule((rows & ~(np.isfinite(columns["centres"]).all(-1) & np.isfinite(r).all(-1))).any(1),
+         lambda i: "centres and radii of the present ellipsoids must be finite")
     with np.errstate(invalid="ignore"):
-        ok = (np.isfinite(columns["centres"]).all(-1) & np.isfinite(r).all(-1)
-              & (r >= _RADIUS[0]).all(-1) & (r <= _RADIUS[1]).all(-1)
-              & _rotation_ok(columns["rotations"], False))
-    bad |= (rows & ~ok).any(1)
-    with np.errstate(invalid="ignore"):
-        bad |= present["object_pose"] & ~_rotation_ok(columns["object_rotation"], True)
-        # float64, as check_sample compares them (Python floats), not float32
+        rule((rows[..., None] & ((r < _RADIUS[0]) | (r > _RADIUS[1]))).any((1, 2)),
+             lambda i: f"radii must be in [{_RADIUS[0]}, {_RADIUS[1]}] m, got "
+                       f"[{r[i][rows[i]].min():.4g}, {r[i][rows[i]].max():.4g}] (millimetres?)")
+        rule((rows & ~_rotation_ok(columns["rotations"], False)).any(1),
+             lambda i: "rotations of the present ellipsoids must be proper rotation matrices")
+        rule(present["object_pose"] & ~_rotation_ok(columns["object_rotation"], True),
+             lambda i: "object_rotation must be a proper rotation matrix, got "
+                       f"{columns['object_rotation'][i].astype(np.float64).tolist()}")
+        # float64: the bounds are Python floats, which NumPy compares with a float32 array in
+        # float32 (float32(1e-5) would pass the lower mass bound)
         m = columns["object_mass"].astype(np.float64)
         f = columns["object_friction"].astype(np.float64)
-        physical = (_MASS[0] <= m) & (m <= _MASS[1]) & (_FRICTION[0] <= f) & (f <= _FRICTION[1])
-    bad |= present["object_physics"] & ~physical
-    return bad
+        rule(present["object_physics"] & ~((_MASS[0] <= m) & (m <= _MASS[1])
+                                           & (_FRICTION[0] <= f) & (f <= _FRICTION[1])),
+             lambda i: f"object_mass must be in {_MASS} kg and object_friction in {_FRICTION}, "
+                       f"got {m[i]:.4g} kg and {f[i]:.4g}")
+    bad = np.stack([b for b, _ in rules])  # (rules, N)
+    broken = bad.any(0)
+    if broken.any():
+        i = int(np.argmax(broken))
+        raise SampleError(f"{where(i)}: {rules[int(np.argmax(bad[:, i]))][1](i)}")
 
 
 def check_columns(columns: dict, *, where=None) -> dict:
@@ -269,12 +242,7 @@ def check_columns(columns: dict, *, where=None) -> dict:
                 check_sample(row(i), where=where(i))
             raise SampleError(f"{where(0)}: {name} must hold strings")
         out[name] = values
-    bad = np.flatnonzero(_bad_rows(out))
-    for i in bad:
-        check_sample(row(int(i)), where=where(int(i)))  # raises with the rule broken
-    if len(bad):  # the batched rules and check_sample disagree: a bug here, not in the data
-        raise RuntimeError(f"check_columns flagged {where(int(bad[0]))} but check_sample "
-                           "passes it")
+    _check_values(out, where)
     return out
 
 
