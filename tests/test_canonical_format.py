@@ -49,7 +49,8 @@ def _sample(k: int, *, hand=True, obj=True) -> dict:
         s["hand_mask"][100:150, 100:150] = True
         has[[FLAGS.index(f) for f in ("hand_3d", "hand_2d", "hand_mask", "hand_ellipsoids")]] = 1
     if obj:
-        s.update(object_centre_3d=state.centres[0, 0].numpy() + palm, object_centre_2d=[128, 128],
+        centre = state.centres[0, 0].numpy() + palm
+        s.update(object_centre_3d=centre, object_centre_2d=(kmat @ centre)[:2] / centre[2],
                  object_rotation=state.rotations[0, 0].numpy(), phi=np.zeros(9),
                  object_mass=0.0871, object_friction=0.689)
         s["object_mask"][120:160, 90:140] = True
@@ -106,6 +107,10 @@ BAD = [
      "object_rotation must be a proper"),
     (lambda s: s["rotations"].__setitem__(4, s["rotations"][4] * (1 + 0.45e-4)),
      "rotations of the present ellipsoids"),
+    (lambda s: s["joints_2d"].__setitem__((3, 0), s["joints_2d"][3, 0] + 50),
+     r"joints_2d must be the projection of joints_3d with K .*off by 50 px at joint 3"),
+    (lambda s: s["object_centre_2d"].__setitem__(1, s["object_centre_2d"][1] - 0.01),
+     r"object_centre_2d must be the projection of object_centre_3d with K .*off by 0.01 px"),
 ]
 
 
@@ -178,6 +183,9 @@ def test_batched_rules_agree_with_check_sample_near_every_bound():
         lambda s, e: s["centres"].__setitem__((int(rng.integers(17)), 0), np.nan),
         lambda s, e: s["theta"].__setitem__((2, 1), np.nan),
         lambda s, e: s["phi"].__setitem__(3, np.inf),
+        # the projection rule's tolerance is some 1e-4 px: e * 10 px crosses it
+        lambda s, e: s["joints_2d"].__setitem__((5, 1), s["joints_2d"][5, 1] + e * 10),
+        lambda s, e: s["object_centre_2d"].__setitem__(0, s["object_centre_2d"][0] - e * 10),
     ]
     refused = 0
     for change, e, b in itertools.product(changes, eps, base):
@@ -299,3 +307,24 @@ def test_dataloader_workers_read_everything(tmp_path):
                                          collate_fn=lambda b: [s["sample_id"] for s in b])
     ids = [i for batch in loader for i in batch]
     assert ids == [f"s{k:04d}" for k in range(7)]
+
+
+def test_projection_rule_allows_float32_rounding_only():
+    """joints_2d and object_centre_2d are the projections of joints_3d and object_centre_3d with
+    K, up to the float32 rounding of the stored values: the nearest float32 neighbours of the
+    stored 2D points, 3D points and K pass; 0.01 px off is refused. Without ``hand_2d`` (or
+    ``hand_3d``) no projection is checked."""
+    base = check_sample(_sample(0))
+    up = lambda a: np.nextafter(a, np.float32(np.inf), dtype=np.float32)  # noqa: E731
+    for name in ("joints_2d", "object_centre_2d", "joints_3d", "object_centre_3d", "K"):
+        s = dict(base, **{name: up(base[name])})
+        check_sample(s)
+    for name in ("joints_2d", "object_centre_2d"):
+        s = dict(base, **{name: base[name] + np.float32(0.01)})
+        with pytest.raises(SampleError, match=f"{name} must be the projection"):
+            check_sample(s)
+    for flag in ("hand_2d", "hand_3d"):
+        s = dict(base, joints_2d=base["joints_2d"] + 50, has=base["has"].copy())
+        s["has"][FLAGS.index(flag)] = False
+        check_sample(s)
+

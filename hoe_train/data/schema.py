@@ -8,7 +8,7 @@ One sample is a 256x256 RGB crop with its annotations. Arrays (numpy, fixed dtyp
 | hand_mask, object_mask | bool | (256, 256) | visible masks |
 | K | float32 | (3, 3) | intrinsics of the crop [px], OpenCV pixel convention |
 | joints_3d | float32 | (21, 3) | hand joints, camera frame [m], OpenPose order |
-| joints_2d | float32 | (21, 2) | their projections [px] |
+| joints_2d | float32 | (21, 2) | their projections with K [px] |
 | object_centre_3d / _2d | float32 | (3,) / (2,) | object centre [m] / [px] |
 | object_rotation | float32 | (3, 3) | object mesh frame to camera (origin: object_centre_3d) |
 | beta, theta, phi | float32 | (16, 3), (16, 3), (9,) | ellipsoid ground truth (paper Eq. 2) |
@@ -23,7 +23,9 @@ Strings: ``sample_id`` (unique within a dataset), ``source`` (dataset name), ``o
 Absent annotations: their ``has`` flag is False, float fields are NaN and masks all False, so
 that a loader can mask each loss term per sample (stage 1 mixes hand-only and object-only data).
 ``phi`` (the object relative to the palm) is required only when both ``object_pose`` and
-``hand_ellipsoids`` are present; it may be NaN in an object-only sample.
+``hand_ellipsoids`` are present; it may be NaN in an object-only sample. ``joints_2d`` is the
+projection of ``joints_3d`` (when ``hand_2d`` and ``hand_3d`` are both present), and
+``object_centre_2d`` that of ``object_centre_3d``, up to float32 rounding.
 """
 
 from __future__ import annotations
@@ -76,6 +78,11 @@ _MAX_DISTANCE = 10.0  # [m] from the camera
 _RADIUS = (1e-4, 1.0)  # [m] per ellipsoid axis
 _MASS = (1e-5, 50.0)  # [kg]
 _FRICTION = (0.0, 2.0)
+# The projection rule's tolerance, relative to the terms of u = (K p)_x / (K p)_z: float32
+# rounding of half an ulp (eps / 2) each for the stored K, p and u, and about two ulps for a
+# producer that projects in float32 (a three-term dot product, a division): some 4 eps in all,
+# doubled for the terms of higher order that the bound leaves out.
+_PROJECTION_ULPS = 8 * float(np.finfo(np.float32).eps)
 
 
 class SampleError(ValueError):
@@ -131,6 +138,22 @@ def _rotation_ok(rot: np.ndarray, det_strict: bool) -> np.ndarray:
     return ortho & ((np.abs(det - 1.0) < 1e-4) if det_strict else np.isclose(det, 1.0, atol=1e-4))
 
 
+def _projection_error(points: np.ndarray, uv: np.ndarray, k: np.ndarray):
+    """(N, P, 3) points [m], (N, P, 2) their stored projections [px], (N, 3, 3) intrinsics ->
+    (N, P, 2) |uv - proj(K, p)| and its float32 tolerance [px], in float64: the error bound of
+    u = a / w (a = (K p)_x, w = (K p)_z) from the rounding of every term, ``_PROJECTION_ULPS``
+    x (|K| |p|)_x / |w| + |u| (|K| |p|)_z / |w|."""
+    p, k = points.astype(np.float64), k.astype(np.float64)
+    kt, abs_kt = np.swapaxes(k, -1, -2), np.abs(np.swapaxes(k, -1, -2))
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        w = p @ kt
+        size = np.abs(p) @ abs_kt
+        proj = w[..., :2] / w[..., 2:]
+        err = np.abs(proj - uv.astype(np.float64))
+        tol = _PROJECTION_ULPS * (size[..., :2] + np.abs(proj) * size[..., 2:]) / np.abs(w[..., 2:])
+    return err, tol
+
+
 def _check_values(columns: dict, where) -> None:
     """The value rules of the schema (units, ranges, finiteness of what is present), over N
     samples stacked and coerced field by field (check_sample's is N = 1); raises
@@ -170,6 +193,17 @@ def _check_values(columns: dict, where) -> None:
              lambda i: "joints_3d must be in metres in front of the camera (0 < z, |x| < "
                        f"{_MAX_DISTANCE} m); got z in [{z[i].min():.4g}, {z[i].max():.4g}] "
                        "(millimetres?)")
+    # The 2D points are the projections of the 3D ones (every producer projects its own); a
+    # row's NaN (an absent point, or one the finiteness rules above refuse) breaks neither.
+    for points, uv, present_both, label in (
+            ("joints_3d", "joints_2d", present["hand_3d"] & present["hand_2d"], "joint"),
+            ("object_centre_3d", "object_centre_2d", present["object_pose"], None)):
+        p3, p2 = columns[points].reshape(n, -1, 3), columns[uv].reshape(n, -1, 2)
+        err, tol = _projection_error(p3, p2, columns["K"])
+        with np.errstate(invalid="ignore"):
+            rule(present_both & (err > tol).any((1, 2)),
+                 lambda i, err=err, tol=tol, points=points, uv=uv, label=label:
+                     _projection_message(err[i], tol[i], points, uv, label))
     rows = np.zeros((n, 17), dtype=bool)  # the ellipsoids each sample vouches for
     rows[:, 0] = present["object_pose"]
     rows[:, 1:] = present["hand_ellipsoids"][:, None]
@@ -198,6 +232,16 @@ def _check_values(columns: dict, where) -> None:
     if broken.any():
         i = int(np.argmax(broken))
         raise SampleError(f"{where(i)}: {rules[int(np.argmax(bad[:, i]))][1](i)}")
+
+
+def _projection_message(err: np.ndarray, tol: np.ndarray, points: str, uv: str,
+                        label: str | None) -> str:
+    """The projection rule's message for one sample: (P, 2) errors and tolerances [px]; names
+    the point with the largest error."""
+    j = int(np.argmax(err.max(-1)))
+    at = f" at {label} {j}" if label else ""
+    return (f"{uv} must be the projection of {points} with K (up to float32 rounding, "
+            f"{tol[j].max():.2g} px here), off by {err[j].max():.3g} px{at}")
 
 
 def check_columns(columns: dict, *, where=None) -> dict:
