@@ -2,6 +2,9 @@
 
 import itertools
 import json
+import os
+import shutil
+import zlib
 
 import numpy as np
 import pytest
@@ -10,6 +13,7 @@ import torch
 from hoe_train.data.schema import (
     FIELDS,
     FLAGS,
+    SCHEMA_VERSION,
     STRINGS,
     SampleError,
     check_columns,
@@ -18,11 +22,13 @@ from hoe_train.data.schema import (
     empty_sample,
 )
 from hoe_train.data.shards import (
+    CHECKSUMS,
     INDEX,
     CanonicalDataset,
     DatasetError,
     ShardWriter,
     validate_dataset,
+    write_shard,
 )
 from hoe_train.hand import HandModel
 
@@ -278,13 +284,14 @@ def test_validator_names_the_first_bad_sample(tmp_path):
     radii = np.load(root / "shard-00000" / "radii.npy")
     radii[2] *= 1000  # sample 2 written in millimetres
     np.save(root / "shard-00000" / "radii.npy", radii)
+    _reseal(root / "shard-00000")  # by the writer, so that the checksums agree
     with pytest.raises(DatasetError, match=r"shard-00000\[2\] \(sample_id 's0002'\).*radii"):
         validate_dataset(root)
     np.save(root / "shard-00000" / "radii.npy", radii[:3])
     with pytest.raises(DatasetError, match=r"radii.npy: expected float32 \(4, 17, 3\)"):
         validate_dataset(root)
     (root / "shard-00000" / "radii.npy").write_bytes(b"not numpy")
-    with pytest.raises(DatasetError, match="unreadable shard"):
+    with pytest.raises(DatasetError, match="radii.npy: not a .npy file"):
         validate_dataset(root)
     with pytest.raises(DatasetError, match="no dataset index"):
         CanonicalDataset(tmp_path)
@@ -328,3 +335,136 @@ def test_projection_rule_allows_float32_rounding_only():
         s["has"][FLAGS.index(flag)] = False
         check_sample(s)
 
+
+def _dataset(root, n: int = 4, shard_size: int = 4):
+    with ShardWriter(root, shard_size=shard_size) as w:
+        for k in range(n):
+            w.add(_sample(k))
+    return root / "shard-00000"
+
+
+def _reseal(folder) -> None:
+    """Rewrite the shard's checksums.json for its files as they are now: a shard damaged by
+    its writer rather than after writing, which only the file checks can catch."""
+    manifest = json.loads((folder / CHECKSUMS).read_text())
+    for name, entry in manifest["files"].items():
+        data = (folder / name).read_bytes()
+        entry.update(size=len(data), crc32=f"{zlib.crc32(data):08x}")
+    (folder / CHECKSUMS).write_text(json.dumps(manifest))
+
+
+def _flip(path, offset: int) -> None:
+    data = bytearray(path.read_bytes())
+    data[offset] ^= 0x10
+    path.write_bytes(bytes(data))
+
+
+def test_every_shard_file_is_listed_with_its_size_and_checksum(tmp_path):
+    """checksums.json lists each file of the shard with its size and CRC-32, as computed here
+    from the files; write_shard's staged shards carry it too."""
+    folder = _dataset(tmp_path / "ds")
+    manifest = json.loads((folder / CHECKSUMS).read_text())
+    names = sorted([f"{f}.npy" for f in FIELDS] + ["strings.json"])
+    assert manifest["algorithm"] == "crc32" and sorted(manifest["files"]) == names
+    assert sorted(p.name for p in folder.iterdir()) == sorted([*names, CHECKSUMS])
+    for name, entry in manifest["files"].items():
+        data = (folder / name).read_bytes()
+        assert entry == {"size": len(data), "crc32": f"{zlib.crc32(data):08x}"}, name
+    tmp = write_shard(tmp_path / "ds", "shard-00001", [_sample(9)], staged=True)
+    assert sorted(json.loads((tmp / CHECKSUMS).read_text())["files"]) == names
+
+
+def _npy_with_header(path, header: bytes) -> None:
+    path.write_bytes(np.lib.format.MAGIC_PREFIX + b"\x01\x00" + len(header).to_bytes(2, "little")
+                     + header)
+
+
+DAMAGE = [  # (what, damage to shard-00000 of 4 samples, the message: file and expectation)
+    ("missing shard", lambda d: shutil.rmtree(d), r"shard-00000: listed in .*index.json but"),
+    ("missing file", lambda d: (d / "radii.npy").unlink(), r"radii.npy: missing"),
+    ("truncated", lambda d: os.truncate(d / "image.npy", (d / "image.npy").stat().st_size - 9),
+     r"image.npy: 786\d+ bytes, its header \(uint8 \(4, 256, 256, 3\)\) needs 786\d+"),
+    ("appended", lambda d: open(d / "K.npy", "ab").write(b"\0" * 4),
+     r"K.npy: 2\d\d bytes, its header \(float32 \(4, 3, 3\)\) needs 2\d\d"),
+    ("other shape", lambda d: np.save(d / "radii.npy", np.load(d / "radii.npy")[:3]),
+     r"radii.npy: expected float32 \(4, 17, 3\) in C order, got float32 \(3, 17, 3\)"),
+    ("other dtype", lambda d: np.save(d / "K.npy", np.load(d / "K.npy").astype(np.float64)),
+     r"K.npy: expected float32 \(4, 3, 3\) in C order, got float64 \(4, 3, 3\)"),
+    ("pickled objects", lambda d: np.save(d / "radii.npy", np.array([{}] * 4, dtype=object)),
+     r"radii.npy: expected float32 \(4, 17, 3\) in C order, got object \(4,\)"),
+    ("bad magic", lambda d: (d / "radii.npy").write_bytes(b"not numpy at all"),
+     r"radii.npy: not a .npy file \(bad magic b'not nu'"),
+    ("short file", lambda d: (d / "radii.npy").write_bytes(b"\x93NU"),
+     r"radii.npy: not a .npy file \(bad magic b'\\x93NU'"),
+    ("bad header", lambda d: _npy_with_header(d / "radii.npy", b"{'descr': <f4\n"),
+     r"radii.npy: bad .npy header"),
+    ("unknown .npy version", lambda d: (d / "radii.npy").write_bytes(
+        np.lib.format.MAGIC_PREFIX + b"\x07\x00" + b"\0" * 80), r"radii.npy: bad .npy header"),
+    ("size differs from the manifest", lambda d: (d / CHECKSUMS).write_text(
+        (d / CHECKSUMS).read_text().replace('"size": ', '"size": 1', 1)),
+     r"(image|hand_mask|object_mask|K).*.npy: \d+ bytes, checksums.json lists 1\d+"),
+    ("no manifest", lambda d: (d / CHECKSUMS).unlink(), r"shard-00000.checksums.json: missing"),
+    ("manifest not JSON", lambda d: (d / CHECKSUMS).write_text("{"),
+     r"checksums.json: not valid JSON"),
+    ("manifest without a file", lambda d: (d / CHECKSUMS).write_text(
+        (d / CHECKSUMS).read_text().replace('"beta.npy"', '"x.npy"')),
+     r"checksums.json: must list beta.npy with its size and crc32"),
+    ("strings.json missing", lambda d: (d / "strings.json").unlink(), r"strings.json: missing"),
+    ("strings.json not JSON", lambda d: ((d / "strings.json").write_text("{"), _reseal(d)),
+     r"strings.json: not valid JSON"),
+    ("strings.json short", lambda d: ((d / "strings.json").write_text(json.dumps(
+        {s: ["a"] * (3 if s == "source" else 4) for s in STRINGS})), _reseal(d)),
+     r"strings.json: 'source' must be a list of 4 strings"),
+    ("strings.json not a dict", lambda d: ((d / "strings.json").write_text("[]"), _reseal(d)),
+     r"strings.json: 'sample_id' must be a list of 4 strings"),
+    ("a label's byte flipped", lambda d: _flip(d / "joints_3d.npy", 200),
+     r"joints_3d.npy: checksum mismatch \(crc32 [0-9a-f]{8}, checksums.json lists [0-9a-f]{8}"),
+    ("a string's byte flipped", lambda d: _flip(d / "strings.json", 20),
+     r"strings.json: checksum mismatch"),
+]
+
+
+@pytest.mark.parametrize("damage, message", [d[1:] for d in DAMAGE], ids=[d[0] for d in DAMAGE])
+def test_damaged_shards_are_reported_with_the_file(tmp_path, damage, message):
+    """The reader (on first opening the shard) and the validator raise DatasetError naming the
+    damaged file and what was expected, never numpy's or mmap's own errors."""
+    folder = _dataset(tmp_path / "ds")
+    damage(folder)
+    for read in (lambda: CanonicalDataset(tmp_path / "ds")[1], lambda: validate_dataset(
+            tmp_path / "ds")):
+        with pytest.raises(DatasetError, match=message):
+            read()
+
+
+def test_validator_hashes_every_byte(tmp_path):
+    """A byte flipped in the image or a mask (files the reader only checks by size and header
+    on opening) is found by validate_dataset's full checksums."""
+    for name in ("image.npy", "hand_mask.npy", "object_mask.npy"):
+        folder = _dataset(tmp_path / name)
+        _flip(folder / name, (folder / name).stat().st_size - 5)
+        with pytest.raises(DatasetError, match=f"{name}: checksum mismatch"):
+            validate_dataset(tmp_path / name)
+
+
+def test_index_entries_and_versions_are_checked(tmp_path):
+    _dataset(tmp_path / "ds")
+    path = tmp_path / "ds" / INDEX
+    index = json.loads(path.read_text())
+    for bad in ({"name": "shard-00000"}, {"name": "../ds", "count": 4}, {"name": "x", "count": 0},
+                {"name": "shard-00000", "count": "4"}, "shard-00000"):
+        path.write_text(json.dumps(dict(index, shards=[bad])))
+        with pytest.raises(DatasetError, match=r"index.json: shards\[0\] must be"):
+            CanonicalDataset(tmp_path / "ds")
+    path.write_bytes(b"\xff\xfe{}")
+    with pytest.raises(DatasetError, match=r"index.json: not valid JSON"):
+        CanonicalDataset(tmp_path / "ds")
+    path.write_text("[]")
+    with pytest.raises(DatasetError, match=r"index.json: expected a JSON object, got list"):
+        CanonicalDataset(tmp_path / "ds")
+    path.write_text(json.dumps(dict(index, schema_version=SCHEMA_VERSION - 1)))
+    with pytest.raises(DatasetError, match=rf"schema_version {SCHEMA_VERSION - 1}, an older "
+                       r"format .*checksums.json.*regenerate it.*hoe-convert.*hoe-synth"):
+        CanonicalDataset(tmp_path / "ds")
+    path.write_text(json.dumps(dict(index, schema_version=SCHEMA_VERSION + 1)))
+    with pytest.raises(DatasetError, match=rf"schema_version {SCHEMA_VERSION + 1}.*newer"):
+        validate_dataset(tmp_path / "ds")

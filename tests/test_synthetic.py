@@ -118,6 +118,14 @@ def test_default_data_is_generated_once_and_reused(tmp_path, monkeypatch):
 
     monkeypatch.setattr(cli, "write_synthetic", refuse)
     assert ensure_synthetic(tmp_path, n=4, seed=1, progress=False) == root
+    # a flipped byte (same size, valid header) is found by the checksums: regenerated
+    image = root / "shard-00000" / "image.npy"
+    good = image.read_bytes()
+    image.write_bytes(good[:-7] + bytes([good[-7] ^ 1]) + good[-6:])
+    calls = []
+    monkeypatch.setattr(cli, "write_synthetic", lambda *a, **k: calls.append(1) or real(*a, **k))
+    assert ensure_synthetic(tmp_path, n=4, seed=1, progress=False) == root
+    assert calls == [1] and image.read_bytes() == good
     (root / "shard-00000" / "radii.npy").write_bytes(b"broken")
 
     def interrupted(out, *a, **k):

@@ -1,4 +1,5 @@
-"""The canonical sample format, version 2: what every data source writes (camera frame, SI).
+"""The canonical sample format (``SCHEMA_VERSION``; stored as in :mod:`.shards`): what every
+data source writes (camera frame, SI).
 
 One sample is a 256x256 RGB crop with its annotations. Arrays (numpy, fixed dtype and shape):
 
@@ -32,10 +33,14 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["SCHEMA_VERSION", "IMAGE_SIZE", "FIELDS", "STRINGS", "FLAGS", "FLAG_FIELDS",
-           "SampleError", "empty_sample", "check_sample", "check_columns", "check_samples"]
+__all__ = ["SCHEMA_VERSION", "SCHEMA_CHANGES", "IMAGE_SIZE", "FIELDS", "STRINGS", "FLAGS",
+           "FLAG_FIELDS", "SampleError", "empty_sample", "check_sample", "check_columns",
+           "check_samples"]
 
-SCHEMA_VERSION = 2  # 2: object_rotation (the mesh frame's pose)
+# What each version of the format added (the reader names them for a dataset of an older one).
+SCHEMA_CHANGES = {2: "object_rotation (the mesh frame's pose)",
+                  3: "per-file sizes and checksums (checksums.json in each shard)"}
+SCHEMA_VERSION = max(SCHEMA_CHANGES)
 IMAGE_SIZE = 256
 
 FIELDS: dict[str, tuple[np.dtype, tuple[int, ...]]] = {
