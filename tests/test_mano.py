@@ -3,7 +3,7 @@
 MANO itself is licensed and never shipped: every test builds a random but valid model in the
 official layout (formats.md) and writes it as a clean numpy pickle, a "chumpy" pickle (objects of
 classes named chumpy.ch.Ch / chumpy.reordering.Select, dumped while a fake chumpy sits in
-sys.modules) and an .npz.
+sys.modules; fixture_mano) and an .npz.
 """
 
 from __future__ import annotations
@@ -12,13 +12,13 @@ import dataclasses
 import os
 import pickle
 import sys
-import types
 import warnings
 
 import numpy as np
 import pytest
 import scipy.sparse as sp
 import torch
+from fixture_mano import dump_chumpy
 
 from hoe_train.hand.topology import OPENPOSE_FROM_MANO21, PARENTS
 from hoe_train.mano import (
@@ -91,52 +91,6 @@ def fake_raw(seed: int = 0, side: str = "right") -> dict:
         "bs_style": "lbs",
         "bs_type": "lrotmin",
     }
-
-
-class _FakeCh:
-    """Looks like chumpy.ch.Ch to pickle: its state dict keeps the value in 'x'."""
-
-    def __init__(self, x):
-        self.x = x
-        self._dirty_vars = set()
-
-
-class _FakeSelect:
-    """Looks like chumpy.reordering.Select: value = a.ravel()[idxs].reshape(preferred_shape)."""
-
-    def __init__(self, a, idxs, preferred_shape):
-        self.a, self.idxs, self.preferred_shape = a, idxs, preferred_shape
-
-
-def dump_chumpy(raw: dict, path, rng: np.random.Generator) -> None:
-    """Pickle ``raw`` (protocol 2, as Python 2 did) with chumpy-classed arrays, then drop chumpy."""
-    names = ("chumpy", "chumpy.ch", "chumpy.reordering")
-    assert not any(n in sys.modules for n in names)
-    mods = {n: types.ModuleType(n) for n in names}
-    for cls, mod, name in (
-        (_FakeCh, "chumpy.ch", "Ch"),
-        (_FakeSelect, "chumpy.reordering", "Select"),
-    ):
-        cls.__module__, cls.__qualname__, cls.__name__ = mod, name, name
-        setattr(mods[mod], name, cls)
-    sys.modules.update(mods)
-    try:
-        out = dict(raw)
-        out["v_template"] = _FakeCh(raw["v_template"])
-        out["posedirs"] = _FakeCh(raw["posedirs"])
-        out["J"] = _FakeCh(raw["J"])
-        flat = raw["shapedirs"].ravel()
-        perm = rng.permutation(flat.size)  # stored shuffled: only idxs put it back in order
-        stored = np.empty_like(flat)
-        stored[perm] = flat
-        out["shapedirs"] = _FakeSelect(_FakeCh(stored), perm, raw["shapedirs"].shape)
-        with open(path, "wb") as f:
-            pickle.dump(out, f, protocol=2)
-    finally:
-        for n in names:
-            del sys.modules[n]
-        for cls, name in ((_FakeCh, "_FakeCh"), (_FakeSelect, "_FakeSelect")):
-            cls.__module__, cls.__qualname__, cls.__name__ = __name__, name, name
 
 
 def dump_npz(raw: dict, path) -> None:
