@@ -3,32 +3,39 @@
 MANO itself is licensed and never shipped: every test builds a random but valid model in the
 official layout (formats.md) and writes it as a clean numpy pickle, a "chumpy" pickle (objects of
 classes named chumpy.ch.Ch / chumpy.reordering.Select, dumped while a fake chumpy sits in
-sys.modules; fixture_mano) and an .npz.
+sys.modules; fixture_mano) and an .npz. The corrupt-file tests damage the hand-like fake
+(hoe_train.mano.fake) written in that official layout: truncated, bytes flipped, sparse state
+or array shapes that declare other sizes.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import io
 import os
 import pickle
+import pickletools
 import sys
 import warnings
+import zipfile
 
 import numpy as np
 import pytest
 import scipy.sparse as sp
 import torch
-from fixture_mano import dump_chumpy
+from fixture_mano import dump_chumpy, write_official
 
 from hoe_train.hand.topology import OPENPOSE_FROM_MANO21, PARENTS
 from hoe_train.mano import (
     FINGERTIP_VERTEX_IDS,
+    ManoFileError,
     ManoLayer,
     UnsafePickleError,
     axis_angle_to_matrix,
     detect_side,
     load_mano,
 )
+from hoe_train.mano.fake import fake_mano_raw
 
 KEYS_FLOAT = ("v_template", "shapedirs", "posedirs", "weights", "hands_components", "hands_mean")
 
@@ -207,19 +214,28 @@ class _NumpyPayload:  # a numpy function outside the whitelist
         return (np.save, (self.path, np.zeros(1)))
 
 
-@pytest.mark.parametrize("kind", ["system", "eval", "numpy"])
+class _CodecPayload:  # a whitelisted function (Python-2 byte strings) with a refused codec
+    def __reduce__(self):
+        import codecs
+
+        return (codecs.encode, ("abc", "rot13"))
+
+
+@pytest.mark.parametrize("kind", ["system", "eval", "numpy", "codec"])
 def test_malicious_pickle_is_refused(raw_right, tmp_path, kind):
     marker = tmp_path / "pwned"
     payload = {
         "system": lambda: _SystemPayload(f"touch {marker}"),
         "eval": lambda: _EvalPayload(f"open({str(marker)!r}, 'w').close()"),
         "numpy": lambda: _NumpyPayload(str(marker)),
+        "codec": lambda: _CodecPayload(),
     }[kind]()
     bad = dict(raw_right)
     bad["hands_mean"] = payload
     p = tmp_path / "MANO_RIGHT.pkl"
     dump_pickle(bad, p, protocol=2)
-    expected = {"system": ("posix", "nt"), "eval": ("builtin",), "numpy": ("numpy",)}[kind]
+    expected = {"system": ("posix", "nt"), "eval": ("builtin",), "numpy": ("numpy",),
+                "codec": ("rot13",)}[kind]
     with pytest.raises(UnsafePickleError) as err:
         load_quiet(p)
     msg = str(err.value)
@@ -231,10 +247,11 @@ def test_npz_with_object_array_is_refused(raw_right, tmp_path):
     p = tmp_path / "MANO_RIGHT.npz"
     arrays = {k: v for k, v in raw_right.items() if not isinstance(v, str)}
     arrays["J_regressor"] = raw_right["J_regressor"].toarray()
-    arrays["hands_mean"] = np.array([_SystemPayload("true")], dtype=object)
+    arrays["hands_mean"] = np.array([_SystemPayload("true")] * 45, dtype=object)
     np.savez(p, **arrays)
-    with pytest.raises(ValueError):  # np.load(allow_pickle=False) refuses object arrays
-        load_quiet(p)
+    with pytest.raises(ManoFileError, match="'hands_mean'.*Python objects") as err:
+        load_quiet(p)  # refused from the .npy header, before any of it is unpickled
+    assert err.value.path == str(p)
 
 
 @pytest.mark.parametrize(
@@ -310,6 +327,209 @@ def test_fix_left_shapedirs(tmp_path):
     fixed = load_quiet(p, fix_left_shapedirs=True)
     np.testing.assert_array_equal(fixed.shapedirs[:, 0], -raw["shapedirs"][:, 0])
     np.testing.assert_array_equal(fixed.shapedirs[:, 1:], raw["shapedirs"][:, 1:])
+
+
+# ---------------------------------------------------------------------------------------------
+# Corrupt, mislabelled and mis-scaled files: one clear error naming the file
+# ---------------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def official(tmp_path_factory):
+    """The hand-like fake model (hoe_train.mano.fake) and its bytes in the official layout."""
+    raw = fake_mano_raw(0, "right")
+    p = write_official(raw, tmp_path_factory.mktemp("official") / "MANO_RIGHT.pkl")
+    return raw, p.read_bytes()
+
+
+def _file_error(path, **kw) -> str:
+    """The message of the ManoFileError that loading ``path`` raises: one line, from the file."""
+    with pytest.raises(ManoFileError) as err:
+        load_quiet(path, **kw)
+    msg = str(err.value)
+    assert err.value.path == str(path) and msg.startswith(f"{path}: ") and "\n" not in msg, msg
+    return msg
+
+
+@pytest.mark.parametrize("keep", ["none", "1", "2", "40", "half", "all but one"])
+def test_truncated_or_empty_pickle_is_a_file_error(official, tmp_path, keep):
+    data = official[1]
+    n = {"none": 0, "half": len(data) // 2, "all but one": len(data) - 1}.get(keep)
+    n = int(keep) if n is None else n
+    p = tmp_path / "MANO_RIGHT.pkl"
+    p.write_bytes(data[:n])
+    msg = _file_error(p)
+    assert "not a MANO pickle: " + ("the file is empty" if n == 0 else f"truncated at byte {n}")\
+        in msg, msg
+    assert "expected MANO_RIGHT.pkl / MANO_LEFT.pkl" in msg and "v_template" in msg
+
+
+def _opcodes(data: bytes) -> list[tuple[str, int, int]]:
+    """(name, start, end) of each opcode of a pickle (pickletools; nothing is built)."""
+    f, out = io.BytesIO(data), []
+    for op, _, pos in pickletools.genops(f):
+        out.append((op.name, pos, f.tell()))
+    return out
+
+
+def test_flipped_bytes_give_a_model_or_the_file_error(official, tmp_path, capfd):
+    """Bytes flipped across the file's structure and payloads: every load gives a model, or a
+    ManoFileError / UnsafePickleError naming the file; no other exception, nothing on stderr."""
+    data = official[1]
+    ops = _opcodes(data)
+    # Every 32nd opcode flipped whole, the byte after another (a length, memo index, text or
+    # number) with its top bit flipped, and six bytes spread over the largest payload.
+    name, start, end = max(ops, key=lambda o: o[2] - o[1])
+    flips = [(pos, 0xFF) for _, pos, _ in ops[::32]]
+    flips += [(pos + 1, 0x80) for _, pos, _ in ops[16::32] if pos + 1 < len(data)]
+    flips += [(start + 5 + k * (end - start - 10) // 5, 0x40) for k in range(6)]
+    # A key's name changed ('v_templatf'), and two known traps of the unpickler: non-UTF-8
+    # text in a key name (a UnicodeDecodeError), and a dtype's state forging numpy's "holds
+    # objects" flags (a SystemError, and numpy's own traceback printed as the array was freed).
+    key_text = data.index(b"v_template")
+    flips.append((key_text + 9, 0x03))
+    # a dtype's state (3, '<', None, None, None, -1, -1, flags): BININT -1, BININT -1, BININT1 0
+    flags_byte = data.index(b"J\xff\xff\xff\xffJ\xff\xff\xff\xffK\x00t") + 11
+    flips += [(key_text + 1, 0xFF), (flags_byte, 0xFF)]
+    p = tmp_path / "MANO_RIGHT.pkl"
+    seen, raw_errors, messages = set(), [], {}
+    for pos, bits in flips:
+        b = bytearray(data)
+        b[pos] ^= bits
+        p.write_bytes(b)
+        try:
+            load_quiet(p)
+            seen.add("model")
+        except (ManoFileError, UnsafePickleError) as e:
+            msg = str(e)
+            assert msg.startswith(f"{p}: ") and "\n" not in msg, (pos, msg)
+            seen.add("key" if "MANO key '" in msg else type(e).__name__)
+            messages[pos] = msg
+        except Exception as e:  # noqa: BLE001 - collected to list them all
+            raw_errors.append((pos, bits, f"{type(e).__name__}: {e}"))
+    assert not raw_errors, raw_errors
+    assert capfd.readouterr().err == ""
+    assert {"model", "key", "ManoFileError"} <= seen, seen
+    assert "MANO key 'v_template' is missing" in messages[key_text + 9]
+    assert "corrupt at byte" in messages[key_text + 1] and "utf-8" in messages[key_text + 1]
+    assert "corrupt numpy dtype state" in messages[flags_byte], messages[flags_byte]
+
+
+class _Reduce:
+    """Pickles as ``func(*args)``."""
+
+    def __init__(self, func, *args):
+        self.func, self.args = func, args
+
+    def __reduce__(self):
+        return (self.func, self.args)
+
+
+@pytest.mark.parametrize("build", ["reconstruct", "ndarray"])
+def test_array_at_a_declared_shape_is_refused(official, tmp_path, build):
+    """numpy pickles rebuild arrays from an empty one; a pickle that asks numpy for an array of
+    its own shape (1 TiB here) is refused before anything is allocated."""
+    from numpy._core.multiarray import _reconstruct
+
+    huge = (1 << 40,)
+    bad = dict(official[0])
+    bad["hands_mean"] = {"reconstruct": _Reduce(_reconstruct, np.ndarray, huge, b"b"),
+                         "ndarray": _Reduce(np.ndarray, huge, "i1")}[build]
+    p = write_official(bad, tmp_path / "MANO_RIGHT.pkl")
+    assert "numpy array built at a declared shape" in _file_error(p)
+
+
+def _sparse(dense: np.ndarray, fmt: str, change: str | None):
+    m = {"csc": sp.csc_matrix, "csr": sp.csr_matrix, "coo": sp.coo_matrix}[fmt](dense)
+    if change == "huge":  # 7.28 TiB dense, and consistent: indptr as long as the shape says
+        m._shape = (10**6, 10**6)
+        m.indptr = np.concatenate([m.indptr, np.full(10**6 + 1 - len(m.indptr), m.indptr[-1],
+                                                     dtype=m.indptr.dtype)])
+    elif change == "index":  # an index past the matrix (scipy would write outside the array)
+        if fmt == "coo":
+            m.coords[0][3] = 5000
+        else:
+            m.indices[3] = 5000
+    elif change == "indptr":
+        m.indptr = m.indptr[:-1]
+    elif change == "short data":
+        m.data, m.indices = m.data[:-3], m.indices[:-3]
+    return m
+
+
+@pytest.mark.parametrize("key, fmt, change, match", [
+    ("J_regressor", "csc", "huge", "declares shape (1000000, 1000000), expected (16, 778)"),
+    ("J_regressor", "csc", "index", "indices outside [0, 16)"),
+    ("J_regressor", "csc", "indptr", "indptr is not 779 nondecreasing offsets"),
+    ("J_regressor", "csc", "short data", "indptr ends at"),
+    ("weights", "csr", "huge", "declares shape (1000000, 1000000), expected (778, 16)"),
+    ("weights", "csr", "index", "indices outside [0, 16)"),
+    ("weights", "coo", "index", "row indices outside [0, 778)"),
+    ("posedirs", "csc", None, "a sparse csc matrix where only a dense array may be"),
+])
+def test_sparse_keys_are_checked_before_densifying(official, tmp_path, key, fmt, change, match):
+    raw = official[0]
+    dense = raw[key].toarray() if sp.issparse(raw[key]) else raw[key]
+    bad = dict(raw)
+    bad[key] = _sparse(dense.reshape(len(dense), -1), fmt, change)
+    p = write_official(bad, tmp_path / "MANO_RIGHT.pkl")
+    msg = _file_error(p)
+    assert f"MANO key {key!r}" in msg and match in msg, msg
+
+
+def test_sparse_keys_in_other_formats_load(official, right, tmp_path):
+    raw = official[0]
+    model = load_quiet(write_official(raw, tmp_path / "MANO_RIGHT.pkl"))
+    for fmt in ("csr", "coo"):
+        other = dict(raw, J_regressor=_sparse(raw["J_regressor"].toarray(), fmt, None),
+                     weights=_sparse(raw["weights"], fmt, None))
+        _same_model(load_quiet(write_official(other, tmp_path / f"{fmt}_MANO_RIGHT.pkl")), model)
+
+
+def _npz_member(data: bytes, name: str, shape, arr: np.ndarray) -> bytes:
+    """An .npz (``data``) with member ``name`` replaced by a header declaring ``shape`` over the
+    bytes of ``arr``."""
+    src, out = zipfile.ZipFile(io.BytesIO(data)), io.BytesIO()
+    with zipfile.ZipFile(out, "w") as dst:
+        for info in src.infolist():
+            if info.filename == name:
+                member = io.BytesIO()
+                np.lib.format.write_array_header_1_0(
+                    member, {"descr": "<f8", "fortran_order": False, "shape": shape})
+                dst.writestr(name, member.getvalue() + arr.tobytes())
+            else:
+                dst.writestr(info, src.read(info.filename))
+    return out.getvalue()
+
+
+@pytest.mark.parametrize("damage, match", [
+    ("empty", "not a MANO .npz: BadZipFile"),
+    ("truncated", "not a MANO .npz: BadZipFile"),
+    ("pickle", "it is a pickle: the official file's name must end in .pkl"),
+    ("crc", "MANO key 'v_template' (v_template.npy): BadZipFile: Bad CRC-32"),
+    ("header", "MANO key 'v_template' (v_template.npy): ValueError: the .npy header declares "
+               "shape (778000, 3), expected (778, 3)"),
+    ("other", "MANO key 'v_template' is missing (the file has betas, pose)"),
+])
+def test_corrupt_npz_is_a_file_error(official, tmp_path, damage, match):
+    raw = official[0]
+    good = tmp_path / "good.npz"
+    dump_npz(raw, good)
+    data = good.read_bytes()
+    v = raw["v_template"].tobytes()
+    at = data.index(v[:64]) + 1000
+    bad = {"empty": b"", "truncated": data[: len(data) // 2], "pickle": official[1],
+           "crc": data[:at] + bytes([data[at] ^ 1]) + data[at + 1:],
+           "header": _npz_member(data, "v_template.npy", (778000, 3), raw["v_template"]),
+           "other": None}[damage]
+    if bad is None:  # some other model's arrays
+        np.savez(good, pose=np.zeros(48), betas=np.zeros(10))
+        bad = good.read_bytes()
+    p = tmp_path / "MANO_RIGHT.npz"
+    p.write_bytes(bad)
+    msg = _file_error(p)
+    assert match in msg, msg
+
 
 
 # ---------------------------------------------------------------------------------------------

@@ -7,6 +7,10 @@ classes: numpy array / dtype / scalar reconstruction, scipy.sparse matrices (reb
 ``data / indices / indptr`` state, never through scipy's own unpickling), and inert stand-ins for
 every ``chumpy.*`` class that only keep their pickled state. Anything else raises
 :class:`UnsafePickleError` naming the file and the class, before the class is even looked up.
+A file that is not a usable MANO model (truncated, corrupt, a key of the wrong shape, a sparse
+matrix declaring another shape) raises
+:class:`ManoFileError` naming the file and what was expected; a sparse matrix or ``.npz`` entry
+is read only once its declared shape is the expected one.
 
 The result is a :class:`ManoModel` of clean, validated float64 / int64 numpy arrays in MANO's own
 frame and units (metres; the rest hand as MANO ships it) and MANO's 16-joint order
@@ -19,7 +23,9 @@ import hashlib
 import io
 import os
 import pickle
+import pickletools
 import warnings
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -37,6 +43,7 @@ except ImportError:  # numpy 1.x
     from numpy.core import numeric as _np_numeric
 
 __all__ = [
+    "ManoFileError",
     "ManoModel",
     "plain_pickle_global",
     "UnsafePickleError",
@@ -67,6 +74,20 @@ KNOWN_MD5: dict[str, str] = {
 
 class UnsafePickleError(pickle.UnpicklingError):
     """A pickle referenced a class or function outside the loader's whitelist."""
+
+
+class ManoFileError(ValueError):
+    """A file that is not a usable MANO model; ``path`` is the file, the message starts with it
+    and says what was expected."""
+
+    def __init__(self, path: str, message: str):
+        super().__init__(f"{path}: {message}")
+        self.path = path
+
+
+def _text(e: BaseException) -> str:
+    """``Type: message`` of an exception on one line (numpy's messages may span several)."""
+    return f"{type(e).__name__}: {' '.join(str(e).split())}"
 
 
 # ---------------------------------------------------------------------------------------------
@@ -101,18 +122,20 @@ class _ChumpyStub:
             state = merged
         self._state = dict(state) if isinstance(state, dict) else {"x": state}
 
-    def to_array(self, depth: int = 0) -> np.ndarray:
+    def to_array(self, depth: int = 0, shape: tuple[int, ...] | None = None) -> np.ndarray:
+        """The value; ``shape``, where known, is the one the caller expects (a ``Ch``'s value
+        is its ``x``, which may be a sparse matrix checked against it)."""
         if depth > 32:
             raise ValueError(f"{self._chumpy_name}: chumpy objects nested too deeply")
         s = self._state
         if "x" in s:
-            return _to_array(s["x"], depth + 1)
+            return _to_array(s["x"], depth + 1, shape)
         if "a" in s and "idxs" in s:
             a = _to_array(s["a"], depth + 1)
             out = a.ravel()[np.asarray(_to_array(s["idxs"], depth + 1), dtype=np.int64).ravel()]
-            shape = s.get("preferred_shape")
-            if shape is not None:
-                out = out.reshape(tuple(int(d) for d in np.asarray(shape).ravel()))
+            pref = s.get("preferred_shape")
+            if pref is not None:
+                out = out.reshape(tuple(int(d) for d in np.asarray(pref).ravel()))
             return out
         if "a" in s and "axes" in s:  # reordering.transpose
             axes = s["axes"]
@@ -137,7 +160,7 @@ def _chumpy_stub(module: str, name: str) -> type:
 
 
 class _SparseStub:
-    """Stand-in for a scipy.sparse matrix: keeps the state, rebuilt by :meth:`to_sparse`."""
+    """Stand-in for a scipy.sparse matrix: keeps the state, densified by :meth:`to_dense`."""
 
     _format = "csc"
 
@@ -160,21 +183,56 @@ class _SparseStub:
             raise ValueError(f"unexpected {self._format}_matrix pickle state {type(state)}")
         self._state = dict(state)
 
-    def to_sparse(self):
-        s = self._state
-        shape = s.get("_shape", s.get("shape"))
-        if shape is None:
-            raise ValueError(f"{self._format}_matrix pickle has no shape")
-        shape = tuple(int(d) for d in shape)
-        fmt = self._format
-        if fmt in ("csc", "csr", "bsr"):
-            args = (_to_array(s["data"]), _to_array(s["indices"]), _to_array(s["indptr"]))
-            return getattr(sp, f"{fmt}_matrix")(args, shape=shape)
+    def _part(self, name: str, a: Any, kinds: str, ndim: int = 1) -> np.ndarray:
+        if not isinstance(a, np.ndarray) or a.dtype.kind not in kinds or a.ndim != ndim:
+            raise ValueError(f"sparse {self._format} matrix: {name!r} is not a {ndim}-d "
+                             f"{'integer' if kinds == 'iu' else 'numeric'} array")
+        return a
+
+    def to_dense(self, shape: tuple[int, ...] | None) -> np.ndarray:
+        """The dense array, after its declared ``shape`` and the lengths and index ranges of
+        its parts are checked (so nothing is allocated at a size only the file declares)."""
+        fmt, s = self._format, self._state
+        if shape is None or len(shape) != 2:
+            raise ValueError(f"a sparse {fmt} matrix where only a dense array may be")
+        declared = s.get("_shape", s.get("shape"))
+        try:
+            declared = tuple(int(d) for d in declared)
+        except (TypeError, ValueError, OverflowError):
+            raise ValueError(f"sparse {fmt} matrix has no valid shape ({declared!r})") from None
+        if declared != tuple(shape):
+            raise ValueError(f"sparse {fmt} matrix declares shape {declared}, expected "
+                             f"{tuple(shape)}")
+        n_rows, n_cols = declared
+        data = self._part("data", s.get("data"), "biuf", 3 if fmt == "bsr" else 1)
         if fmt == "coo":
-            row = s.get("row", s.get("coords", (None, None))[0])
-            col = s.get("col", s.get("coords", (None, None))[1])
-            return sp.coo_matrix((_to_array(s["data"]), (_to_array(row), _to_array(col))), shape)
-        raise ValueError(f"unsupported sparse format {fmt}_matrix in a MANO pickle")
+            coords = s.get("coords", (s.get("row"), s.get("col")))
+            if not isinstance(coords, tuple | list) or len(coords) != 2:
+                raise ValueError("sparse coo matrix: no (row, col) coordinates")
+            row, col = self._part("row", coords[0], "iu"), self._part("col", coords[1], "iu")
+            if not len(row) == len(col) == len(data):
+                raise ValueError(f"sparse coo matrix: row, col and data have lengths "
+                                 f"{len(row)}, {len(col)}, {len(data)}")
+            for name, idx, n in (("row", row, n_rows), ("col", col, n_cols)):
+                if idx.size and (idx.min() < 0 or idx.max() >= n):
+                    raise ValueError(f"sparse coo matrix: {name} indices outside [0, {n})")
+            return sp.coo_matrix((data, (row, col)), shape=declared).toarray()
+        indices = self._part("indices", s.get("indices"), "iu")
+        indptr = self._part("indptr", s.get("indptr"), "iu")
+        block = (1, 1) if fmt != "bsr" else data.shape[1:]
+        if block[0] < 1 or block[1] < 1 or n_rows % block[0] or n_cols % block[1]:
+            raise ValueError(f"sparse bsr matrix: blocks {block} do not tile {declared}")
+        major, minor = (n_cols, n_rows) if fmt == "csc" else (n_rows // block[0],
+                                                               n_cols // block[1])
+        if len(indptr) != major + 1 or indptr[0] != 0 or (np.diff(indptr) < 0).any():
+            raise ValueError(f"sparse {fmt} matrix: indptr is not {major + 1} nondecreasing "
+                             "offsets from 0")
+        if not indptr[-1] <= min(len(indices), len(data)):
+            raise ValueError(f"sparse {fmt} matrix: indptr ends at {indptr[-1]} but there are "
+                             f"{len(indices)} indices and {len(data)} values")
+        if indices.size and (indices.min() < 0 or indices.max() >= minor):
+            raise ValueError(f"sparse {fmt} matrix: indices outside [0, {minor})")
+        return getattr(sp, f"{fmt}_matrix")((data, indices, indptr), shape=declared).toarray()
 
 
 _SPARSE_STUBS = {
@@ -235,12 +293,73 @@ def plain_pickle_global(module: str, name: str) -> Any | None:
     return None
 
 
-class _ManoUnpickler(pickle.Unpickler):
-    """Unpickler resolving only whitelisted globals (see the module docstring)."""
+# flags of a dtype that make numpy treat an item as Python object pointers (NPY_ITEM_REFCOUNT,
+# NPY_ITEM_IS_POINTER, NPY_NEEDS_INIT, NPY_NEEDS_PYAPI, NPY_USE_GETITEM, NPY_USE_SETITEM)
+_DTYPE_REF_FLAGS = 0x01 | 0x04 | 0x08 | 0x10 | 0x20 | 0x40
+
+
+def _check_dtype(d: np.dtype) -> None:
+    """A dtype rebuilt from pickled state must have the flags and item size numpy gives that
+    description itself: forged flags make numpy read plain bytes as object pointers."""
+    if d.names is not None:
+        ref = np.dtype(d.descr)
+    else:
+        ref = np.dtype(d.subdtype if d.subdtype is not None else d.str)
+    if (d.flags ^ ref.flags) & _DTYPE_REF_FLAGS or (d.names is None and
+                                                     d.itemsize != ref.itemsize):
+        raise pickle.UnpicklingError(f"corrupt numpy dtype state for {ref} (flags {d.flags}, "
+                                     f"item size {d.itemsize}; numpy's are {ref.flags}, "
+                                     f"{ref.itemsize})")
+
+
+class _ManoUnpickler(pickle._Unpickler):
+    """Unpickler resolving only whitelisted globals (see the module docstring).
+
+    The pure-Python unpickler (``pickle._Unpickler``; as fast here, the file being a few large
+    strings), so that BUILD and REDUCE can be checked: a numpy dtype's pickled state may not
+    forge its flags (:func:`_check_dtype`), and numpy arrays are rebuilt only the way numpy
+    pickles them, from an empty array, never allocated at a shape the file declares.
+    """
+
+    dispatch = dict(pickle._Unpickler.dispatch)
 
     def __init__(self, file, path: str):
         super().__init__(file, encoding="latin1")
         self._path = path
+
+    def _load_build(self):
+        inst = self.stack[-2] if len(self.stack) >= 2 else None
+        pickle._Unpickler.load_build(self)
+        if isinstance(inst, np.dtype):
+            _check_dtype(inst)
+
+    def _load_reduce(self):
+        if len(self.stack) >= 2:
+            func, args = self.stack[-2], self.stack[-1]
+            if func is np.ndarray or (func is _np_multiarray._reconstruct and not (
+                    isinstance(args, tuple) and len(args) == 3 and
+                    isinstance(args[1], tuple) and 0 in args[1])):
+                raise pickle.UnpicklingError(f"numpy array built at a declared shape "
+                                             f"({func.__name__}{args!r:.60}); numpy pickles "
+                                             "rebuild arrays from an empty one")
+        pickle._Unpickler.load_reduce(self)
+
+    def _load_newobj(self):
+        if len(self.stack) >= 2 and self.stack[-2] is np.ndarray:
+            raise pickle.UnpicklingError("numpy.ndarray.__new__ called by the pickle; numpy "
+                                         "pickles rebuild arrays from an empty one")
+        pickle._Unpickler.load_newobj(self)
+
+    def _load_newobj_ex(self):
+        if len(self.stack) >= 3 and self.stack[-3] is np.ndarray:
+            raise pickle.UnpicklingError("numpy.ndarray.__new__ called by the pickle; numpy "
+                                         "pickles rebuild arrays from an empty one")
+        pickle._Unpickler.load_newobj_ex(self)
+
+    dispatch[pickle.BUILD[0]] = _load_build
+    dispatch[pickle.REDUCE[0]] = _load_reduce
+    dispatch[pickle.NEWOBJ[0]] = _load_newobj
+    dispatch[pickle.NEWOBJ_EX[0]] = _load_newobj_ex
 
     def find_class(self, module: str, name: str) -> Any:
         plain = plain_pickle_global(module, name)
@@ -264,13 +383,13 @@ class _ManoUnpickler(pickle.Unpickler):
 # ---------------------------------------------------------------------------------------------
 
 
-def _to_array(x, depth: int = 0) -> np.ndarray:
+def _to_array(x, depth: int = 0, shape: tuple[int, ...] | None = None) -> np.ndarray:
+    """A pickled value as a numpy array; a sparse matrix only where the caller's ``shape`` is
+    known (and its declared shape is that)."""
     if isinstance(x, _ChumpyStub):
-        return x.to_array(depth)
+        return x.to_array(depth, shape)
     if isinstance(x, _SparseStub):
-        return x.to_sparse().toarray()
-    if sp.issparse(x):
-        return x.toarray()
+        return x.to_dense(shape)
     return np.asarray(x)
 
 
@@ -325,46 +444,60 @@ _FLOAT_KEYS: dict[str, tuple[int, ...]] = {
     "hands_components": (45, 45),
     "hands_mean": (45,),
 }
+_INT_KEYS: dict[str, tuple[int, ...]] = {"faces": (N_FACES, 3), "kintree_table": (2, N_JOINTS)}
 # key in the file -> alternative names accepted (first found wins)
 _ALIASES: dict[str, tuple[str, ...]] = {
     "faces": ("f", "faces"),
     "kintree_table": ("kintree_table",),
 }
-
-
+_EXPECTED_PICKLE = ("expected MANO_RIGHT.pkl / MANO_LEFT.pkl as MANO ships them: a Python-2 "
+                    "pickle of a dict with keys " + ", ".join(
+                        _ALIASES.get(k, (k,))[0] for k in (*_FLOAT_KEYS, *_INT_KEYS)))
 def _get(raw: dict, key: str, path: str):
     for name in _ALIASES.get(key, (key,)):
         if name in raw:
             return raw[name]
-    raise ValueError(f"{path}: MANO key {key!r} is missing")
+    keys = sorted(map(str, raw))
+    shown = ", ".join(keys[:20]) + (", ..." if len(keys) > 20 else "")
+    raise ManoFileError(path, f"MANO key {key!r} is missing (the file has {shown or 'none'})")
+
+
+def _key_array(raw: dict, key: str, path: str, shape: tuple[int, ...]) -> np.ndarray:
+    """The value of ``key`` as a numpy array; anything the stand-ins or numpy raise on a
+    corrupt value becomes a ManoFileError naming the key."""
+    value = _get(raw, key, path)
+    try:
+        return _to_array(value, shape=shape)
+    except ValueError as e:
+        raise ManoFileError(path, f"MANO key {key!r}: {' '.join(str(e).split())}") from None
+    except Exception as e:  # corrupt state: IndexError, TypeError, MemoryError, ...
+        raise ManoFileError(path, f"MANO key {key!r}: not an array ({_text(e)})") from None
 
 
 def _float_array(raw: dict, key: str, path: str) -> np.ndarray:
-    try:
-        arr = _to_array(_get(raw, key, path))
-    except ValueError as e:
-        if "is missing" in str(e):
-            raise
-        raise ValueError(f"{path}: MANO key {key!r}: {e}") from e
-    if arr.dtype.kind not in "fiu":
-        raise ValueError(f"{path}: MANO key {key!r} has dtype {arr.dtype}, expected a real number")
     shape = _FLOAT_KEYS[key]
+    arr = _key_array(raw, key, path, shape)
+    if arr.dtype.kind not in "fiu":
+        raise ManoFileError(path, f"MANO key {key!r} has dtype {arr.dtype}, expected a real "
+                            "number")
     if arr.shape != shape:
-        raise ValueError(f"{path}: MANO key {key!r} has shape {arr.shape}, expected {shape}")
+        raise ManoFileError(path, f"MANO key {key!r} has shape {arr.shape}, expected {shape}")
     arr = np.ascontiguousarray(arr, dtype=np.float64)
     if not np.isfinite(arr).all():
-        raise ValueError(f"{path}: MANO key {key!r} has non-finite values")
+        raise ManoFileError(path, f"MANO key {key!r} has non-finite values")
     return arr
 
 
-def _int_array(raw: dict, key: str, path: str, shape: tuple[int, ...]) -> np.ndarray:
-    arr = _to_array(_get(raw, key, path))
+def _int_array(raw: dict, key: str, path: str) -> np.ndarray:
+    shape = _INT_KEYS[key]
+    arr = _key_array(raw, key, path, shape)
     if arr.dtype.kind not in "iu" and not (
         arr.dtype.kind == "f" and np.isfinite(arr).all() and (arr == np.round(arr)).all()
+        and (np.abs(arr) < 2.0**53).all()
     ):
-        raise ValueError(f"{path}: MANO key {key!r} has dtype {arr.dtype}, expected integers")
+        raise ManoFileError(path, f"MANO key {key!r} has dtype {arr.dtype}, expected integers")
     if arr.shape != shape:
-        raise ValueError(f"{path}: MANO key {key!r} has shape {arr.shape}, expected {shape}")
+        raise ManoFileError(path, f"MANO key {key!r} has shape {arr.shape}, expected {shape}")
     return np.ascontiguousarray(arr.astype(np.int64))
 
 
@@ -373,8 +506,8 @@ def _parents_from_kintree(kt: np.ndarray, path: str) -> np.ndarray:
     # The root's parent is stored as uint32 4294967295 (or -1): normalise to -1.
     parents[0] = -1
     if not (kt[1] == np.arange(N_JOINTS)).all() or tuple(parents.tolist()) != PARENTS:
-        raise ValueError(
-            f"{path}: MANO key 'kintree_table' is not MANO's tree: parents {parents.tolist()}, "
+        raise ManoFileError(
+            path, f"MANO key 'kintree_table' is not MANO's tree: parents {parents.tolist()}, "
             f"ids {kt[1].tolist()}, expected parents {list(PARENTS)}"
         )
     return parents
@@ -409,13 +542,88 @@ def file_md5(path: str | os.PathLike) -> str:
     return h.hexdigest()
 
 
-def _read_raw(path: str, data: bytes) -> dict:
-    if path.lower().endswith(".npz"):
-        with np.load(io.BytesIO(data), allow_pickle=False) as z:
-            return {k: z[k] for k in z.files}
-    raw = _ManoUnpickler(io.BytesIO(data), path).load()
-    if isinstance(raw, _ChumpyStub) or not isinstance(raw, dict):
-        raise ValueError(f"{path}: a MANO pickle holds a dict, got {type(raw).__name__}")
+def _pickle_damage(data: bytes, err: Exception) -> str:
+    """Where and how ``data`` fails to be a pickle, for the error message (the unpickler's own
+    errors name no position). Walks the opcodes with pickletools, which builds nothing."""
+    if not data:
+        return "the file is empty"
+    if data.startswith(b"PK\x03\x04"):
+        return "it is a zip archive (an .npz copy? its name must end in .npz)"
+    f = io.BytesIO(data)
+    start = 0
+    try:
+        for _ in pickletools.genops(f):
+            start = f.tell()
+    except Exception as e:  # noqa: BLE001 - any malformed opcode or argument
+        if any(w in str(e) for w in ("not enough data", "remain", "exhausted", "no newline")):
+            where = "before its STOP opcode" if start >= len(data) else \
+                f"inside the opcode at byte {start} (or that opcode's length is damaged)"
+            return f"truncated at byte {len(data)}: the pickle stream ends {where}"
+        return f"corrupt at byte {start}: {_text(e)}"
+    return f"{_text(err)} while rebuilding its objects"
+
+
+def _read_pickle(path: str, data: bytes) -> dict:
+    try:
+        raw = _ManoUnpickler(io.BytesIO(data), path).load()
+    except UnsafePickleError as e:
+        if str(e).startswith(path):
+            raise
+        raise UnsafePickleError(f"{path}: {e}") from None
+    except Exception as e:  # corrupt bytes raise many types: UnpicklingError, EOFError,
+        # UnicodeDecodeError, struct.error, and whatever the whitelisted calls raise on bad args
+        raise ManoFileError(path, f"not a MANO pickle: {_pickle_damage(data, e)}; "
+                            f"{_EXPECTED_PICKLE}") from None
+    if not isinstance(raw, dict):
+        raise ManoFileError(path, f"not a MANO pickle: it holds a {type(raw).__name__}; "
+                            f"{_EXPECTED_PICKLE}")
+    return raw
+
+
+_NPY_HEADERS = {(1, 0): np.lib.format.read_array_header_1_0,
+                (2, 0): np.lib.format.read_array_header_2_0}
+
+
+def _read_npy_header(fp) -> tuple[tuple[int, ...], bool, np.dtype]:
+    """(shape, fortran_order, dtype) from the header of the ``.npy`` stream ``fp`` (versions
+    1.0 and 2.0, which numpy writes for plain arrays), reading no data; ValueError if none."""
+    version = np.lib.format.read_magic(fp)
+    if version not in _NPY_HEADERS:
+        raise ValueError(f"unsupported .npy version {version}")
+    return _NPY_HEADERS[version](fp)
+
+
+def _read_npz(path: str, data: bytes) -> dict:
+    """The MANO entries of an ``.npz`` (others are not read), each read only after its
+    ``.npy`` header declares the expected shape and a plain dtype."""
+    expected = (f"expected a NumPy .npz archive of the MANO arrays (keys "
+                f"{', '.join(_ALIASES.get(k, (k,))[0] for k in (*_FLOAT_KEYS, *_INT_KEYS))})")
+    try:
+        zf = zipfile.ZipFile(io.BytesIO(data))
+        names = set(zf.namelist())
+    except Exception as e:  # BadZipFile, struct.error, ...
+        hint = " (it is a pickle: the official file's name must end in .pkl)" if \
+            data.startswith(b"\x80") else ""
+        raise ManoFileError(path, f"not a MANO .npz: {_text(e)}{hint}; {expected}") from None
+    # every entry's name (so a missing key's error lists them), only the MANO ones read
+    raw: dict = {n[:-4]: None for n in names if n.endswith(".npy")}
+    with zf:
+        for key, shape in (*_FLOAT_KEYS.items(), *_INT_KEYS.items()):
+            name = next((n for n in _ALIASES.get(key, (key,)) if f"{n}.npy" in names), None)
+            if name is None:
+                continue  # reported as missing by _get
+            try:
+                with zf.open(f"{name}.npy") as fp:
+                    got, _, dtype = _read_npy_header(fp)
+                if dtype.hasobject:
+                    raise ValueError(f"dtype {dtype} holds Python objects (a pickle; refused)")
+                if tuple(got) != shape:
+                    raise ValueError(f"the .npy header declares shape {tuple(got)}, expected "
+                                     f"{shape}")
+                with zf.open(f"{name}.npy") as fp:
+                    raw[name] = np.lib.format.read_array(fp, allow_pickle=False)
+            except Exception as e:  # BadZipFile (CRC), zlib.error, EOFError, ValueError, ...
+                raise ManoFileError(path, f"MANO key {key!r} ({name}.npy): {_text(e)}") from None
     return raw
 
 
@@ -434,8 +642,8 @@ def load_mano(
             whitelist unpickler (encoding latin1); chumpy is never imported.
         side: "right" / "left". None: from the file name ("right" / "left" in it), else from the
             md5 table, else from the geometry (:func:`detect_side`, with a warning). Given
-            explicitly, it must agree with the geometry or a ValueError is raised; a side taken
-            from the file name that disagrees with the geometry only warns.
+            explicitly, it must agree with the geometry or a ManoFileError is raised; a side
+            taken from the file name that disagrees with the geometry only warns.
         fix_left_shapedirs: for left models, apply the usual fix ``shapedirs[:, 0, :] *= -1``
             (the official left file's x shape directions are not mirrored). Off by default so the
             model matches the raw file, as DexYCB was annotated without it.
@@ -446,8 +654,13 @@ def load_mano(
 
     Raises:
         UnsafePickleError: the pickle references a class outside the whitelist (nothing of it runs).
-        ValueError: a key is missing, has the wrong shape / dtype or non-finite values (the
-            message names the file and the key), or ``side`` contradicts the geometry.
+        ManoFileError: (a ValueError) the file is not a usable MANO model: empty, truncated or
+            corrupt; not a pickle of a dict (or not an npz); a key missing or of the wrong shape /
+            dtype, non-finite, or a sparse matrix declaring another shape; ``side``
+            contradicting the geometry. The message names the file (and the key) and what was
+            expected.
+        ValueError: ``side`` is not "right" / "left".
+        OSError: the file cannot be read.
     """
     path = os.fspath(path)
     if side is not None and side not in ("right", "left"):
@@ -456,28 +669,22 @@ def load_mano(
         data = f.read()
     md5 = hashlib.md5(data).hexdigest()
     table = KNOWN_MD5 if known_md5 is None else known_md5
+    raw = _read_npz(path, data) if path.lower().endswith(".npz") else _read_pickle(path, data)
+
+    arrays = {k: _float_array(raw, k, path) for k in _FLOAT_KEYS}
+    faces = _int_array(raw, "faces", path)
+    if faces.min() < 0 or faces.max() >= N_VERTS:
+        raise ManoFileError(path, f"MANO key 'faces' has vertex ids outside [0, {N_VERTS})")
+    kt = _int_array(raw, "kintree_table", path)
+    parents = _parents_from_kintree(kt, path)
+    kt[0, 0] = -1
+
     if md5 not in table:
         warnings.warn(
             f"{path}: md5 {md5} is not a known MANO file (known: {sorted(table) or 'none'}); "
             "loading it anyway",
             stacklevel=2,
         )
-    raw = _read_raw(path, data)
-
-    arrays = {k: _float_array(raw, k, path) for k in _FLOAT_KEYS}
-    faces = _int_array(raw, "faces", path, (N_FACES, 3))
-    if faces.min() < 0 or faces.max() >= N_VERTS:
-        raise ValueError(f"{path}: MANO key 'faces' has vertex ids outside [0, {N_VERTS})")
-    kt = _to_array(_get(raw, "kintree_table", path))
-    if kt.shape != (2, N_JOINTS) or kt.dtype.kind not in "iuf":
-        raise ValueError(
-            f"{path}: MANO key 'kintree_table' has shape {kt.shape} / dtype {kt.dtype}, "
-            f"expected (2, {N_JOINTS}) integers"
-        )
-    kt = kt.astype(np.int64)
-    parents = _parents_from_kintree(kt, path)
-    kt[0, 0] = -1
-
     for key, axis in (("weights", 1), ("J_regressor", 1)):
         sums = arrays[key].sum(axis=axis)
         if np.abs(sums - 1.0).max() > 1e-3:
@@ -490,8 +697,8 @@ def load_mano(
     geometric = detect_side(arrays["v_template"], arrays["J_regressor"])
     if side is not None:
         if side != geometric:
-            raise ValueError(
-                f"{path}: side={side!r} was given but the template looks like a {geometric} hand "
+            raise ManoFileError(
+                path, f"side={side!r} was given but the template looks like a {geometric} hand "
                 "(wrist-to-finger direction along x)"
             )
     else:
