@@ -5,7 +5,7 @@ official layout (formats.md) and writes it as a clean numpy pickle, a "chumpy" p
 classes named chumpy.ch.Ch / chumpy.reordering.Select, dumped while a fake chumpy sits in
 sys.modules; fixture_mano) and an .npz. The corrupt-file tests damage the hand-like fake
 (hoe_train.mano.fake) written in that official layout: truncated, bytes flipped, sparse state
-or array shapes that declare other sizes.
+or array shapes that declare other sizes, a left model named right, lengths in millimetres.
 """
 
 from __future__ import annotations
@@ -15,6 +15,7 @@ import io
 import os
 import pickle
 import pickletools
+import re
 import sys
 import warnings
 import zipfile
@@ -308,14 +309,13 @@ def test_side_detection(raw_right, tmp_path):
     dump_pickle(raw_left, pn)
     with pytest.warns(UserWarning, match="guessed 'left'"):
         assert load_quiet(pn).side == "left"
-    # name and geometry disagree: the name wins, with a warning
-    pw = tmp_path / "MANO_RIGHT.pkl"
-    dump_pickle(raw_left, pw)
-    with pytest.warns(UserWarning, match="looks like a left"):
-        assert load_quiet(pw).side == "right"
-    # the md5 table can name the side
-    m = load_mano(pn, known_md5={__import__("hashlib").md5(pn.read_bytes()).hexdigest(): "left"})
-    assert m.side == "left"
+    # name and geometry disagree: an error (test_left_model_named_right_is_an_error)
+    # the md5 table can name the side, but not against the geometry either
+    md5 = __import__("hashlib").md5(pn.read_bytes()).hexdigest()
+    assert load_mano(pn, known_md5={md5: "left"}).side == "left"
+    with pytest.raises(ManoFileError, match="listed as the right model but the template is a "
+                       "left hand"):
+        load_mano(pn, known_md5={md5: "right"})
     v, jr = raw_right["v_template"], raw_right["J_regressor"].toarray()
     assert detect_side(v, jr) == "right" and detect_side(v * [-1, 1, 1], jr) == "left"
 
@@ -484,6 +484,49 @@ def test_sparse_keys_in_other_formats_load(official, right, tmp_path):
         other = dict(raw, J_regressor=_sparse(raw["J_regressor"].toarray(), fmt, None),
                      weights=_sparse(raw["weights"], fmt, None))
         _same_model(load_quiet(write_official(other, tmp_path / f"{fmt}_MANO_RIGHT.pkl")), model)
+
+
+def test_left_model_named_right_is_an_error(tmp_path):
+    p = write_official(fake_mano_raw(0, "left"), tmp_path / "MANO_RIGHT.pkl")
+    msg = _file_error(p)
+    for part in ("the file name says 'right' but the template is a left hand",
+                 "would mirror every hand", "rename it (e.g. MANO_LEFT.pkl)", "side='left'"):
+        assert part in msg, msg
+    assert load_quiet(p, side="left").side == "left"  # an explicit side the geometry confirms
+    assert "side='right' was given" in _file_error(p, side="right")
+    q = write_official(fake_mano_raw(0, "right"), tmp_path / "mano_left_v1.pkl")
+    assert "says 'left' but the template is a right hand" in _file_error(q)
+
+
+_LENGTHS = ("v_template", "shapedirs", "posedirs", "J")
+
+
+@pytest.mark.parametrize("scale, keys, match", [
+    (1e3, _LENGTHS, "'v_template' is {span} long .* probably in millimetres, not metres"),
+    (1e2, _LENGTHS, "'v_template' is {span} long .* probably in centimetres, not metres"),
+    (1e-3, _LENGTHS, "'v_template' is {span} long .* its unit is not metres"),
+    (1e3, ("v_template", "J"), "'v_template' is {span} long .* millimetres"),
+    (1e3, ("shapedirs",), "'shapedirs' moves a vertex by up to {peak} per unit coefficient, "
+                          r"more than the whole template \({span} m\)"),
+    (1e3, ("posedirs",), "'posedirs' moves a vertex by up to {peak} per unit coefficient"),
+])
+def test_lengths_not_in_metres_are_an_error(official, tmp_path, scale, keys, match):
+    bad = dict(official[0])
+    for k in keys:
+        bad[k] = bad[k] * scale
+    p = write_official(bad, tmp_path / "MANO_RIGHT.pkl")
+    span = np.ptp(bad["v_template"], axis=0).max()
+    peak = np.abs(bad[keys[0]]).max()
+    msg = _file_error(p)
+    assert re.search(match.format(span=re.escape(f"{span:.4g}"), peak=re.escape(f"{peak:.4g}")),
+                     msg), msg
+
+
+def test_fake_model_span_is_a_hand_in_metres(official):
+    """The plausible-size window is centred on a real hand: the fake's (and MANO's) rest hand is
+    about 0.19 m from the wrist to the middle fingertip."""
+    span = np.ptp(official[0]["v_template"], axis=0).max()
+    assert 0.17 < span < 0.21
 
 
 def _npz_member(data: bytes, name: str, shape, arr: np.ndarray) -> bytes:

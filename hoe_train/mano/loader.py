@@ -8,7 +8,7 @@ classes: numpy array / dtype / scalar reconstruction, scipy.sparse matrices (reb
 every ``chumpy.*`` class that only keep their pickled state. Anything else raises
 :class:`UnsafePickleError` naming the file and the class, before the class is even looked up.
 A file that is not a usable MANO model (truncated, corrupt, a key of the wrong shape, a sparse
-matrix declaring another shape) raises
+matrix declaring another shape, a template in millimetres, a side its name contradicts) raises
 :class:`ManoFileError` naming the file and what was expected; a sparse matrix or ``.npz`` entry
 is read only once its declared shape is the expected one.
 
@@ -453,6 +453,12 @@ _ALIASES: dict[str, tuple[str, ...]] = {
 _EXPECTED_PICKLE = ("expected MANO_RIGHT.pkl / MANO_LEFT.pkl as MANO ships them: a Python-2 "
                     "pickle of a dict with keys " + ", ".join(
                         _ALIASES.get(k, (k,))[0] for k in (*_FLOAT_KEYS, *_INT_KEYS)))
+# The longest side of the rest template's bounding box [m]: MANO's rest hand is about 0.19 m
+# from the wrist to the middle fingertip (the fake model's 0.190 m, hoe_train.mano.fake); a
+# factor of 3 or more either way is no hand in metres.
+_SPAN_RANGE_M = (0.05, 0.5)
+
+
 def _get(raw: dict, key: str, path: str):
     for name in _ALIASES.get(key, (key,)):
         if name in raw:
@@ -511,6 +517,26 @@ def _parents_from_kintree(kt: np.ndarray, path: str) -> np.ndarray:
             f"ids {kt[1].tolist()}, expected parents {list(PARENTS)}"
         )
     return parents
+
+
+def _check_units(arrays: dict[str, np.ndarray], path: str) -> None:
+    """The template must be a hand in metres, and no blend shape may move a vertex by more than
+    the whole hand per unit coefficient (betas are about N(0, 1), (R - I) entries within 2)."""
+    span = float(np.ptp(arrays["v_template"], axis=0).max())
+    lo, hi = _SPAN_RANGE_M
+    if not lo <= span <= hi:
+        hint = next((f"; it is probably in {unit}, not metres" for unit, f in
+                     (("millimetres", 1e3), ("centimetres", 1e2)) if lo <= span / f <= hi),
+                    "; its unit is not metres")
+        raise ManoFileError(path, f"MANO key 'v_template' is {span:.4g} long (the longest side of "
+                            f"its bounding box), expected a hand of {lo} to {hi} m (MANO's rest "
+                            f"hand is about 0.19 m){hint}")
+    for key in ("shapedirs", "posedirs"):
+        peak = float(np.abs(arrays[key]).max())
+        if peak > span:
+            raise ManoFileError(path, f"MANO key {key!r} moves a vertex by up to {peak:.4g} per "
+                                f"unit coefficient, more than the whole template ({span:.4g} m): "
+                                "it is not in the template's unit (metres)")
 
 
 def detect_side(v_template: np.ndarray, J_regressor: np.ndarray) -> str:
@@ -641,9 +667,10 @@ def load_mano(
             (``f`` or ``faces``; J_regressor dense). Anything else is read as a pickle through the
             whitelist unpickler (encoding latin1); chumpy is never imported.
         side: "right" / "left". None: from the file name ("right" / "left" in it), else from the
-            md5 table, else from the geometry (:func:`detect_side`, with a warning). Given
-            explicitly, it must agree with the geometry or a ManoFileError is raised; a side
-            taken from the file name that disagrees with the geometry only warns.
+            md5 table, else from the geometry (:func:`detect_side`, with a warning). Whichever
+            names it must agree with the geometry: a left model saved as MANO_RIGHT.pkl is an
+            error (rename the file; an explicit ``side`` that the geometry confirms overrides the
+            name).
         fix_left_shapedirs: for left models, apply the usual fix ``shapedirs[:, 0, :] *= -1``
             (the official left file's x shape directions are not mirrored). Off by default so the
             model matches the raw file, as DexYCB was annotated without it.
@@ -656,9 +683,9 @@ def load_mano(
         UnsafePickleError: the pickle references a class outside the whitelist (nothing of it runs).
         ManoFileError: (a ValueError) the file is not a usable MANO model: empty, truncated or
             corrupt; not a pickle of a dict (or not an npz); a key missing or of the wrong shape /
-            dtype, non-finite, or a sparse matrix declaring another shape; ``side``
-            contradicting the geometry. The message names the file (and the key) and what was
-            expected.
+            dtype, non-finite, or a sparse matrix declaring another shape; a template not in
+            metres (e.g. millimetres); its side (name, md5 table or ``side``) contradicting the
+            geometry. The message names the file (and the key) and what was expected.
         ValueError: ``side`` is not "right" / "left".
         OSError: the file cannot be read.
     """
@@ -678,6 +705,7 @@ def load_mano(
     kt = _int_array(raw, "kintree_table", path)
     parents = _parents_from_kintree(kt, path)
     kt[0, 0] = -1
+    _check_units(arrays, path)
 
     if md5 not in table:
         warnings.warn(
@@ -695,26 +723,29 @@ def load_mano(
             )
 
     geometric = detect_side(arrays["v_template"], arrays["J_regressor"])
+    looks = (f"the template is a {geometric} hand (its fingers point along "
+             f"{'-' if geometric == 'right' else '+'}x from the wrist, as in "
+             f"MANO_{geometric.upper()}.pkl)")
+    named, listed = _side_from_name(path), table.get(md5)
     if side is not None:
         if side != geometric:
-            raise ManoFileError(
-                path, f"side={side!r} was given but the template looks like a {geometric} hand "
-                "(wrist-to-finger direction along x)"
-            )
+            raise ManoFileError(path, f"side={side!r} was given but {looks}")
+    elif named is not None and named != geometric:
+        raise ManoFileError(
+            path, f"the file name says {named!r} but {looks}; loaded as {named} it would "
+            f"mirror every hand. If it is the {geometric} model, rename it (e.g. "
+            f"MANO_{geometric.upper()}{Path(path).suffix}) or pass side={geometric!r}"
+        )
+    elif listed is not None and listed != geometric:
+        raise ManoFileError(path, f"md5 {md5} is listed as the {listed} model but {looks}")
     else:
-        side = _side_from_name(path) or table.get(md5)
+        side = named or listed
         if side is None:
             warnings.warn(
                 f"{path}: side not in the file name; guessed {geometric!r} from the geometry",
                 stacklevel=2,
             )
             side = geometric
-        elif side != geometric:
-            warnings.warn(
-                f"{path}: the file name says {side!r} but the template looks like a {geometric} "
-                "hand; using the file name",
-                stacklevel=2,
-            )
 
     if side == "left" and fix_left_shapedirs:
         arrays["shapedirs"][:, 0, :] *= -1.0
