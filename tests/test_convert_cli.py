@@ -20,6 +20,7 @@ import fixture_ho3d
 import fixture_obman
 import numpy as np
 import pytest
+from fixture_mano import write_official
 
 from hoe_train.data.convert import available, get_parser
 from hoe_train.data.convert.cli import load_mano_models, main, parse_options
@@ -205,6 +206,38 @@ def test_wrong_root_is_one_line_naming_the_expected_file(name, expected, mano_di
     assert main(argv(name, tmp_path / "empty", mano_dir, tmp_path / "out")) == 2
     (line,) = error_lines(capsys)
     assert line.startswith(f"hoe-convert: {name}: ") and expected in line, line
+
+
+@pytest.mark.parametrize("damage, expected", [
+    ("truncated", "not a MANO pickle: truncated at byte 5000"),
+    ("empty", "not a MANO pickle: the file is empty"),
+    ("flipped", "not a MANO pickle: corrupt at byte"),  # non-UTF-8 text: UnicodeDecodeError
+    ("left", "the file name says 'right' but the template is a left hand"),
+    ("millimetres", "probably in millimetres, not metres"),
+])
+def test_a_bad_mano_file_is_one_line_naming_it(damage, expected, tmp_path, capsys):
+    """hoe-convert's one-line error for each kind of unusable MANO file (hoe_train.mano's
+    ManoFileError), written from the fake model in the official layout."""
+    root = tmp_path / "freihand"
+    fixture_freihand.build(root, n_frames=1, n_eval=1, mano_raw=RAW)
+    mano = tmp_path / "mano"
+    mano.mkdir()
+    raw = dict(RAW["left" if damage == "left" else "right"])
+    if damage == "millimetres":
+        raw = {k: raw[k] * 1e3 if k in ("v_template", "shapedirs", "posedirs", "J") else raw[k]
+               for k in raw}
+    path = write_official(raw, mano / "MANO_RIGHT.pkl")
+    data = path.read_bytes()
+    if damage in ("truncated", "empty"):
+        path.write_bytes(data[: 5000 if damage == "truncated" else 0])
+    elif damage == "flipped":
+        at = data.index(b"v_template") + 1
+        path.write_bytes(data[:at] + b"\xff" + data[at + 1:])
+    out = tmp_path / "out"
+    assert main(argv("freihand", root, mano, out, "-o", "versions=gs")) == 2
+    (line,) = error_lines(capsys)
+    assert line.startswith(f"hoe-convert: {path}: ") and expected in line, line
+    assert not out.exists()
 
 
 def test_limit_and_two_workers_with_per_frame_progress(datasets, mano_dir, tmp_path,

@@ -195,8 +195,10 @@ def describe_options(cls) -> str:
 
 def load_mano_models(paths, *, fix_left_shapedirs: bool = False) -> dict:
     """{side: ManoModel} from folders (MANO_RIGHT/LEFT .pkl or .npz in them) and files; the
-    side of a file comes from its name or geometry (:func:`hoe_train.mano.load_mano`).
-    fix_left_shapedirs: load a left model with the usual shapedirs fix."""
+    side of a file comes from its name, which its geometry must confirm, or from its geometry
+    (:func:`hoe_train.mano.load_mano`; a file that is no usable MANO model raises
+    :class:`~hoe_train.mano.ManoFileError`). fix_left_shapedirs: load a left model with the
+    usual shapedirs fix."""
     from hoe_train.mano import load_mano
 
     files = []
@@ -224,7 +226,7 @@ def load_mano_models(paths, *, fix_left_shapedirs: bool = False) -> dict:
 def main(argv: list[str] | None = None) -> int:
     ap = build_parser()
     args = ap.parse_args(argv)
-    from hoe_train.mano import UnsafePickleError
+    from hoe_train.mano import ManoFileError, UnsafePickleError
 
     from ..shards import DatasetError
     from .frame import DatasetRootError
@@ -263,8 +265,8 @@ def main(argv: list[str] | None = None) -> int:
                           progress=not args.no_progress, limit=args.limit, margin=args.margin)
     except KeyError as e:  # unknown dataset name
         return fail(e.args[0] if e.args else e)
-    except (DatasetRootError, DatasetError, ConvertError, UnsafePickleError, ValueError,
-            OSError) as e:
+    except (DatasetRootError, DatasetError, ConvertError, ManoFileError, UnsafePickleError,
+            ValueError, OSError) as e:
         return fail(e)
     except KeyboardInterrupt:
         print(f"hoe-convert: interrupted; finished chunks are kept in {args.out}, rerun with "
