@@ -252,7 +252,7 @@ def test_bad_input_is_named():
                            faces=[[0, 1, 2], [1, 3, 2]])
     with pytest.raises(ValueError, match="no volume"):
         object_from_mesh(flat, np.eye(3), np.zeros(3), name="plate")
-    with pytest.raises(ValueError, match="no volume"):
+    with pytest.raises(ValueError, match=r"radius 0 m along axis 1 is outside \[0.5 mm, 1 m\]"):
         object_from_ellipsoid([0.02, 0.0, 0.02], np.eye(3), np.zeros(3))
     with pytest.raises(ValueError, match="NaN"):
         object_from_ellipsoid([0.02, 0.02, 0.02], np.eye(3), [0.0, np.nan, 0.0])
@@ -293,3 +293,89 @@ def test_a_scene_rolls_out_the_same_whatever_scenes_share_its_batch(tmp_path):
         assert not mixed.failed.any()
         np.testing.assert_array_equal(mixed.obj_pos[-1], alone.obj_pos[0])
         np.testing.assert_array_equal(mixed.force[-1], alone.force[0])
+
+
+# A beta far outside the model's range on link 5 (middle2) axis 0 (template radius 14 mm):
+# exp(-1000) underflows to a zero radius (MuJoCo: "size 0 must be positive"), exp(-20) is 29 pm
+# (MuJoCo: "mass and inertia ... larger than mjMINVAL"), exp(40) is 3e15 m (simulated as is).
+@pytest.mark.parametrize("value, radius", [(-1000.0, "0"), (-20.0, "2.89e-11"),
+                                           (40.0, "3.3e\\+15")])
+def test_hand_radius_outside_bounds_names_link_and_beta(value, radius):
+    beta = np.zeros((16, 3))
+    beta[5, 0] = value
+    with pytest.raises(ValueError, match=rf"scene 'abc': hand link 5 \(middle2\) radius {radius} "
+                                         r"m along axis 0 is outside \[1 mm, 0.2 m\]; "
+                                         r"beta\[5, 0\] = "):
+        scene_from_state(beta, np.zeros((16, 3)), np.zeros(9), name="abc")
+
+
+def test_tiny_palm_is_blamed_on_the_hand_not_the_object():
+    """The object ellipsoid of phi scales with the palm: a tiny palm made it "the ellipsoid
+    has no volume"."""
+    beta = np.zeros((16, 3))
+    beta[0, 0] = -20.0
+    with pytest.raises(ValueError, match=r"hand link 0 \(palm\) radius") as err:
+        scene_from_state(beta, np.zeros((16, 3)), np.zeros(9))
+    assert "object" not in str(err.value)
+    with pytest.raises(ValueError, match=r"object 'x': radius 3.32e-14 m along axis 0 .*phi"):
+        scene_from_state(np.zeros((16, 3)), np.zeros((16, 3)), [-28.0] + [0.0] * 8, name="x")
+
+
+def test_a_scene_of_a_bad_tree_is_refused():
+    """Scene itself checks the hand, for scenes built without scene_from_state."""
+    beta = np.zeros((16, 3))
+    beta[13, 2] = 3.0  # thumb1, 10.5 mm x e^3 = 0.21 m
+    obj = object_from_ellipsoid([0.02] * 3, np.eye(3), np.zeros(3))
+    with pytest.raises(ValueError, match=r"scene 'scene': hand link 13 \(thumb1\) radius 0.211 m"):
+        Scene(hand_tree(beta), np.zeros(23), np.zeros(3), obj)
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    (dict(radii=[0.02, 5.0, 0.02]), r"radius 5 m along axis 1 is outside \[0.5 mm, 1 m\]"),
+    (dict(mass=87.1), r"mass 87.1 kg is outside \[1e-05, 50\] kg"),
+    (dict(radii=[0.5, 0.5, 0.5]), r"mass 262 kg \(density 500 kg/m\^3 x volume 0.524 m\^3\)"),
+    (dict(friction=0.0), r"friction must be a positive finite number, got 0.0"),
+    (dict(friction=5.0), r"friction 5 is outside \[0.001, 2\]"),
+    (dict(friction=float("inf")), r"friction must be a positive finite number, got inf"),
+    (dict(mass=float("nan")), r"mass must be a positive finite number \[kg\], got nan"),
+])
+def test_object_outside_bounds_is_named(kwargs, message):
+    radii = kwargs.pop("radii", [0.02] * 3)
+    with pytest.raises(ValueError, match=r"object 'cup': " + message):
+        object_from_ellipsoid(radii, np.eye(3), np.zeros(3), name="cup", **kwargs)
+
+
+def test_mesh_object_outside_bounds_is_named_before_decomposing(monkeypatch):
+    import trimesh
+
+    import hoe_train.physics.decompose as decompose
+
+    monkeypatch.setattr(decompose, "collision_parts", lambda *a, **k: pytest.fail("decomposed"))
+    box = trimesh.creation.box((30.0, 30.0, 30.0))  # a 3 cm cube given in millimetres
+    with pytest.raises(ValueError, match=r"object 'C1': bounding-box half-extent 15 m along "
+                                         r"axis 0 is outside \[0.5 mm, 1 m\]"):
+        object_from_mesh(box, np.eye(3), np.zeros(3), mass=0.0189, name="C1")
+    box = trimesh.creation.box((0.03, 0.03, 0.03))
+    with pytest.raises(ValueError, match=r"object 'C1': mass 1.89e\+04 kg is outside"):
+        object_from_mesh(box, np.eye(3), np.zeros(3), mass=18.9e3, name="C1")  # grams
+    with pytest.raises(ValueError, match=r"object 'C1': friction 2.5 is outside"):
+        object_from_mesh(box, np.eye(3), np.zeros(3), mass=0.0189, friction=2.5, name="C1")
+
+
+def test_overflowing_angles_and_a_distant_object_are_named():
+    """theta = 1e200 was "vartheta contains NaN" (a name the caller never gave), a huge phi
+    rotation "rotation contains NaN", and an object 50 m away (millimetres?) was simulated."""
+    theta = np.zeros((16, 3))
+    theta[3, 1] = 1e200
+    with pytest.raises(ValueError, match=r"scene 'scene': theta \(max \|theta\| 1e\+200 rad\) "
+                                         r"gives a non-finite pose"):
+        scene_from_state(np.zeros((16, 3)), theta, np.zeros(9))
+    phi = np.zeros(9)
+    phi[4] = 1e200
+    with pytest.raises(ValueError, match=r"scene 'scene': phi .* gives a non-finite object pose"):
+        scene_from_state(np.zeros((16, 3)), np.zeros((16, 3)), phi)
+    phi = np.zeros(9)
+    phi[7] = 50.0
+    with pytest.raises(ValueError, match=r"object 'scene': position \[0.0, 50.0, -0.03\] is 50 m "
+                                         r"from the palm centre, beyond 2 m"):
+        scene_from_state(np.zeros((16, 3)), np.zeros((16, 3)), phi)

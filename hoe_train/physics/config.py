@@ -10,13 +10,56 @@ from __future__ import annotations
 import dataclasses
 import math
 
-__all__ = ["PhysicsConfig", "CostConfig", "SamplerConfig"]
+__all__ = ["PhysicsConfig", "CostConfig", "SamplerConfig", "PhysicalBounds", "BOUNDS"]
 
 
 def _positive(owner: str, **values) -> None:
     for key, v in values.items():
         if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
             raise ValueError(f"{owner}.{key} must be a positive finite number, got {v!r}")
+
+
+@dataclasses.dataclass(frozen=True)
+class PhysicalBounds:
+    """Plausible ranges (closed intervals, SI units) of the bodies a scene simulates.
+
+    A value outside them is a unit mistake or a diverged estimate: MuJoCo refuses a zero radius
+    or a mass below 1e-15, and a finite but absurd one (a finger of 1e15 m) simulates nonsense.
+    Every scene constructor of ``scene.py`` checks them, so each entry point (``hoe-refine``,
+    evaluation, ``hoe-infer --refine``) refuses such a scene before simulating it.
+
+    hand_radius [m]: each semi-axis of each hand link. The template spans 6 mm (the little
+    finger's tip, across) to 48 mm (the palm, along); 1 mm (a sixth of the thinnest) to 0.2 m
+    (four times the palm) admits any human hand, a toddler's included.
+    object_radius [m]: each semi-axis of an ellipsoid object, or half-extent of a mesh object's
+    bounding box: 0.5 mm (half the 1 mm half-thickness of CBF's disk E2) to 1 m (an object
+    2 m across, more than one hand holds).
+    object_mass [kg]: measured or density x volume: 10 mg (a 60th of CBF's lightest object,
+    A2's 0.64 g) to 50 kg (more than one hand lifts).
+    friction: the hand-object Coulomb coefficient: 0.001 (below any real pair: PTFE on steel
+    is ~0.04, CBF's lowest A0's 0.010; zero could hold nothing) to 2 (beyond any dry skin
+    contact, as the object catalogue's limit).
+    object_distance [m]: the farthest the object's frame may lie from the palm centre (the
+    scene origin): 2 m, out of any hand's reach even for the largest object; farther is a unit
+    mistake (millimetres as metres).
+    """
+
+    hand_radius: tuple[float, float] = (1e-3, 0.2)
+    object_radius: tuple[float, float] = (5e-4, 1.0)
+    object_mass: tuple[float, float] = (1e-5, 50.0)
+    friction: tuple[float, float] = (1e-3, 2.0)
+    object_distance: float = 2.0
+
+    def __post_init__(self):
+        for key in ("hand_radius", "object_radius", "object_mass", "friction"):
+            lo, hi = getattr(self, key)
+            if not (math.isfinite(lo) and math.isfinite(hi) and 0 < lo < hi):
+                raise ValueError(f"PhysicalBounds.{key} must be 0 < low < high, finite, "
+                                 f"got {(lo, hi)}")
+        _positive("PhysicalBounds", object_distance=self.object_distance)
+
+
+BOUNDS = PhysicalBounds()  # the one set every scene is checked against
 
 
 @dataclasses.dataclass(frozen=True)

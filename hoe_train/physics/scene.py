@@ -22,14 +22,16 @@ import torch
 
 from ..hand.dof import clamp_vartheta, theta_to_vartheta, vartheta_dim
 from ..hand.model import HandModel
+from ..hand.template import default_template
 from ..hand.tree import HandTree, hand_tree
+from .config import BOUNDS
 from .link_meshes import LINK_MODES, check_link_vertices, with_link_meshes
 
 __all__ = ["ObjectBody", "Scene", "object_from_mesh", "object_from_ellipsoid",
-           "scene_from_state", "DEFAULT_DENSITY"]
+           "scene_from_state", "check_hand", "DEFAULT_DENSITY"]
 
 DEFAULT_DENSITY = 500.0  # kg/m^3 for objects without a measured mass (paper Sec. 3.2)
-_MIN_VOLUME = 1e-9  # m^3 (1 mm^3): below this a body has "no volume"
+_MIN_VOLUME = 1e-9  # m^3 (1 mm^3): below this a mesh has "no volume" (flat or open)
 
 
 def _finite(name: str, value, shape) -> np.ndarray:
@@ -49,6 +51,71 @@ def _rotation(name: str, value) -> np.ndarray:
     return rot
 
 
+def _length(x: float) -> str:
+    return f"{x * 1e3:.3g} mm" if x < 0.1 else f"{x:.3g} m"
+
+
+def _span(bounds: tuple[float, float], unit: str = "") -> str:
+    """A closed interval as the errors print it: "[1 mm, 0.2 m]" (unit "m") or "[0.001, 2]"."""
+    if unit == "m":
+        return f"[{_length(bounds[0])}, {_length(bounds[1])}]"
+    return f"[{bounds[0]:g}, {bounds[1]:g}]" + (f" {unit}" if unit else "")
+
+
+def _outside(values, bounds: tuple[float, float]) -> np.ndarray:
+    """Boolean mask of the entries of ``values`` outside the closed ``bounds`` (NaN included)."""
+    v = np.asarray(values, dtype=np.float64)
+    with np.errstate(invalid="ignore"):
+        return ~((v >= bounds[0]) & (v <= bounds[1]))
+
+
+def check_hand(tree: HandTree, where: str, beta=None) -> None:
+    """Raise ValueError unless every semi-axis of every link of ``tree`` lies within
+    ``BOUNDS.hand_radius``: the message names ``where``, the first such link, the axis and the
+    radius, and with ``beta`` (16, 3) (the tree's, on the default template) the offset that gave
+    it and the range of beta the bounds admit there."""
+    radii = np.stack([link.radii for link in tree.links])  # (16, 3) [m]
+    bad = _outside(radii, BOUNDS.hand_radius)
+    if not bad.any():
+        return
+    k, a = (int(i) for i in np.argwhere(bad)[0])
+    msg = (f"{where}: hand link {k} ({tree.links[k].name}) radius {radii[k, a]:.3g} m along axis "
+           f"{a} is outside {_span(BOUNDS.hand_radius, 'm')}")
+    if beta is not None:
+        r_bar = float(default_template().radii[k, a])
+        lo, hi = (math.log(b / r_bar) for b in BOUNDS.hand_radius)
+        msg += (f"; beta[{k}, {a}] = {float(np.asarray(beta)[k, a]):.3g} (r = {_length(r_bar)} x "
+                f"exp(beta)), where the bounds admit beta in [{lo:.2f}, {hi:.2f}]")
+    if bad.sum() > 1:
+        msg += f" ({int(bad.sum())} link radii out of range in all)"
+    raise ValueError(msg)
+
+
+def _check_object(where: str, radii, mass, friction, position, *, mesh: bool,
+                  mass_source: str = "") -> None:
+    """Raise ValueError unless the object's radii (3,) [m] (a mesh's bounding-box half-extents),
+    mass [kg], friction (None: the default) and position (3,) [m] lie within :data:`BOUNDS`;
+    the message names ``where``, the quantity and its value (``mass_source``: how the mass was
+    derived)."""
+    bad = _outside(radii, BOUNDS.object_radius)
+    if bad.any():
+        a = int(np.argmax(bad))
+        what = "bounding-box half-extent" if mesh else "radius"
+        raise ValueError(f"{where}: {what} {float(np.asarray(radii)[a]):.3g} m along axis {a} "
+                         f"is outside {_span(BOUNDS.object_radius, 'm')}")
+    if _outside(mass, BOUNDS.object_mass):
+        raise ValueError(f"{where}: mass {mass:.3g} kg{mass_source} is outside "
+                         f"{_span(BOUNDS.object_mass, 'kg')}")
+    if friction is not None and _outside(friction, BOUNDS.friction):
+        raise ValueError(f"{where}: friction {friction:.3g} is outside "
+                         f"{_span(BOUNDS.friction)}")
+    with np.errstate(over="ignore"):
+        distance = float(np.linalg.norm(position))
+    if not distance <= BOUNDS.object_distance:
+        raise ValueError(f"{where}: position {np.asarray(position).tolist()} is {distance:.3g} m "
+                         f"from the palm centre, beyond {BOUNDS.object_distance:g} m")
+
+
 @dataclasses.dataclass(frozen=True)
 class ObjectBody:
     """The object: collision shape and mass properties in its local frame, and its pose.
@@ -59,6 +126,7 @@ class ObjectBody:
     rotation (3, 3) local-to-scene and position (3,) [m]: the local frame's pose in the scene.
     mass [kg]; com (3,) [m] local; inertia (3, 3) [kg m^2] about the centre of mass, local axes.
     friction: hand-object Coulomb coefficient, or None for the physics configuration's default.
+    radii, mass and friction must lie within :data:`~hoe_train.physics.config.BOUNDS`.
     """
 
     parts: tuple[np.ndarray, ...]
@@ -71,6 +139,10 @@ class ObjectBody:
     friction: float | None = None
     name: str = "object"
 
+    def __post_init__(self):
+        _check_object(f"object {self.name!r}", self.radii, self.mass, self.friction,
+                      self.position, mesh=bool(self.parts))
+
     @property
     def half_extent(self) -> float:
         """Mean half-extent [m] of the object's local bounding box (ellipsoid: mean radius)."""
@@ -80,18 +152,20 @@ class ObjectBody:
         return float(np.mean((pts.max(0) - pts.min(0)) / 2))
 
 
-def _check_mass(mass: float, where: str) -> float:
-    if not (isinstance(mass, (int, float, np.floating)) and math.isfinite(mass) and mass > 0):
-        raise ValueError(f"{where}: mass must be a positive finite number [kg], got {mass!r}")
-    return float(mass)
+def _number(value, key: str, where: str, unit: str = "") -> float:
+    """A given mass or friction as a positive finite float, else ValueError naming it."""
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)) \
+            or not (math.isfinite(value) and value > 0):
+        raise ValueError(f"{where}: {key} must be a positive finite number{unit}, got {value!r}")
+    return float(value)
 
 
-def _check_friction(friction, where: str):
-    if friction is None:
-        return None
-    if not (math.isfinite(friction) and 0 < friction <= 2.0):
-        raise ValueError(f"{where}: friction must be in (0, 2], got {friction!r}")
-    return float(friction)
+def _mass(mass, density: float, volume: float, where: str) -> tuple[float, str]:
+    """(the body's mass [kg], how it was derived) from a given ``mass`` or density x volume."""
+    if mass is not None:
+        return _number(mass, "mass", where, " [kg]"), ""
+    density = _number(density, "density", where, " [kg/m^3]")
+    return density * volume, f" (density {density:g} kg/m^3 x volume {volume:.3g} m^3)"
 
 
 def object_from_mesh(mesh, rotation, position, *, mass: float | None = None,
@@ -116,7 +190,13 @@ def object_from_mesh(mesh, rotation, position, *, mass: float | None = None,
                          f"volume={float(mesh.volume):.3g} m^3, {len(mesh.faces)} faces); a "
                          "physics body needs a closed solid of at least 1 mm^3")
     verts = _finite(f"{where} vertices", mesh.vertices, mesh.vertices.shape)
-    mass = _check_mass(mass, where) if mass is not None else density * float(mesh.volume)
+    ext = (verts.max(0) - verts.min(0)) / 2
+    mass, source = _mass(mass, density, float(mesh.volume), where)
+    friction = None if friction is None else _number(friction, "friction", where)
+    rotation = _rotation(f"{where} rotation", rotation)
+    position = _finite(f"{where} position", position, (3,))
+    _check_object(where, ext, mass, friction, position, mesh=True,
+                  mass_source=source)  # before any V-HACD decomposition
     inertia = np.asarray(mesh.moment_inertia, dtype=np.float64) * (mass / float(mesh.mass))
     if parts is None:
         from .decompose import collision_parts
@@ -126,28 +206,26 @@ def object_from_mesh(mesh, rotation, position, *, mass: float | None = None,
         parts = tuple(_finite(f"{where} part {i}", p, np.shape(p)) for i, p in enumerate(parts))
         if not parts or any(p.ndim != 2 or p.shape[1] != 3 or len(p) < 4 for p in parts):
             raise ValueError(f"{where}: parts must be (V_i, 3) vertex arrays with V_i >= 4")
-    ext = (verts.max(0) - verts.min(0)) / 2
-    return ObjectBody(parts, ext, _rotation(f"{where} rotation", rotation),
-                      _finite(f"{where} position", position, (3,)), mass,
-                      np.asarray(mesh.center_mass, dtype=np.float64), inertia,
-                      _check_friction(friction, where), name)
+    return ObjectBody(parts, ext, rotation, position, mass,
+                      np.asarray(mesh.center_mass, dtype=np.float64), inertia, friction, name)
 
 
 def object_from_ellipsoid(radii, rotation, position, *, mass: float | None = None,
                           friction: float | None = None, density: float = DEFAULT_DENSITY,
                           name: str = "object") -> ObjectBody:
-    """An ellipsoid object: semi-axes ``radii`` (3,) [m] along its local axes, solid."""
+    """An ellipsoid object: semi-axes ``radii`` (3,) [m] along its local axes, solid; mass
+    ``mass`` [kg], else ``density`` [kg/m^3] x volume. Raises ValueError for radii, mass or
+    friction outside :data:`~hoe_train.physics.config.BOUNDS`."""
     where = f"object {name!r}"
     r = _finite(f"{where} radii", radii, (3,))
-    volume = 4.0 / 3.0 * math.pi * float(np.prod(r))
-    if not (r > 0).all() or volume < _MIN_VOLUME:
-        raise ValueError(f"{where}: the ellipsoid has no volume (radii {r.tolist()} m)")
-    mass = _check_mass(mass, where) if mass is not None else density * volume
+    mass, source = _mass(mass, density, 4.0 / 3.0 * math.pi * float(np.prod(r)), where)
+    friction = None if friction is None else _number(friction, "friction", where)
+    rotation = _rotation(f"{where} rotation", rotation)
+    position = _finite(f"{where} position", position, (3,))
+    _check_object(where, r, mass, friction, position, mesh=False, mass_source=source)
     a, b, c = r
     inertia = np.diag(mass / 5.0 * np.array([b * b + c * c, a * a + c * c, a * a + b * b]))
-    return ObjectBody((), r, _rotation(f"{where} rotation", rotation),
-                      _finite(f"{where} position", position, (3,)), mass, np.zeros(3), inertia,
-                      _check_friction(friction, where), name)
+    return ObjectBody((), r, rotation, position, mass, np.zeros(3), inertia, friction, name)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -166,6 +244,9 @@ class Scene:
     their ellipsoids' either way. Being link-local, they move with the links:
     ``dataclasses.replace(scene, vartheta=...)`` keeps them (as the sampler does); a new
     ``tree`` needs new ones.
+
+    Every link's radii must lie within :data:`~hoe_train.physics.config.BOUNDS` (see
+    :func:`check_hand`), as the object's must (:class:`ObjectBody`).
     """
 
     tree: HandTree
@@ -179,6 +260,7 @@ class Scene:
         n = vartheta_dim(self.tree.dof)
         _finite(f"scene {self.name!r} vartheta", self.vartheta, (n,))
         _finite(f"scene {self.name!r} translation", self.translation, (3,))
+        check_hand(self.tree, f"scene {self.name!r}")
         if self.link_vertices is not None:
             object.__setattr__(self, "link_vertices", check_link_vertices(
                 self.link_vertices, f"scene {self.name!r} link_vertices"))
@@ -213,29 +295,48 @@ def scene_from_state(beta, theta, phi=None, *, obj: ObjectBody | None = None, me
     [m] point sets in the scene frame at the scene's initial pose (vartheta, the palm centre at
     the origin), MANO link order; None: the smoothed ellipsoid-hand mesh at that pose, split by
     nearest ellipsoid. Raises ValueError for NaN or wrongly shaped input (for link_points,
-    naming the link).
+    naming the link), and for radii, mass or friction outside
+    :data:`~hoe_train.physics.config.BOUNDS`: the hand's first (naming the link, its radius and
+    beta), then the object's.
     """
     if links not in LINK_MODES:
         raise ValueError(f"scene {name!r}: links must be one of {LINK_MODES}, got {links!r}")
     if link_points is not None and links != "mesh":
         raise ValueError(f"scene {name!r}: link_points given but links={links!r}; pass "
                          "links='mesh' to collide with them")
-    b = torch.as_tensor(_finite(f"scene {name!r} beta", beta, (16, 3)))[None]
-    th = torch.as_tensor(_finite(f"scene {name!r} theta", theta, (16, 3)))[None]
+    where = f"scene {name!r}"
+    b = torch.as_tensor(_finite(f"{where} beta", beta, (16, 3)))[None]
+    th = torch.as_tensor(_finite(f"{where} theta", theta, (16, 3)))[None]
+    with np.errstate(over="ignore", invalid="ignore"):  # exp(beta) overflows: check_hand says
+        tree = hand_tree(b[0], dof=dof)
+    check_hand(tree, where, beta=b[0].numpy())  # the hand first: the object's size builds on it
     vartheta = theta_to_vartheta(th, dof)[0].numpy()
+    if not np.isfinite(vartheta).all():
+        raise ValueError(f"{where}: theta (max |theta| {float(th.abs().max()):.3g} rad) gives a "
+                         "non-finite pose: its angles are too large")
     if obj is None:
         if phi is None:
-            raise ValueError(f"scene {name!r}: give phi (the object's state), obj or both")
-        ph = torch.as_tensor(_finite(f"scene {name!r} phi", phi, (9,)))[None]
+            raise ValueError(f"{where}: give phi (the object's state), obj or both")
+        ph = torch.as_tensor(_finite(f"{where} phi", phi, (9,)))[None]
         state = HandModel().double()(b, th, ph)
         rot, pos = state.rotations[0, 0].numpy(), state.centres[0, 0].numpy()
+        if not (np.isfinite(rot).all() and np.isfinite(pos).all()):
+            raise ValueError(f"{where}: phi {ph[0].tolist()} gives a non-finite object pose: "
+                             "its rotation phi[3:6] or offset phi[6:9] is too large")
         if mesh is not None:
             obj = object_from_mesh(mesh, rot, pos, mass=mass, friction=friction,
                                    collision=collision, name=name)
         else:
-            obj = object_from_ellipsoid(state.radii[0, 0].numpy(), rot, pos, mass=mass,
-                                        friction=friction)
-    scene = Scene(hand_tree(b[0], dof=dof), vartheta, np.zeros(3), obj, name)
+            radii = state.radii[0, 0].numpy()
+            try:
+                obj = object_from_ellipsoid(radii, rot, pos, mass=mass, friction=friction,
+                                            name=name)
+            except ValueError as exc:
+                if not _outside(radii, BOUNDS.object_radius).any():
+                    raise
+                raise ValueError(f"{exc} (the object ellipsoid of phi: radii = palm radii x "
+                                 f"exp(phi[0:3]), phi[0:3] = {ph[0, :3].tolist()})") from None
+    scene = Scene(tree, vartheta, np.zeros(3), obj, name)
     return with_link_meshes(scene, link_points) if links == "mesh" else scene
 
 
