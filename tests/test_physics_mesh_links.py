@@ -335,7 +335,7 @@ def test_cli_bad_link_points_are_named(states_json, tmp_path, capsys):
     out = tmp_path / "res.json"
     assert main([str(bad), "--out", str(out), "--links", "mesh", *FAST]) == 2
     err = capsys.readouterr().err
-    assert "scene 1" in err and "link 7 (pinky1)" in err and "NaN" in err
+    assert "scene 'given' (index 1)" in err and "link 7 (pinky1)" in err and "NaN" in err
     assert not out.exists()
 
 

@@ -53,12 +53,18 @@ def test_ablation_and_displacement_objective(states, tmp_path):
     assert s["initial_cost"] == pytest.approx(s["initial_terms"]["object_translation"])
 
 
-def test_canonical_folder_input(tmp_path):
+@pytest.fixture(scope="module")
+def synth(tmp_path_factory):
     from hoe_train.data.synth_cli import write_synthetic
 
-    data = tmp_path / "synth"
+    data = tmp_path_factory.mktemp("refine") / "synth"
     write_synthetic(data, 8, seed=2, batch_size=8, progress=False, hand_only=0.25,
                     object_only=0.25)
+    return data
+
+
+def test_canonical_folder_input(synth, tmp_path):
+    data = synth
     scenes, skipped = load_scenes(data)
     assert len(scenes) + len(skipped) == 8 and scenes and skipped
     assert all("no hand ellipsoids or no object pose" in s for s in skipped)
@@ -76,7 +82,7 @@ def _write(tmp_path, scenes):
 
 
 @pytest.mark.parametrize("change, message", [
-    (lambda s: s.pop("beta"), "scene 0: missing key 'beta'"),
+    (lambda s: s.pop("beta"), r"scene 'ellipsoid' \(index 0\): missing key 'beta'"),
     (lambda s: s.update(theta=[[0.0] * 3] * 15), r"'theta' must have shape \(16, 3\)"),
     (lambda s: s.update(phi=[float("nan")] * 9), "'phi' contains NaN"),
     (lambda s: s.update(object=dict(mesh="catalogue:Z9")), "unknown catalogue object 'Z9'"),
@@ -101,3 +107,75 @@ def test_cli_refuses_bad_input_without_output(tmp_path, capsys):
     assert main([str(tmp_path / "x.json"), "--out", str(out)]) == 2
     assert "not valid JSON" in capsys.readouterr().err
     assert not out.exists()
+
+
+def _edit(states, tmp_path, **edits):
+    """The fixture's scenes with ``edits`` (index -> function of the scene dict) applied."""
+    scenes = json.loads(states.read_text())["scenes"]
+    for i, f in edits.items():
+        f(scenes[int(i[1:])])
+    return _write(tmp_path, scenes)
+
+
+def _set_beta(link, axis, value):
+    def edit(scene):
+        scene["beta"][link][axis] = value
+    return edit
+
+
+@pytest.fixture
+def no_simulation(monkeypatch):
+    import hoe_train.physics.shard as shard
+
+    monkeypatch.setattr(shard, "refine_shard", lambda *a, **k: pytest.fail("simulated"))
+    monkeypatch.setattr(shard, "run_workers", lambda *a, **k: pytest.fail("simulated"))
+
+
+def test_cli_refuses_an_out_of_bounds_scene_in_one_line(states, tmp_path, capsys,
+                                                        no_simulation):
+    """beta = 40 (a 3e15 m finger) was simulated, written with cost inf, exit code 0."""
+    bad = _edit(states, tmp_path, s0=_set_beta(5, 0, 40.0))
+    out = tmp_path / "never.json"
+    assert main([str(bad), "--out", str(out), *FAST]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == (f"hoe-refine: {bad}: scene 'grasp0' (index 0): hand link 5 (middle2) radius "
+                   "3.3e+15 m along axis 0 is outside [1 mm, 0.2 m]; beta[5, 0] = 40 (r = 14 mm "
+                   "x exp(beta)), where the bounds admit beta in [-2.64, 2.66]")
+    assert not out.exists() and not list(tmp_path.glob(".*.tmp"))
+
+
+def test_cli_lists_every_bad_scene_before_simulating(states, tmp_path, capsys, no_simulation):
+    """A zero radius was MuJoCo's compile traceback (exit 1), a tiny palm "the ellipsoid has no
+    volume" of the object; each bad scene is named up front, none simulated."""
+    def friction(scene):
+        scene["object"]["friction"] = 0.0
+
+    bad = _edit(states, tmp_path, s0=_set_beta(5, 0, -1000.0), s1=friction,
+                s2=_set_beta(0, 1, -20.0))
+    out = tmp_path / "never.json"
+    assert main([str(bad), "--out", str(out), *FAST]) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert lines[0] == f"hoe-refine: {bad}: 3 of 3 scenes are invalid; nothing was simulated:"
+    assert lines[1].startswith("  scene 'grasp0' (index 0): hand link 5 (middle2) radius 0 m")
+    assert lines[2] == ("  scene 'grasp1' (index 1): object 'grasp1': friction must be a "
+                        "positive finite number, got 0.0")
+    assert lines[3].startswith("  scene 'ellipsoid' (index 2): hand link 0 (palm) radius ")
+    assert "e-11 m along axis 1 is outside [1 mm, 0.2 m]; beta[0, 1] = -20" in lines[3]
+    assert len(lines) == 4 and not out.exists()
+    scenes, _ = load_scenes(_edit(states, tmp_path, s1=friction), limit=1)  # beyond --limit
+    assert [s.name for s in scenes] == ["grasp0"]
+
+
+def test_canonical_input_refuses_bad_samples(synth, monkeypatch):
+    """A sample out of the physical bounds was skipped (and the rest refined); now the input
+    is refused, naming each (here every object is heavier than a tightened mass bound)."""
+    import hoe_train.physics.scene as scene_module
+    from hoe_train.physics.config import PhysicalBounds
+
+    monkeypatch.setattr(scene_module, "BOUNDS", PhysicalBounds(object_mass=(1e-5, 1e-4)))
+    with pytest.raises(InputError) as err:
+        load_scenes(synth)
+    lines = str(err.value).splitlines()
+    assert lines[0].endswith("scenes are invalid; nothing was simulated:")
+    assert all("mass" in ln and "is outside [1e-05, 0.0001] kg" in ln for ln in lines[1:])
+    assert all(ln.startswith("  scene '") and "(index " in ln for ln in lines[1:])

@@ -11,7 +11,14 @@ The output JSON holds, per scene, the refined pose (vartheta, root translation, 
 and each of its terms before and after, the per-iteration history, the contact points and forces
 of the refined state, and the run's settings. Scenes are refined in batches of
 ``--batch-scenes`` (all their samples in one backend launch). The file is written atomically at
-the end; an interrupted run (Ctrl-C) or a failed one writes nothing.
+the end; an interrupted run (Ctrl-C) or a failed one writes nothing (a file already at --out is
+left as it was).
+
+Bad input refuses the whole run before anything is simulated: every scene is built and checked
+first (shapes, finite values, and every radius, mass and friction and the object's distance
+within the physical bounds ``config.BOUNDS``), and each bad scene is listed by name and index
+(exit code 2). A scene whose every rollout failed (cost inf; the result is its estimate) is
+named in a warning.
 
 Several workers (``shard.py``): ``--workers N`` spawns N processes, each refining a contiguous
 shard of the scenes with the same settings and seed; the results are merged back into input
@@ -57,9 +64,16 @@ def _flag(parse: Callable):
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from .config import BOUNDS
     from .shard import parse_devices, parse_workers
 
-    ap = argparse.ArgumentParser(prog="hoe-refine", description=__doc__.splitlines()[0])
+    b = BOUNDS
+    ap = argparse.ArgumentParser(
+        prog="hoe-refine", description=__doc__.splitlines()[0],
+        epilog="Every scene is checked before anything is simulated; one outside these bounds "
+               f"refuses the run (exit 2), naming it: hand link radii {b.hand_radius} m, object "
+               f"radii / half-extents {b.object_radius} m, object mass {b.object_mass} kg, "
+               f"friction {b.friction}, object within {b.object_distance} m of the palm.")
     ap.add_argument("input", help="a JSON file of states or a canonical-format dataset folder")
     ap.add_argument("--out", required=True, help="the results JSON to write")
     ap.add_argument("--backend", choices=("mujoco", "warp"), default="mujoco",
@@ -196,8 +210,12 @@ def _run(args) -> int:
         table.add_row("...", "", "", "", "")
     console.print(table)
     for line in skipped[:10]:
-        console.print(f"skipped {line}")
-    console.print(f"wrote {args.out}")
+        console.print(f"skipped {line}", markup=False)
+    for s in out_scenes:
+        if not s["cost"] < float("inf"):
+            console.print(f"warning: scene {s['name']!r}: every rollout failed (cost "
+                          f"{s['cost']}), its result is the unrefined estimate", markup=False)
+    console.print(f"wrote {args.out}", markup=False)
     return 0
 
 

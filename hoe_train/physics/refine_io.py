@@ -15,7 +15,13 @@ JSON input: a list of scenes, or ``{"scenes": [...]}``; each scene is an object 
 
 Canonical-format input: a dataset folder (``index.json``); every sample with hand ellipsoids
 and an object pose becomes a scene, its object the catalogue mesh at ``object_rotation`` and
-``object_centre_3d`` (relative to ``palm_centre``); other samples are skipped and reported.
+``object_centre_3d`` (relative to ``palm_centre``); samples without them are skipped and
+reported.
+
+Bad scenes refuse the whole input (rather than a long run refining the others): every scene is
+built and checked (shapes, finite values, and the physical bounds ``config.BOUNDS`` on every
+radius, mass and friction and on the object's distance) before anything is simulated, and
+:class:`InputError` lists each bad one as ``scene NAME (index I): reason``.
 
 ``links``: the hand's collision shapes, "ellipsoid" or "mesh" (paper Table 3 "w/o Ellipsoids":
 each link collides with the convex hull of its surface segment; canonical-format scenes always
@@ -38,6 +44,30 @@ __all__ = ["load_scenes", "load_object_mesh", "write_results", "InputError"]
 
 class InputError(ValueError):
     """Bad ``hoe-refine`` input; the message names the file, the scene and the key."""
+
+
+_MAX_LISTED = 20  # bad scenes an InputError lists one by one
+
+
+def _refuse(path: Path, problems: list[str], total: int) -> None:
+    """Raise InputError for the bad scenes of ``path`` (one line each), if any."""
+    if len(problems) == 1:
+        raise InputError(f"{path}: {problems[0]}")
+    if problems:
+        more = len(problems) - _MAX_LISTED
+        lines = problems[:_MAX_LISTED] + ([f"... and {more} more"] if more > 0 else [])
+        raise InputError(f"{path}: {len(problems)} of {total} scenes are invalid; nothing was "
+                         "simulated:\n  " + "\n  ".join(lines))
+
+
+def _named(exc: Exception, name: str, where: str) -> str:
+    """``exc``'s message under ``where`` (the scene's name and index), without the bare
+    ``scene 'NAME'`` that scene.py starts its own messages with."""
+    msg = str(exc)
+    bare = f"scene {name!r}"
+    if msg.startswith(bare):
+        msg = msg[len(bare):].lstrip(": ")
+    return f"{where}: {msg}"
 
 
 def load_object_mesh(ref: str, where: str):
@@ -87,10 +117,12 @@ def _link_points(entry: dict, links: str, where: str):
     return pts  # checked, per link, by scene_from_state
 
 
-def _scene_from_json(entry, where: str, dof: int, object_mode: str, links: str) -> Scene:
+def _scene_from_json(entry, index: int, dof: int, object_mode: str, links: str) -> Scene:
     if not isinstance(entry, dict):
-        raise InputError(f"{where}: a scene must be a JSON object, got {type(entry).__name__}")
-    name = str(entry.get("name", where.rsplit(" ", 1)[-1]))
+        raise InputError(f"scene index {index}: a scene must be a JSON object, got "
+                         f"{type(entry).__name__}")
+    name = str(entry.get("name", index))
+    where = f"scene {name!r} (index {index})"
     beta = _array(entry, "beta", (16, 3), where)
     theta = _array(entry, "theta", (16, 3), where)
     obj_entry = entry.get("object", {}) or {}
@@ -116,10 +148,10 @@ def _scene_from_json(entry, where: str, dof: int, object_mode: str, links: str) 
     except InputError:
         raise
     except ValueError as exc:
-        raise InputError(f"{where}: {exc}") from exc
+        raise InputError(_named(exc, name, where)) from exc
 
 
-def _load_json(path: Path, dof: int, object_mode: str, links: str
+def _load_json(path: Path, dof: int, object_mode: str, limit: int | None, links: str
                ) -> tuple[list[Scene], list[str]]:
     try:
         data = json.loads(path.read_text())
@@ -128,8 +160,15 @@ def _load_json(path: Path, dof: int, object_mode: str, links: str
     entries = data.get("scenes") if isinstance(data, dict) else data
     if not isinstance(entries, list) or not entries:
         raise InputError(f"{path}: expected a non-empty list of scenes or {{\"scenes\": [...]}}")
-    return [_scene_from_json(e, f"{path} scene {i}", dof, object_mode, links)
-            for i, e in enumerate(entries)], []
+    entries = entries[:limit] if limit is not None else entries
+    scenes, problems = [], []
+    for i, e in enumerate(entries):
+        try:
+            scenes.append(_scene_from_json(e, i, dof, object_mode, links))
+        except InputError as exc:
+            problems.append(str(exc))
+    _refuse(path, problems, len(entries))
+    return scenes, []
 
 
 def _load_canonical(path: Path, dof: int, object_mode: str, limit: int | None, links: str
@@ -138,10 +177,10 @@ def _load_canonical(path: Path, dof: int, object_mode: str, limit: int | None, l
     from ..data.shards import CanonicalDataset
 
     ds = CanonicalDataset(path)
-    scenes, skipped = [], []
+    scenes, skipped, problems = [], [], []
     need = [FLAGS.index("hand_ellipsoids"), FLAGS.index("object_pose")]
     for i in range(len(ds)):
-        if limit is not None and len(scenes) >= limit:
+        if limit is not None and len(scenes) + len(problems) >= limit:
             break
         s = ds[i]
         sid = s["sample_id"]
@@ -151,7 +190,7 @@ def _load_canonical(path: Path, dof: int, object_mode: str, limit: int | None, l
         phys = bool(s["has"][FLAGS.index("object_physics")])
         mass = float(s["object_mass"]) if phys else None
         friction = float(s["object_friction"]) if phys else None
-        where = f"{path} sample {sid!r}"
+        where = f"scene {sid!r} (index {i})"
         try:
             if object_mode != "ellipsoid" and s["object_mesh"]:
                 obj = object_from_mesh(load_object_mesh(s["object_mesh"], where),
@@ -167,18 +206,20 @@ def _load_canonical(path: Path, dof: int, object_mode: str, limit: int | None, l
                                                friction=friction, dof=dof, name=sid,
                                                links=links))
         except InputError as exc:
-            skipped.append(f"{sid}: {exc}")
+            problems.append(str(exc))
         except ValueError as exc:
-            skipped.append(f"{sid}: {exc}")
+            problems.append(_named(exc, sid, where))
+    _refuse(path, problems, len(scenes) + len(problems))
     return scenes, skipped
 
 
 def load_scenes(path, *, dof: int = 20, object_mode: str = "mesh", limit: int | None = None,
                 links: str = "ellipsoid") -> tuple[list[Scene], list[str]]:
-    """Scenes from a JSON file or a canonical-format folder; returns (scenes, skipped), the
-    latter one line per skipped sample with the reason. ``object_mode``: where a mesh is known,
-    "mesh" collides with its hull if it is convex and with a convex decomposition if not,
-    "hull" always with the hull, "decompose" always with a decomposition
+    """Scenes from a JSON file or a canonical-format folder (the first ``limit`` only); returns
+    (scenes, skipped), the latter one line per sample skipped for want of annotations. Raises
+    InputError listing every bad scene (see the module docstring). ``object_mode``: where a
+    mesh is known, "mesh" collides with its hull if it is convex and with a convex
+    decomposition if not, "hull" always with the hull, "decompose" always with a decomposition
     (:mod:`~hoe_train.physics.decompose`); "ellipsoid" collides with the object's ellipsoid
     even where a mesh is known. ``links`` "ellipsoid" or "mesh": the hand links' collision
     shapes (see the module docstring)."""
@@ -195,8 +236,7 @@ def load_scenes(path, *, dof: int = 20, object_mode: str = "mesh", limit: int | 
         return _load_canonical(path, dof, object_mode, limit, links)
     if not path.is_file():
         raise InputError(f"{path}: no such file or folder")
-    scenes, skipped = _load_json(path, dof, object_mode, links)
-    return (scenes[:limit] if limit is not None else scenes), skipped
+    return _load_json(path, dof, object_mode, limit, links)
 
 
 def _jsonable(x):
