@@ -103,3 +103,68 @@ def test_refine_adds_contacts_and_cost(setup, tmp_path):
     write_glb(r, tmp_path / "r.glb")
     scene = trimesh.load(tmp_path / "r.glb")
     assert sum(n.startswith("contact_") for n in scene.geometry) == len(ref["contacts"])
+
+
+def test_hoe_infer_refuses_tiny_images_and_warns_about_upsampled_ones(setup, tmp_path, capsys,
+                                                                      monkeypatch):
+    """A 1 x 1 image was processed without a word (upsampled 256 times); a decompression bomb
+    was PIL's traceback."""
+    from PIL import Image
+
+    from hoe_train.inference.cli import main
+
+    folder = tmp_path / "in"
+    folder.mkdir()
+    Image.new("RGB", (1, 1), (200, 100, 50)).save(folder / "dot.png")
+    Image.new("RGB", (400, 31)).save(folder / "strip.png")  # 31 px short side: refused
+    Image.fromarray(setup["sample"]["image"][::4, ::4]).save(folder / "small.png")  # 64 px
+    Image.new("RGB", (200, 200)).save(folder / "bomb.png")
+    (folder / "empty.png").write_bytes(b"")
+    monkeypatch.setattr(Image, "MAX_IMAGE_PIXELS", 200 * 200 // 3)  # bomb.png is over twice it
+    out = tmp_path / "out"
+    assert main([str(folder), "--bundle", str(setup["bundle"]), "--out", str(out),
+                 "--no-glb"]) == 0
+    err = capsys.readouterr().err
+    need = "the network needs at least 32 px on the short side (its square crop is resized to " \
+           "256 x 256)"
+    assert f"{folder / 'dot.png'}: 1 x 1 px is too small: {need}" in err
+    assert f"{folder / 'strip.png'}: 400 x 31 px is too small: {need}" in err
+    assert (f"warning: {folder / 'small.png'}: 64 x 64 px: its 64 px crop is upsampled 4x to "
+            "the network's 256 x 256 input") in err
+    assert f"{folder / 'bomb.png'}: not a readable image (DecompressionBombError" in err
+    assert f"{folder / 'empty.png'}: not a readable image" in err
+    assert "1 image(s) processed, 4 skipped" in err
+    assert sorted(p.name for p in out.iterdir()) == ["small.json", "small.png"]
+
+
+def test_predict_refuses_a_tiny_image(setup):
+    from hoe_train.export import load_bundle
+
+    p = load_bundle(setup["bundle"])
+    with pytest.raises(ValueError, match=r"image 1: 8 x 20 px is too small: the network needs "
+                                         r"at least 32 px"):
+        p.predict([setup["sample"]["image"], np.zeros((20, 8, 3), np.uint8)])
+
+
+def test_refine_leaves_an_out_of_bounds_state_unrefined_with_its_reason(tmp_path):
+    """A network state with beta = 40 (a 3e15 m finger) was simulated (cost inf); now it is
+    left unrefined, its reason in the JSON, and the other states are refined."""
+    from hoe_train.inference.outputs import result_json
+    from hoe_train.inference.predict import refine_results
+
+    zeros = dict(beta=np.zeros((16, 3), np.float32), theta=np.zeros((16, 3), np.float32),
+                 phi=np.zeros(9, np.float32))
+    bad = {k: v.copy() for k, v in zeros.items()}
+    bad["beta"][5, 0] = 40.0
+    results = [bad, dict(zeros)]
+    refine_results(results, iterations=1, samples=4, steps=10, threads=1)
+    assert results[0]["refined"] is None
+    assert results[0]["refine_error"].startswith("scene 'image0': hand link 5 (middle2) radius")
+    assert "refine_error" not in results[1] and np.isfinite(results[1]["refined"]["cost"])
+    fake = {**results[0], "crop": {}, "K_crop": None, "centres": np.zeros((17, 3)),
+            "radii": np.zeros((17, 3)), "rotations": np.zeros((17, 3, 3)),
+            "joints_3d": None, "joints_2d": None, "object_centre_2d": None,
+            "palm_translation": None, "weak_perspective": None,
+            "hand_mask": np.zeros(1), "object_mask": np.zeros(1)}
+    data = result_json(fake)
+    assert data["refined"] is None and "hand link 5 (middle2)" in data["refine_error"]

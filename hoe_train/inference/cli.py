@@ -5,7 +5,11 @@
               [--refine-iterations 30 --refine-samples 300 --refine-steps 120]
 
 Folders are listed (not recursively, hidden files left out, sorted by name). Files that are
-not readable images are reported by name and skipped. Outputs are ``DIR/<stem>.json``,
+not readable images, and images under 32 px on the short side (the network's square crop is
+resized to 256 x 256: below 32 px an 8x upsampling leaves nothing to see), are reported by name
+and skipped; images under 256 px on the short side are processed with a warning (upsampled).
+With --refine, a state that cannot be simulated (outside the physical bounds) is written
+unrefined, with a warning and its reason in the JSON. Outputs are ``DIR/<stem>.json``,
 ``DIR/<stem>.png`` and ``DIR/<stem>.glb`` (stems made unique with ``-1``, ``-2`` ...); keys
 and units of the JSON are in ``outputs.py``. Exit code 0 when at least one image was
 processed, 1 when none was, 2 for a bad bundle or arguments.
@@ -22,7 +26,13 @@ __all__ = ["main", "build_parser", "list_inputs"]
 
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="hoe-infer", description=__doc__.splitlines()[0])
-    ap.add_argument("inputs", nargs="+", help="image files or folders of images")
+    from .predict import IMAGE_SIZE, MIN_IMAGE_SIDE
+
+    ap.add_argument("inputs", nargs="+",
+                    help="image files or folders of images: at least "
+                         f"{MIN_IMAGE_SIDE} px on the short side (smaller ones are skipped), "
+                         f"warned about below {IMAGE_SIZE} px (upsampled to the network's "
+                         f"{IMAGE_SIZE} x {IMAGE_SIZE} input)")
     ap.add_argument("--bundle", required=True, help="a folder written by hoe-export")
     ap.add_argument("--out", required=True, help="output folder")
     ap.add_argument("--refine", action="store_true", help="refine with the physics sampler")
@@ -54,16 +64,20 @@ def list_inputs(inputs) -> tuple[list[Path], list[str]]:
     return files, problems
 
 
-def _read(path: Path):
-    """(H, W, 3) uint8 RGB, or raise ValueError naming the file."""
+def _read(path: Path) -> tuple:
+    """((H, W, 3) uint8 RGB, a size warning or None), or raise ValueError naming the file (not
+    a readable image, or too small: :func:`~hoe_train.inference.predict.check_image_size`)."""
     import numpy as np
     from PIL import Image, UnidentifiedImageError
 
+    from .predict import check_image_size
+
     try:
         with Image.open(path) as im:
-            return np.asarray(im.convert("RGB"))
-    except (UnidentifiedImageError, OSError, ValueError) as exc:
+            image = np.asarray(im.convert("RGB"))
+    except (UnidentifiedImageError, Image.DecompressionBombError, OSError, ValueError) as exc:
         raise ValueError(f"{path}: not a readable image ({type(exc).__name__}: {exc})") from exc
+    return image, check_image_size(*image.shape[:2], str(path))
 
 
 def _stems(files: list[Path]) -> list[str]:
@@ -110,8 +124,11 @@ def main(argv: list[str] | None = None) -> int:
             images, names = [], []
             for f in files[lo:lo + args.batch]:
                 try:
-                    images.append(_read(f))
+                    image, warning = _read(f)
+                    images.append(image)
                     names.append(f)
+                    if warning:
+                        console.print(f"warning: {warning}", markup=False)
                 except ValueError as exc:
                     skipped.append(str(exc))
                     bar.advance(task)
@@ -126,6 +143,9 @@ def main(argv: list[str] | None = None) -> int:
                 write_png(r, stem.with_suffix(".png"))
                 if not args.no_glb:
                     write_glb(r, stem.with_suffix(".glb"))
+                if r.get("refine_error"):
+                    console.print(f"warning: {f}: not refined: {r['refine_error']}",
+                                  markup=False)
                 done += 1
                 bar.advance(task)
     for line in skipped:

@@ -15,7 +15,8 @@ palm centre at the origin, 2D in crop pixels of the 256 x 256 network input):
 - ``palm_translation`` (3,) [m] camera frame, or null without K; ``weak_perspective``: ``s``
   [px/m], ``t`` (2,) [px], ``ok``;
 - ``mask_area``: hand and object pixel counts of the predicted masks;
-- ``refined`` (with --refine): see :func:`hoe_train.inference.predict.refine_results`.
+- ``refined`` (with --refine): see :func:`hoe_train.inference.predict.refine_results`; null
+  with ``refine_error`` (the reason) for a state that could not be simulated.
 """
 
 from __future__ import annotations
@@ -55,6 +56,8 @@ def result_json(result: dict, source: str | None = None) -> dict:
                     "2D: pixels of the 256 x 256 crop"}
     if "refined" in result:
         out["refined"] = result["refined"]
+    if "refine_error" in result:
+        out["refine_error"] = result["refine_error"]
     return out
 
 

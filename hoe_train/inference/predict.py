@@ -7,7 +7,9 @@ optionally refined by the stability-driven sampler (paper Sec. 3.2).
 
 Image rule: every image is centre-cropped to a square of side ``min(H, W)`` (the longer side is
 cut equally on both ends, the lower end getting the odd pixel) and resized to 256 x 256
-(bilinear, antialiased); 256 x 256 images are used as they are. ``crop`` in each result records
+(bilinear, antialiased); 256 x 256 images are used as they are. A side below
+:data:`MIN_IMAGE_SIDE` (32 px) is refused; one below 256 px is upsampled (``crop["scale"]``
+> 1; ``hoe-infer`` warns, see :func:`check_image_size`). ``crop`` in each result records
 ``offset`` (x0, y0) [px] and ``scale`` (256 / side) so that a crop pixel maps back as
 ``u = (u_crop + 0.5) / scale - 0.5 + x0`` (OpenCV pixel centres); K is mapped the same way.
 
@@ -26,9 +28,31 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-__all__ = ["Predictor", "prepare_images", "refine_results", "IMAGE_SIZE"]
+from ..data.schema import IMAGE_SIZE
 
-IMAGE_SIZE = 256
+__all__ = ["Predictor", "prepare_images", "refine_results", "check_image_size", "IMAGE_SIZE",
+           "MIN_IMAGE_SIDE"]
+
+# Below 32 px the crop is upsampled more than 8 times to the 256 px input: each source pixel
+# covers 2 x 2 cells of the 64 x 64 heatmaps and a hand filling the crop has fingers about
+# 3 px wide, so there is nothing left for the network to resolve.
+MIN_IMAGE_SIDE = 32
+
+
+def check_image_size(height: int, width: int, where: str) -> str | None:
+    """Raise ValueError naming ``where`` if the square crop ``min(height, width)`` is below
+    :data:`MIN_IMAGE_SIDE`; return a warning (the upsampling factor) if it is below
+    ``IMAGE_SIZE``, else None."""
+    side = min(int(height), int(width))
+    if side < MIN_IMAGE_SIDE:
+        raise ValueError(f"{where}: {width} x {height} px is too small: the network needs at "
+                         f"least {MIN_IMAGE_SIDE} px on the short side (its square crop is "
+                         f"resized to {IMAGE_SIZE} x {IMAGE_SIZE})")
+    if side < IMAGE_SIZE:
+        return (f"{where}: {width} x {height} px: its {side} px crop is upsampled "
+                f"{IMAGE_SIZE / side:.3g}x to the network's {IMAGE_SIZE} x {IMAGE_SIZE} input; "
+                "the estimate may be poor")
+    return None
 
 
 def _to_chw_float(img, where: str) -> torch.Tensor:
@@ -52,7 +76,8 @@ def prepare_images(images, K=None) -> tuple[torch.Tensor, list[dict], torch.Tens
 
     ``images``: a (B, 3, H, W) or (B, H, W, 3) tensor or array, or a list of (H, W, 3) /
     (3, H, W) images (sizes may differ); uint8 in [0, 255] or float in [0, 1]. ``K``: None,
-    one (3, 3) for all images or (B, 3, 3) intrinsics of the original images [px].
+    one (3, 3) for all images or (B, 3, 3) intrinsics of the original images [px]. Raises
+    ValueError naming the image for a short side below :data:`MIN_IMAGE_SIDE`.
     """
     if isinstance(images, (torch.Tensor, np.ndarray)) and np.ndim(images) == 4:
         images = list(images)
@@ -62,6 +87,7 @@ def prepare_images(images, K=None) -> tuple[torch.Tensor, list[dict], torch.Tens
     for i, img in enumerate(images):
         x = _to_chw_float(img, f"image {i}")
         h, w = x.shape[-2:]
+        check_image_size(h, w, f"image {i}")
         side = min(h, w)
         x0, y0 = (w - side) // 2, (h - side) // 2
         x = x[:, y0:y0 + side, x0:x0 + side]
@@ -175,7 +201,9 @@ def refine_results(results: list[dict], *, iterations: int = 30, samples: int = 
     refined hand ellipsoids (``centres``/``radii``/``rotations`` of links 1..16, scene frame =
     palm-relative camera axes), ``cost`` and ``terms`` before and after (Eqs. 5-6), and
     ``contacts`` (per contact the hand link, position [m], normal and force [N]). The object
-    is the estimated object ellipsoid (no mesh is known from an image)."""
+    is the estimated object ellipsoid (no mesh is known from an image). A state whose scene
+    cannot be built (a radius or mass outside :data:`~hoe_train.physics.config.BOUNDS`) is left
+    unrefined: ``refined`` None and ``refine_error`` the reason."""
     from ..physics.backend_mujoco import MujocoBackend, contact_points
     from ..physics.config import CostConfig, PhysicsConfig, SamplerConfig
     from ..physics.sampler import refine
@@ -184,11 +212,20 @@ def refine_results(results: list[dict], *, iterations: int = 30, samples: int = 
     cfg = SamplerConfig(iterations=iterations, samples=samples, steps=steps, dof=dof, seed=seed)
     cost = CostConfig()
     backend = MujocoBackend(PhysicsConfig(), threads=threads)
-    scenes = [scene_from_state(r["beta"].astype(np.float64), r["theta"].astype(np.float64),
-                               r["phi"].astype(np.float64), dof=dof, name=f"image{i}")
-              for i, r in enumerate(results)]
+    scenes, todo = [], []
+    for i, r in enumerate(results):
+        try:
+            scenes.append(scene_from_state(r["beta"].astype(np.float64),
+                                           r["theta"].astype(np.float64),
+                                           r["phi"].astype(np.float64), dof=dof,
+                                           name=f"image{i}"))
+            todo.append(r)
+        except ValueError as exc:
+            r["refined"], r["refine_error"] = None, str(exc)
+    if not scenes:
+        return
     hand_model = None
-    for r, scene, res in zip(results, scenes, refine(scenes, backend, cfg, cost), strict=True):
+    for r, scene, res in zip(todo, scenes, refine(scenes, backend, cfg, cost), strict=True):
         theta = vartheta_to_theta_np(res.vartheta, dof)
         if hand_model is None:
             from ..hand.model import HandModel
