@@ -179,3 +179,21 @@ def test_canonical_input_refuses_bad_samples(synth, monkeypatch):
     assert lines[0].endswith("scenes are invalid; nothing was simulated:")
     assert all("mass" in ln and "is outside [1e-05, 0.0001] kg" in ln for ln in lines[1:])
     assert all(ln.startswith("  scene '") and "(index " in ln for ln in lines[1:])
+
+
+def test_a_scene_whose_every_rollout_failed_is_named(states, tmp_path, capsys, monkeypatch):
+    """Such a scene (cost inf: its result is the estimate) was listed with cost inf, unnamed."""
+    import hoe_train.physics.shard as shard
+
+    real = shard.refine_shard
+
+    def all_failed(job, progress=None):  # the sampler's result as if no rollout had succeeded
+        return [r._replace(result=r.result._replace(cost=float("inf")))
+                for r in real(job, progress)]
+
+    monkeypatch.setattr(shard, "refine_shard", all_failed)
+    out = tmp_path / "res.json"
+    assert main([str(states), "--out", str(out), *FAST, "--limit", "1"]) == 0
+    assert ("warning: scene 'grasp0': every rollout failed (cost inf), its result is the "
+            "unrefined estimate") in capsys.readouterr().err
+    assert json.loads(out.read_text())["scenes"][0]["cost"] is None

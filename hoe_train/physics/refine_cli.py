@@ -210,12 +210,13 @@ def _run(args) -> int:
         table.add_row("...", "", "", "", "")
     console.print(table)
     for line in skipped[:10]:
-        console.print(f"skipped {line}", markup=False)
+        console.print(f"skipped {line}", markup=False, soft_wrap=True)
     for s in out_scenes:
         if not s["cost"] < float("inf"):
             console.print(f"warning: scene {s['name']!r}: every rollout failed (cost "
-                          f"{s['cost']}), its result is the unrefined estimate", markup=False)
-    console.print(f"wrote {args.out}", markup=False)
+                          f"{s['cost']}), its result is the unrefined estimate", markup=False,
+                          soft_wrap=True)
+    console.print(f"wrote {args.out}", markup=False, soft_wrap=True)
     return 0
 
 
