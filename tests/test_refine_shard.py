@@ -249,7 +249,8 @@ def test_a_worker_that_raises_fails_the_run(scenes, scene_45):
                                          r"ValueError: refine: scene 'grasp3' has dof 45") as e:
         run_workers(jobs)
     assert "Traceback" in e.value.remote_traceback and "sampler.py" in e.value.remote_traceback
-    with pytest.raises(ShardError, match=r"worker 0 .* died with exit code 3"):
+    # Both workers die; whichever the parent sees dead first is reported (a race by design).
+    with pytest.raises(ShardError, match=r"worker [01] .* died with exit code 3"):
         run_workers(jobs, target=_die)
 
 
