@@ -71,6 +71,7 @@ def test_matches_or_beats_trimesh_on_random_clouds(kind, n):
     assert ((rel < 0.01) & (ang < 1.0))[same].mean() >= 0.7
     # The box bounds every point, and its centre / radii / axes describe it.
     local = (torch.tensor(pts) - c.double()[:, None]) @ rot.double()
+    # The box is fit in float32: 1e-7 m ~ 5 ulps (eps 1.2e-7) of coordinates |x| < 0.2 m.
     assert (local.abs() <= r.double()[:, None] * (1 + 1e-5) + 1e-7).all()
 
 
@@ -127,13 +128,36 @@ def test_mask_ignores_padding_and_results_are_equivariant():
     mask = torch.arange(39) < 30
     a = obb_batched(pts)
     b = obb_batched(padded, mask.expand(6, -1))
-    for u, v in zip(a, b, strict=True):
-        torch.testing.assert_close(u, v)
+    # The same box up to rounding: the centroid and covariance sum 39 terms instead of 30, which
+    # moves the centred points by ulps of the coordinates (|x| < 0.2 m) and turns the box by
+    # those ulps over a hull edge (|x| / edge < ~30): 1e3 eps (float64) leaves room for 30x that.
+    tol = 1e3 * torch.finfo(torch.float64).eps
+    scale = pts.abs().max().item()  # [m]
+    for u, v, unit in zip(a, b, (scale, scale, 1.0), strict=True):
+        torch.testing.assert_close(v, u, rtol=0, atol=tol * unit)
     # A rigid motion of the points moves the box with them: the same size (nearly: the search
     # is not exactly equivariant, its grids are).
     q = torch.tensor(Rotation.random(random_state=2).as_matrix())
     c, r, rot = obb_batched(pts @ q.T + 0.3)
     torch.testing.assert_close(r.prod(-1), a[1].prod(-1), rtol=1e-2, atol=0)
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_box_is_continuous_in_the_points(dtype):
+    """Points moved by 2 ulps give the same box up to rounding, not another local minimum (as
+    when support directions lay on the box axes: a flush side's two ends tied there and rounding
+    picked one, which moved 24 of 60 boxes here by up to 0.2% in volume). What a CPU's or thread
+    count's rounding, or padding, changes in the inputs thus changes the box by rounding only."""
+    rng = np.random.default_rng(3)
+    pts = torch.tensor(np.stack([_cloud(rng, kind, 30) for kind in ("ellipsoid", "box")
+                                 for _ in range(30)]), dtype=dtype)
+    eps = torch.finfo(dtype).eps
+    nudged = pts * (1 + eps * torch.randint(-2, 3, pts.shape, generator=torch.Generator()
+                                            .manual_seed(0)).to(dtype))
+    vol, vol_nudged = obb_batched(pts)[1].prod(-1), obb_batched(nudged)[1].prod(-1)
+    # 2 ulps of coordinates |x| < 0.2 m on extents > 0.01 m (factor 40), for 3 extents, each
+    # also changed through the axes' turn by the same relative amount: 2 * 40 * 3 * 2 ~ 500 eps.
+    torch.testing.assert_close(vol_nudged, vol, rtol=500 * eps, atol=0)
 
 
 def test_never_larger_than_the_starts():

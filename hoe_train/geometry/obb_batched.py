@@ -139,7 +139,10 @@ def _symmetries(dtype, device) -> torch.Tensor:
 
 @functools.lru_cache(maxsize=8)
 def _circle(m: int, dtype, device) -> torch.Tensor:
-    a = torch.arange(m, dtype=torch.float64) * (2 * math.pi / m)
+    """m support directions (m, 2), half a step off the axes: a sweep leaves a side flush with
+    a hull edge, whose two ends then tie along that axis, and an axis direction would pick one
+    of them by rounding (a different box after a 1-ulp change of the input)."""
+    a = (torch.arange(m, dtype=torch.float64) + 0.5) * (2 * math.pi / m)
     return torch.stack((a.cos(), a.sin()), -1).to(dtype=dtype, device=device)
 
 
