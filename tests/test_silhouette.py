@@ -210,8 +210,12 @@ def test_soft_union_chunks_weights_and_single_ellipse():
     chunked = soft_union(m, S, 40, 40, chunk=3)
     (cm, cS) = torch.autograd.grad(chunked.square().sum(), (m, S))
     torch.testing.assert_close(chunked, full)
-    torch.testing.assert_close(cm, gm)
-    torch.testing.assert_close(cS, gS)
+    # Chunks regroup each pixel's sum of 7 log terms (<= 7 eps), then the square and the
+    # backward (x4); the gradients sum 40 x 40 pixels, so compare against their largest entry
+    # (|dS| reaches 3e3: an elementwise rtol fails where pixels cancel). Seen: 1.6 eps.
+    eps = torch.finfo(torch.float32).eps
+    torch.testing.assert_close(cm, gm, rtol=0, atol=32 * eps * gm.abs().max().item())
+    torch.testing.assert_close(cS, gS, rtol=0, atol=32 * eps * gS.abs().max().item())
     with torch.no_grad():
         w = torch.ones(7)
         w[2] = 0.0
