@@ -122,11 +122,14 @@ def test_two_ranks_load_the_global_batches(full_data):
 # ---------------------------------------------------------------------------------------------
 # two processes (gloo) against one
 
+_CLIP = 1.0  # gradient_clip_val: the gradient's norm is clipped to this
+
 
 def _fit(data: Path, out: Path, devices: int, batch_size: int, steps: int) -> None:
     """The job of one comparison run (every rank runs it): the real HOEModule (small decoder)
     for ``steps`` steps with per-rank batch ``batch_size`` on ``devices`` CPU processes; rank
-    zero writes the net's weights and the logged train losses under ``out``."""
+    zero writes under ``out`` the net's weights, the first step's gradient (averaged over the
+    ranks, before clipping), each step's lr and Adam eps, and the logged train losses."""
     import lightning as L
     from torch import nn
 
@@ -144,10 +147,17 @@ def _fit(data: Path, out: Path, devices: int, batch_size: int, steps: int) -> No
                     m.eval()
 
     class Record(L.Callback):
-        """The logged train loss of every step, the weights after the first."""
+        """The logged train loss of every step, the weights after the first and its gradient
+        (DDP has averaged it when this hook runs; clipping comes after), the lr and eps."""
 
         def __init__(self):
-            self.losses, self.first = [], None
+            self.losses, self.first, self.grad, self.adam = [], None, None, []
+
+        def on_before_optimizer_step(self, trainer, pl_module, optimizer):
+            self.adam.append([optimizer.param_groups[0][k] for k in ("lr", "eps")])
+            if self.grad is None:
+                self.grad = {k: p.grad.clone() for k, p in pl_module.net.named_parameters()
+                             if p.grad is not None}
 
         def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx):
             self.losses.append(float(trainer.callback_metrics["train/loss"]))
@@ -165,7 +175,7 @@ def _fit(data: Path, out: Path, devices: int, batch_size: int, steps: int) -> No
     record = Record()
     trainer = L.Trainer(accelerator="cpu", devices=devices,
                         strategy="ddp" if devices > 1 else "auto", use_distributed_sampler=False,
-                        max_epochs=2, max_steps=steps, gradient_clip_val=1.0, logger=False,
+                        max_epochs=2, max_steps=steps, gradient_clip_val=_CLIP, logger=False,
                         enable_checkpointing=False, enable_progress_bar=False,
                         enable_model_summary=False, num_sanity_val_steps=0,
                         limit_val_batches=0, callbacks=[FreezeNorm(), record])
@@ -173,6 +183,8 @@ def _fit(data: Path, out: Path, devices: int, batch_size: int, steps: int) -> No
     if trainer.is_global_zero:
         out.mkdir(parents=True, exist_ok=True)
         torch.save(record.first, out / "net1.pt")
+        torch.save(record.grad, out / "grad1.pt")
+        (out / "adam.json").write_text(json.dumps(record.adam))
         torch.save(module.net.state_dict(), out / "net.pt")
         (out / "losses.json").write_text(json.dumps(record.losses))
 
@@ -203,32 +215,65 @@ def test_ddp_matches_one_process(full_data, tmp_path):
     in eval mode (running statistics) in both runs; the comparison is then exact up to float
     summation order.
 
-    Tolerance. After the first step every weight agrees to 1e-5 (seen: 1.5e-6 at most, the
-    float summation order of the gradient). The later steps amplify rounding: Adam moves a
-    weight by about lr whatever its gradient's size, so where a gradient component is near
-    float noise the two runs' steps can differ by up to ~lr; 3 steps here leave ~1e-4 of the
-    weights more than 1e-5 apart (up to 3e-4), the median difference ~1e-8. So after step 3 the
-    test asks for a median difference under 1e-6 and under 1e-3 of the weights more than 1e-5
-    apart, and the logged losses (means over the ranks) within 1e-5 relative (seen: 2e-7).
-    A run on other samples or with another lr fails that clearly: one process with batch 2
-    (half the samples, half the lr) differs from this one on 89% of the weights by more than
-    1e-5, median 4e-4.
+    What is compared, and why not the weights after three steps: the first gradient (same
+    weights, so only the summation order differs) to float32 rounding; the first step's weights
+    to what Adam makes of that rounding: its first step is lr g / (|g| + eps) per weight, so
+    where |g| is near eps (a gradient that cancels to rounding noise) a gradient difference of
+    rounding size moves the weight by up to 2 lr (seen: 1.2e-5 = 0.012 lr, for a clipped
+    gradient of 1.5e-10 against 2.7e-10). The weights so moved differ from then on, and the
+    later gradients with them, by amounts no precision bounds; the loss, though, changes only
+    to first order (sum of g dw, with g ~ 0 where dw is large), so the losses of all three
+    steps (the third on epoch 1's draws) are compared to rounding, and the lr of every step
+    exactly. A run on other samples fails the gradient check (tested: one process, batch 2);
+    another lr the lr and weight checks.
     """
     one, two = tmp_path / "one", tmp_path / "two"
     _fit_in_subprocess(full_data, one, 1, 4, 3)
     _fit_in_subprocess(full_data, two, 2, 2, 3)
     init = _initial_net()
-    a1, b1 = (torch.load(p / "net1.pt", weights_only=True) for p in (one, two))
-    assert a1.keys() == b1.keys() == init.keys()
+    eps = torch.finfo(torch.float32).eps
+    (ga, gb), (a1, b1) = ([torch.load(p / f, weights_only=True) for p in (one, two)]
+                          for f in ("grad1.pt", "net1.pt"))
+    assert len(ga) > 50  # every parameter's gradient
+    assert a1.keys() == b1.keys() == init.keys() and ga.keys() == gb.keys() <= a1.keys()
+    # Gradient: each element sums up to 4 x 128^2 pixel terms per layer, through ~20 layers in
+    # another order (rank sums + all-reduce): random-order rounding ~sqrt(65536) eps = 256 eps
+    # of the tensor's largest entry, x4 for the layers (seen: 27 eps at most).
+    tol_g = 1e3 * eps
+    flat_a, flat_b = (torch.cat([g[k].flatten() for k in ga]) for g in (ga, gb))
+    gap = ((flat_b - flat_a).norm() / flat_a.norm()).item()
+    assert gap <= tol_g, f"gradients {gap / eps:.3g} eps apart (relative norm)"
+    # Adam's first step: clipping scales g by c = CLIP / (|g| + 1e-6) (torch.nn.utils
+    # .clip_grad_norm_), the same in both runs to tol_g; then w1 = w0 (1 - lr wd) - lr phi(c g)
+    # with phi(x) = x / (|x| + eps_adam), whose slope is at most eps_adam / (|x| - d + eps_adam)^2
+    # within d of x. Plus 4 ulps of float32 rounding of w1 and of the step.
+    adam = [json.loads((p / "adam.json").read_text()) for p in (one, two)]
+    assert adam[0] == adam[1] and len(adam[0]) == 3  # lr and eps of every step: the same floats
+    lr, eps_adam = adam[0][0]
+    c = min(1.0, _CLIP / (flat_a.norm().item() + 1e-6))
+    well_conditioned = []
     for k in a1:
-        torch.testing.assert_close(b1[k], a1[k], rtol=0, atol=1e-5)
+        if k not in ga:  # buffers (BatchNorm in eval mode: unchanged)
+            assert torch.equal(b1[k], a1[k]), k
+            continue
+        torch.testing.assert_close(gb[k], ga[k], rtol=0, atol=tol_g * ga[k].abs().max().item())
+        d = c * tol_g * (ga[k].abs().max() + ga[k].abs())
+        near = (c * ga[k].abs() - d).clamp_min(0)
+        bound = lr * (d * eps_adam / (near + eps_adam) ** 2).clamp(max=2.0)
+        bound = bound + 4 * eps * (a1[k].abs() + lr)
+        assert ((b1[k] - a1[k]).abs() <= bound).all(), \
+            (k, ((b1[k] - a1[k]).abs() / bound).max().item())
+        well_conditioned.append((bound < 0.01 * lr).flatten())
+    # ... which is tight (under 1% of lr) for most weights (seen: 81%), so that the check has
+    # teeth: a step of another size fails it.
+    assert torch.cat(well_conditioned).float().mean() > 0.5
     a, b = (torch.load(p / "net.pt", weights_only=True) for p in (one, two))
     floats = [k for k in a if a[k].is_floating_point()]
-    diff = torch.cat([(a[k] - b[k]).abs().flatten() for k in floats])
     step = torch.cat([(a[k] - init[k]).abs().flatten() for k in floats])
     assert step.median() > 1e-4  # the runs trained (so the agreement is not trivial)
-    assert diff.median() < 1e-6, diff.median()
-    assert (diff > 1e-5).float().mean() < 1e-3, ((diff > 1e-5).float().mean(), diff.max())
+    # The logged losses (means over the ranks): the mean over <= 4 x 22 x 64^2 terms sums
+    # pairwise (log2 of that ~ 19 eps), plus the first-order change sum(g dw) through the
+    # weights Adam moved apart (g ~ 0 there): 1e-5 ~ 84 eps (seen: step 1 exact, then 4 eps).
     la, lb = (json.loads((p / "losses.json").read_text()) for p in (one, two))
     assert len(la) == len(lb) == 3
     assert lb == pytest.approx(la, rel=1e-5)
