@@ -9,6 +9,7 @@ shapedirs setting.
 from __future__ import annotations
 
 import json
+import os
 import pickle
 import warnings
 
@@ -259,3 +260,33 @@ def test_left_shapedirs_follow_the_parser_unless_overridden(datasets, mano_dir, 
                      "--fix-left-shapedirs")) == 2
     (line,) = error_lines(capsys)
     assert "refusing to resume" in line and "mano.left.sha1" in line
+
+
+@pytest.mark.parametrize("name", ["dexycb", "ho3d", "contactpose", "grab", "obman"])
+def test_relative_root_stores_absolute_mesh_paths(name, datasets, mano_dir, tmp_path,
+                                                  monkeypatch, capsys):
+    """A relative --root (and relative path options, --out) gives samples whose object_mesh is
+    an absolute path that exists from another working directory (hoe-refine reads it)."""
+    root, extra, n, _ = datasets[name]
+    monkeypatch.chdir(root.parent)
+    def relative(arg: str) -> str:  # "-o models=/abs/path" -> "-o models=rel/path"
+        key, eq, value = arg.partition("=")
+        return f"{key}={os.path.relpath(value)}" if eq and os.path.isabs(value) else arg
+
+    rel = [relative(a) for a in extra]
+    out = os.path.relpath(tmp_path / "out")
+    assert main(argv(name, os.path.relpath(root), mano_dir, out, *rel)) == 0
+    assert f"{n} frames converted" in capsys.readouterr().out
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    monkeypatch.chdir(elsewhere)
+    ds = CanonicalDataset(tmp_path / "out")
+    meshes = {ds[i]["object_mesh"] for i in range(len(ds))} - {""}
+    assert meshes, f"{name}: no sample names a mesh"
+    for mesh in meshes:
+        assert os.path.isabs(mesh) and os.path.isfile(mesh), mesh
+    identity = json.loads((tmp_path / "out" / INDEX).read_text())["convert"]["identity"]
+    options = identity["parser_options"]  # the root and path options are kept resolved
+    for key in ("root", "models", "shapenet", "object_models"):
+        if options.get(key) is not None:
+            assert os.path.isabs(options[key]) and os.path.exists(options[key]), key

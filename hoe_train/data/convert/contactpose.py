@@ -65,7 +65,7 @@ from PIL import Image
 from ._io import FileProblem as _Bad
 from ._io import numeric_array as _arr
 from .frame import DatasetRootError, Frame, FrameError, ManoParams, ObjectPose
-from .registry import DatasetParser, register
+from .registry import DatasetParser, dataset_path, register
 
 __all__ = ["ContactPose", "image_transform", "pose_matrix"]
 
@@ -224,7 +224,7 @@ class ContactPose(DatasetParser):
         self.hands, self.frame_step, self.mano_pcs = tuple(hands), int(frame_step), int(mano_pcs)
         self.cameras = None if cameras is None else tuple(cameras)
         self.participants = None if participants is None else {int(p) for p in participants}
-        self.object_models = None if object_models is None else Path(object_models)
+        self.object_models = dataset_path(object_models)
         self.skipped: dict[str, str] = {}
         super().__init__(root, split=split)
 

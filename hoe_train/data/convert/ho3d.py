@@ -42,7 +42,7 @@ from ._io import checked_array as _checked
 from ._io import load_pickle
 from ._io import read_image as _read_image
 from .frame import DatasetRootError, Frame, FrameError, ManoParams, ObjectPose
-from .registry import DatasetParser, register
+from .registry import DatasetParser, dataset_path, register
 
 __all__ = ["GL_TO_CV", "HO3D"]
 
@@ -95,7 +95,7 @@ class HO3D(DatasetParser):
 
     def __init__(self, root: str | Path, *, split: str = "train",
                  models: str | Path | None = None):
-        self.models = None if models is None else Path(models)
+        self.models = dataset_path(models)
         super().__init__(root, split=split)
 
     def check_root(self) -> None:

@@ -47,7 +47,7 @@ from hoe_train.mano import UnsafePickleError
 from ._io import FileProblem as _Bad
 from ._io import load_pickle, numeric_array
 from .frame import DatasetRootError, Frame, FrameError, ObjectPose
-from .registry import DatasetParser, register
+from .registry import DatasetParser, dataset_path, register
 
 __all__ = ["CAM_EXTR", "CAM_INTR", "ObMan", "load_pickle"]
 
@@ -111,7 +111,7 @@ class ObMan(DatasetParser):
 
     def __init__(self, root: str | Path, *, split: str = "train",
                  shapenet: str | Path | None = None):
-        self.shapenet = None if shapenet is None else Path(shapenet)
+        self.shapenet = dataset_path(shapenet)
         super().__init__(root, split=split)
 
     def check_root(self) -> None:

@@ -17,7 +17,7 @@ from typing import ClassVar
 
 from .frame import DatasetRootError, Frame
 
-__all__ = ["DatasetParser", "available", "get_parser", "register"]
+__all__ = ["DatasetParser", "available", "dataset_path", "get_parser", "register"]
 
 # name -> module that registers it; imported on first use so that `hoe-convert --help` and one
 # dataset's conversion do not import every parser.
@@ -30,6 +30,13 @@ _MODULES = {
     "obman": "hoe_train.data.convert.obman",
 }
 _REGISTRY: dict[str, type[DatasetParser]] = {}
+
+
+def dataset_path(path: str | Path | None) -> Path | None:
+    """``path`` made absolute and resolved (None stays None): what a parser keeps of its root
+    and path options, so that the paths it puts in samples (``object_mesh``) work from any
+    working directory."""
+    return None if path is None else Path(path).expanduser().resolve()
 
 
 class DatasetParser(ABC):
@@ -58,7 +65,7 @@ class DatasetParser(ABC):
     fix_left_shapedirs: ClassVar[bool] = False
 
     def __init__(self, root: str | Path, *, split: str = "train"):
-        self.root = Path(root)
+        self.root = dataset_path(root)
         if split not in self.splits:
             raise ValueError(f"{self.name}: unknown split {split!r}; expected one of "
                              f"{', '.join(self.splits)}")

@@ -106,9 +106,11 @@ class SampleMaker:
 
     def mesh(self, frame_id: str, path: str, rest: np.ndarray, mirrored: bool):
         """(trimesh in the object frame, scaled to ``rest`` and mirrored as needed; the
-        reference written to ``object_mesh``; its volume [m3], NaN unless watertight)."""
+        reference written to ``object_mesh``, an absolute path; its volume [m3], NaN unless
+        watertight)."""
         import trimesh
 
+        path = str(Path(path).resolve())  # a relative path from a parser: valid from any cwd
         if path not in self._raw:
             try:
                 raw = trimesh.load(path, force="mesh", process=False)
