@@ -6,10 +6,13 @@
     full28_use/hands/     a grasp without object (ContactPose's "hands"): never listed
 
 Conventions written as ContactPose does: poses {rotation: quaternion w, x, y, z (random sign),
-translation}, ``oTw`` per frame, ``wTc`` per camera, ``hTo`` per moving hand, MANO fits with
-3 + 15 PCA (flat_hand_mean False) and ``mTc`` = inv(hTm); the raw Kinect image is turned as
-ContactPose stores it (numpy versions of its ``DepthRenderer.flip_fn``). The ground truth is in
-the stored image's camera (OpenCV axes), the turn's pixel map fitted from the flips themselves.
+translation}, ``oTw`` per frame, ``wTc`` per camera with ``K`` = {fx, fy, cx, cy} only (what
+ContactPose's ``utilities/dataset.py`` ``ContactPose.__init__`` reads; it hard-codes the image
+size, ``im_size``; ``k_size=True`` adds width / height, raw W x H), ``hTo`` per moving hand,
+MANO fits with 3 + 15 PCA (flat_hand_mean False) and ``mTc`` = inv(hTm); the raw Kinect image
+is turned as ContactPose stores it (numpy versions of its ``DepthRenderer.flip_fn``). The ground
+truth is in the stored image's camera (OpenCV axes), the turn's pixel map fitted from the flips
+themselves.
 """
 
 from __future__ import annotations
@@ -70,15 +73,16 @@ def _look_at(rng, target) -> np.ndarray:
 
 
 def _grasp(root: Path, rng, rel: str, *, n_frames: int, cameras: tuple[str, ...],
-           extracted: tuple[str, ...], hands: dict, mano_raw) -> dict:
+           extracted: tuple[str, ...], hands: dict, mano_raw, k_size: bool = False) -> dict:
     """Write one grasp; ``hands`` maps side -> "moving" / "static"; returns frame_id -> gt."""
     d = root / rel
     d.mkdir(parents=True)
     obj_v = write_ply(d / f"{rel.split('/')[1]}.ply", *blob_mesh(rng))
     wTo = [_T(random_rotation(rng), rng.normal(scale=0.05, size=3)) for _ in range(n_frames)]
-    K = {"fx": 58.0, "fy": 61.0, "cx": 30.7, "cy": 24.2, "width": RAW_W, "height": RAW_H}
+    K = {"fx": 58.0, "fy": 61.0, "cx": 30.7, "cy": 24.2}
     Kraw = np.array([[K["fx"], 0, K["cx"]], [0, K["fy"], K["cy"]], [0, 0, 1]])
     wTc = {c: _look_at(rng, rng.normal(scale=0.03, size=3)) for c in cameras}
+    ann_K = {**K, "width": RAW_W, "height": RAW_H} if k_size else K
 
     sides = ("left", "right")
     fits, ann_hands, hTo_all, hand_gt = [], [], [[None, None] for _ in range(n_frames)], {}
@@ -109,7 +113,7 @@ def _grasp(root: Path, rng, rel: str, *, n_frames: int, cameras: tuple[str, ...]
     frames = [{"hTo": hTo_all[f], "oTw": _pose(np.linalg.inv(wTo[f]), rng),
                "object_pose_optimized": True} for f in range(n_frames)]
     ann = {"frames": frames, "hands": ann_hands,
-           "cameras": {c: {"valid": True, "K": K, "wTc": _pose(wTc[c], rng)} for c in cameras}}
+           "cameras": {c: {"valid": True, "K": ann_K, "wTc": _pose(wTc[c], rng)} for c in cameras}}
     (d / "annotations.json").write_text(json.dumps(ann))
     (d / "mano_fits_15.json").write_text(json.dumps(fits))
 
@@ -148,20 +152,22 @@ def _grasp(root: Path, rng, rel: str, *, n_frames: int, cameras: tuple[str, ...]
     return gt
 
 
-def build(root: Path, *, n_frames: int = 2, seed: int = 0, mano_raw=None) -> dict:
-    """Write the tree; returns {"frames": {frame_id: gt}, "ids": listed ids in order,
-    "skipped": what frame_ids leaves out}. Each gt (stored image's camera, OpenCV, metres):
-    hand_vertices (778, 3), joints_3d (21, 3), object_rotation (3, 3), object_translation
-    (3,), object_points (N, 3) object frame, K (3, 3), markers {"object": (u, v, p_cam) of the
-    red pixel at the object origin, "wrist": the green one at the first hand's wrist},
-    image_size (W, H), extracted."""
+def build(root: Path, *, n_frames: int = 2, seed: int = 0, mano_raw=None,
+          k_size: bool = False) -> dict:
+    """Write the tree (``k_size``: K also carries width / height); returns {"frames":
+    {frame_id: gt}, "ids": listed ids in order, "skipped": what frame_ids leaves out}. Each gt
+    (stored image's camera, OpenCV, metres): hand_vertices (778, 3), joints_3d (21, 3),
+    object_rotation (3, 3), object_translation (3,), object_points (N, 3) object frame, K (3, 3),
+    markers {"object": (u, v, p_cam) of the red pixel at the object origin, "wrist": the green
+    one at the first hand's wrist}, image_size (W, H), extracted."""
     rng = np.random.default_rng(seed)
     cams = tuple(sorted(FLIPS))
     both = _grasp(root, rng, "full28_use/bowl", n_frames=n_frames, cameras=cams,
                   extracted=cams, hands={"left": "static", "right": "moving"},
-                  mano_raw=mano_raw)
+                  mano_raw=mano_raw, k_size=k_size)
     one = _grasp(root, rng, "full3_handoff/mouse", n_frames=n_frames, cameras=cams,
-                 extracted=("kinect2_middle",), hands={"right": "moving"}, mano_raw=mano_raw)
+                 extracted=("kinect2_middle",), hands={"right": "moving"}, mano_raw=mano_raw,
+                 k_size=k_size)
     (root / "full28_use" / "hands").mkdir()
     (root / "full28_use" / "hands" / "annotations.json").write_text("{}")
     frames = {**one, **both}

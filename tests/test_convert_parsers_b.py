@@ -153,6 +153,37 @@ def test_contactpose_bad_files(cp, tmp_path):
         parser.load("full28_use/bowl/frame000_left")
 
 
+def test_contactpose_image_size_comes_from_the_image(cp, tmp_path):
+    """ContactPose's K has no width / height (its toolkit hard-codes 960 x 540): the size is
+    the image file's; a K that carries one must agree with the image, else the frame names
+    the image file."""
+    root, gt = cp
+    ann = json.loads((root / "full28_use" / "bowl" / "annotations.json").read_text())
+    assert all(set(c["K"]) == {"fx", "fy", "cx", "cy"} for c in ann["cameras"].values())
+    sized = tmp_path / "sized"
+    sized.mkdir()
+    gt_sized = fixture_contactpose.build(sized, k_size=True)
+    parser = get_parser("contactpose")(sized)
+    for fid in (CP_FID, "full28_use/bowl/kinect2_middle/frame000_left"):
+        fr = parser.load(fid)
+        np.testing.assert_allclose(fr.K, gt_sized["frames"][fid]["K"], atol=1e-12)
+        np.testing.assert_allclose(fr.K, gt["frames"][fid]["K"], atol=1e-12)  # same cameras
+    grasp = sized / "full28_use" / "bowl"
+    _edit_json(grasp / "annotations.json",
+               lambda d: d["cameras"]["kinect2_left"]["K"].update(width=960, height=540))
+    png = grasp / "images_full" / "kinect2_left" / "color" / "frame001.png"
+    with pytest.raises(FrameError, match=r"raw 64 x 48.*960 x 540") as e:
+        parser.load(CP_FID)
+    assert e.value.path == str(png) and e.value.key == "cameras.kinect2_left.K"
+    assert "annotations.json" in str(e.value)
+    from PIL import Image  # a kinect2_left image stored landscape: not ContactPose's turn
+    with Image.open(png) as im:
+        im.transpose(Image.Transpose.TRANSPOSE).save(png)
+    with pytest.raises(FrameError, match="stored portrait") as e:
+        parser.load(CP_FID)
+    assert e.value.path == str(png)
+
+
 def test_contactpose_wrong_root(tmp_path):
     (tmp_path / "full1_use").mkdir()
     with pytest.raises(DatasetRootError, match="annotations.json"):

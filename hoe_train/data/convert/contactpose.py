@@ -8,7 +8,7 @@ Layout (ROOT is ContactPose's ``data/contactpose_data``; formats.md, "ContactPos
     full{P}_{intent}/{object}/images_full/{camera}/color/frame%03d.png
 
 ``annotations.json``: ``frames[i]`` = {``oTw``: pose, ``hTo``: [pose left, pose right], ...};
-``cameras[name]`` = {``valid``, ``K``: {fx, fy, cx, cy, width, height}, ``wTc``: pose};
+``cameras[name]`` = {``valid``, ``K``: {fx, fy, cx, cy}, ``wTc``: pose};
 ``hands[h]`` = {``valid``, ``moving``, ``joints``: 21 x 3 [m], OpenPose order, in the hand
 frame h}. ``mano_fits_15.json``: ``[left, right]``, each {``valid``, ``pose``: 3 global
 axis-angle + 15 PCA coefficients (flat_hand_mean False), ``betas`` (10), ``mTc``: pose}. A pose
@@ -29,9 +29,13 @@ S cTo oTh hTm`` (the rest wrist joint, which the parser cannot compute, never en
 keypoints are ``S cTo oTh joints`` and the object pose ``S cTo``.
 
 Stored images are the Kinect images turned on their side or upside down (ContactPose's
-``misc.get_A`` and ``DepthRenderer.flip_fn``): with the raw size W x H from ``K``,
+``misc.get_A`` and ``DepthRenderer.flip_fn``): with the raw size W x H (960 x 540),
 kinect2_middle is rotated by 180 degrees (stored W x H), kinect2_left is transposed then
 mirrored left-right and kinect2_right transposed then mirrored top-bottom (both stored H x W).
+ContactPose's ``K`` holds only fx, fy, cx, cy (its ``ContactPose`` class hard-codes the size:
+``im_size``, ``get_A(camera, 960, 540)``); the parser takes the size from each image file,
+which must be landscape for kinect2_middle and portrait for the others, and checks it against
+``K``'s ``width`` / ``height`` where a ``K`` carries them.
 Each is a rotation of the image about the optical axis, so it becomes the camera rotation
 ``S`` (about z) and a pinhole ``K_img = A K S^T`` with positive focal lengths. ``A`` maps pixel
 centres exactly (``u -> W - 1 - u``); ContactPose's ``get_A`` uses ``W - u``, one pixel off.
@@ -67,7 +71,7 @@ from ._io import numeric_array as _arr
 from .frame import DatasetRootError, Frame, FrameError, ManoParams, ObjectPose
 from .registry import DatasetParser, dataset_path, register
 
-__all__ = ["ContactPose", "image_transform", "pose_matrix"]
+__all__ = ["ContactPose", "image_transform", "pose_matrix", "raw_size"]
 
 _log = logging.getLogger(__name__)
 _HANDS = ("left", "right")  # index in the [left, right] lists of both files
@@ -132,6 +136,21 @@ def image_transform(camera: str, width: int, height: int):
     S = np.eye(3)
     S[:2, :2] = A[:2, :2]
     return A, S, size
+
+
+def raw_size(camera: str, width: int, height: int) -> tuple[int, int]:
+    """The raw Kinect image size (W, H) [px] of a stored image of ``width`` x ``height`` from
+    ``camera`` (kinect2_left and _right are stored transposed); ValueError for another
+    camera, or for a stored image of the wrong orientation (ContactPose's ``im_size``: 960 x 540
+    for kinect2_middle, 540 x 960 for the others)."""
+    image_transform(camera, 1, 1)  # ValueError for an unknown camera
+    W, H = (width, height) if camera == "kinect2_middle" else (height, width)
+    if W <= H:
+        want = "landscape" if camera == "kinect2_middle" else "portrait"
+        raise ValueError(f"a {camera} image is stored {want} (ContactPose: "
+                         f"{'960 x 540' if want == 'landscape' else '540 x 960'} px), got "
+                         f"{width} x {height} px")
+    return W, H
 
 
 def _stat(path: Path) -> tuple[str, int, int]:  # the cache key: a file edited is read again
@@ -315,15 +334,17 @@ class ContactPose(DatasetParser):
         Kd = _get(camera, ann_path, f"cameras.{cam}", "K")
         try:
             fx, fy, cx, cy = (float(Kd[k]) for k in ("fx", "fy", "cx", "cy"))
-            W, H = int(Kd["width"]), int(Kd["height"])
         except (KeyError, TypeError, ValueError):
-            raise _Bad(ann_path, f"cameras.{cam}.K", "expected {fx, fy, cx, cy, width, height}, "
-                       f"got {Kd!r}") from None
+            raise _Bad(ann_path, f"cameras.{cam}.K", f"expected {{fx, fy, cx, cy}}, got {Kd!r}"
+                       ) from None
         K = _arr([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], ann_path, f"cameras.{cam}.K", (3, 3))
         try:
-            A, S, size = image_transform(cam, W, H)
+            image_transform(cam, 1, 1)
         except ValueError as e:
             raise _Bad(ann_path, f"cameras.{cam}", str(e)) from None
+        image_path = grasp / "images_full" / cam / "color" / f"frame{i:03d}.png"
+        image = self._image(image_path)
+        A, S, _ = image_transform(cam, *self._raw_size(image, image_path, cam, Kd, ann_path))
         wTc = _pose(_get(camera, ann_path, f"cameras.{cam}", "wTc"), ann_path,
                     f"cameras.{cam}.wTc")
         oTw = _pose(_get(frame, ann_path, f"frames[{i}]", "oTw"), ann_path, f"frames[{i}].oTw")
@@ -350,7 +371,6 @@ class ContactPose(DatasetParser):
         hTm = _inv(_pose(_get(fit, fit_path, f"[{h}]", "mTc"), fit_path, f"[{h}].mTc"))
 
         img_T_hand = img_T_obj @ oTh
-        image = self._image(grasp / "images_full" / cam / "color" / f"frame{i:03d}.png", size)
         return Frame(
             frame_id=frame_id, image=image, K=A @ K @ S.T,
             hand=ManoParams(side=side, global_orient=pose[:3], hand_pose=pose[3:], betas=betas,
@@ -368,15 +388,29 @@ class ContactPose(DatasetParser):
                           translation=img_T_obj[:3, 3], rest_points=_mesh_vertices(path, scale))
 
     @staticmethod
-    def _image(path: Path, size: tuple[int, int]) -> np.ndarray:
+    def _image(path: Path) -> np.ndarray:
         if not path.is_file():
             raise _Bad(path, None, "image is missing (extract color.mp4 first, module docstring)")
         try:
             with Image.open(path) as im:
-                image = np.asarray(im.convert("RGB"), dtype=np.uint8)
+                return np.asarray(im.convert("RGB"), dtype=np.uint8)
         except (OSError, ValueError, SyntaxError) as e:
             raise _Bad(path, None, f"cannot decode the image ({e})") from None
-        if (image.shape[1], image.shape[0]) != size:
-            raise _Bad(path, None, f"image is {image.shape[1]} x {image.shape[0]} px, expected "
-                       f"{size[0]} x {size[1]} (the camera's K width/height, turned as stored)")
-        return image
+
+    @staticmethod
+    def _raw_size(image: np.ndarray, path: Path, cam: str, Kd: dict, ann_path: Path
+                  ) -> tuple[int, int]:
+        """The raw size (W, H) of the stored ``image``, checked against ``K``'s width / height
+        where ``K`` has them (module docstring)."""
+        h, w = image.shape[:2]
+        try:
+            W, H = raw_size(cam, w, h)
+        except ValueError as e:
+            raise _Bad(path, None, str(e)) from None
+        if "width" in Kd or "height" in Kd:
+            given = (Kd.get("width"), Kd.get("height"))
+            if given != (W, H):
+                raise _Bad(path, f"cameras.{cam}.K", f"image is {w} x {h} px (raw {W} x {H}), "
+                           f"but {ann_path} gives cameras.{cam}.K width x height = "
+                           f"{given[0]} x {given[1]}")
+        return W, H
