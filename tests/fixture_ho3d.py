@@ -2,7 +2,11 @@
 
 ``build(root, n_frames=T)`` writes ROOT/train.txt and ROOT/evaluation.txt ("SEQ/%04d" lines),
 ROOT/train/MC1/{rgb/%04d.jpg, depth/%04d.png, seg/%04d.png, meta/%04d.pkl} and the same for
-ROOT/evaluation/SM1 (without seg). The meta files are Python-3 pickles (protocol 4) of dicts of
+ROOT/evaluation/SM1 (without seg). ``seg="segr"`` writes the masks as ROOT/train/MC1/segr/%04d.png
+at half resolution instead, the file the official toolkit's ``read_seg`` reads
+(shreyashampali/ho3d utils/vis_utils.py; its vis_H2O3D.py resizes it to the RGB size with
+cv2.resize INTER_NEAREST, so the truth is each half-resolution pixel repeated 2 x 2);
+``seg=None`` writes no masks. The meta files are Python-3 pickles (protocol 4) of dicts of
 numpy arrays with HO3D's keys, everything in OpenGL axes (z < 0): the truth is drawn in OpenCV
 axes, then, with C = diag(1, -1, -1), the object becomes R = C R_cv, t = C t_cv, and the MANO hand
 (flat_hand_mean=True, full 48 axis-angle) gets the global rotation C R_cv and the translation
@@ -42,7 +46,7 @@ def write_meta(path: Path, meta: dict, protocol: int = PROTOCOL) -> None:
 
 
 def build(root: Path, *, n_frames: int = 3, seed: int = 0, mano_raw: dict | None = None,
-          n_eval: int = 2, models: Path | None = None) -> dict:
+          n_eval: int = 2, models: Path | None = None, seg: str | None = "seg") -> dict:
     """Write the tree; returns {"train": {frame_id: truth}, "evaluation": {...}, "mano_raw":
     {"right": raw}, "models": models folder or None}. A truth entry, OpenCV camera frame [m]:
     K, vertices (778, 3) / joints (21, 3) OpenPose order (None in evaluation), rotation (3, 3),
@@ -106,12 +110,16 @@ def build(root: Path, *, n_frames: int = 3, seed: int = 0, mano_raw: dict | None
                      "meta": meta, "vertices": None, "joints": None, "hand_mask": None,
                      "object_mask": None}
             if split == "train":
-                seg = np.zeros((H, W, 3), np.uint8)
-                seg[obj_mask, 1], seg[hand_mask, 2] = 255, 255
-                (seq_dir / "seg").mkdir(parents=True, exist_ok=True)
-                Image.fromarray(seg).save(seq_dir / "seg" / f"{i:04d}.png")
-                entry.update(vertices=verts, joints=joints, hand_mask=hand_mask,
-                             object_mask=obj_mask)
+                entry.update(vertices=verts, joints=joints)
+            if split == "train" and seg is not None:
+                folder, step = {"seg": ("seg", 1), "segr": ("segr", 2)}[seg]
+                hm, om = hand_mask[::step, ::step], obj_mask[::step, ::step]
+                coded = np.zeros((*hm.shape, 3), np.uint8)
+                coded[om, 1], coded[hm, 2] = 255, 255
+                (seq_dir / folder).mkdir(parents=True, exist_ok=True)
+                Image.fromarray(coded).save(seq_dir / folder / f"{i:04d}.png")
+                entry.update(hand_mask=np.repeat(np.repeat(hm, step, 0), step, 1),
+                             object_mask=np.repeat(np.repeat(om, step, 0), step, 1))
             truth[fid] = entry
         (root / f"{split}.txt").write_text("\n".join(lines) + "\n")
         out[split] = truth

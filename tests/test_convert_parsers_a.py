@@ -328,6 +328,44 @@ def test_ho3d_pickle_variants_and_half_res_seg(tmp_path):
     assert frame.hand_mask.shape == (480, 640) and _iou(frame.hand_mask, gt["hand_mask"]) > 0.6
 
 
+def test_ho3d_reads_segr_masks_as_the_toolkit(tmp_path):
+    """segr/%04d.png (the toolkit's read_seg), here at half resolution, is upsampled as its
+    vis script does (cv2 INTER_NEAREST: each pixel 2 x 2) and preferred over seg/; a frame
+    with neither has no masks."""
+    from PIL import Image
+
+    from hoe_train.data.convert.ho3d import resize_nearest
+
+    truth = fixture_ho3d.build(tmp_path / "r", n_frames=2, n_eval=0, seed=7, seg="segr")
+    seq = tmp_path / "r" / "train" / fixture_ho3d.TRAIN_SEQ
+    assert not (seq / "seg").exists() and (seq / "segr").is_dir()
+    parser = get_parser("ho3d")(tmp_path / "r")
+    for fid, gt in truth["train"].items():
+        frame = parser.load(fid)
+        assert gt["hand_mask"].any() and gt["object_mask"].any()
+        np.testing.assert_array_equal(frame.hand_mask, gt["hand_mask"])
+        np.testing.assert_array_equal(frame.object_mask, gt["object_mask"])
+    fid = next(iter(truth["train"]))
+    (seq / "seg").mkdir()  # an older seg/ beside segr/: segr/ wins
+    Image.fromarray(np.full((480, 640, 3), 255, np.uint8)).save(seq / "seg" / "0000.png")
+    np.testing.assert_array_equal(parser.load(fid).hand_mask, truth["train"][fid]["hand_mask"])
+    (seq / "segr" / "0000.png").unlink()
+    assert parser.load(fid).hand_mask.all()
+    bare = fixture_ho3d.build(tmp_path / "bare", n_frames=2, n_eval=0, seed=7, seg=None)
+    frame = get_parser("ho3d")(tmp_path / "bare").load(next(iter(bare["train"])))
+    assert frame.hand_mask is None and frame.object_mask is None
+    from hoe_train.data.convert.pipeline import convert  # ... and the summary says so
+
+    summary = convert(get_parser("ho3d")(tmp_path / "bare"), _models(bare), tmp_path / "out",
+                      workers=1, progress=False)
+    assert summary.converted == 2
+    assert summary.without == {"hand_mask": 2, "object_mask": 2}
+    assert "2 of the 2 converted frames have no hand_mask" in str(summary)
+    # OpenCV's nearest rule at a non-integer ratio: output x <- floor(x * w / W)
+    a = np.arange(5)[None, :].repeat(3, 0)
+    np.testing.assert_array_equal(resize_nearest(a, (3, 8))[0], [0, 0, 1, 1, 2, 3, 3, 4])
+
+
 class _Evil:
     def __init__(self, marker):
         self.marker = marker

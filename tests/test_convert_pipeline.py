@@ -243,6 +243,14 @@ def test_output_validates_and_reports_the_bad_frame(basic):
     assert fid == "bad" and "hand_pose" in msg and "NaN" in msg
     assert "bad" in str(summary) and "4 frames converted" in str(summary)
     assert {s["source"] for s in samples(out).values()} == {"tiny-test"}
+    # frames converted without a mask are counted, not dropped silently
+    assert summary.without == {"hand_mask": 1, "object_mask": 1}
+    assert summary.without_examples == {"hand_mask": ["object"], "object_mask": ["hand"]}
+    text = str(summary)
+    assert "1 of the 4 converted frames have no hand_mask" in text and ": object" in text
+    chunks = json.loads((out / INDEX).read_text())["convert"]["chunks"]
+    assert chunks["0"]["without"] == {"object_mask": [1, ["hand"]]}  # chunks of 3 frames
+    assert chunks["1"]["without"] == {"hand_mask": [1, ["object"]]}
 
 
 def test_has_flags_follow_the_frame(basic):

@@ -49,9 +49,11 @@ PNG folders. Extract them first (no video decoder is needed here), numbering fro
 Cameras without an extracted folder are left out of :meth:`ContactPose.frame_ids` and listed
 in ``skipped``. Hands: every hand valid in both files is its own frame (frame id suffix
 ``_left`` / ``_right``; a grasp with both hands gives two frames per image, each naming one
-hand; option ``hands``). Fingertips: ContactPose regresses its tips from MANO vertices 745
-(thumb), 333, 444, 555, 672; the closest set in :data:`hoe_train.mano.FINGERTIP_VERTEX_IDS` is
-"ho3d" (744, 333, 444, 555, 672: only the thumb differs, by one vertex).
+hand; option ``hands``). ContactPose ships no masks: its frames go out without hand_mask /
+object_mask (the conversion summary counts them). Fingertips: ContactPose regresses its tips
+from MANO vertices 745 (thumb), 333, 444, 555, 672; the closest set in
+:data:`hoe_train.mano.FINGERTIP_VERTEX_IDS` is "ho3d" (744, 333, 444, 555, 672: only the thumb
+differs, by one vertex).
 """
 
 from __future__ import annotations

@@ -13,7 +13,8 @@ formats.md, "FreiHAND"):
                           annotation i % N (N = 32560 in the real set; taken from the json here)
     training/mask/%08d.jpg  N hand masks (JPEG, so thresholded at 128); image i uses mask i % N
     evaluation_{K,xyz,mano,scale}.json + evaluation/rgb/%08d.jpg: the "evaluation" split (one
-                          version; its annotations are a separate release); no masks are read.
+                          version; its annotations are a separate release); no masks (as in
+                          the toolkit's view_samples.py; the conversion summary counts them).
 
 MANO gives no translation: ``transl=None`` and ``align_joint=9`` (the middle MCP), so the pipeline
 translates the posed hand until its keypoint 9 lies on ``xyz[9]`` (formats.md: t = xyz[9] -

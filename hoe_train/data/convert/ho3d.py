@@ -5,6 +5,8 @@ Layout (formats.md, "HO3D v3"; ROOT is where ``train/`` and ``evaluation/`` bran
     train.txt, evaluation.txt         the official frame lists, one "SEQ/%04d" per line
     train|evaluation/SEQ/rgb/%04d.jpg 640 x 480 RGB (v2: .png)
     train|evaluation/SEQ/depth/%04d.png   (not read)
+    train|evaluation/SEQ/segr/%04d.png    rendered colour-coded masks (optional; what the
+                                          toolkit's ``read_seg`` reads), else
     train|evaluation/SEQ/seg/%04d.png     colour-coded masks (optional; .jpg accepted)
     train|evaluation/SEQ/meta/%04d.pkl    a pickled dict of numpy arrays:
         handPose (48,) full axis-angle, relative to the flat hand (flat_hand_mean=True);
@@ -20,10 +22,13 @@ parameters unchanged with ``ManoParams.hand_to_camera = diag(1, -1, -1, 1)`` and
 applies it to the posed vertices and joints (equivalent to the global rotation C R and the
 translation C (t + J0) - J0, which would need the MANO model's rest wrist J0).
 
-Segmentation (an assumption, the dataset's README is not at hand): the seg image is
-colour-coded with the hand in the blue channel and the object in the green one (HO3D tools read
-the hand mask as OpenCV's channel 0, i.e. blue); a channel >= 128 marks the pixel. A seg image of
-another size than the RGB one (v2 stores half resolution) is resized by nearest neighbour.
+Segmentation: ``segr/`` is read when present (shreyashampali/ho3d ``utils/vis_utils.py``
+``read_seg``), else ``seg/``; a frame with neither has no masks (the conversion summary counts
+such frames). Both are colour-coded with the hand in the blue channel and the object in the
+green one (an assumption, the dataset's README is not at hand: HO3D tools read the hand mask as
+OpenCV's channel 0, i.e. blue); a channel >= 128 marks the pixel. A mask image of another size
+than the RGB one (v2 stores seg at half resolution; segr may differ too) is resized to it as
+the toolkit does (``vis_H2O3D.py``: ``cv2.resize(..., INTER_NEAREST)``, :func:`resize_nearest`).
 
 Pickles run code when loaded, so meta files go through :func:`._io.load_pickle` (the MANO
 loader's numpy whitelist plus plain containers); anything else is refused as a corrupt frame.
@@ -34,7 +39,6 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-from PIL import Image
 
 from hoe_train.hand.topology import OPENPOSE_FROM_MANO21
 
@@ -44,10 +48,25 @@ from ._io import read_image as _read_image
 from .frame import DatasetRootError, Frame, FrameError, ManoParams, ObjectPose
 from .registry import DatasetParser, dataset_path, register
 
-__all__ = ["GL_TO_CV", "HO3D"]
+__all__ = ["GL_TO_CV", "HO3D", "resize_nearest"]
 
 GL_TO_CV = np.diag([1.0, -1.0, -1.0])  # OpenGL camera axes -> OpenCV camera axes (a rotation)
 _HAND_TO_CAMERA = np.diag([1.0, -1.0, -1.0, 1.0])
+_MASK_FOLDERS = (("segr", (".png",)), ("seg", (".png", ".jpg")))  # in the order tried
+
+
+def resize_nearest(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """``image`` (h, w, ...) resized to ``size`` = (H, W) as OpenCV's ``cv2.resize(image,
+    (W, H), interpolation=INTER_NEAREST)`` does: output pixel x takes input pixel
+    ``min(floor(x * (1 / (W / w))), w - 1)``, likewise for rows."""
+    H, W = size
+
+    def index(n_out: int, n_in: int) -> np.ndarray:
+        return np.minimum(np.floor(np.arange(n_out) * (1.0 / (n_out / n_in))).astype(np.intp),
+                          n_in - 1)
+
+    return image[index(H, image.shape[0])[:, None], index(W, image.shape[1])[None, :]]
+
 
 def _load_meta(frame_id: str, path: Path) -> dict:
     if not path.is_file():
@@ -169,12 +188,12 @@ class HO3D(DatasetParser):
                              path=seq_dir / "rgb" / f"{parts[1]}.jpg")
         image = _read_image(frame_id, rgb)
         hand_mask = object_mask = None
-        seg_path = _first(seq_dir / "seg", parts[1], (".png", ".jpg"))
+        seg_path = next((p for folder, exts in _MASK_FOLDERS
+                         if (p := _first(seq_dir / folder, parts[1], exts)) is not None), None)
         if seg_path is not None:
             seg = _read_image(frame_id, seg_path)
             if seg.shape[:2] != image.shape[:2]:
-                h, w = image.shape[:2]
-                seg = np.asarray(Image.fromarray(seg).resize((w, h), Image.Resampling.NEAREST))
+                seg = resize_nearest(seg, image.shape[:2])
             hand_mask, object_mask = seg[..., 2] >= 128, seg[..., 1] >= 128
         return Frame(frame_id=frame_id, image=image, K=K, hand=hand, joints_3d=joints,
                      object=obj, hand_mask=hand_mask, object_mask=object_mask,

@@ -8,7 +8,9 @@ one, ``workers=1``) loads a chunk's frames from the parser, makes their samples
 ``convert`` key holds the run's identity, the finished chunks with their skip counts, and
 ``listing_skipped``, what the parser left out while listing frames ({what: reason}, a parser's
 ``skipped``: ContactPose's cameras without extracted images, GRAB's sequences without contact);
-the skipped frames with their messages go to ``convert/chunk-<k>.json``. Resuming keeps the
+the skipped frames with their messages go to ``convert/chunk-<k>.json``; each chunk's record
+also counts its converted frames that lack an optional label (``without``: a mask the dataset
+gives for some frames only, :data:`OPTIONAL_LABELS`), which the summary reports. Resuming keeps the
 finished chunks, removes anything unlisted and redoes the rest; it is refused when the identity
 (dataset, root, parser options, frame list, MANO models, options) differs.
 
@@ -34,15 +36,19 @@ from pathlib import Path
 import numpy as np
 
 from ...atomic import write_text
+from ..schema import FLAGS
 from ..shards import INDEX, new_index, read_index, write_index, write_shard
 from .frame import Frame, FrameError
 from .registry import DatasetParser
 from .sample import SampleMaker, make_samples
 
-__all__ = ["ConvertError", "ConvertSummary", "convert"]
+__all__ = ["OPTIONAL_LABELS", "ConvertError", "ConvertSummary", "convert"]
 
 _FORMAT = 1  # of the index's "convert" record
 _EXAMPLES = 3  # examples per reason in the summary
+# Labels a dataset may give for some frames only (HO3D's masks, FreiHAND's evaluation split):
+# the summary counts the converted frames without each, so that none goes missing unnoticed.
+OPTIONAL_LABELS: tuple[str, ...] = ("hand_mask", "object_mask")
 
 
 class ConvertError(RuntimeError):
@@ -58,7 +64,9 @@ class _Stop(BaseException):  # not an Exception: no per-frame handler may swallo
 class ConvertSummary:
     """converted / skipped frames of the whole output (resumed chunks included); skipped maps a
     reason to its count, examples a reason to its first (frame id, message) pairs;
-    listing_skipped what the parser left out while listing frames ({what: reason})."""
+    listing_skipped what the parser left out while listing frames ({what: reason}); without
+    maps an optional label (:data:`OPTIONAL_LABELS`) to the number of converted frames that lack
+    it, without_examples to the first of their ids."""
 
     out: str
     converted: int
@@ -68,6 +76,8 @@ class ConvertSummary:
     chunks: int
     resumed_chunks: int
     listing_skipped: dict[str, str] = dataclasses.field(default_factory=dict)
+    without: dict[str, int] = dataclasses.field(default_factory=dict)
+    without_examples: dict[str, list[str]] = dataclasses.field(default_factory=dict)
 
     @property
     def n_skipped(self) -> int:
@@ -79,6 +89,11 @@ class ConvertSummary:
         lines = [f"hoe-convert: {self.converted} frames converted, {self.n_skipped} skipped"
                  f"{listed}, in {self.out} ({self.chunks} chunks, {self.resumed_chunks} kept "
                  f"from before) in {self.seconds:.1f} s"]
+        for label, n in self.without.items():
+            ex = self.without_examples.get(label, [])
+            more = ", ..." if n > len(ex) else ""
+            lines.append(f"  {n} of the {self.converted} converted frames have no {label} (the "
+                         f"dataset gives none for them): {', '.join(ex)}{more}")
         if self.skipped:
             width = max(len("reason"), *map(len, self.skipped))
             lines.append(f"  {'reason':<{width}}  {'frames':>7}  first")
@@ -159,7 +174,18 @@ def _chunk(job: _Job, k: int, ids: list[str], tick=None) -> dict:
         return {"chunk": k, "error": str(e)}
     tmp = write_shard(job.maker.out, _shard_name(k), samples, staged=True) if samples else None
     return {"chunk": k, "tmp": None if tmp is None else str(tmp), "count": len(samples),
-            "frames": len(ids), "skipped": skipped}
+            "frames": len(ids), "skipped": skipped, "without": _without(samples)}
+
+
+def _without(samples: list[dict]) -> dict[str, list]:
+    """{label: [count, first ids]} of the samples that lack each optional label."""
+    out = {}
+    for label in OPTIONAL_LABELS:
+        i = FLAGS.index(label)
+        ids = [s["sample_id"] for s in samples if not s["has"][i]]
+        if ids:
+            out[label] = [len(ids), ids[:_EXAMPLES]]
+    return out
 
 
 _WORKER: tuple | None = None  # (job, the progress queue or None), per worker process
@@ -303,7 +329,7 @@ def _commit(out: Path, index: dict, res: dict) -> None:
         write_text(out / "convert" / f"chunk-{k:05d}.json", json.dumps(res["skipped"], indent=0))
     chunks = index["convert"]["chunks"]
     chunks[str(k)] = {"shard": name, "count": res["count"], "frames": res["frames"],
-                      "skipped": dict(counts)}
+                      "skipped": dict(counts), "without": res["without"]}
     index["shards"] = [{"name": c["shard"], "count": c["count"]}
                        for _, c in sorted(chunks.items(), key=lambda kv: int(kv[0]))
                        if c["shard"]]
@@ -315,7 +341,12 @@ def _summary(out: Path, index: dict, seconds: float, resumed: int, n_chunks: int
     chunks = index["convert"]["chunks"]
     skipped: dict[str, int] = defaultdict(int)
     examples: dict[str, list[tuple[str, str]]] = defaultdict(list)
+    without: dict[str, int] = defaultdict(int)
+    without_examples: dict[str, list[str]] = defaultdict(list)
     for k, c in sorted(chunks.items(), key=lambda kv: int(kv[0])):
+        for label, (n, ids) in c.get("without", {}).items():
+            without[label] += n
+            without_examples[label] += ids[:n_examples - len(without_examples[label])]
         for reason, n in c["skipped"].items():
             skipped[reason] += n
         path = out / "convert" / f"chunk-{int(k):05d}.json"
@@ -325,7 +356,9 @@ def _summary(out: Path, index: dict, seconds: float, resumed: int, n_chunks: int
                     examples[reason].append((fid, msg))
     return ConvertSummary(str(out), sum(c["count"] for c in chunks.values()), dict(skipped),
                           dict(examples), seconds, n_chunks, resumed,
-                          dict(index["convert"].get("listing_skipped", {})))
+                          dict(index["convert"].get("listing_skipped", {})),
+                          {k: without[k] for k in OPTIONAL_LABELS if k in without},
+                          {k: without_examples[k] for k in OPTIONAL_LABELS if k in without})
 
 
 def convert(parser: DatasetParser, mano: dict, out, *, workers: int = 2,
