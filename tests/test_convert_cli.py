@@ -290,3 +290,58 @@ def test_relative_root_stores_absolute_mesh_paths(name, datasets, mano_dir, tmp_
     for key in ("root", "models", "shapenet", "object_models"):
         if options.get(key) is not None:
             assert os.path.isabs(options[key]) and os.path.exists(options[key]), key
+
+
+@pytest.mark.parametrize("name", available())
+def test_every_parser_refuses_a_root_that_is_not_its_dataset(name, datasets, mano_dir,
+                                                             tmp_path, capsys):
+    """The registry contract: every registered parser declares its layout, and pointed at an
+    empty folder or at another dataset's root it stops with one line (exit status 2) saying
+    what it did not find and what it expected there, writing nothing."""
+    import inspect
+
+    cls = get_parser(name)
+    split = inspect.signature(cls.__init__).parameters["split"].default
+    (tmp_path / "empty").mkdir()
+    roots = [tmp_path / "empty"] + [r for other, (r, *_) in datasets.items() if other != name]
+    for root in roots:
+        out = tmp_path / "out"
+        assert main(argv(name, root, mano_dir, out)) == 2, root
+        (line,) = error_lines(capsys)
+        layout = cls.layout.replace("{split}", split).replace("ROOT", str(root))
+        assert line.startswith(f"hoe-convert: {name}: no ") and str(root) in line, line
+        assert line.endswith(f"; expected {layout}"), line
+        assert not out.exists()
+
+
+def test_a_root_with_nothing_to_list_is_refused_naming_what_was_left_out(datasets, mano_dir,
+                                                                        tmp_path, capsys):
+    """A root that passes the parser's check but yields no frame (here: the only grasp of
+    participant 3 has no extracted kinect2_left images) is refused the same way, with what
+    the listing left out, instead of a '0 frames converted' run."""
+    root = datasets["contactpose"][0]
+    out = tmp_path / "out"
+    assert main(argv("contactpose", root, mano_dir, out, "-o", "participants=[3]", "-o",
+                     "cameras=[kinect2_left]")) == 2
+    (line,) = error_lines(capsys)
+    assert line.startswith(f"hoe-convert: contactpose: no frames listed under {root}")
+    assert "1 left out while listing (full3_handoff/mouse/kinect2_left: no extracted" in line
+    assert line.endswith(get_parser("contactpose").layout.replace("ROOT", str(root)))
+    assert not out.exists()
+
+
+def test_register_needs_a_layout():
+    from hoe_train.data.convert import DatasetParser, register
+
+    class NoLayout(DatasetParser):
+        name = "no-layout"
+
+        def check_root(self): ...
+
+        def frame_ids(self): return []
+
+        def load(self, frame_id): ...
+
+    with pytest.raises(ValueError, match="must set a name and a layout"):
+        register(NoLayout)
+    assert "no-layout" not in available()

@@ -101,7 +101,7 @@ def test_freihand_versions_and_evaluation(freihand):
 
 
 def test_freihand_wrong_root(tmp_path):
-    with pytest.raises(DatasetRootError, match="expected training_K.json"):
+    with pytest.raises(DatasetRootError, match="no training_K.json"):
         get_parser("freihand")(tmp_path)
     fixture_freihand.build(tmp_path, n_frames=1)
     os.rename(tmp_path / "training" / "rgb", tmp_path / "training" / "images")
@@ -300,7 +300,7 @@ def test_ho3d_evaluation_models_and_listing(ho3d, tmp_path):
     fixture_ho3d.build(tmp_path, n_frames=3, seed=4)
     os.remove(tmp_path / "train.txt")
     assert cls(tmp_path).frame_ids() == list(truth["train"])
-    with pytest.raises(DatasetRootError, match="expected the folder train/"):
+    with pytest.raises(DatasetRootError, match="no folder train/"):
         cls(tmp_path / "train")
     with pytest.raises(DatasetRootError, match="does not exist"):
         cls(tmp_path, models=tmp_path / "nowhere")

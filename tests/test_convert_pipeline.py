@@ -57,10 +57,11 @@ class TinyParser(DatasetParser):
     ``_die_at``: one whose load ends the process (a worker killed; never with workers=1)."""
 
     name = "tiny-test"
+    layout = "ROOT/tiny.json (a list of frame specs) and the meshes it names"
 
     def check_root(self) -> None:
         if not (self.root / "tiny.json").is_file():
-            raise DatasetRootError(f"{self.name}: {self.root / 'tiny.json'} not found")
+            raise self.root_error(f"{self.root / 'tiny.json'} not found")
         self._interrupt_at = None
 
     def _specs(self) -> dict:

@@ -22,7 +22,8 @@ parser left out while listing frames; ``--stop-on-error`` stops at the first ins
 interrupted run is finished with ``--resume``.
 
 Exit status: 0 when the output holds converted frames, 1 when none was converted, 2 for a usage
-or input error (one line on stderr), 130 when interrupted.
+or input error (one line on stderr; among them a root that is not the dataset or where the
+parser lists no frame, naming what was expected there), 130 when interrupted.
 """
 
 from __future__ import annotations

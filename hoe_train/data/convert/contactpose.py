@@ -230,6 +230,9 @@ class ContactPose(DatasetParser):
     """
 
     name = "contactpose"
+    layout = ("ROOT/full{P}_{intent}/{object}/annotations.json with mano_fits_15.json, "
+              "{object}.ply and images_full/{camera}/color/frame%03d.png beside it "
+              "(ContactPose's data/contactpose_data folder)")
     splits = ("train",)
 
     def __init__(self, root: str | Path, *, split: str = "train",
@@ -251,9 +254,10 @@ class ContactPose(DatasetParser):
 
     def check_root(self) -> None:
         if not any(self._grasps()):
-            raise DatasetRootError(
-                f"contactpose: {self.root} holds no full{{P}}_{{intent}}/{{object}}/"
-                "annotations.json (expected ContactPose's data/contactpose_data folder)")
+            who = "" if self.participants is None else \
+                f" of participants {sorted(self.participants)}"
+            raise self.root_error(f"no full{{P}}_{{intent}}/{{object}}/annotations.json{who} "
+                                  f"in {self.root}")
         if self.object_models is not None and not self.object_models.is_dir():
             raise DatasetRootError(f"contactpose: object_models folder {self.object_models} "
                                    "does not exist")

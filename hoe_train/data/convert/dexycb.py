@@ -34,7 +34,7 @@ import yaml
 
 from ._io import checked_array as _checked
 from ._io import read_image as _read_rgb
-from .frame import DatasetRootError, Frame, FrameError, ManoParams, ObjectPose
+from .frame import Frame, FrameError, ManoParams, ObjectPose
 from .registry import DatasetParser, register
 
 __all__ = ["YCB_CLASSES", "DexYCB"]
@@ -119,6 +119,9 @@ class DexYCB(DatasetParser):
     """
 
     name = "dexycb"
+    layout = ("ROOT/SUBJECT/SEQUENCE/meta.yml with ROOT/SUBJECT/SEQUENCE/SERIAL/"
+              "labels_%06d.npz, ROOT/calibration/intrinsics/SERIAL_640x480.yml and "
+              "ROOT/models/YCB_NAME/textured_simple.obj (the DEX_YCB_DIR folder)")
     splits = ("all",)
 
     def __init__(self, root: str | Path, *, split: str = "all", frame_step: int = 1):
@@ -137,11 +140,9 @@ class DexYCB(DatasetParser):
     def check_root(self) -> None:
         for rel in ("calibration/intrinsics", "models"):
             if not (self.root / rel).is_dir():
-                raise DatasetRootError(f"dexycb: expected the folder {rel}/ in {self.root} "
-                                       "(the DEX_YCB_DIR layout)")
+                raise self.root_error(f"no folder {rel}/ in {self.root}")
         if not self._sequences():
-            raise DatasetRootError(f"dexycb: expected SUBJECT/SEQUENCE/meta.yml files in "
-                                   f"{self.root}, found none")
+            raise self.root_error(f"no SUBJECT/SEQUENCE/meta.yml in {self.root}")
 
     def _cached(self, key: tuple, make):
         if key not in self._cache:

@@ -50,6 +50,9 @@ class FreiHAND(DatasetParser):
     """
 
     name = "freihand"
+    layout = ("ROOT/training_{K,xyz,mano}.json with ROOT/training/rgb/%08d.jpg and "
+              "ROOT/training/mask/%08d.jpg (split train), or ROOT/evaluation_{K,xyz,mano}.json "
+              "with ROOT/evaluation/rgb/%08d.jpg (split evaluation): the FreiHAND_pub_v2 folder")
     splits = ("train", "evaluation")
 
     def __init__(self, root: str | Path, *, split: str = "train",
@@ -75,11 +78,9 @@ class FreiHAND(DatasetParser):
     def check_root(self) -> None:
         for table in _TABLES:
             if not self._json(table).is_file():
-                raise DatasetRootError(f"freihand: expected {self._json(table).name} in "
-                                       f"{self.root} (FreiHAND_pub_v2 layout)")
+                raise self.root_error(f"no {self._json(table).name} in {self.root}")
         if not (self.root / self._prefix / "rgb").is_dir():
-            raise DatasetRootError(f"freihand: expected the folder {self._prefix}/rgb/ in "
-                                   f"{self.root}")
+            raise self.root_error(f"no folder {self._prefix}/rgb/ in {self.root}")
 
     def _table(self, table: str):
         """The parsed json ``table``: one float64 array when regular, else the raw list."""

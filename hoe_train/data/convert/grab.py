@@ -55,7 +55,7 @@ from scipy.spatial.transform import Rotation
 
 from ._io import FileProblem as _Bad
 from ._io import load_pickle
-from .frame import DatasetRootError, Frame, FrameError, ManoParams, ObjectPose
+from .frame import Frame, FrameError, ManoParams, ObjectPose
 from .registry import DatasetParser, register
 
 __all__ = ["GRAB", "CONTACT_IDS", "GRABNET_SPLIT", "read_npz", "virtual_camera"]
@@ -230,6 +230,9 @@ class GRAB(DatasetParser):
     """
 
     name = "grab"
+    layout = ("ROOT/grab/s{N}/{object}_{intent}.npz with the meshes they name, "
+              "ROOT/tools/object_meshes/contact_meshes/{object}.ply and "
+              "ROOT/tools/subject_meshes/ (the unpacked GRAB folder holding grab/ and tools/)")
     splits = ("all", "train", "val", "test")
 
     def __init__(self, root: str | Path, *, split: str = "all", side: str = "right",
@@ -255,8 +258,8 @@ class GRAB(DatasetParser):
 
     def check_root(self) -> None:
         if not self._sequences(any_split=True):
-            raise DatasetRootError(f"grab: expected {self.root}/grab/s{{N}}/*.npz (the unpacked "
-                                   "GRAB folder holding grab/ and tools/)")
+            who = "" if self.subjects is None else f" of subjects {sorted(self.subjects)}"
+            raise self.root_error(f"no grab/s{{N}}/*.npz{who} in {self.root}")
 
     def _sequences(self, any_split: bool = False) -> list[Path]:
         base = self.root / "grab"

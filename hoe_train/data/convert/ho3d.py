@@ -110,6 +110,9 @@ class HO3D(DatasetParser):
     """
 
     name = "ho3d"
+    layout = ("ROOT/{split}/SEQ/meta/%04d.pkl with ROOT/{split}/SEQ/rgb/%04d.jpg, and "
+              "ROOT/{split}.txt listing SEQ/%04d (the HO3D v3 folder holding train/ and "
+              "evaluation/)")
     splits = ("train", "evaluation")
 
     def __init__(self, root: str | Path, *, split: str = "train",
@@ -118,9 +121,13 @@ class HO3D(DatasetParser):
         super().__init__(root, split=split)
 
     def check_root(self) -> None:
-        if not (self.root / self.split).is_dir():
-            raise DatasetRootError(f"ho3d: expected the folder {self.split}/ in {self.root} "
-                                   f"(HO3D v3: {self.split}/SEQ/{{rgb,meta}}/)")
+        base = self.root / self.split
+        if not base.is_dir():
+            raise self.root_error(f"no folder {self.split}/ in {self.root}")
+        if not (self.root / f"{self.split}.txt").is_file() and \
+                next(base.glob("*/meta/*.pkl"), None) is None:
+            raise self.root_error(f"no HO3D v3 layout under {self.root}: neither "
+                                  f"{self.split}.txt nor any {self.split}/SEQ/meta/*.pkl")
         if self.models is not None:
             if (self.models / "models").is_dir():
                 self.models = self.models / "models"

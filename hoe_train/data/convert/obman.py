@@ -107,6 +107,8 @@ class ObMan(DatasetParser):
     ``{split}/%08d``."""
 
     name = "obman"
+    layout = ("ROOT/{split}/meta/%08d.pkl with ROOT/{split}/rgb/%08d.jpg and "
+              "ROOT/{split}/segm/%08d.png (the obman folder holding train/, val/, test/)")
     splits = ("train", "val", "test")
 
     def __init__(self, root: str | Path, *, split: str = "train",
@@ -117,9 +119,7 @@ class ObMan(DatasetParser):
     def check_root(self) -> None:
         for sub in ("meta", "rgb", "segm"):
             if not (self.root / self.split / sub).is_dir():
-                raise DatasetRootError(f"obman: expected the folder {self.split}/{sub}/ in "
-                                       f"{self.root} (the obman folder holding train/, val/, "
-                                       "test/, each with meta/, rgb/, segm/)")
+                raise self.root_error(f"no folder {self.split}/{sub}/ in {self.root}")
         if self.shapenet is not None and not self.shapenet.is_dir():
             raise DatasetRootError(f"obman: ShapeNet folder {self.shapenet} does not exist")
 

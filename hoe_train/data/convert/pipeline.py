@@ -276,6 +276,17 @@ def _listing_skipped(parser: DatasetParser) -> dict[str, str]:
     return {str(k): str(v) for k, v in skipped.items()}
 
 
+def _no_frames(parser: DatasetParser) -> str:
+    """What a root without frames lacks, with what the parser left out while listing."""
+    listing = _listing_skipped(parser)
+    msg = f"no frames listed under {parser.root} (split {parser.split!r})"
+    if listing:
+        shown = "; ".join(f"{what}: {why}" for what, why in list(listing.items())[:_EXAMPLES])
+        more = f"; ... (+{len(listing) - _EXAMPLES})" if len(listing) > _EXAMPLES else ""
+        msg += f", {len(listing)} left out while listing ({shown}{more})"
+    return msg
+
+
 def _prepare(out: Path, identity: dict, resume: bool, source: str, listing: dict) -> dict:
     """The index to convert into (a new one, or the resumed one); ``listing``: the parser's
     listing-time skips, recorded in the ``convert`` record."""
@@ -375,8 +386,8 @@ def convert(parser: DatasetParser, mano: dict, out, *, workers: int = 2,
     on_error: "skip" (report the frame by id) or "stop" (raise ConvertError). progress: a
     per-frame progress bar on stderr. limit: the first N frames only. margin: the crop's side
     over the hand-object box's longer side.
-    Raises ConvertError, ValueError for bad options; KeyboardInterrupt passes through, leaving
-    the finished chunks listed.
+    Raises ConvertError, ValueError for bad options, DatasetRootError (writing nothing) when the
+    parser lists no frame; KeyboardInterrupt passes through, leaving the finished chunks listed.
     """
     if on_error not in ("skip", "stop"):
         raise ValueError(f"on_error must be 'skip' or 'stop', got {on_error!r}")
@@ -396,6 +407,8 @@ def convert(parser: DatasetParser, mano: dict, out, *, workers: int = 2,
                          f"{ {s: getattr(m, 'side', None) for s, m in mano.items()} }")
     start = time.perf_counter()
     ids = list(parser.frame_ids())
+    if not ids:  # a root that passed check_root but holds nothing to convert: say what is not
+        raise parser.root_error(_no_frames(parser))
     if limit is not None:
         ids = ids[:limit]
     if len(set(ids)) != len(ids):

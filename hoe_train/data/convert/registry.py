@@ -1,11 +1,13 @@
 """One parser per dataset behind one registry (``hoe-convert NAME``).
 
-A parser subclasses :class:`DatasetParser`, sets ``name``, and is registered with
-:func:`register`. It is constructed with the dataset root (checked at once: a wrong root raises
-:class:`~.frame.DatasetRootError` saying what was expected), lists its frames cheaply and in a
-stable order with :meth:`DatasetParser.frame_ids`, and reads one with
-:meth:`DatasetParser.load`. ``load`` runs in worker processes, so a parser holds only picklable
-state (paths, small tables) and opens files per call.
+A parser subclasses :class:`DatasetParser`, sets ``name`` and ``layout`` (what its root holds),
+and is registered with :func:`register`. It is constructed with the dataset root (checked at
+once: a wrong root raises :class:`~.frame.DatasetRootError` saying what was expected, from
+:meth:`DatasetParser.root_error`), lists its frames cheaply and in a stable order with
+:meth:`DatasetParser.frame_ids` (a root where it lists none is refused the same way by the
+conversion), and reads one with :meth:`DatasetParser.load`. ``load`` runs in worker
+processes, so a parser holds only picklable state (paths, small tables) and opens files per
+call.
 """
 
 from __future__ import annotations
@@ -61,6 +63,9 @@ class DatasetParser(ABC):
     """
 
     name: ClassVar[str] = ""
+    # What the root holds, one line for messages, the root written ROOT and the split {split}
+    # ("ROOT/{split}/SEQ/meta/%04d.pkl, ..."); :meth:`expected_layout` fills them in.
+    layout: ClassVar[str] = ""
     splits: ClassVar[tuple[str, ...]] = ("train",)
     fix_left_shapedirs: ClassVar[bool] = False
 
@@ -71,13 +76,23 @@ class DatasetParser(ABC):
                              f"{', '.join(self.splits)}")
         self.split = split
         if not self.root.is_dir():
-            raise DatasetRootError(f"{self.name}: dataset root {self.root} is not a folder")
+            raise self.root_error(f"dataset root {self.root} is not a folder")
         self.check_root()
+
+    def expected_layout(self) -> str:
+        """``layout`` with this parser's root and split filled in."""
+        return (self.layout.replace("{split}", self.split).replace("ROOT", str(self.root))
+                or "a root this parser accepts (it declares no layout)")
+
+    def root_error(self, problem: str) -> DatasetRootError:
+        """The error for a root that is not this dataset: ``"NAME: PROBLEM; expected LAYOUT"``
+        (``problem`` says what was not found, :meth:`expected_layout` what should be there)."""
+        return DatasetRootError(f"{self.name}: {problem}; expected {self.expected_layout()}")
 
     @abstractmethod
     def check_root(self) -> None:
-        """Raise :class:`~.frame.DatasetRootError` unless ``self.root`` holds this dataset; the
-        message names the file or folder that was expected and not found."""
+        """Raise :meth:`root_error` unless ``self.root`` holds this dataset; the problem names
+        the file or folder that was expected and not found. Cheap: it runs at construction."""
 
     @abstractmethod
     def frame_ids(self) -> list[str]:
@@ -90,8 +105,9 @@ class DatasetParser(ABC):
 
 def register(cls: type[DatasetParser]) -> type[DatasetParser]:
     """Class decorator: make ``cls`` available as ``hoe-convert cls.name``."""
-    if not cls.name:
-        raise ValueError(f"{cls.__qualname__} must set a name to be registered")
+    if not cls.name or not cls.layout:
+        raise ValueError(f"{cls.__qualname__} must set a name and a layout (what its root "
+                         "holds) to be registered")
     if cls.name in _REGISTRY and _REGISTRY[cls.name] is not cls:
         raise ValueError(f"a dataset parser named {cls.name!r} is already registered "
                          f"({_REGISTRY[cls.name].__qualname__})")
