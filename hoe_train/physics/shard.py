@@ -37,6 +37,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from ..process_guard import die_with_parent
 from .config import CostConfig, PhysicsConfig, SamplerConfig
 from .sampler import RefineResult
 from .scene import Scene
@@ -341,6 +342,7 @@ def worker_main(job: ShardJob, events) -> None:
     """A worker process's entry point: refine ``job`` and report on ``events`` (a
     multiprocessing queue) ``("progress", worker)`` per iteration, then ``("done", worker,
     results, seconds)`` or ``("error", worker, message, traceback)``."""
+    die_with_parent()  # a parent killed with SIGKILL takes its workers with it
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C and stops us
     if job.spec.cuda_visible is not None:  # already so from the parent; before any CUDA use
         os.environ["CUDA_VISIBLE_DEVICES"] = job.spec.cuda_visible

@@ -36,6 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from ...atomic import write_text
+from ...process_guard import die_with_parent
 from ..schema import FLAGS
 from ..shards import INDEX, new_index, read_index, write_index, write_shard
 from .frame import Frame, FrameError
@@ -192,6 +193,7 @@ _WORKER: tuple | None = None  # (job, the progress queue or None), per worker pr
 
 
 def _init_worker(job: _Job, ticks) -> None:
+    die_with_parent()  # a parent killed with SIGKILL takes its workers with it
     import torch
 
     global _WORKER
