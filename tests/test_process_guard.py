@@ -66,9 +66,14 @@ def _processes() -> dict[int, tuple[int, int, str]]:
     return out
 
 
-def _kill_parent_and_check(cmd: list[str], markers: Path, tmp_path: Path) -> None:
-    """Start ``cmd`` in its own process group with piped stdout / stderr, wait until two
-    workers have written their marker (markers/started-ID-PID), SIGKILL the parent, then:
+def _marked(markers: Path):
+    """Workers that wrote their marker markers/started-ID-PID: a ``workers`` callable."""
+    return lambda proc, procs: {int(m.name.rsplit("-", 1)[1]) for m in markers.glob("started-*")}
+
+
+def _kill_parent_and_check(cmd: list[str], workers, tmp_path: Path) -> None:
+    """Start ``cmd`` in its own process group with piped stdout / stderr, wait until
+    ``workers(proc, processes)`` names two busy worker processes, SIGKILL the parent, then:
     both pipes reach EOF and no process of the group (or child of the parent) is left, each
     within _AFTER_KILL_S."""
     here = Path(__file__).parent
@@ -79,13 +84,12 @@ def _kill_parent_and_check(cmd: list[str], markers: Path, tmp_path: Path) -> Non
     pgid = proc.pid  # its own session and process group
     try:
         deadline = time.monotonic() + _STARTUP_S
-        while len(list(markers.glob("started-*"))) < 2:
+        while len(busy := workers(proc, _processes())) < 2:
             assert proc.poll() is None, proc.communicate()[1].decode()
             assert time.monotonic() < deadline, "the workers did not start"
             time.sleep(0.2)
         before = {pid: p for pid, p in _processes().items() if p[1] == pgid or p[0] == proc.pid}
-        workers = {int(m.name.rsplit("-", 1)[1]) for m in markers.glob("started-*")}
-        assert workers <= set(before) and len(workers) == 2
+        assert busy <= set(before) and len(busy) == 2, (busy, before)
         assert any("resource_tracker" in cmd for *_, cmd in before.values()), before
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait()
@@ -119,7 +123,7 @@ def test_sigkill_of_hoe_convert_takes_its_workers_and_tracker_along(tmp_path):
     _kill_parent_and_check(
         [sys.executable, "-m", "hoe_train.data.convert.cli", "test_process_guard:SlowParser",
          "--root", str(root), "--mano", str(mano), "--out", str(out), "--workers", "2",
-         "--shard-frames", "1"], root, tmp_path)
+         "--shard-frames", "1"], _marked(root), tmp_path)
     # the interrupted run left nothing that looks complete: no published shard
     index = json.loads((out / "index.json").read_text())
     assert index["shards"] == [] and index["convert"]["chunks"] == {}
@@ -146,7 +150,27 @@ def test_sigkill_of_a_refine_parent_takes_its_workers_along(tmp_path):
             "spec = types.SimpleNamespace(cuda_visible=None, label='cpu'); "
             f"jobs = [types.SimpleNamespace(worker=k, spec=spec, markers={str(tmp_path)!r}) "
             "for k in (0, 1)]; run_workers(jobs, target=w)")
-    _kill_parent_and_check([sys.executable, "-c", code], tmp_path, tmp_path)
+    _kill_parent_and_check([sys.executable, "-c", code], _marked(tmp_path), tmp_path)
+
+
+def test_sigkill_of_hoe_synth_takes_its_workers_along(tmp_path):
+    """hoe-synth's pool workers, forked by multiprocessing's fork server, each in a batch of
+    1200 samples (about a minute of work on 2 cores: without the guard they would run on, and
+    so would the fork server, which waits for them)."""
+    started: dict[int, float] = {}
+
+    def workers(proc, procs):  # the fork server's children, 3 s after they appeared
+        server = {pid for pid, (ppid, _, cmd) in procs.items()
+                  if ppid == proc.pid and "forkserver" in cmd}
+        now = time.monotonic()
+        for pid, (ppid, *_) in procs.items():
+            if ppid in server:
+                started.setdefault(pid, now)
+        return {pid for pid, t in started.items() if pid in procs and now - t > 3.0}
+
+    _kill_parent_and_check(
+        [sys.executable, "-m", "hoe_train.data.synth_cli", "--out", str(tmp_path / "out"),
+         "--n", "2400", "--batch-size", "1200", "--workers", "2"], workers, tmp_path)
 
 
 def test_die_with_parent_arms_the_signal_and_exits_when_already_orphaned():

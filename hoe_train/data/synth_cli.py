@@ -24,6 +24,9 @@ __all__ = ["main", "write_synthetic"]
 
 
 def _warm() -> None:
+    from ..process_guard import die_with_parent
+
+    die_with_parent()  # a parent killed with SIGKILL takes its workers with it
     import torch
 
     from .synthetic import SynthConfig, _objects
