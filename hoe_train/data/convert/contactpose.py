@@ -78,6 +78,7 @@ __all__ = ["ContactPose", "image_transform", "pose_matrix", "raw_size"]
 _log = logging.getLogger(__name__)
 _HANDS = ("left", "right")  # index in the [left, right] lists of both files
 _NO_OBJECT = ("palm_print", "hands")  # ContactPose grasps without an object
+_CAMERAS = ("kinect2_left", "kinect2_middle", "kinect2_right")
 _GRASP = re.compile(r"full(\d+)_([a-z]+)")
 _FRAME = re.compile(r"frame(\d+)_(left|right)")
 
@@ -125,19 +126,23 @@ def image_transform(camera: str, width: int, height: int):
     size (width, height) of the stored image [px]. ``K_img = A K S^T``. ValueError for a
     camera ContactPose does not have.
     """
+    _check_camera(camera)
     W, H = width, height
     if camera == "kinect2_middle":  # rotated by 180 degrees
         A, size = np.array([[-1.0, 0, W - 1], [0, -1, H - 1], [0, 0, 1]]), (W, H)
     elif camera == "kinect2_left":  # transposed, then mirrored left-right: (u, v) -> (H-1-v, u)
         A, size = np.array([[0.0, -1, H - 1], [1, 0, 0], [0, 0, 1]]), (H, W)
-    elif camera == "kinect2_right":  # transposed, then mirrored top-bottom: (u, v) -> (v, W-1-u)
+    else:  # kinect2_right: transposed, then mirrored top-bottom: (u, v) -> (v, W-1-u)
         A, size = np.array([[0.0, 1, 0], [-1, 0, W - 1], [0, 0, 1]]), (H, W)
-    else:
-        raise ValueError(f"unknown ContactPose camera {camera!r}; expected kinect2_left, "
-                         "kinect2_middle or kinect2_right")
     S = np.eye(3)
     S[:2, :2] = A[:2, :2]
     return A, S, size
+
+
+def _check_camera(camera: str) -> None:
+    if camera not in _CAMERAS:
+        raise ValueError(f"unknown ContactPose camera {camera!r}; expected one of "
+                         f"{', '.join(_CAMERAS)}")
 
 
 def raw_size(camera: str, width: int, height: int) -> tuple[int, int]:
@@ -145,7 +150,7 @@ def raw_size(camera: str, width: int, height: int) -> tuple[int, int]:
     ``camera`` (kinect2_left and _right are stored transposed); ValueError for another
     camera, or for a stored image of the wrong orientation (ContactPose's ``im_size``: 960 x 540
     for kinect2_middle, 540 x 960 for the others)."""
-    image_transform(camera, 1, 1)  # ValueError for an unknown camera
+    _check_camera(camera)
     W, H = (width, height) if camera == "kinect2_middle" else (height, width)
     if W <= H:
         want = "landscape" if camera == "kinect2_middle" else "portrait"
@@ -345,7 +350,7 @@ class ContactPose(DatasetParser):
                        ) from None
         K = _arr([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], ann_path, f"cameras.{cam}.K", (3, 3))
         try:
-            image_transform(cam, 1, 1)
+            _check_camera(cam)
         except ValueError as e:
             raise _Bad(ann_path, f"cameras.{cam}", str(e)) from None
         image_path = grasp / "images_full" / cam / "color" / f"frame{i:03d}.png"
