@@ -13,7 +13,8 @@ formats.md, "FreiHAND"):
                           annotation i % N (N = 32560 in the real set; taken from the json here)
     training/mask/%08d.jpg  N hand masks (JPEG, so thresholded at 128); image i uses mask i % N
     evaluation_{K,xyz,mano,scale}.json + evaluation/rgb/%08d.jpg: the "evaluation" split (one
-                          version; its annotations are a separate release); no masks are read.
+                          version; its annotations are a separate release); no masks (as in
+                          the toolkit's view_samples.py; the conversion summary counts them).
 
 MANO gives no translation: ``transl=None`` and ``align_joint=9`` (the middle MCP), so the pipeline
 translates the posed hand until its keypoint 9 lies on ``xyz[9]`` (formats.md: t = xyz[9] -
@@ -49,6 +50,9 @@ class FreiHAND(DatasetParser):
     """
 
     name = "freihand"
+    layout = ("ROOT/training_{K,xyz,mano}.json with ROOT/training/rgb/%08d.jpg and "
+              "ROOT/training/mask/%08d.jpg (split train), or ROOT/evaluation_{K,xyz,mano}.json "
+              "with ROOT/evaluation/rgb/%08d.jpg (split evaluation): the FreiHAND_pub_v2 folder")
     splits = ("train", "evaluation")
 
     def __init__(self, root: str | Path, *, split: str = "train",
@@ -74,11 +78,9 @@ class FreiHAND(DatasetParser):
     def check_root(self) -> None:
         for table in _TABLES:
             if not self._json(table).is_file():
-                raise DatasetRootError(f"freihand: expected {self._json(table).name} in "
-                                       f"{self.root} (FreiHAND_pub_v2 layout)")
+                raise self.root_error(f"no {self._json(table).name} in {self.root}")
         if not (self.root / self._prefix / "rgb").is_dir():
-            raise DatasetRootError(f"freihand: expected the folder {self._prefix}/rgb/ in "
-                                   f"{self.root}")
+            raise self.root_error(f"no folder {self._prefix}/rgb/ in {self.root}")
 
     def _table(self, table: str):
         """The parsed json ``table``: one float64 array when regular, else the raw list."""

@@ -47,7 +47,7 @@ from hoe_train.mano import UnsafePickleError
 from ._io import FileProblem as _Bad
 from ._io import load_pickle, numeric_array
 from .frame import DatasetRootError, Frame, FrameError, ObjectPose
-from .registry import DatasetParser, register
+from .registry import DatasetParser, dataset_path, register
 
 __all__ = ["CAM_EXTR", "CAM_INTR", "ObMan", "load_pickle"]
 
@@ -107,19 +107,19 @@ class ObMan(DatasetParser):
     ``{split}/%08d``."""
 
     name = "obman"
+    layout = ("ROOT/{split}/meta/%08d.pkl with ROOT/{split}/rgb/%08d.jpg and "
+              "ROOT/{split}/segm/%08d.png (the obman folder holding train/, val/, test/)")
     splits = ("train", "val", "test")
 
     def __init__(self, root: str | Path, *, split: str = "train",
                  shapenet: str | Path | None = None):
-        self.shapenet = None if shapenet is None else Path(shapenet)
+        self.shapenet = dataset_path(shapenet)
         super().__init__(root, split=split)
 
     def check_root(self) -> None:
         for sub in ("meta", "rgb", "segm"):
             if not (self.root / self.split / sub).is_dir():
-                raise DatasetRootError(f"obman: expected the folder {self.split}/{sub}/ in "
-                                       f"{self.root} (the obman folder holding train/, val/, "
-                                       "test/, each with meta/, rgb/, segm/)")
+                raise self.root_error(f"no folder {self.split}/{sub}/ in {self.root}")
         if self.shapenet is not None and not self.shapenet.is_dir():
             raise DatasetRootError(f"obman: ShapeNet folder {self.shapenet} does not exist")
 
