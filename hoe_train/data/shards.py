@@ -34,6 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from ..atomic import write_text
+from ..untrusted import read_npy_header
 from .schema import (
     FIELDS,
     FLAGS,
@@ -376,24 +377,12 @@ def _verify(path: Path, size: int, crc: int) -> None:
 def _map_npy(path: Path, dtype: np.dtype, shape: tuple, size: int) -> np.ndarray:
     """``path`` memory-mapped read-only, once its magic, header (dtype, shape, C order) and size
     (the header's, and the manifest's ``size``) are as expected; never unpickles."""
-    magic = np.lib.format.MAGIC_PREFIX
     try:
         with open(path, "rb") as f:
-            head = f.read(len(magic))
-            if head != magic:
-                raise DatasetError(f"{path}: not a .npy file (bad magic {head!r}, expected "
-                                   f"{magic!r})")
-            f.seek(0)
             try:
-                version = np.lib.format.read_magic(f)
-                if version not in ((1, 0), (2, 0)):
-                    raise ValueError(f".npy format version {version}, expected 1.0 or 2.0")
-                read_header = (np.lib.format.read_array_header_1_0 if version == (1, 0)
-                               else np.lib.format.read_array_header_2_0)
-                got_shape, fortran, got_dtype = read_header(f)
-            except Exception as e:  # noqa: BLE001 - numpy's parse raises ValueError,
-                # SyntaxError or tokenize.TokenError, by the damage
-                raise DatasetError(f"{path}: bad .npy header ({e})") from e
+                got_shape, fortran, got_dtype = read_npy_header(f)
+            except ValueError as e:
+                raise DatasetError(f"{path}: {e}") from None
             offset, actual = f.tell(), os.fstat(f.fileno()).st_size
         if got_dtype != dtype or tuple(got_shape) != shape or fortran:
             raise DatasetError(f"{path}: expected {dtype} {shape} in C order, got {got_dtype} "

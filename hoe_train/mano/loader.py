@@ -22,7 +22,6 @@ from __future__ import annotations
 import hashlib
 import io
 import os
-import pickle
 import pickletools
 import warnings
 import zipfile
@@ -34,13 +33,12 @@ import numpy as np
 import scipy.sparse as sp
 
 from hoe_train.hand.topology import PARENTS
-
-try:  # numpy >= 2
-    from numpy._core import multiarray as _np_multiarray
-    from numpy._core import numeric as _np_numeric
-except ImportError:  # numpy 1.x
-    from numpy.core import multiarray as _np_multiarray
-    from numpy.core import numeric as _np_numeric
+from hoe_train.untrusted import (
+    PlainUnpickler,
+    UnsafePickleError,
+    plain_pickle_global,
+    read_npy_header,
+)
 
 __all__ = [
     "ManoFileError",
@@ -70,10 +68,6 @@ KNOWN_MD5: dict[str, str] = {
     "fd5a9d35f914987cf1cc04ffe338caa1": "right",  # MANO_RIGHT.pkl v1.2
     "11aeaca8631aa20db964d4eba491e885": "left",  # MANO_LEFT.pkl v1.2
 }
-
-
-class UnsafePickleError(pickle.UnpicklingError):
-    """A pickle referenced a class or function outside the loader's whitelist."""
 
 
 class ManoFileError(ValueError):
@@ -242,13 +236,6 @@ _SPARSE_STUBS = {
 }
 
 
-def _codecs_encode(obj, encoding="utf-8", errors="strict"):
-    """``_codecs.encode`` as protocol-0/2 pickles of bytes use it: text codecs only."""
-    if encoding.lower().replace("-", "").replace("_", "") not in ("latin1", "iso88591", "utf8"):
-        raise UnsafePickleError(f"_codecs.encode with codec {encoding!r} refused")
-    return obj.encode(encoding, errors)
-
-
 def _copyreg_reconstructor(cls, base, state):
     """copyreg._reconstructor restricted to ``base is object`` (no constructor is run)."""
     if base is not object:
@@ -259,123 +246,25 @@ def _copyreg_reconstructor(cls, base, state):
     return obj
 
 
-_NUMPY_MODULES = (
-    "numpy.core.multiarray",
-    "numpy._core.multiarray",
-    "numpy.core.numeric",
-    "numpy._core.numeric",
-    "numpy",
-)
-_NUMPY_ALLOWED = {
-    ("multiarray", "_reconstruct"): _np_multiarray._reconstruct,
-    ("multiarray", "scalar"): _np_multiarray.scalar,
-    ("numeric", "_frombuffer"): _np_numeric._frombuffer,
-    ("numpy", "ndarray"): np.ndarray,
-    ("numpy", "dtype"): np.dtype,
-}
-
-
-_BUILTINS = {"object": object, "set": set, "frozenset": frozenset, "slice": slice,
-             "complex": complex}
-
-
-def plain_pickle_global(module: str, name: str) -> Any | None:
-    """The whitelisted global ``module.name`` of a pickle of plain data (numpy arrays, dtypes
-    and scalars, inert builtin containers, ``_codecs.encode`` for Python-2 byte strings), or
-    None. Shared by the MANO loader and the dataset readers' unpicklers, so there is one
-    whitelist to audit."""
-    if module in _NUMPY_MODULES:
-        return _NUMPY_ALLOWED.get((module.rsplit(".", 1)[-1], name))
-    if module in ("__builtin__", "builtins"):
-        return _BUILTINS.get(name)
-    if module == "_codecs" and name == "encode":
-        return _codecs_encode
-    return None
-
-
-# flags of a dtype that make numpy treat an item as Python object pointers (NPY_ITEM_REFCOUNT,
-# NPY_ITEM_IS_POINTER, NPY_NEEDS_INIT, NPY_NEEDS_PYAPI, NPY_USE_GETITEM, NPY_USE_SETITEM)
-_DTYPE_REF_FLAGS = 0x01 | 0x04 | 0x08 | 0x10 | 0x20 | 0x40
-
-
-def _check_dtype(d: np.dtype) -> None:
-    """A dtype rebuilt from pickled state must have the flags and item size numpy gives that
-    description itself: forged flags make numpy read plain bytes as object pointers."""
-    if d.names is not None:
-        ref = np.dtype(d.descr)
-    else:
-        ref = np.dtype(d.subdtype if d.subdtype is not None else d.str)
-    if (d.flags ^ ref.flags) & _DTYPE_REF_FLAGS or (d.names is None and
-                                                     d.itemsize != ref.itemsize):
-        raise pickle.UnpicklingError(f"corrupt numpy dtype state for {ref} (flags {d.flags}, "
-                                     f"item size {d.itemsize}; numpy's are {ref.flags}, "
-                                     f"{ref.itemsize})")
-
-
-class _ManoUnpickler(pickle._Unpickler):
-    """Unpickler resolving only whitelisted globals (see the module docstring).
-
-    The pure-Python unpickler (``pickle._Unpickler``; as fast here, the file being a few large
-    strings), so that BUILD and REDUCE can be checked: a numpy dtype's pickled state may not
-    forge its flags (:func:`_check_dtype`), and numpy arrays are rebuilt only the way numpy
-    pickles them, from an empty array, never allocated at a shape the file declares.
-    """
-
-    dispatch = dict(pickle._Unpickler.dispatch)
+class _ManoUnpickler(PlainUnpickler):
+    """:class:`~hoe_train.untrusted.PlainUnpickler` (plain data, with its checks against forged
+    dtypes and arrays allocated at a declared shape) widened by inert stand-ins for chumpy and
+    scipy.sparse classes and ``copyreg._reconstructor`` restricted to ``base is object``."""
 
     def __init__(self, file, path: str):
-        super().__init__(file, encoding="latin1")
+        super().__init__(file, path)
         self._path = path
 
-    def _load_build(self):
-        inst = self.stack[-2] if len(self.stack) >= 2 else None
-        pickle._Unpickler.load_build(self)
-        if isinstance(inst, np.dtype):
-            _check_dtype(inst)
-
-    def _load_reduce(self):
-        if len(self.stack) >= 2:
-            func, args = self.stack[-2], self.stack[-1]
-            if func is np.ndarray or (func is _np_multiarray._reconstruct and not (
-                    isinstance(args, tuple) and len(args) == 3 and
-                    isinstance(args[1], tuple) and 0 in args[1])):
-                raise pickle.UnpicklingError(f"numpy array built at a declared shape "
-                                             f"({func.__name__}{args!r:.60}); numpy pickles "
-                                             "rebuild arrays from an empty one")
-        pickle._Unpickler.load_reduce(self)
-
-    def _load_newobj(self):
-        if len(self.stack) >= 2 and self.stack[-2] is np.ndarray:
-            raise pickle.UnpicklingError("numpy.ndarray.__new__ called by the pickle; numpy "
-                                         "pickles rebuild arrays from an empty one")
-        pickle._Unpickler.load_newobj(self)
-
-    def _load_newobj_ex(self):
-        if len(self.stack) >= 3 and self.stack[-3] is np.ndarray:
-            raise pickle.UnpicklingError("numpy.ndarray.__new__ called by the pickle; numpy "
-                                         "pickles rebuild arrays from an empty one")
-        pickle._Unpickler.load_newobj_ex(self)
-
-    dispatch[pickle.BUILD[0]] = _load_build
-    dispatch[pickle.REDUCE[0]] = _load_reduce
-    dispatch[pickle.NEWOBJ[0]] = _load_newobj
-    dispatch[pickle.NEWOBJ_EX[0]] = _load_newobj_ex
-
-    def find_class(self, module: str, name: str) -> Any:
-        plain = plain_pickle_global(module, name)
-        if plain is not None:
-            return plain
+    def extra_global(self, module: str, name: str) -> Any | None:
         if module == "chumpy" or module.startswith("chumpy."):
             return _chumpy_stub(module, name)
-        elif (module == "scipy.sparse" or module.startswith("scipy.sparse.")) and (
+        if (module == "scipy.sparse" or module.startswith("scipy.sparse.")) and (
             name in _SPARSE_STUBS
         ):
             return _SPARSE_STUBS[name]
-        elif module in ("copy_reg", "copyreg") and name == "_reconstructor":
+        if module in ("copy_reg", "copyreg") and name == "_reconstructor":
             return _copyreg_reconstructor
-        raise UnsafePickleError(
-            f"{self._path}: refusing to load {module}.{name} (not on the MANO pickle whitelist)"
-        )
+        return None
 
 
 # ---------------------------------------------------------------------------------------------
@@ -606,19 +495,6 @@ def _read_pickle(path: str, data: bytes) -> dict:
     return raw
 
 
-_NPY_HEADERS = {(1, 0): np.lib.format.read_array_header_1_0,
-                (2, 0): np.lib.format.read_array_header_2_0}
-
-
-def _read_npy_header(fp) -> tuple[tuple[int, ...], bool, np.dtype]:
-    """(shape, fortran_order, dtype) from the header of the ``.npy`` stream ``fp`` (versions
-    1.0 and 2.0, which numpy writes for plain arrays), reading no data; ValueError if none."""
-    version = np.lib.format.read_magic(fp)
-    if version not in _NPY_HEADERS:
-        raise ValueError(f"unsupported .npy version {version}")
-    return _NPY_HEADERS[version](fp)
-
-
 def _read_npz(path: str, data: bytes) -> dict:
     """The MANO entries of an ``.npz`` (others are not read), each read only after its
     ``.npy`` header declares the expected shape and a plain dtype."""
@@ -640,7 +516,7 @@ def _read_npz(path: str, data: bytes) -> dict:
                 continue  # reported as missing by _get
             try:
                 with zf.open(f"{name}.npy") as fp:
-                    got, _, dtype = _read_npy_header(fp)
+                    got, _, dtype = read_npy_header(fp)
                 if dtype.hasobject:
                     raise ValueError(f"dtype {dtype} holds Python objects (a pickle; refused)")
                 if tuple(got) != shape:

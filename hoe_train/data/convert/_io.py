@@ -3,13 +3,12 @@
 from __future__ import annotations
 
 import io
-import pickle
 from pathlib import Path
 
 import numpy as np
 from PIL import Image
 
-from hoe_train.mano.loader import UnsafePickleError, plain_pickle_global
+from hoe_train.untrusted import PlainUnpickler
 
 from .frame import FrameError
 
@@ -57,26 +56,12 @@ def read_image(frame_id: str, path: Path, mode: str = "RGB") -> np.ndarray:
         raise FrameError(frame_id, f"cannot decode the image ({e})", path=path) from None
 
 
-class _SafeUnpickler(pickle.Unpickler):
-    """Resolves what :func:`~hoe_train.mano.loader.plain_pickle_global` allows (numpy arrays,
-    dtypes, scalars, inert builtins): the MANO loader's whitelist; refuses every other class."""
-
-    def __init__(self, file, what: str):
-        super().__init__(file, encoding="latin1")
-        self._what = what
-
-    def find_class(self, module: str, name: str):
-        hit = plain_pickle_global(module, name)
-        if hit is not None:
-            return hit
-        raise UnsafePickleError(f"{self._what}: refusing to load {module}.{name} (only numpy "
-                                "arrays and plain containers may appear in a dataset pickle)")
-
-
 def load_pickle(data: bytes, what: str):
-    """Unpickle ``data`` (latin1 for Python-2 strings) through the whitelist above.
+    """Unpickle ``data`` (latin1 for Python-2 strings) through
+    :class:`~hoe_train.untrusted.PlainUnpickler`: numpy arrays, dtypes, scalars and builtin
+    containers only, no dtype with forged flags, no array allocated at a declared shape.
 
-    Raises UnsafePickleError (naming ``what`` and the class) for anything but numpy arrays,
-    dtypes, scalars and builtin containers; other exceptions for corrupt bytes.
+    Raises UnsafePickleError (naming ``what`` and the class) for anything else; other
+    exceptions (pickle.UnpicklingError, EOFError, ...) for corrupt bytes.
     """
-    return _SafeUnpickler(io.BytesIO(data), what).load()
+    return PlainUnpickler(io.BytesIO(data), what).load()

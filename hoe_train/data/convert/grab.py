@@ -53,6 +53,8 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from hoe_train.untrusted import read_npy_header
+
 from ._io import FileProblem as _Bad
 from ._io import load_pickle
 from .frame import Frame, FrameError, ManoParams, ObjectPose
@@ -125,10 +127,6 @@ def _mesh(root: Path, seq: Path, key: str, rel) -> tuple[Path, np.ndarray]:
     return path, v
 
 
-_HEADERS = {(1, 0): np.lib.format.read_array_header_1_0,
-            (2, 0): np.lib.format.read_array_header_2_0}
-
-
 def read_npz(path: Path, keys: tuple[str, ...]) -> dict:
     """``{key: z[key].item()}`` of a GRAB ``.npz``, as ``np.load(allow_pickle=True)`` reads it,
     but object arrays go through :func:`~._io.load_pickle` (numpy arrays and builtins only:
@@ -145,10 +143,7 @@ def read_npz(path: Path, keys: tuple[str, ...]) -> dict:
                 raise _Bad(path, key, "key is missing")
             try:
                 with zf.open(f"{key}.npy") as fp:
-                    version = np.lib.format.read_magic(fp)
-                    if version not in _HEADERS:
-                        raise ValueError(f"unsupported .npy version {version}")
-                    shape, _, dtype = _HEADERS[version](fp)
+                    _, _, dtype = read_npy_header(fp)
                     if dtype.hasobject:
                         a = load_pickle(fp.read(), f"npz entry {key!r}")
                     else:
