@@ -1,29 +1,15 @@
 """Data: the canonical sample format every source writes (``schema``, ``shards``), the object
 catalogue of the synthetic dataset (``objects``) and its grasp synthesis (``grasps``)."""
 
-from .schema import (
-    FIELDS,
-    FLAGS,
-    SCHEMA_VERSION,
-    SampleError,
-    check_columns,
-    check_sample,
-    check_samples,
-    empty_sample,
-)
-from .shards import CanonicalDataset, DatasetError, ShardWriter, validate_dataset
+import lazy_loader as _lazy
 
-__all__ = [
-    "FIELDS",
-    "FLAGS",
-    "SCHEMA_VERSION",
-    "CanonicalDataset",
-    "DatasetError",
-    "SampleError",
-    "ShardWriter",
-    "check_columns",
-    "check_sample",
-    "check_samples",
-    "empty_sample",
-    "validate_dataset",
-]
+__getattr__, __dir__, __all__ = _lazy.attach(
+    __name__,
+    submod_attrs={
+        "schema": [
+            "FIELDS", "FLAGS", "SCHEMA_VERSION", "SampleError", "check_columns", "check_sample",
+            "check_samples", "empty_sample",
+        ],
+        "shards": ["CanonicalDataset", "DatasetError", "ShardWriter", "validate_dataset"],
+    },
+)

@@ -3,42 +3,18 @@ Sec. 4 and Fig. 7: reader, Pearson / Spearman per category, fitted slopes, Markd
 ``plots`` (the Fig. 7 scatter, per-sample metric histograms, the before/after refinement
 scatter; matplotlib imported only when a figure is built)."""
 
-from .plots import (
-    histogram_figure,
-    improved_share,
-    plot_histograms,
-    plot_refinement,
-    plot_sim2real,
-    refinement_figure,
-    save_png,
-    sim2real_figure,
-)
-from .sim2real import (
-    CATEGORIES,
-    GroupStats,
-    Measurement,
-    MeasurementError,
-    Sim2RealResult,
-    analyse,
-    fill_costs,
-    read_measurements,
-)
+import lazy_loader as _lazy
 
-__all__ = [
-    "CATEGORIES",
-    "GroupStats",
-    "Measurement",
-    "MeasurementError",
-    "Sim2RealResult",
-    "analyse",
-    "fill_costs",
-    "histogram_figure",
-    "improved_share",
-    "plot_histograms",
-    "plot_refinement",
-    "plot_sim2real",
-    "read_measurements",
-    "refinement_figure",
-    "save_png",
-    "sim2real_figure",
-]
+__getattr__, __dir__, __all__ = _lazy.attach(
+    __name__,
+    submod_attrs={
+        "plots": [
+            "histogram_figure", "improved_share", "plot_histograms", "plot_refinement",
+            "plot_sim2real", "refinement_figure", "save_png", "sim2real_figure",
+        ],
+        "sim2real": [
+            "CATEGORIES", "GroupStats", "Measurement", "MeasurementError", "Sim2RealResult",
+            "analyse", "fill_costs", "read_measurements",
+        ],
+    },
+)

@@ -1,5 +1,12 @@
 """Checkpoint export: a self-describing bundle that loads without Lightning or Hydra."""
 
-from .bundle import FORMAT, TOLERANCE, BundleError, load_bundle, read_config, write_bundle
+import lazy_loader as _lazy
 
-__all__ = ["FORMAT", "TOLERANCE", "BundleError", "load_bundle", "read_config", "write_bundle"]
+__getattr__, __dir__, __all__ = _lazy.attach(
+    __name__,
+    submod_attrs={
+        "bundle": [
+            "FORMAT", "TOLERANCE", "BundleError", "load_bundle", "read_config", "write_bundle",
+        ],
+    },
+)

@@ -6,27 +6,17 @@ physics scene are built; ``dof`` converts theta to the sampler's Euler form vart
 ``inverse.state_from_ellipsoids`` goes back from posed ellipsoids to (beta, theta, phi).
 """
 
-from .dof import clamp_vartheta, hinges, joint_limits, theta_to_vartheta, vartheta_to_theta
-from .model import PHI_DIM, EllipsoidState, HandModel
-from .template import HandTemplate, default_template
-from .tree import HandTree, LinkSpec, hand_tree
-from .urdf import ChainPose, HandChain, hand_urdf
+import lazy_loader as _lazy
 
-__all__ = [
-    "PHI_DIM",
-    "ChainPose",
-    "EllipsoidState",
-    "HandChain",
-    "HandModel",
-    "HandTemplate",
-    "HandTree",
-    "LinkSpec",
-    "clamp_vartheta",
-    "default_template",
-    "hand_tree",
-    "hand_urdf",
-    "hinges",
-    "joint_limits",
-    "theta_to_vartheta",
-    "vartheta_to_theta",
-]
+__getattr__, __dir__, __all__ = _lazy.attach(
+    __name__,
+    submod_attrs={
+        "dof": [
+            "clamp_vartheta", "hinges", "joint_limits", "theta_to_vartheta", "vartheta_to_theta",
+        ],
+        "model": ["PHI_DIM", "EllipsoidState", "HandModel"],
+        "template": ["HandTemplate", "default_template"],
+        "tree": ["HandTree", "LinkSpec", "hand_tree"],
+        "urdf": ["ChainPose", "HandChain", "hand_urdf"],
+    },
+)

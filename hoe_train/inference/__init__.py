@@ -1,6 +1,11 @@
 """Inference on images: the Python API (``predict``), the output writers (``outputs``) and
 ``hoe-infer`` (``cli``)."""
 
-from .predict import IMAGE_SIZE, Predictor, prepare_images, refine_results
+import lazy_loader as _lazy
 
-__all__ = ["IMAGE_SIZE", "Predictor", "prepare_images", "refine_results"]
+__getattr__, __dir__, __all__ = _lazy.attach(
+    __name__,
+    submod_attrs={
+        "predict": ["IMAGE_SIZE", "Predictor", "prepare_images", "refine_results"],
+    },
+)

@@ -7,28 +7,17 @@ poses it (metres, MANO frame).
 The project never ships MANO: users point these at their own licensed copy.
 """
 
-from .layer import FINGERTIP_VERTEX_IDS, TIP_ORDER, ManoLayer, ManoOutput, axis_angle_to_matrix
-from .loader import (
-    KNOWN_MD5,
-    ManoFileError,
-    ManoModel,
-    UnsafePickleError,
-    detect_side,
-    file_md5,
-    load_mano,
-)
+import lazy_loader as _lazy
 
-__all__ = [
-    "FINGERTIP_VERTEX_IDS",
-    "KNOWN_MD5",
-    "TIP_ORDER",
-    "ManoFileError",
-    "ManoLayer",
-    "ManoModel",
-    "ManoOutput",
-    "UnsafePickleError",
-    "axis_angle_to_matrix",
-    "detect_side",
-    "file_md5",
-    "load_mano",
-]
+__getattr__, __dir__, __all__ = _lazy.attach(
+    __name__,
+    submod_attrs={
+        "layer": [
+            "FINGERTIP_VERTEX_IDS", "TIP_ORDER", "ManoLayer", "ManoOutput", "axis_angle_to_matrix",
+        ],
+        "loader": [
+            "KNOWN_MD5", "ManoFileError", "ManoModel", "UnsafePickleError", "detect_side",
+            "file_md5", "load_mano",
+        ],
+    },
+)

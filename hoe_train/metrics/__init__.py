@@ -10,52 +10,22 @@
   the paper's stability cost of an estimate (Table 2). MuJoCo is imported on first use.
 """
 
-from .contact import (
-    ContactGeometry,
-    contact_geometry,
-    intersection_volume,
-    intersection_volume_voxels,
-    max_penetration,
-    scene_contact_geometry,
-)
-from .pose import (
-    ROOT_MIDDLE_MCP,
-    ROOT_WRIST,
-    MetricSummary,
-    align_reference_mesh,
-    mask_iou,
-    mpjpe_mm,
-    mpvpe_mm,
-    state_masks,
-    summarise,
-)
-from .simulation import (
-    HASSON_STEPS,
-    PAPER_STEPS,
-    SimulationDisplacement,
-    simulation_displacement,
-    state_stability_cost,
-)
+import lazy_loader as _lazy
 
-__all__ = [
-    "ContactGeometry",
-    "contact_geometry",
-    "intersection_volume",
-    "intersection_volume_voxels",
-    "max_penetration",
-    "scene_contact_geometry",
-    "ROOT_MIDDLE_MCP",
-    "ROOT_WRIST",
-    "MetricSummary",
-    "align_reference_mesh",
-    "mask_iou",
-    "mpjpe_mm",
-    "mpvpe_mm",
-    "state_masks",
-    "summarise",
-    "HASSON_STEPS",
-    "PAPER_STEPS",
-    "SimulationDisplacement",
-    "simulation_displacement",
-    "state_stability_cost",
-]
+__getattr__, __dir__, __all__ = _lazy.attach(
+    __name__,
+    submod_attrs={
+        "contact": [
+            "ContactGeometry", "contact_geometry", "intersection_volume",
+            "intersection_volume_voxels", "max_penetration", "scene_contact_geometry",
+        ],
+        "pose": [
+            "ROOT_MIDDLE_MCP", "ROOT_WRIST", "MetricSummary", "align_reference_mesh", "mask_iou",
+            "mpjpe_mm", "mpvpe_mm", "state_masks", "summarise",
+        ],
+        "simulation": [
+            "HASSON_STEPS", "PAPER_STEPS", "SimulationDisplacement", "simulation_displacement",
+            "state_stability_cost",
+        ],
+    },
+)

@@ -5,38 +5,18 @@
 surface samples.
 """
 
-from .joint_regressor import (
-    JointRegressor,
-    fit_joint_regressor,
-    load_joint_regressor,
-    sample_hand_params,
-    save_joint_regressor,
-    surface_points,
-)
-from .network import (
-    IMAGENET_MEAN,
-    IMAGENET_STD,
-    N_POINTS,
-    OUTPUT_KEYS,
-    HOENet,
-    NetConfig,
-    load_encoder_weights,
-    normalise,
-)
+import lazy_loader as _lazy
 
-__all__ = [
-    "IMAGENET_MEAN",
-    "IMAGENET_STD",
-    "N_POINTS",
-    "OUTPUT_KEYS",
-    "HOENet",
-    "JointRegressor",
-    "NetConfig",
-    "fit_joint_regressor",
-    "load_encoder_weights",
-    "load_joint_regressor",
-    "normalise",
-    "sample_hand_params",
-    "save_joint_regressor",
-    "surface_points",
-]
+__getattr__, __dir__, __all__ = _lazy.attach(
+    __name__,
+    submod_attrs={
+        "joint_regressor": [
+            "JointRegressor", "fit_joint_regressor", "load_joint_regressor", "sample_hand_params",
+            "save_joint_regressor", "surface_points",
+        ],
+        "network": [
+            "IMAGENET_MEAN", "IMAGENET_STD", "N_POINTS", "OUTPUT_KEYS", "HOENet", "NetConfig",
+            "load_encoder_weights", "normalise",
+        ],
+    },
+)

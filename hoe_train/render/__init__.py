@@ -2,13 +2,13 @@
 synthetic images' shading and backgrounds, and crop intrinsics. Warp loads on the first
 :func:`render` call only."""
 
-from .raycast_render import (
-    RenderOutput,
-    backgrounds,
-    crop_to_box,
-    render,
-    shade,
-    visible_masks,
-)
+import lazy_loader as _lazy
 
-__all__ = ["RenderOutput", "backgrounds", "crop_to_box", "render", "shade", "visible_masks"]
+__getattr__, __dir__, __all__ = _lazy.attach(
+    __name__,
+    submod_attrs={
+        "raycast_render": [
+            "RenderOutput", "backgrounds", "crop_to_box", "render", "shade", "visible_masks",
+        ],
+    },
+)

@@ -6,8 +6,12 @@
 MANO, fits the ellipsoids (paper Sec. 3.1, "Mesh conversion"), crops and writes shards.
 """
 
-from .frame import DatasetRootError, Frame, FrameError, ManoParams, ObjectPose
-from .registry import DatasetParser, available, get_parser, register
+import lazy_loader as _lazy
 
-__all__ = ["DatasetParser", "DatasetRootError", "Frame", "FrameError", "ManoParams",
-           "ObjectPose", "available", "get_parser", "register"]
+__getattr__, __dir__, __all__ = _lazy.attach(
+    __name__,
+    submod_attrs={
+        "frame": ["DatasetRootError", "Frame", "FrameError", "ManoParams", "ObjectPose"],
+        "registry": ["DatasetParser", "available", "get_parser", "register"],
+    },
+)
