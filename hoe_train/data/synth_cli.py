@@ -20,7 +20,7 @@ import threading
 import time
 from pathlib import Path
 
-__all__ = ["main", "write_synthetic"]
+__all__ = ["main", "build_parser", "write_synthetic"]
 
 
 def _warm() -> None:
@@ -168,7 +168,7 @@ def write_synthetic(out, n: int, *, seed: int = 0, workers: int = 1, batch_size:
             "out": str(out)}
 
 
-def main(argv=None) -> int:
+def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="hoe-synth", description=__doc__.splitlines()[0])
     ap.add_argument("--out", required=True, type=Path, help="output folder (new)")
     ap.add_argument("--n", required=True, type=int, help="number of samples")
@@ -181,7 +181,11 @@ def main(argv=None) -> int:
     ap.add_argument("--device", default="cpu", help="cpu or cuda[:k]: grasps and rendering")
     ap.add_argument("--contact-sheet", type=Path, default=None,
                     help="also write a PNG of the first 16 samples")
-    args = ap.parse_args(argv)
+    return ap
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
     try:
         summary = write_synthetic(args.out, args.n, seed=args.seed, workers=args.workers,
                                   batch_size=args.batch_size, shard_size=args.shard_size,

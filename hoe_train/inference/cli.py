@@ -26,7 +26,7 @@ __all__ = ["main", "build_parser", "list_inputs"]
 
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="hoe-infer", description=__doc__.splitlines()[0])
-    from .predict import IMAGE_SIZE, MIN_IMAGE_SIDE
+    from .image_size import IMAGE_SIZE, MIN_IMAGE_SIDE
 
     ap.add_argument("inputs", nargs="+",
                     help="image files or folders of images: at least "
@@ -66,11 +66,11 @@ def list_inputs(inputs) -> tuple[list[Path], list[str]]:
 
 def _read(path: Path) -> tuple:
     """((H, W, 3) uint8 RGB, a size warning or None), or raise ValueError naming the file (not
-    a readable image, or too small: :func:`~hoe_train.inference.predict.check_image_size`)."""
+    a readable image, or too small: :func:`~hoe_train.inference.image_size.check_image_size`)."""
     import numpy as np
     from PIL import Image, UnidentifiedImageError
 
-    from .predict import check_image_size
+    from .image_size import check_image_size
 
     try:
         with Image.open(path) as im:

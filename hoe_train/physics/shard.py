@@ -33,14 +33,16 @@ import signal
 import time
 import traceback
 from collections.abc import Callable, Iterable, Sequence
-from typing import Any, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 
 from ..process_guard import die_with_parent
 from .config import CostConfig, PhysicsConfig, SamplerConfig
-from .sampler import RefineResult
-from .scene import Scene
+
+if TYPE_CHECKING:  # torch: imported by the workers, not by `hoe-refine --help`
+    from .sampler import RefineResult
+    from .scene import Scene
 
 __all__ = ["WorkerSpec", "ShardJob", "SceneResult", "ShardError", "split", "merge",
            "plan_workers", "parse_workers", "parse_devices", "make_jobs", "refine_shard",
