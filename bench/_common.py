@@ -11,10 +11,11 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def git_commit() -> str:
-    """The checkout's short HEAD commit, or "?" where git or the repository is missing."""
+def git_commit(root: Path = ROOT) -> str:
+    """The short HEAD commit of the checkout at ``root`` (default: this one), or "?" where git or
+    the repository is missing."""
     try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT,
+        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=root,
                               capture_output=True, text=True, timeout=10).stdout.strip() or "?"
     except (OSError, subprocess.SubprocessError):
         return "?"

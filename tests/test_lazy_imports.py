@@ -169,3 +169,16 @@ def test_console_script_help_loads_nothing_heavy(script):
     assert out[0].startswith(f"usage: {script} "), run.stdout
     assert out[-2] == "EXIT 0", run.stdout + run.stderr
     assert out[-1] == "[]", run.stdout + run.stderr
+
+
+def test_cli_startup_bench_times_every_script():
+    # bench/cli_startup.py's behaviour, not its numbers: a row per console script, finite times.
+    run = subprocess.run([sys.executable, str(ROOT / "bench" / "cli_startup.py"), "--repeats",
+                          "1"], capture_output=True, text=True, cwd=ROOT, timeout=300)
+    assert run.returncode == 0, run.stdout + run.stderr
+    rows = {line.split(" | ")[0].strip("| `"): line for line in run.stdout.splitlines()
+            if line.startswith("| `")}
+    assert set(rows) == {'python -c "import numpy"'} | {f"{s} --help" for s in _console_scripts()}
+    for line in rows.values():
+        seconds = float(line.split(" | ")[1].split()[0])
+        assert 0 < seconds < 300, line
