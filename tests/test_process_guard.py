@@ -77,7 +77,9 @@ def _kill_parent_and_check(cmd: list[str], workers, tmp_path: Path) -> None:
     both pipes reach EOF and no process of the group (or child of the parent) is left, each
     within _AFTER_KILL_S."""
     here = Path(__file__).parent
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join(
+    # multiprocessing's temporary folder (pymp-*) of a parent killed with SIGKILL is never
+    # removed: keep it in tmp_path rather than in the machine's /tmp.
+    env = {**os.environ, "TMPDIR": str(tmp_path), "PYTHONPATH": os.pathsep.join(
         [str(here.parent), str(here), os.environ.get("PYTHONPATH", "")])}
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env,
                             cwd=tmp_path, start_new_session=True)
