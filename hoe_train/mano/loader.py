@@ -36,14 +36,12 @@ from hoe_train.hand.topology import PARENTS
 from hoe_train.untrusted import (
     PlainUnpickler,
     UnsafePickleError,
-    plain_pickle_global,
     read_npy_header,
 )
 
 __all__ = [
     "ManoFileError",
     "ManoModel",
-    "plain_pickle_global",
     "UnsafePickleError",
     "KNOWN_MD5",
     "N_VERTS",
@@ -250,10 +248,6 @@ class _ManoUnpickler(PlainUnpickler):
     """:class:`~hoe_train.untrusted.PlainUnpickler` (plain data, with its checks against forged
     dtypes and arrays allocated at a declared shape) widened by inert stand-ins for chumpy and
     scipy.sparse classes and ``copyreg._reconstructor`` restricted to ``base is object``."""
-
-    def __init__(self, file, path: str):
-        super().__init__(file, path)
-        self._path = path
 
     def extra_global(self, module: str, name: str) -> Any | None:
         if module == "chumpy" or module.startswith("chumpy."):
