@@ -57,7 +57,7 @@ sys.path.insert(0, str(ROOT / "bench"))
 
 from _common import git_commit, on_sigterm, print_log_tail, run_logged, sync  # noqa: E402
 
-from hoe_train.physics.shard import available_cores  # noqa: E402
+from hoe_train.refine.workers import available_cores  # noqa: E402
 
 TARGET = 0.85  # scaling efficiency at 4 GPUs (the issue's target)
 # NVLink multicast stays off (the GPU machines' rule: it can take shared GPUs out of service);

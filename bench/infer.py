@@ -107,10 +107,13 @@ def main() -> None:
         ds = CanonicalDataset(tmp / "synth")
         imgs = [ds[i]["image"] for i in range(n)]
         K = torch.as_tensor(ds[0]["K"], dtype=torch.float64).numpy()
+        from hoe_train.refine.config import RefineConfig
+
         opts = {"iterations": args.refine_iterations, "samples": args.refine_samples,
                 "steps": args.refine_steps}
+        config = RefineConfig(**opts, backend="mujoco")
         t0 = time.perf_counter()
-        predictor.predict(imgs, K=K, refine=True, refine_options=opts)
+        predictor.predict(imgs, K=K, refine=True, refine_config=config)
         t = time.perf_counter() - t0
         print(f"\n| refine (MuJoCo C, K={opts['iterations']}, N={opts['samples']}, "
               f"T={opts['steps']}) | scenes | total | scenes/s |")

@@ -19,8 +19,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from hoe_train.physics.canonical import canonical_scenes, verdict  # noqa: E402
 from hoe_train.physics.config import PhysicsConfig  # noqa: E402
+from hoe_train.physics.validation_scenes import validation_scenes, verdict  # noqa: E402
 
 
 def _backend(name: str):
@@ -47,7 +47,7 @@ def main() -> None:
           "residual % m g | max traj. diff vs MuJoCo C [mm] |")
     print("|---|---|---|---|---|---|---|---|")
     all_ok = True
-    for key, (scene, held) in canonical_scenes().items():
+    for key, (scene, held) in validation_scenes().items():
         ref = None
         mg = scene.obj.mass * np.linalg.norm(g)
         for b in names:

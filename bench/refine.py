@@ -23,13 +23,14 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from hoe_train.physics.canonical import canonical_scenes  # noqa: E402
-from hoe_train.physics.config import PhysicsConfig, SamplerConfig  # noqa: E402
-from hoe_train.physics.sampler import refine  # noqa: E402
+from hoe_train.physics.config import PhysicsConfig  # noqa: E402
+from hoe_train.physics.validation_scenes import validation_scenes  # noqa: E402
+from hoe_train.refine.config import SamplerConfig  # noqa: E402
+from hoe_train.refine.sampler import refine  # noqa: E402
 
 
 def _scenes(n: int):
-    base = canonical_scenes()["palm_up"].scene
+    base = validation_scenes()["palm_up"].scene
     rng = np.random.default_rng(0)
     out = []
     for i in range(n):

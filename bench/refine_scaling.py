@@ -8,9 +8,9 @@
 The input is a synthetic canonical dataset of ``--scenes`` samples, every one with a hand and an
 object (``ensure_synthetic`` with hand_only = object_only = 0, generated on the CPU into
 ``--data-dir`` and reused from there). For each GPU count n, ``hoe-refine`` runs in its own
-subprocess (``python -m hoe_train.physics.refine_cli``) with ``--backend warp --devices
+subprocess (``python -m hoe_train.refine.cli``) with ``--backend warp --devices
 cuda:0,...,cuda:n-1``: n worker processes, each pinned to its card and refining a contiguous
-shard of the scenes (``hoe_train/physics/shard.py``); 1 GPU is one in-process worker. The
+shard of the scenes (``hoe_train/refine/workers.py``); 1 GPU is one in-process worker. The
 sampler runs at the paper's settings by default (K = 30 iterations of N = 300 samples of
 T = 120 steps). Counts above ``torch.cuda.device_count()`` are skipped with a printed note.
 
@@ -87,7 +87,7 @@ def _refine(args, data: Path, out: Path, placement: list[str], log: Path, *,
             samples: int | None = None, steps: int | None = None) -> int | None:
     """``hoe-refine`` in a subprocess (its own process group, killed on timeout); the exit
     code, None on timeout."""
-    cmd = [sys.executable, "-m", "hoe_train.physics.refine_cli", str(data), "--out", str(out),
+    cmd = [sys.executable, "-m", "hoe_train.refine.cli", str(data), "--out", str(out),
            "--backend", args.backend, *placement,
            "--iterations", str(iterations or args.iterations),
            "--samples", str(samples or args.samples), "--steps", str(steps or args.steps),
@@ -134,7 +134,7 @@ def main(argv: list[str] | None = None) -> int:
         raise SystemExit("refine_scaling: counts and --scenes must be >= 1")
     counts = []
     if warp:
-        from hoe_train.physics.shard import visible_cuda_count  # no CUDA context
+        from hoe_train.refine.workers import visible_cuda_count  # no CUDA context
 
         visible = visible_cuda_count()
         for n in dict.fromkeys(wanted):

@@ -10,8 +10,8 @@ from hoe_train.hand.model import HandModel
 from hoe_train.physics.backend_mujoco import MujocoBackend
 from hoe_train.physics.config import PhysicsConfig
 from hoe_train.physics.decompose import collision_parts, concavity
-from hoe_train.physics.refine_io import InputError, load_scenes
 from hoe_train.physics.scene import object_from_mesh, scene_from_state
+from hoe_train.refine.io import InputError, load_scenes
 
 
 def _shell(inner: np.ndarray, wall: float) -> trimesh.Trimesh:

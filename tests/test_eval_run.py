@@ -102,7 +102,7 @@ def test_eval_py_sim2real_fills_costs_from_scenes_and_fits_each_category(tmp_pat
     import json
 
     from hoe_train.metrics.simulation import state_stability_cost
-    from hoe_train.physics.refine_io import load_scenes
+    from hoe_train.refine.io import load_scenes
 
     scene = {"name": "A_sim", "beta": np.zeros((16, 3)).tolist(),
              "theta": np.zeros((16, 3)).tolist(), "phi": np.zeros(9).tolist(),

@@ -152,12 +152,13 @@ def test_refined_estimate_is_placed_where_the_sampler_scored_it(samples):
     import dataclasses
 
     from hoe_train.evaluation.estimates import gt_estimates, refine_estimates
-    from hoe_train.evaluation.simulate import RefineSettings, contact_metrics, scenes_of
+    from hoe_train.evaluation.simulate import contact_metrics, scenes_of
+    from hoe_train.refine.config import RefineConfig
 
     gt = gt_estimates(samples)
     # Pull the hand 2 cm back along the camera axis: the object drops, the sampler has work.
     away = dataclasses.replace(gt, palm=gt.palm + np.array([0.0, 0.0, 0.02]))
-    settings = RefineSettings(iterations=3, samples=24, steps=120, seed=3)
+    settings = RefineConfig(iterations=3, samples=24, steps=120, seed=3, backend="mujoco")
     scenes, skipped = scenes_of(away, samples, settings, gt=gt)
     assert not skipped
     ref = refine_estimates(away, scenes, settings)
@@ -172,8 +173,8 @@ def test_refined_estimate_is_placed_where_the_sampler_scored_it(samples):
     assert (ref.cost_after <= ref.cost_before + 1e-9).all()
 
 
-def test_refine_settings_name_the_bad_key():
-    from hoe_train.evaluation.simulate import RefineSettings
+def test_refine_config_names_the_bad_key():
+    from hoe_train.refine.config import RefineConfig as RefineSettings
 
     with pytest.raises(ValueError, match=r"refine.dof=7: expected 20 or 45"):
         RefineSettings(dof=7)

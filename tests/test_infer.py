@@ -7,6 +7,8 @@ import numpy as np
 import pytest
 from test_export import make_bundle
 
+from hoe_train.refine.config import RefineConfig
+
 
 @pytest.fixture(scope="module")
 def setup(tmp_path_factory):
@@ -93,7 +95,8 @@ def test_refine_adds_contacts_and_cost(setup, tmp_path):
 
     p = load_bundle(setup["bundle"])
     r = p.predict(setup["sample"]["image"][None], refine=True,
-                  refine_options=dict(iterations=1, samples=4, steps=20, threads=1))[0]
+                  refine_config=RefineConfig(iterations=1, samples=4, steps=20, threads=1,
+                                              backend="mujoco"))[0]
     ref = r["refined"]
     assert np.isfinite(ref["cost"]) and ref["cost"] <= ref["initial_cost"] + 1e-9
     assert set(ref["terms"]) and ref["centres"].shape == (16, 3)
@@ -157,7 +160,8 @@ def test_refine_leaves_an_out_of_bounds_state_unrefined_with_its_reason(tmp_path
     bad = {k: v.copy() for k, v in zeros.items()}
     bad["beta"][5, 0] = 40.0
     results = [bad, dict(zeros)]
-    refine_results(results, iterations=1, samples=4, steps=10, threads=1)
+    refine_results(results, RefineConfig(iterations=1, samples=4, steps=10, threads=1,
+                                         backend="mujoco"))
     assert results[0]["refined"] is None
     assert results[0]["refine_error"].startswith("scene 'image0': hand link 5 (middle2) radius")
     assert "refine_error" not in results[1] and np.isfinite(results[1]["refined"]["cost"])

@@ -13,8 +13,8 @@ from hoe_train.metrics import (
     summarise,
 )
 from hoe_train.physics import MujocoBackend, PhysicsConfig
-from hoe_train.physics.canonical import canonical_scenes
 from hoe_train.physics.rollout import RolloutResult
+from hoe_train.physics.validation_scenes import validation_scenes
 
 CFG = PhysicsConfig()
 G = CFG.gravity[1]  # [m/s^2], along +Y of the camera frame
@@ -42,7 +42,7 @@ def independent_fall(n: int) -> float:
 
 @pytest.fixture(scope="module")
 def scenes():
-    s = canonical_scenes()
+    s = validation_scenes()
     return {k: s[k].scene for k in ("open_hand", "palm_up")}
 
 

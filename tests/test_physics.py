@@ -12,24 +12,25 @@ from hoe_train.hand.dof import vartheta_to_theta
 from hoe_train.hand.model import HandModel
 from hoe_train.hand.tree import hand_tree
 from hoe_train.physics.backend_mujoco import MujocoBackend
-from hoe_train.physics.canonical import canonical_scenes, verdict
-from hoe_train.physics.config import CostConfig, PhysicsConfig, SamplerConfig
-from hoe_train.physics.cost import stability_cost
+from hoe_train.physics.config import PhysicsConfig
 from hoe_train.physics.rollout import RolloutResult
-from hoe_train.physics.sampler import refine
 from hoe_train.physics.scene import (
     Scene,
     object_from_ellipsoid,
     object_from_mesh,
     scene_from_state,
 )
+from hoe_train.physics.validation_scenes import validation_scenes, verdict
+from hoe_train.refine.config import CostConfig, SamplerConfig
+from hoe_train.refine.cost import stability_cost
+from hoe_train.refine.sampler import refine
 
 G = 9.81
 
 
 @pytest.fixture(scope="module")
 def scenes():
-    return canonical_scenes()
+    return validation_scenes()
 
 
 @pytest.fixture(scope="module")
@@ -276,7 +277,7 @@ def test_a_scene_rolls_out_the_same_whatever_scenes_share_its_batch(tmp_path):
     from hoe_train.data.default import ensure_synthetic
     from hoe_train.physics.backend_mujoco import MujocoBackend
     from hoe_train.physics.config import PhysicsConfig
-    from hoe_train.physics.refine_io import load_scenes
+    from hoe_train.refine.io import load_scenes
 
     root = ensure_synthetic(tmp_path, 4, 0, hand_only=0.0, object_only=0.0, progress=False)
     scenes, _ = load_scenes(root)

@@ -14,8 +14,7 @@ from hoe_train.hand.dof import vartheta_to_theta
 from hoe_train.hand.model import HandModel
 from hoe_train.hand.topology import LINK_NAMES
 from hoe_train.physics.backend_mujoco import MujocoBackend
-from hoe_train.physics.canonical import canonical_scenes
-from hoe_train.physics.config import PhysicsConfig, SamplerConfig
+from hoe_train.physics.config import PhysicsConfig
 from hoe_train.physics.link_meshes import (
     default_link_points,
     link_ellipsoids,
@@ -23,17 +22,19 @@ from hoe_train.physics.link_meshes import (
     with_link_meshes,
 )
 from hoe_train.physics.mjcf import scene_mjcf, world_states
-from hoe_train.physics.refine_cli import main
-from hoe_train.physics.refine_io import InputError, load_scenes
-from hoe_train.physics.sampler import refine
 from hoe_train.physics.scene import Scene, scene_from_state
+from hoe_train.physics.validation_scenes import validation_scenes
+from hoe_train.refine.cli import main
+from hoe_train.refine.config import SamplerConfig
+from hoe_train.refine.io import InputError, load_scenes
+from hoe_train.refine.sampler import refine
 
 mujoco = pytest.importorskip("mujoco")
 
 
 @pytest.fixture(scope="module")
 def canon():
-    return canonical_scenes()
+    return validation_scenes()
 
 
 @pytest.fixture(scope="module")

@@ -15,10 +15,10 @@ import pytest
 from hoe_train.hand.tree import hand_tree
 from hoe_train.physics.backend_mujoco import MujocoBackend
 from hoe_train.physics.backend_warp import CapacityError, WarpBackend
-from hoe_train.physics.canonical import canonical_scenes
 from hoe_train.physics.mjcf import world_states
 from hoe_train.physics.rollout import quat_angle, strayed
 from hoe_train.physics.scene import Scene
+from hoe_train.physics.validation_scenes import validation_scenes
 
 G = 9.81
 STEPS = 80
@@ -30,7 +30,7 @@ DROPPED = [2, 4]
 def scenes():
     """The palm-up grasp of the 19 g cube C1 (held: 9 contacts), and the same hand with the cube
     8 cm away from it (it falls from the start)."""
-    held = dataclasses.replace(canonical_scenes()["palm_up"].scene, name="held")
+    held = dataclasses.replace(validation_scenes()["palm_up"].scene, name="held")
     obj, tree, v = held.obj, held.tree, held.vartheta
     away = Scene(tree, v, np.zeros(3),
                  dataclasses.replace(obj, position=obj.position + np.array([0.0, 0.0, 0.08])),
@@ -231,7 +231,7 @@ def test_alike_scenes_share_one_launch(scenes, cpu_backend):
     held, away = scenes
     wide = dataclasses.replace(held, tree=hand_tree(np.full((16, 3), 0.04), dof=20),
                                name="wide")
-    pinch = canonical_scenes()["pinch"].scene  # another object (the sphere D2)
+    pinch = validation_scenes()["pinch"].scene  # another object (the sphere D2)
     group = [held, wide, away, pinch]
     v = np.stack([s.vartheta for s in group for _ in range(2)])
     v[1::2, 3:] += 0.02

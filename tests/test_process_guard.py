@@ -133,21 +133,21 @@ def test_sigkill_of_hoe_convert_takes_its_workers_and_tracker_along(tmp_path):
 
 
 def slow_refine_worker(job, events) -> None:
-    """hoe-refine's worker entry point (physics.shard.worker_main) with a refine_shard that
+    """hoe-refine's worker entry point (refine.workers.worker_main) with a refine_job that
     marks its start (job.markers/started-WORKER-PID) and sleeps ten minutes."""
-    from hoe_train.physics import shard
+    from hoe_train.refine import workers
 
-    def refine_shard(job, progress=None):
+    def refine_job(job, progress=None):
         (Path(job.markers) / f"started-{job.worker}-{os.getpid()}").touch()
         time.sleep(600)
 
-    shard.refine_shard = refine_shard
-    shard.worker_main(job, events)
+    workers.refine_job = refine_job
+    workers.worker_main(job, events)
 
 
 def test_sigkill_of_a_refine_parent_takes_its_workers_along(tmp_path):
-    """hoe-refine's worker processes (physics.shard.run_workers, ctx.Process with spawn)."""
-    code = ("import types; from hoe_train.physics.shard import run_workers; "
+    """hoe-refine's worker processes (refine.workers.run_workers, ctx.Process with spawn)."""
+    code = ("import types; from hoe_train.refine.workers import run_workers; "
             "from test_process_guard import slow_refine_worker as w; "
             "spec = types.SimpleNamespace(cuda_visible=None, label='cpu'); "
             f"jobs = [types.SimpleNamespace(worker=k, spec=spec, markers={str(tmp_path)!r}) "

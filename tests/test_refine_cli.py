@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from fixture_scenes import grasp_states
 
-from hoe_train.physics.refine_cli import main
-from hoe_train.physics.refine_io import InputError, load_scenes
+from hoe_train.refine.cli import main
+from hoe_train.refine.io import InputError, load_scenes
 
 FAST = ["--iterations", "2", "--samples", "12", "--steps", "40", "--threads", "1"]
 
@@ -125,10 +125,10 @@ def _set_beta(link, axis, value):
 
 @pytest.fixture
 def no_simulation(monkeypatch):
-    import hoe_train.physics.shard as shard
+    import hoe_train.refine.workers as workers
 
-    monkeypatch.setattr(shard, "refine_shard", lambda *a, **k: pytest.fail("simulated"))
-    monkeypatch.setattr(shard, "run_workers", lambda *a, **k: pytest.fail("simulated"))
+    monkeypatch.setattr(workers, "refine_job", lambda *a, **k: pytest.fail("simulated"))
+    monkeypatch.setattr(workers, "run_workers", lambda *a, **k: pytest.fail("simulated"))
 
 
 def test_cli_refuses_an_out_of_bounds_scene_in_one_line(states, tmp_path, capsys,
@@ -183,15 +183,15 @@ def test_canonical_input_refuses_bad_samples(synth, monkeypatch):
 
 def test_a_scene_whose_every_rollout_failed_is_named(states, tmp_path, capsys, monkeypatch):
     """Such a scene (cost inf: its result is the estimate) was listed with cost inf, unnamed."""
-    import hoe_train.physics.shard as shard
+    import hoe_train.refine.workers as workers
 
-    real = shard.refine_shard
+    real = workers.refine_job
 
     def all_failed(job, progress=None):  # the sampler's result as if no rollout had succeeded
         return [r._replace(result=r.result._replace(cost=float("inf")))
                 for r in real(job, progress)]
 
-    monkeypatch.setattr(shard, "refine_shard", all_failed)
+    monkeypatch.setattr(workers, "refine_job", all_failed)
     out = tmp_path / "res.json"
     assert main([str(states), "--out", str(out), *FAST, "--limit", "1"]) == 0
     assert ("warning: scene 'grasp0': every rollout failed (cost inf), its result is the "

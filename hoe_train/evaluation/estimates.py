@@ -128,29 +128,31 @@ def refine_estimates(est: Estimates, scenes: list, settings, *, joint_regressor=
 
     scenes: the physics scene of each row (``None`` where not ok), as
     :func:`hoe_train.evaluation.simulate.scenes_of` builds them with ``settings.dof``;
-    settings: a :class:`~hoe_train.evaluation.simulate.RefineSettings`. The sampler moves the
+    settings: a :class:`~hoe_train.refine.config.RefineConfig` (its backend, workers and
+    devices included: :func:`~hoe_train.refine.service.refine_states`). The sampler moves the
     hand (root rotation, root translation, ``dof`` hinges); the object stays. Joints of the
     refined hand: ``joint_regressor`` (J(beta, theta)) when given, else the HandModel's.
     Returns new Estimates with ``cost_before``/``cost_after``/``terms_after`` and
     ``dof = settings.dof``. The sampler's hand terms of C_S measure the distance from the
     estimate it started from; scored as an estimate of its own (the metrics), a refined state
     has no such distance, so its SC is the sampler's cost less those two terms.
+    progress(done, total) is called after every sampler iteration.
     """
     from ..hand.model import HandModel
-    from ..physics.sampler import refine
     from ..physics.scene import vartheta_to_theta_np
+    from ..refine.service import refine_states
 
     rows = [i for i, s in enumerate(scenes) if s is not None]
     theta, palm = est.theta.copy(), est.palm.copy()
     before, after = _nan(len(est)), _nan(len(est))
     terms: dict[str, np.ndarray] = {}
-    backend = settings.backend_instance()
-    for lo in range(0, len(rows), settings.batch_scenes):
-        chunk = rows[lo:lo + settings.batch_scenes]
-        # scene_ids: each row keeps its own random stream whatever chunk it is refined in.
-        res = refine([scenes[i] for i in chunk], backend, settings.sampler(), settings.cost(),
-                     progress=progress, scene_ids=chunk)
-        for i, r in zip(chunk, res, strict=True):
+    if rows:
+        # scene_ids: each row keeps its own random stream whatever else is refined with it.
+        report = refine_states([scenes[i] for i in rows],
+                               dataclasses.replace(settings, contacts=False), scene_ids=rows,
+                               progress=progress)
+        for i, item in zip(rows, report.results, strict=True):
+            r = item.result
             theta[i] = vartheta_to_theta_np(r.vartheta, settings.dof)
             palm[i] = est.palm[i] + r.translation  # scene frame = camera axes, palm at origin
             before[i], after[i] = r.initial_cost, r.cost

@@ -33,7 +33,7 @@ __all__ = [
 ]
 
 _UNIT = re.compile(r"\[[^\[\]]+\]")  # "MPJPE [mm]", "mIoU [-]"
-# C_S sums metres and radians as the paper does, C_R is unitless (hoe_train.physics.cost).
+# C_S sums metres and radians as the paper does, C_R is unitless (hoe_train.refine.cost).
 COST_LABEL = "stability cost C, Eqs. 5-6 [m + rad + 1]"
 _AXIS_LABEL = {"force": "measured balancing force [N]", "cost": COST_LABEL}
 

@@ -156,10 +156,10 @@ def _dataset(name: str, value, cfg) -> object:
 # -- one evaluation ---------------------------------------------------------------------------
 
 def _settings(base: dict, change: dict):
-    from .simulate import RefineSettings
+    from ..refine.config import RefineConfig
 
     try:
-        return RefineSettings.from_mapping({**base, **change})
+        return RefineConfig.from_mapping({**base, **change})
     except (TypeError, ValueError) as exc:
         raise EvalError(str(exc)) from exc
 
@@ -202,7 +202,7 @@ def _scene_cost(row, backend) -> float:
     ``state`` column names a ``hoe-refine`` input JSON holding the scene (the one whose name is
     the row's scene_id, or its only scene)."""
     from ..metrics.simulation import state_stability_cost
-    from ..physics.refine_io import InputError, load_scenes
+    from ..refine.io import InputError, load_scenes
 
     ref = row.extra.get("state") or ""
     where = f"sim2real scene {row.scene_id!r}"

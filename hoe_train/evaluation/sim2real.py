@@ -4,7 +4,7 @@ Per real scene the CBF dataset records the magnitude of the extra balancing forc
 dynamometer applied to keep the object still (supplementary Sec. 1, the mean of 5 repeats), and
 the object's category A..F (cones, prisms, cubes, spheres, disks, columns). The reconstructed
 scene is simulated with the measured mass and friction and scored by the stability cost C
-(paper Eqs. 5-6, :mod:`hoe_train.physics.cost`). Fig. 7 plots C against the force per category.
+(paper Eqs. 5-6, :mod:`hoe_train.refine.cost`). Fig. 7 plots C against the force per category.
 
 Measurement files (CSV with a header row, or JSON):
 

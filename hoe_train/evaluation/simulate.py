@@ -1,6 +1,5 @@
-"""Physics for evaluation: the sampler's settings as one record, the physics scene of each
-estimate, and the contact-quality metrics of the paper's Tables 1-3 (Max Pene., Inter., Disp.,
-SC.).
+"""Physics for evaluation: the physics scene of each estimate, and the contact-quality metrics of
+the paper's Tables 1-3 (Max Pene., Inter., Disp., SC.).
 
 Scenes (paper "Scene initialization"): the palm centre is the scene origin, camera axes. The
 object is the sample's reference mesh (``object_mesh``: ``catalogue:ID`` or a mesh file) posed
@@ -19,110 +18,22 @@ object mesh.
 
 from __future__ import annotations
 
-import dataclasses
 from functools import lru_cache
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from ..physics.decompose import COLLISION, OBJECT_MODES
+from ..physics.decompose import COLLISION
 
-__all__ = ["RefineSettings", "scenes_of", "contact_metrics", "TERMS", "object_mesh_of",
+if TYPE_CHECKING:
+    from ..refine.config import RefineConfig
+
+__all__ = ["scenes_of", "contact_metrics", "object_mesh_of",
            "posed_object_mesh"]
-
-TERMS = ("object_translation", "object_rotation", "hand_pose", "hand_translation", "force",
-         "torque", "contacts")
-
-
-@dataclasses.dataclass(frozen=True)
-class RefineSettings:
-    """The sampler's settings for one evaluation (defaults: the paper's K = 30, N = 300,
-    T = 120, 20 hinges; the ablations of Table 3 change one field).
-
-    objective: "stability" (C, Eqs. 5-6) or "displacement"; without: cost terms switched off
-    (:data:`TERMS`); links: "ellipsoid" or "mesh" (hand links collide as mesh segments: the
-    "w/o Ellipsoids" row); object: "mesh" (the reference mesh: its convex hull if convex, a
-    convex decomposition if not), "hull", "decompose" (always that) or "ellipsoid"; backend:
-    "mujoco" (MuJoCo C on ``threads`` CPU threads) or "warp" (mujoco-warp on ``device``);
-    batch_scenes: scenes per sampler launch.
-    """
-
-    iterations: int = 30
-    samples: int = 300
-    steps: int = 120
-    dof: int = 20
-    seed: int = 0
-    objective: str = "stability"
-    without: tuple[str, ...] = ()
-    links: str = "ellipsoid"
-    object: str = "mesh"
-    backend: str = "mujoco"
-    device: str | None = None
-    threads: int | None = None
-    batch_scenes: int = 64
-
-    def __post_init__(self):
-        checks = [("dof", self.dof in (20, 45), "20 or 45"),
-                  ("objective", self.objective in ("stability", "displacement"),
-                   "'stability' or 'displacement'"),
-                  ("links", self.links in ("ellipsoid", "mesh"), "'ellipsoid' or 'mesh'"),
-                  ("object", self.object in OBJECT_MODES, " or ".join(map(repr, OBJECT_MODES))),
-                  ("backend", self.backend in ("auto", "mujoco", "warp"),
-                   "'auto', 'mujoco' or 'warp'"),
-                  ("batch_scenes", int(self.batch_scenes) >= 1, "an integer >= 1")]
-        for key in ("iterations", "samples", "steps"):
-            checks.append((key, int(getattr(self, key)) >= 1, "an integer >= 1"))
-        for key, good, expected in checks:
-            if not good:
-                raise ValueError(f"refine.{key}={getattr(self, key)!r}: expected {expected}")
-        bad = [t for t in self.without if t not in TERMS]
-        if bad:
-            raise ValueError(f"refine.without={list(self.without)!r}: unknown terms {bad}; "
-                             f"expected some of {list(TERMS)}")
-        object.__setattr__(self, "without", tuple(self.without))
-
-    @classmethod
-    def from_mapping(cls, values) -> RefineSettings:
-        """From a dict (e.g. the Hydra ``refine`` group); unknown keys are an error."""
-        fields = {f.name for f in dataclasses.fields(cls)}
-        extra = sorted(set(values) - fields)
-        if extra:
-            raise ValueError(f"refine: unknown keys {extra}; expected some of {sorted(fields)}")
-        return cls(**dict(values))
-
-    def sampler(self):
-        from ..physics.config import SamplerConfig
-
-        return SamplerConfig(iterations=self.iterations, samples=self.samples,
-                             steps=self.steps, dof=self.dof, seed=self.seed)
-
-    def cost(self):
-        from ..physics.config import CostConfig
-
-        return CostConfig(objective=self.objective, **{t: False for t in self.without})
-
-    def backend_instance(self):
-        """The sampler's backend; "auto" is mujoco-warp on CUDA where torch sees a GPU, else
-        MuJoCo C on CPU threads."""
-        from ..physics.config import PhysicsConfig
-
-        backend, device = self.backend, self.device
-        if backend == "auto":
-            import torch
-
-            backend = "warp" if torch.cuda.is_available() else "mujoco"
-            device = device or ("cuda" if backend == "warp" else None)
-        if backend == "mujoco":
-            from ..physics.backend_mujoco import MujocoBackend
-
-            return MujocoBackend(PhysicsConfig(), threads=self.threads)
-        from ..physics.backend_warp import WarpBackend
-
-        return WarpBackend(PhysicsConfig(), device=device)
-
 
 @lru_cache(maxsize=64)
 def _reference_mesh(ref: str):
-    from ..physics.refine_io import load_object_mesh
+    from ..refine.io import load_object_mesh
 
     return load_object_mesh(ref, f"object_mesh {ref!r}")
 
@@ -160,7 +71,7 @@ def _object_pose(sample: dict, est, i: int, gt, is_gt: bool):
     return _rigid_pose(sample, est, i, gt)
 
 
-def scenes_of(est, samples: list[dict], settings: RefineSettings, *, gt=None,
+def scenes_of(est, samples: list[dict], settings: RefineConfig, *, gt=None,
               is_gt: bool = False) -> tuple[list, list[str]]:
     """The physics scene of each estimate row (None where not ok) and the reasons rows were
     left out. gt: the ground-truth :class:`Estimates` of the same samples (places the

@@ -3,17 +3,17 @@
     hoe-infer IMAGES_OR_FOLDERS... --bundle BUNDLE --out DIR [--refine] [--batch 16]
               [--device cpu|cuda] [--intrinsics FX FY CX CY] [--no-glb]
               [--refine-iterations 30 --refine-samples 300 --refine-steps 120]
+              [--refine-backend auto|mujoco|warp] [--refine-device cuda] [--threads T]
 
-Folders are listed (not recursively, hidden files left out, sorted by name). Files that are
-not readable images, and images under 32 px on the short side (the network's square crop is
-resized to 256 x 256: below 32 px an 8x upsampling leaves nothing to see), are reported by name
-and skipped; images under 256 px on the short side are processed with a warning (upsampled).
-With --refine, a state that cannot be simulated (outside the physical bounds) is written
-unrefined, with a warning and its reason in the JSON. Outputs are ``DIR/<stem>.json``,
-``DIR/<stem>.png`` and ``DIR/<stem>.glb`` (stems made unique with ``-1``, ``-2`` ...); keys
-and units of the JSON are in ``outputs.py``. Exit code 0 when at least one image was
-processed, 1 when none was, 2 for a bad bundle or arguments.
-"""
+Folders are listed (not recursively, hidden files left out, sorted by name). Files that are not
+readable images, and images under 32 px on the short side (the network's square crop is resized
+to 256 x 256: below 32 px an 8x upsampling leaves nothing to see), are reported by name and
+skipped; images under 256 px on the short side are processed with a warning (upsampled). With
+--refine (``refine.service.refine_states``, as hoe-refine and eval.py), a state that cannot be
+simulated (outside the physical bounds) is written unrefined, with a warning and its reason in
+the JSON. Outputs are ``DIR/<stem>.json``, ``DIR/<stem>.png`` and ``DIR/<stem>.glb`` (stems made
+unique with ``-1``, ``-2`` ...); keys and units of the JSON are in ``outputs.py``. Exit code 0
+when at least one image was processed, 1 when none was, 2 for a bad bundle or arguments. """
 
 from __future__ import annotations
 
@@ -25,8 +25,11 @@ __all__ = ["main", "build_parser", "list_inputs"]
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="hoe-infer", description=__doc__.splitlines()[0])
+    from ..physics.backend import AUTO, backend_names
+    from ..refine.config import RefineConfig
     from .image_size import IMAGE_SIZE, MIN_IMAGE_SIDE
+
+    ap = argparse.ArgumentParser(prog="hoe-infer", description=__doc__.splitlines()[0])
 
     ap.add_argument("inputs", nargs="+",
                     help="image files or folders of images: at least "
@@ -42,10 +45,20 @@ def build_parser() -> argparse.ArgumentParser:
                     default=None, help="pinhole intrinsics of the images [px]: gives the "
                     "palm's camera-frame translation")
     ap.add_argument("--no-glb", action="store_true", help="skip the GLB scenes")
-    ap.add_argument("--refine-iterations", type=int, default=30)
-    ap.add_argument("--refine-samples", type=int, default=300)
-    ap.add_argument("--refine-steps", type=int, default=120)
-    ap.add_argument("--threads", type=int, default=None, help="MuJoCo threads (all cores)")
+    d = RefineConfig()
+    ap.add_argument("--refine-iterations", type=int, default=d.iterations,
+                    help="sampler iterations K")
+    ap.add_argument("--refine-samples", type=int, default=d.samples,
+                    help="samples per iteration N")
+    ap.add_argument("--refine-steps", type=int, default=d.steps,
+                    help="simulated steps per sample T")
+    ap.add_argument("--refine-backend", choices=(*backend_names(), AUTO), default=d.backend,
+                    help="physics backend of --refine (auto: mujoco-warp on CUDA where a GPU "
+                         "is visible, else MuJoCo C)")
+    ap.add_argument("--refine-device", default=d.device,
+                    help="Warp device of --refine-backend warp (cpu, cuda, cuda:N)")
+    ap.add_argument("--threads", type=int, default=d.threads,
+                    help="MuJoCo C threads of --refine (default: all cores)")
     return ap
 
 
@@ -95,12 +108,23 @@ def main(argv: list[str] | None = None) -> int:
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     from ..export.bundle import BundleError, load_bundle
+    from ..refine.config import RefineConfig
     from .outputs import write_glb, write_json, write_png
 
     console = Console(stderr=True, soft_wrap=True)
     if args.batch < 1:
         console.print(f"hoe-infer: --batch must be >= 1, got {args.batch}")
         return 2
+    refine_config = None
+    if args.refine:
+        try:
+            refine_config = RefineConfig(
+                iterations=args.refine_iterations, samples=args.refine_samples,
+                steps=args.refine_steps, backend=args.refine_backend,
+                device=args.refine_device, threads=args.threads)
+        except ValueError as exc:
+            console.print(f"hoe-infer: {exc}", markup=False)
+            return 2
     try:
         predictor = load_bundle(args.bundle, device=args.device)
     except BundleError as exc:
@@ -114,8 +138,6 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     stems = dict(zip(files, _stems(files), strict=True))
-    refine_opts = dict(iterations=args.refine_iterations, samples=args.refine_samples,
-                       steps=args.refine_steps, threads=args.threads)
     done = 0
     with Progress(TextColumn("[bold]infer[/bold]"), BarColumn(), MofNCompleteColumn(),
                   TimeElapsedColumn(), console=console) as bar:
@@ -135,7 +157,7 @@ def main(argv: list[str] | None = None) -> int:
             if not images:
                 continue
             results = predictor.predict(images, K=None if K is None else [K] * len(images),
-                                        refine=args.refine, refine_options=refine_opts,
+                                        refine=args.refine, refine_config=refine_config,
                                         batch_size=args.batch)
             for f, r in zip(names, results, strict=True):
                 stem = out / stems[f]

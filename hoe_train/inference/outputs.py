@@ -63,7 +63,7 @@ def result_json(result: dict, source: str | None = None) -> dict:
 
 def write_json(result: dict, path, source: str | None = None) -> Path:
     """Write :func:`result_json` atomically (non-finite floats become null)."""
-    from ..physics.refine_io import write_results
+    from ..refine.io import write_results
 
     write_results(path, result_json(result, source))
     return Path(path)

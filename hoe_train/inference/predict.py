@@ -115,18 +115,19 @@ class Predictor:
         return self.net(normalise(images01.to(self.device)))
 
     @torch.no_grad()
-    def predict(self, images, K=None, *, refine: bool = False, refine_options=None,
+    def predict(self, images, K=None, *, refine: bool = False, refine_config=None,
                 batch_size: int = 16) -> list[dict]:
         """Per image a dict (numpy arrays; see :func:`hoe_train.inference.outputs.write_json`
         for every key, shape and unit). ``refine``: run the physics sampler on each state
-        (``refine_options``: :func:`refine_results` keywords)."""
+        (``refine_config``: a :class:`~hoe_train.refine.config.RefineConfig`, default the
+        paper's settings; see :func:`refine_results`)."""
         x, crops, k_crop = prepare_images(images, K)
         results = []
         for lo in range(0, len(x), batch_size):
             results += self._decode(x[lo:lo + batch_size], crops[lo:lo + batch_size],
                                     None if k_crop is None else k_crop[lo:lo + batch_size])
         if refine:
-            refine_results(results, **(refine_options or {}))
+            refine_results(results, refine_config)
         return results
 
     def _decode(self, x, crops, k_crop) -> list[dict]:
@@ -172,40 +173,39 @@ class Predictor:
         return res
 
 
-def refine_results(results: list[dict], *, iterations: int = 30, samples: int = 300,
-                   steps: int = 120, dof: int = 20, seed: int = 0, threads: int | None = None
-                   ) -> None:
-    """Refine each result's state in place with the stability-driven sampler (paper Sec. 3.2,
-    MuJoCo C on CPU threads; defaults: the paper's K = 30, N = 300, T = 120) and add
-    ``refined``: the sampler's pose (``vartheta``, root ``translation`` [m], ``theta``), the
-    refined hand ellipsoids (``centres``/``radii``/``rotations`` of links 1..16, scene frame =
-    palm-relative camera axes), ``cost`` and ``terms`` before and after (Eqs. 5-6), and
-    ``contacts`` (per contact the hand link, position [m], normal and force [N]). The object
-    is the estimated object ellipsoid (no mesh is known from an image). A state whose scene
-    cannot be built (a radius or mass outside :data:`~hoe_train.physics.config.BOUNDS`) is left
-    unrefined: ``refined`` None and ``refine_error`` the reason."""
-    from ..physics.backend_mujoco import MujocoBackend, contact_points
-    from ..physics.config import CostConfig, PhysicsConfig, SamplerConfig
-    from ..physics.sampler import refine
+def refine_results(results: list[dict], config=None) -> None:
+    """Refine each result's state in place with the stability-driven sampler (paper Sec. 3.2;
+    ``config``: a :class:`~hoe_train.refine.config.RefineConfig`, default the paper's K = 30,
+    N = 300, T = 120 on the "auto" backend) and add ``refined``: the sampler's pose
+    (``vartheta``, root ``translation`` [m], ``theta``), the refined hand ellipsoids
+    (``centres``/``radii``/``rotations`` of links 1..16, scene frame = palm-relative camera
+    axes), ``cost`` and ``terms`` before and after (Eqs. 5-6), and ``contacts`` (per contact
+    the hand link, position [m], normal and force [N]). The object is the estimated object
+    ellipsoid (no mesh is known from an image). A state whose scene cannot be built (a radius
+    or mass outside :data:`~hoe_train.physics.config.BOUNDS`) is left unrefined: ``refined``
+    None and ``refine_error`` the reason."""
     from ..physics.scene import scene_from_state, vartheta_to_theta_np
+    from ..refine.config import RefineConfig
+    from ..refine.service import refine_states
 
-    cfg = SamplerConfig(iterations=iterations, samples=samples, steps=steps, dof=dof, seed=seed)
-    cost = CostConfig()
-    backend = MujocoBackend(PhysicsConfig(), threads=threads)
+    cfg = config or RefineConfig()
+    dof = cfg.dof
     scenes, todo = [], []
     for i, r in enumerate(results):
         try:
             scenes.append(scene_from_state(r["beta"].astype(np.float64),
                                            r["theta"].astype(np.float64),
                                            r["phi"].astype(np.float64), dof=dof,
-                                           name=f"image{i}"))
+                                           links=cfg.links, name=f"image{i}"))
             todo.append(r)
         except ValueError as exc:
             r["refined"], r["refine_error"] = None, str(exc)
     if not scenes:
         return
     hand_model = None
-    for r, scene, res in zip(todo, scenes, refine(scenes, backend, cfg, cost), strict=True):
+    report = refine_states(scenes, cfg)
+    for r, item in zip(todo, report.results, strict=True):
+        res = item.result
         theta = vartheta_to_theta_np(res.vartheta, dof)
         if hand_model is None:
             from ..hand.model import HandModel
@@ -220,8 +220,6 @@ def refine_results(results: list[dict], *, iterations: int = 30, samples: int = 
             "rotations": st.rotations[0, 1:].numpy(), "cost": res.cost, "terms": res.terms,
             "initial_cost": res.initial_cost, "initial_terms": res.initial_terms,
             "failed_rollouts": res.failed, "object_position": res.object_pos,
-            "object_quaternion_wxyz": res.object_quat,
-            "contacts": contact_points(backend, scene, res.vartheta, res.translation, steps,
-                                       reset_distance=cost.reset_distance,
-                                       reset_angle=cost.reset_angle),
-            "sampler": dataclasses.asdict(cfg)}
+            "object_quaternion_wxyz": res.object_quat, "contacts": item.contacts,
+            "backend": report.backend,
+            "sampler": dataclasses.asdict(cfg.sampler())}

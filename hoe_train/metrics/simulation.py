@@ -24,9 +24,9 @@ settings" as its stability cost, so it runs here on the sampler's engine
   convention of scoring them 0.10 m is ``failure_value_m=0.10``.
 
 :func:`state_stability_cost` is the paper's stability cost C = C_S + C_R (Eqs. 5-6,
-:func:`hoe_train.physics.cost.stability_cost`) of each estimated state itself: one rollout of T
+:func:`hoe_train.refine.cost.stability_cost`) of each estimated state itself: one rollout of T
 steps at the estimate, with the sampler's reset rule, i.e. the cost the sampler's first sample
-gets (:attr:`~hoe_train.physics.sampler.RefineResult.initial_cost`).
+gets (:attr:`~hoe_train.refine.sampler.RefineResult.initial_cost`).
 
 Scenes are in the scene frame of ``scene.py`` (camera axes, palm centre at the origin, SI
 units); MuJoCo is imported on first use only.
@@ -149,17 +149,17 @@ def state_stability_cost(scenes, backend=None, *, steps: int = PAPER_STEPS, conf
     """The stability cost C = C_S + C_R (paper Eqs. 5-6) of each scene's estimate itself.
 
     scenes: a Scene or a sequence of S (one DoF form). Each estimate is clipped to the joint
-    limits (as :func:`~hoe_train.physics.sampler.refine` does before sampling, so the hand-pose
+    limits (as :func:`~hoe_train.refine.sampler.refine` does before sampling, so the hand-pose
     term is 0 at the estimate) and simulated once for ``steps`` steps with the reset rule of
-    ``config`` (:class:`~hoe_train.physics.config.CostConfig`, default the paper's), then scored
-    by :func:`~hoe_train.physics.cost.stability_cost` with the backend's gravity. Returns its
-    :class:`~hoe_train.physics.cost.StabilityCost`, one row per scene: ``total`` (S,) is C (C_S
+    ``config`` (:class:`~hoe_train.refine.config.CostConfig`, default the paper's), then scored
+    by :func:`~hoe_train.refine.cost.stability_cost` with the backend's gravity. Returns its
+    :class:`~hoe_train.refine.cost.StabilityCost`, one row per scene: ``total`` (S,) is C (C_S
     mixes metres and radians as the paper does, C_R is dimensionless; inf where the rollout
     failed), each term (S,) beside it.
     """
-    from ..physics.config import CostConfig
-    from ..physics.cost import stability_cost
     from ..physics.scene import clamp_pose
+    from ..refine.config import CostConfig
+    from ..refine.cost import stability_cost
 
     scenes = _scenes(scenes)
     steps = _steps(steps)

@@ -1,9 +1,10 @@
-"""Stability-driven contact recovery (paper Sec. 3.2): the physics scene, backends, the stability
-cost and the iterative sampler.
+"""The physics engine layer of the stability-driven refinement (paper Sec. 3.2): the scene, its
+MJCF, the backends behind one contract (``backend.py``) and the rollout readouts. The cost and
+the sampler live in :mod:`hoe_train.refine`.
 
-    from hoe_train.physics import MujocoBackend, SamplerConfig, refine, scene_from_state
+    from hoe_train.physics import make_backend, scene_from_state
     scene = scene_from_state(beta, theta, phi, mesh=object_mesh, mass=0.05)
-    (result,) = refine([scene], MujocoBackend(), SamplerConfig())
+    result = make_backend("mujoco").rollout([scene], vartheta, translation, steps=120)
 
 ``scene_from_state(..., links="mesh")`` (or ``with_link_meshes(scene)``) gives the paper's
 Table 3 ablation "w/o Ellipsoids": the hand links collide with mesh segments.
@@ -17,11 +18,11 @@ import lazy_loader as _lazy
 __getattr__, __dir__, __all__ = _lazy.attach(
     __name__,
     submod_attrs={
-        "config": ["CostConfig", "PhysicsConfig", "SamplerConfig"],
-        "cost": ["StabilityCost", "stability_cost"],
+        "backend": ["Backend", "CapacityError", "backend_names", "make_backend",
+                    "register_backend"],
+        "config": ["PhysicsConfig", "PhysicalBounds", "BOUNDS"],
         "link_meshes": ["with_link_meshes"],
         "rollout": ["RolloutResult"],
-        "sampler": ["RefineResult", "refine"],
         "scene": [
             "ObjectBody", "Scene", "object_from_ellipsoid", "object_from_mesh", "scene_from_state",
         ],

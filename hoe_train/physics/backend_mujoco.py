@@ -20,6 +20,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from .backend import Backend
 from .config import PhysicsConfig
 from .mjcf import SENSOR_DIM, layout, scene_mjcf, world_states
 from .rollout import (
@@ -42,8 +43,10 @@ def _mujoco():
     return mujoco
 
 
-class MujocoBackend:
-    """Rollouts of scenes on ``threads`` CPU threads (default: all cores).
+class MujocoBackend(Backend):
+    """Rollouts of scenes on ``threads`` CPU threads (default: all cores); float64, worlds
+    independent, bit-identical repeats (the :class:`~hoe_train.physics.backend.Backend`
+    contract's ``deterministic``).
 
     ``rollout(scenes, vartheta, translation, steps, ...)`` simulates world w of scene
     ``scenes[scene_index[w]]`` from the sampled pose vartheta[w] (3 + dof,) [rad] and root
@@ -51,12 +54,18 @@ class MujocoBackend:
     """
 
     name = "mujoco"
+    threaded = True
+    device = "cpu"
 
     def __init__(self, config: PhysicsConfig | None = None, *, threads: int | None = None):
         self.config = config or PhysicsConfig()
         self.threads = threads or os.cpu_count() or 1
         self._models: dict[int, object] = {}
         self._pool = None
+
+    @property
+    def deterministic(self) -> bool:
+        return True
 
     def model(self, scene: Scene):
         """The compiled MjModel of ``scene`` (cached per scene object)."""

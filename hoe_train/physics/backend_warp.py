@@ -52,6 +52,7 @@ from typing import Any
 
 import numpy as np
 
+from .backend import Backend, CapacityError
 from .config import PhysicsConfig
 from .mjcf import SENSOR_DIM, Layout, layout, scene_mjcf, world_states
 from .rollout import EXPLODED_SPEED, RolloutResult, check_batch, hand_wrench, pre_step_pose
@@ -60,11 +61,6 @@ from .scene import Scene
 __all__ = ["WarpBackend", "CapacityError"]
 
 _OBJ_DIM = 10  # per step: object qpos (position 3, quaternion w x y z 4), linear velocity (3)
-
-
-class CapacityError(RuntimeError):
-    """mujoco-warp ran out of preallocated contact or constraint slots (results would be wrong:
-    contacts or constraint rows were dropped)."""
 
 
 def _wp():
@@ -225,7 +221,7 @@ class _Run:
     graph: Any = None
 
 
-class WarpBackend:
+class WarpBackend(Backend):
     """Rollouts of scenes with mujoco-warp on ``device`` ("cuda", "cuda:N" or "cpu"; default
     the first GPU if Warp sees one, else the CPU).
 
@@ -241,7 +237,8 @@ class WarpBackend:
     gathered with atomics, so a repeated call matches the last one to float32 rounding only.
     """
 
-    name = "mujoco_warp"
+    name = "warp"
+    uses_devices = True
 
     def __init__(self, config: PhysicsConfig | None = None, *, device: str | None = None,
                  graph: bool = True, nconmax: int | None = None, njmax: int | None = None,
@@ -267,6 +264,11 @@ class WarpBackend:
         self._models: dict[int, _Compiled] = {}
         self._groups: dict[tuple, _Compiled] = {}
         self._runs: OrderedDict[tuple, _Run] = OrderedDict()
+
+    @property
+    def deterministic(self) -> bool:
+        """On the CPU device; on a GPU contacts are gathered with atomics (float32 rounding)."""
+        return not self._device.is_cuda
 
     # -- compiled scenes --------------------------------------------------------------------
 

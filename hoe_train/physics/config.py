@@ -1,4 +1,5 @@
-"""Settings of the physics scene, the stability cost and the sampler (paper Sec. 3.2).
+"""Settings of the simulated physics scene (paper Sec. 3.2) and the bounds every scene is checked
+against.
 
 Plain dataclasses (Hydra structured configs can wrap them); every field is in SI units and
 radians. Defaults follow the paper where it gives a value and ../shared/reference/physics.md
@@ -10,10 +11,14 @@ from __future__ import annotations
 import dataclasses
 import math
 
-__all__ = ["PhysicsConfig", "CostConfig", "SamplerConfig", "PhysicalBounds", "BOUNDS"]
+__all__ = ["PhysicsConfig", "PhysicalBounds", "BOUNDS", "LINK_MODES", "positive"]
+
+# How the hand links collide: their ellipsoids, or the convex hulls of mesh segments (paper
+# Table 3 "w/o Ellipsoids"; ``link_meshes.py``).
+LINK_MODES = ("ellipsoid", "mesh")
 
 
-def _positive(owner: str, **values) -> None:
+def positive(owner: str, **values) -> None:
     for key, v in values.items():
         if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
             raise ValueError(f"{owner}.{key} must be a positive finite number, got {v!r}")
@@ -56,7 +61,7 @@ class PhysicalBounds:
             if not (math.isfinite(lo) and math.isfinite(hi) and 0 < lo < hi):
                 raise ValueError(f"PhysicalBounds.{key} must be 0 < low < high, finite, "
                                  f"got {(lo, hi)}")
-        _positive("PhysicalBounds", object_distance=self.object_distance)
+        positive("PhysicalBounds", object_distance=self.object_distance)
 
 
 BOUNDS = PhysicalBounds()  # the one set every scene is checked against
@@ -91,7 +96,7 @@ class PhysicsConfig:
     integrator: str = "implicitfast"
 
     def __post_init__(self):
-        _positive("PhysicsConfig", timestep=self.timestep, kp=self.kp, kv=self.kv,
+        positive("PhysicsConfig", timestep=self.timestep, kp=self.kp, kv=self.kv,
                   armature=self.armature, friction=self.friction,
                   iterations=self.iterations, ls_iterations=self.ls_iterations)
         if len(self.gravity) != 3 or not all(math.isfinite(g) for g in self.gravity):
@@ -105,85 +110,3 @@ class PhysicsConfig:
             raise ValueError(f"PhysicsConfig.solref time constant {self.solref[0]} s is below "
                              f"twice the timestep ({2 * self.timestep:.4g} s): contacts go "
                              "unstable")
-
-
-@dataclasses.dataclass(frozen=True)
-class CostConfig:
-    """The stability cost C = C_S + C_R (paper Eqs. 5-6); each term can be switched off.
-
-    Terms of C_S: ``object_translation`` ||p_hat - p_tilde|| [m], ``object_rotation`` the angle
-    of q_hat^-1 q_tilde [rad], ``hand_pose`` ||vartheta_hat - vartheta_tilde||_1 / |vartheta|,
-    ``hand_translation`` ||t_hat - t_tilde|| [m]. Terms of C_R (means over the T steps):
-    ``force`` ||f(t) - M a||^2 / ||M g||^2 with f(t) the resultant force on the object (hand
-    contacts plus gravity) and a = 0; ``torque`` ||tau(t) - I alpha||^2 / tau_ref^2 with tau the
-    contact torque about the object's centre of mass and alpha = 0; ``contacts`` exp(-m(t)).
-
-    The paper divides the torque term by ||I_o alpha||^2 with alpha = 0, which is undefined.
-    Here ``tau_ref = M ||g|| L`` (the object's weight acting at arm L): ``torque_length``
-    "size" takes L as the object's mean half-extent, a number takes it in metres. So a held
-    object scores 0 on both terms, a dropped one 1 on the force term.
-
-    ``objective``: "stability" (C above) or "displacement" (the paper's "Opt. with Disp.": the
-    object's final distance from its start, in metres, alone). Resets (paper Sec. 3.2): an
-    object farther than ``reset_distance`` [m] or turned more than ``reset_angle`` [rad] from its
-    start is put back at rest in its start pose during a rollout.
-    """
-
-    object_translation: bool = True
-    object_rotation: bool = True
-    hand_pose: bool = True
-    hand_translation: bool = True
-    force: bool = True
-    torque: bool = True
-    contacts: bool = True
-    torque_length: str | float = "size"
-    objective: str = "stability"
-    reset_distance: float = 0.1
-    reset_angle: float = 0.3 * math.pi
-
-    def __post_init__(self):
-        if self.objective not in ("stability", "displacement"):
-            raise ValueError("CostConfig.objective must be 'stability' or 'displacement', got "
-                             f"{self.objective!r}")
-        if self.torque_length != "size":
-            _positive("CostConfig", torque_length=self.torque_length)
-        _positive("CostConfig", reset_distance=self.reset_distance, reset_angle=self.reset_angle)
-
-
-@dataclasses.dataclass(frozen=True)
-class SamplerConfig:
-    """The iterative sampler (paper "Iterative sampling").
-
-    iterations K, samples N, steps T (paper: 30, 300, 120). init_std_pose [rad] and
-    init_std_translation [m]: the initial spread of vartheta and t (the paper's "0.1 pi" and
-    "0.05"; it calls them variances, but a variance of 0.1 pi rad^2, a 32-degree deviation, would
-    throw the fingers across their whole range, so they are read as standard deviations).
-    temperature: weights are exp(-(C - C_min) / (temperature * (median(C) - C_min))), so the
-    weighting does not depend on the cost's scale. min_std_*: floors that keep the search
-    alive. The first iteration's sample 0 is the estimate itself, so the result never costs
-    more than the start. seed: every draw comes from it.
-    """
-
-    iterations: int = 30
-    samples: int = 300
-    steps: int = 120
-    dof: int = 20
-    init_std_pose: float = 0.1 * math.pi
-    init_std_translation: float = 0.05
-    min_std_pose: float = 0.005
-    min_std_translation: float = 0.001
-    temperature: float = 0.5
-    sample_root_rotation: bool = True
-    seed: int = 0
-
-    def __post_init__(self):
-        for key in ("iterations", "samples", "steps"):
-            v = getattr(self, key)
-            if not (isinstance(v, int) and v >= 1):
-                raise ValueError(f"SamplerConfig.{key} must be a positive integer, got {v!r}")
-        if self.dof not in (20, 45):
-            raise ValueError(f"SamplerConfig.dof must be 20 or 45, got {self.dof}")
-        _positive("SamplerConfig", init_std_pose=self.init_std_pose,
-                  init_std_translation=self.init_std_translation,
-                  min_std_pose=self.min_std_pose, min_std_translation=self.min_std_translation,
-                  temperature=self.temperature)

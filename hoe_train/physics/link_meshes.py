@@ -50,6 +50,7 @@ import torch
 from ..geometry.rotations import euler_to_matrix
 from ..hand.dof import ROOT_ORDER
 from ..hand.topology import LINK_NAMES, N_LINKS
+from .config import LINK_MODES
 
 if TYPE_CHECKING:
     from ..hand.tree import HandTree
@@ -59,7 +60,6 @@ __all__ = ["LINK_MODES", "MIN_THICKNESS", "DEFAULT_MAX_EDGE", "link_frames", "li
            "assign_to_links", "default_link_points", "ellipsoid_points", "to_link_frames",
            "check_link_vertices", "with_link_meshes"]
 
-LINK_MODES = ("ellipsoid", "mesh")
 MIN_THICKNESS = 1e-5  # m: RMS spread of a segment along its thinnest principal axis
 _FALLBACK_POINTS = 200  # ellipsoid surface points of a degenerate default segment
 DEFAULT_MAX_EDGE = 2e-3  # m: the default segmentation's longest mesh edge

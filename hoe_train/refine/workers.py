@@ -1,27 +1,27 @@
-"""Spreading ``hoe-refine`` over worker processes: one per GPU, or several on the CPU.
+"""Spreading a refinement over worker processes: one per GPU, or several on the CPU.
 
-The scenes are split into contiguous shards by input index (:func:`split`); each worker refines
-its shard with the same sampler settings and seed (:func:`refine_shard`), in batches of
+The scenes are split into contiguous shares by input index (:func:`split`); each worker refines
+its share with the same settings and seed (:func:`refine_job`), in batches of
 ``batch_scenes``, and the parent puts the per-scene results back into input order
 (:func:`merge`). The sampler draws every scene's samples from its own random stream, keyed by
-the scene's input index (see :mod:`~hoe_train.physics.sampler`), so a scene's result does not
-depend on the sharding or the batching (exactly so on MuJoCo C, whose worlds are independent;
-mujoco-warp on a GPU gathers contacts with atomics, so there it matches to float32 rounding).
+the scene's id (its input index unless the caller gives ids; see
+:mod:`~hoe_train.refine.sampler`), so a scene's result does not depend on the split or the
+batching (exactly so on a deterministic backend such as MuJoCo C; mujoco-warp on a GPU gathers
+contacts with atomics, so there it matches to float32 rounding).
 
 Workers are separate processes started with the "spawn" method (CUDA and Warp are not
 fork-safe). A GPU worker is pinned to its card by ``CUDA_VISIBLE_DEVICES`` in the environment
 it is started with, so the card is the only one its CUDA runtime, Warp and torch ever see (as
 "cuda:0"): no stray context or allocation lands on another card, whatever code takes the default
-device; a ``device="cuda:k"`` argument would leave all cards visible to every process. MuJoCo C
-workers share the cores: ``threads`` each, default the cores divided by the workers.
+device; a ``device="cuda:k"`` argument would leave all cards visible to every process. Workers
+of a threaded backend (MuJoCo C) share the cores: ``threads`` each, default the cores divided
+by the workers.
 
 :func:`run_workers` starts the workers, feeds ``progress`` one call per sampler iteration of
-any worker, and returns the shards' results; a worker that raises or dies fails the whole run
-(:class:`ShardError`, with the worker's message and traceback), and the other workers are
-stopped. Workers ignore SIGINT: on Ctrl-C the parent stops them and re-raises.
-
-A single worker runs in the calling process (:func:`refine_shard`), as ``hoe-refine`` always
-did.
+any worker, and returns the shares' results; a worker that raises or dies fails the whole run
+(:class:`WorkerError`, with the worker's message and traceback), and the other workers are
+stopped. Workers ignore SIGINT: on Ctrl-C the parent stops them and re-raises. A single worker
+runs in the calling process (:func:`refine_job`).
 """
 
 from __future__ import annotations
@@ -37,23 +37,25 @@ from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 
+from ..physics.backend import backend_class, backend_names, make_backend, resolve_backend
+from ..physics.config import PhysicsConfig
 from ..process_guard import die_with_parent
-from .config import CostConfig, PhysicsConfig, SamplerConfig
+from .config import RefineConfig
 
 if TYPE_CHECKING:  # torch: imported by the workers, not by `hoe-refine --help`
+    from ..physics.scene import Scene
     from .sampler import RefineResult
-    from .scene import Scene
 
-__all__ = ["WorkerSpec", "ShardJob", "SceneResult", "ShardError", "split", "merge",
-           "plan_workers", "parse_workers", "parse_devices", "make_jobs", "refine_shard",
-           "worker_main", "run_workers", "visible_cuda_count", "available_cores"]
+__all__ = ["WorkerSpec", "WorkerJob", "SceneResult", "WorkerError", "split", "merge",
+           "plan_workers", "make_jobs", "refine_job", "worker_main", "run_workers",
+           "visible_cuda_count", "available_cores"]
 
 
 class WorkerSpec(NamedTuple):
-    """Where one worker runs: ``backend`` "mujoco" or "warp"; ``device`` the Warp device as the
-    worker sees it (None: Warp's default); ``threads`` MuJoCo C threads (None: all cores);
-    ``cuda_visible`` the CUDA_VISIBLE_DEVICES value it is started with (None: inherited);
-    ``label`` how messages name it (e.g. "cuda:1", "cpu")."""
+    """Where one worker runs: ``backend`` a registered backend name; ``device`` the Warp device
+    as the worker sees it (None: the backend's default); ``threads`` CPU threads of a threaded
+    backend (None: all cores); ``cuda_visible`` the CUDA_VISIBLE_DEVICES value it is started
+    with (None: inherited); ``label`` how messages name it (e.g. "cuda:1", "cpu")."""
 
     backend: str
     device: str | None
@@ -63,29 +65,26 @@ class WorkerSpec(NamedTuple):
 
 
 @dataclasses.dataclass(frozen=True)
-class ShardJob:
-    """One worker's share: the scenes at input ``indices`` and how to refine them."""
+class WorkerJob:
+    """One worker's share: the scenes at input positions ``indices`` (their random-stream ids
+    ``ids``) and how to refine them."""
 
     worker: int
     indices: tuple[int, ...]
+    ids: tuple[int, ...]
     scenes: tuple[Scene, ...]
     spec: WorkerSpec
-    sampler: SamplerConfig
-    cost: CostConfig
+    config: RefineConfig
     physics: PhysicsConfig
-    batch_scenes: int
-    contacts: bool = True
 
     def __post_init__(self):
-        if len(self.indices) != len(self.scenes):
-            raise ValueError(f"ShardJob: {len(self.indices)} indices for {len(self.scenes)} "
-                             "scenes")
-        if not (isinstance(self.batch_scenes, int) and self.batch_scenes >= 1):
-            raise ValueError(f"ShardJob: batch_scenes must be >= 1, got {self.batch_scenes!r}")
+        if not len(self.indices) == len(self.ids) == len(self.scenes):
+            raise ValueError(f"WorkerJob: {len(self.indices)} indices and {len(self.ids)} ids "
+                             f"for {len(self.scenes)} scenes")
 
     @property
     def n_batches(self) -> int:
-        return -(-len(self.scenes) // self.batch_scenes)
+        return -(-len(self.scenes) // self.config.batch_scenes)
 
     def describe(self) -> str:
         span = (f"scene {self.indices[0]}" if len(self.indices) == 1
@@ -107,7 +106,7 @@ class SceneResult(NamedTuple):
     contacts: list | None
 
 
-class ShardError(RuntimeError):
+class WorkerError(RuntimeError):
     """A worker failed; the message names it and carries its error, ``remote_traceback`` the
     worker's traceback (empty when it died without one)."""
 
@@ -119,7 +118,7 @@ class ShardError(RuntimeError):
 # -- splitting and merging ----------------------------------------------------------------------
 
 def split(n: int, workers: int, strategy: str = "contiguous") -> list[list[int]]:
-    """The input indices 0..n-1 in ``min(workers, n)`` non-empty shards whose sizes differ by at
+    """The input indices 0..n-1 in ``min(workers, n)`` non-empty shares whose sizes differ by at
     most one: "contiguous" runs (scenes of one object, often neighbours in a dataset, stay
     together and share their batched launches on mujoco-warp) or "round_robin" (i, i + k, ...).
     """
@@ -136,7 +135,7 @@ def split(n: int, workers: int, strategy: str = "contiguous") -> list[list[int]]
 
 
 def merge(n: int, parts: Iterable[Sequence[tuple[int, Any]]]) -> list:
-    """The per-scene items of ``parts`` (shards in any order, each a sequence of
+    """The per-scene items of ``parts`` (shares in any order, each a sequence of
     ``(index, item)``, e.g. :class:`SceneResult`) as one list in input order 0..n-1; raises
     ValueError on an index out of range, twice, or missing."""
     out: list = [None] * n
@@ -158,37 +157,6 @@ def merge(n: int, parts: Iterable[Sequence[tuple[int, Any]]]) -> list:
 
 
 # -- planning ---------------------------------------------------------------------------------
-
-def parse_workers(text: str) -> int | str:
-    """``--workers``: a positive integer or "auto"."""
-    if text.strip().lower() == "auto":
-        return "auto"
-    try:
-        n = int(text)
-    except ValueError:
-        n = 0
-    if n < 1:
-        raise ValueError(f"--workers must be a positive integer or 'auto', got {text!r}")
-    return n
-
-
-def parse_devices(text: str) -> list[int] | str:
-    """``--devices``: "all" or a comma-separated list of distinct CUDA devices ("cuda:0,cuda:1";
-    a bare index "1" is read as "cuda:1")."""
-    if text.strip().lower() == "all":
-        return "all"
-    out = []
-    for item in text.split(","):
-        item = item.strip().lower()
-        num = item[5:] if item.startswith("cuda:") else item
-        if not num.isdigit():
-            raise ValueError(f"--devices must be 'all' or a comma-separated list such as "
-                             f"'cuda:0,cuda:1', got {text!r} (bad entry {item!r})")
-        out.append(int(num))
-    if len(set(out)) != len(out):
-        raise ValueError(f"--devices lists a device twice: {text!r}")
-    return out
-
 
 def visible_cuda_count() -> int:
     """The CUDA devices torch sees (0 without CUDA); creates no CUDA context."""
@@ -217,130 +185,142 @@ def available_cores() -> int:
 
 
 def plan_workers(backend: str, *, device: str | None = None, workers: int | str | None = None,
-                 devices: list[int] | str | None = None, threads: int | None = None,
+                 devices: Sequence[int] | str | None = None, threads: int | None = None,
                  n_scenes: int | None = None, cuda_count: int | None = None,
                  cores: int | None = None) -> list[WorkerSpec]:
     """The workers of a run (one :class:`WorkerSpec` each; one spec: run in-process).
 
-    backend "mujoco": ``workers`` processes (None or "auto": 1, its threads already use every
-    core), each with ``threads`` MuJoCo C threads (default: the cores divided among them).
-    backend "warp" on CUDA (``devices`` given, or ``device`` None/"cuda..." with a GPU
-    visible): the GPUs are ``devices`` ("all": every visible one), else all visible GPUs
-    for ``device`` None/"cuda", else the one ``device`` names; ``workers`` None: one per listed
+    backend: a registered name or "auto" (``physics.backend.resolve_backend``). A threaded
+    backend (MuJoCo C): ``workers`` processes (None or "auto": 1, its threads already use every
+    core), each with ``threads`` threads (default: the cores divided among them). A device
+    backend (mujoco-warp) on CUDA (``devices`` given, or ``device`` None/"cuda..." with a GPU
+    visible): the GPUs are ``devices`` ("all": every visible one), else all visible GPUs for
+    ``device`` None/"cuda", else the one ``device`` names; ``workers`` None: one per listed
     device when ``devices`` is given, else 1; "auto": one per GPU; N: N processes given the
-    GPUs in turn. backend "warp" on the CPU: ``workers`` processes (None/"auto": 1).
-    ``n_scenes`` caps the count (no empty shard). ``cuda_count`` and ``cores`` default to
-    what this machine has. Raises ValueError naming the flag (--workers, --devices, --device).
+    GPUs in turn. On the CPU device: ``workers`` processes (None/"auto": 1). ``n_scenes`` caps
+    the count (no empty share). ``cuda_count`` and ``cores`` default to what this machine has.
+    Raises ValueError naming the option (workers, devices, device, threads).
     """
     if workers is not None and workers != "auto" and not (isinstance(workers, int)
                                                           and workers >= 1):
-        raise ValueError(f"--workers must be a positive integer or 'auto', got {workers!r}")
+        raise ValueError(f"workers must be a positive integer or 'auto', got {workers!r}")
     if threads is not None and not (isinstance(threads, int) and threads >= 1):
-        raise ValueError(f"--threads must be a positive integer, got {threads!r}")
+        raise ValueError(f"threads must be a positive integer, got {threads!r}")
+    if devices is not None and backend != "auto" and not backend_class(backend).uses_devices:
+        raise ValueError(f"devices: the {backend!r} backend runs on CPU threads (use workers "
+                         "N); devices need one of "
+                         + ", ".join(n for n in backend_names() if backend_class(n).uses_devices))
+    if devices is not None and backend == "auto":
+        name = next(n for n in backend_names() if backend_class(n).uses_devices)
+    else:
+        name, device = resolve_backend(backend, device)
+    cls = backend_class(name)
     cores = cores or available_cores()
-    if backend == "mujoco":
-        if devices is not None:
-            raise ValueError("--devices needs --backend warp (MuJoCo C runs on the CPU; use "
-                             "--workers N)")
+    if cls.threaded:
+        if device is not None and device.strip().lower() != "cpu":
+            raise ValueError(f"device={device!r}: the {name!r} backend runs on CPU threads")
         n = 1 if workers in (None, "auto") else workers
         n = min(n, n_scenes) if n_scenes else n
         if n == 1:
-            return [WorkerSpec("mujoco", None, threads, None, "cpu")]
+            return [WorkerSpec(name, None, threads, None, "cpu")]
         per = threads or max(1, cores // n)
-        return [WorkerSpec("mujoco", None, per, None, f"cpu {per} threads") for _ in range(n)]
-    if backend != "warp":
-        raise ValueError(f"--backend must be mujoco or warp, got {backend!r}")
+        return [WorkerSpec(name, None, per, None, f"cpu {per} threads") for _ in range(n)]
+    if threads is not None:
+        raise ValueError(f"threads: the {name!r} backend runs on a device, not CPU threads")
 
     on_cpu = device is not None and device.strip().lower() == "cpu"
     if devices is not None and on_cpu:
-        raise ValueError("--devices selects GPUs: it cannot go with --device cpu")
+        raise ValueError("devices selects GPUs: it cannot go with device 'cpu'")
     wants_cuda = devices is not None or (device is not None and not on_cpu)
     if workers in (None, 1) and devices is None:
-        return [WorkerSpec("warp", device, None, None, device or "default device")]
+        return [WorkerSpec(name, device, None, None, device or "default device")]
     count = visible_cuda_count() if cuda_count is None else cuda_count
     if not on_cpu and (wants_cuda or count > 0):
         if count == 0:
-            raise ValueError(f"{'--devices' if devices is not None else '--device'}: no CUDA "
+            raise ValueError(f"{'devices' if devices is not None else 'device'}: no CUDA "
                              "device is visible (torch.cuda.device_count() is 0)")
         if devices == "all" or (devices is None and device in (None, "cuda")):
             gpus = list(range(count))
         elif devices is not None:
             gpus = list(devices)
         else:
+            from .config import parse_devices
+
             try:
-                gpus = parse_devices(device)
+                gpus = list(parse_devices(device))
             except ValueError:
                 gpus = []
             if len(gpus) != 1:
-                raise ValueError(f"--device must be cpu, cuda or cuda:N, got {device!r} (use "
-                                 "--devices for several GPUs)")
+                raise ValueError(f"device must be cpu, cuda or cuda:N, got {device!r} (use "
+                                 "devices for several GPUs)")
         bad = [g for g in gpus if g >= count]
         if bad:
-            raise ValueError(f"--devices: cuda:{bad[0]} is not visible ({count} CUDA device"
+            raise ValueError(f"devices: cuda:{bad[0]} is not visible ({count} CUDA device"
                              f"{'s' if count != 1 else ''}: cuda:0..cuda:{count - 1})")
         n = len(gpus) if workers == "auto" or (workers is None) else workers
         n = min(n, n_scenes) if n_scenes else n
         if n == 1:
-            return [WorkerSpec("warp", f"cuda:{gpus[0]}", None, None, f"cuda:{gpus[0]}")]
-        return [WorkerSpec("warp", "cuda:0", None, _cuda_visible_entry(gpus[i % len(gpus)]),
+            return [WorkerSpec(name, f"cuda:{gpus[0]}", None, None, f"cuda:{gpus[0]}")]
+        return [WorkerSpec(name, "cuda:0", None, _cuda_visible_entry(gpus[i % len(gpus)]),
                            f"cuda:{gpus[i % len(gpus)]}") for i in range(n)]
     n = 1 if workers in (None, "auto") else workers
     n = min(n, n_scenes) if n_scenes else n
-    return [WorkerSpec("warp", "cpu", None, None, "cpu") for _ in range(n)]
+    return [WorkerSpec(name, "cpu", None, None, "cpu") for _ in range(n)]
 
 
-def make_jobs(scenes: Sequence[Scene], specs: Sequence[WorkerSpec], sampler: SamplerConfig,
-              cost: CostConfig, physics: PhysicsConfig, batch_scenes: int, *,
-              strategy: str = "contiguous", contacts: bool = True) -> list[ShardJob]:
-    """One :class:`ShardJob` per worker spec, the scenes split by :func:`split`."""
-    shards = split(len(scenes), len(specs), strategy)
-    return [ShardJob(w, tuple(idx), tuple(scenes[i] for i in idx), specs[w], sampler, cost,
-                     physics, batch_scenes, contacts) for w, idx in enumerate(shards)]
+def make_jobs(scenes: Sequence[Scene], specs: Sequence[WorkerSpec], config: RefineConfig,
+              physics: PhysicsConfig, *, ids: Sequence[int] | None = None,
+              strategy: str = "contiguous") -> list[WorkerJob]:
+    """One :class:`WorkerJob` per worker spec, the scenes split by :func:`split`; ``ids``
+    (default: the input positions) key the scenes' random streams."""
+    ids = list(range(len(scenes))) if ids is None else [int(i) for i in ids]
+    shares = split(len(scenes), len(specs), strategy)
+    return [WorkerJob(w, tuple(idx), tuple(ids[i] for i in idx),
+                      tuple(scenes[i] for i in idx), specs[w], config, physics)
+            for w, idx in enumerate(shares)]
 
 
 # -- the work ---------------------------------------------------------------------------------
 
-def _backend(spec: WorkerSpec, physics: PhysicsConfig):
-    if spec.backend == "mujoco":
-        from .backend_mujoco import MujocoBackend
-
-        return MujocoBackend(physics, threads=spec.threads)
-    from .backend_warp import WarpBackend
-
-    return WarpBackend(physics, device=spec.device)
-
-
-def refine_shard(job: ShardJob, progress: Callable[[], None] | None = None
-                 ) -> list[SceneResult]:
-    """Refine ``job``'s scenes in this process: batches of ``job.batch_scenes`` scenes in shard
-    order, each scene's random stream keyed by its input index; then (``job.contacts``) each
-    refined state's contacts from MuJoCo C. ``progress()`` is called after every sampler
-    iteration. Returns one :class:`SceneResult` per scene, in shard order."""
-    from .backend_mujoco import MujocoBackend, contact_points
+def refine_job(job: WorkerJob, progress: Callable[[], None] | None = None
+               ) -> list[SceneResult]:
+    """Refine ``job``'s scenes in this process: batches of ``config.batch_scenes`` scenes in
+    share order; then (``config.contacts``) each refined state's contacts from MuJoCo C, the
+    reference engine. ``progress()`` is called after every sampler iteration. Returns one
+    :class:`SceneResult` per scene, in share order."""
+    from ..physics.backend_mujoco import MujocoBackend, contact_points
     from .sampler import refine
 
-    backend = _backend(job.spec, job.physics)
-    # Contacts of the refined states come from MuJoCo C, the reference engine, on one thread.
-    reference = backend if isinstance(backend, MujocoBackend) else MujocoBackend(job.physics,
-                                                                                 threads=1)
+    spec, cfg = job.spec, job.config
+    backend = make_backend(spec.backend, job.physics, device=spec.device, threads=spec.threads)
+    reference = backend if isinstance(backend, MujocoBackend) else None
+    sampler, cost = cfg.sampler(), cfg.cost()
     step = None if progress is None else (lambda k, best: progress())
     out: list[SceneResult] = []
-    for lo in range(0, len(job.scenes), job.batch_scenes):
-        batch = list(job.scenes[lo:lo + job.batch_scenes])
-        ids = job.indices[lo:lo + job.batch_scenes]
-        results = refine(batch, backend, job.sampler, job.cost, progress=step, scene_ids=ids)
-        for i, scene, res in zip(ids, batch, results, strict=True):
-            contacts = None
-            if job.contacts:
-                contacts = contact_points(reference, scene, res.vartheta, res.translation,
-                                          job.sampler.steps,
-                                          reset_distance=job.cost.reset_distance,
-                                          reset_angle=job.cost.reset_angle)
-            out.append(SceneResult(i, res, contacts))
+    try:
+        for lo in range(0, len(job.scenes), cfg.batch_scenes):
+            batch = list(job.scenes[lo:lo + cfg.batch_scenes])
+            rows = job.indices[lo:lo + cfg.batch_scenes]
+            ids = job.ids[lo:lo + cfg.batch_scenes]
+            results = refine(batch, backend, sampler, cost, progress=step, scene_ids=ids)
+            for i, scene, res in zip(rows, batch, results, strict=True):
+                contacts = None
+                if cfg.contacts:
+                    if reference is None:  # one thread: the workers' cores are the GPU's
+                        reference = MujocoBackend(job.physics, threads=1)
+                    contacts = contact_points(reference, scene, res.vartheta, res.translation,
+                                              sampler.steps,
+                                              reset_distance=cost.reset_distance,
+                                              reset_angle=cost.reset_angle)
+                out.append(SceneResult(i, res, contacts))
+    finally:
+        backend.close()
+        if reference is not None and reference is not backend:
+            reference.close()
     return out
 
 
-def worker_main(job: ShardJob, events) -> None:
+def worker_main(job: WorkerJob, events) -> None:
     """A worker process's entry point: refine ``job`` and report on ``events`` (a
     multiprocessing queue) ``("progress", worker)`` per iteration, then ``("done", worker,
     results, seconds)`` or ``("error", worker, message, traceback)``."""
@@ -350,7 +330,7 @@ def worker_main(job: ShardJob, events) -> None:
         os.environ["CUDA_VISIBLE_DEVICES"] = job.spec.cuda_visible
     t0 = time.perf_counter()
     try:
-        results = refine_shard(job, progress=lambda: events.put(("progress", job.worker)))
+        results = refine_job(job, progress=lambda: events.put(("progress", job.worker)))
     except BaseException as exc:  # noqa: BLE001 - every failure goes to the parent
         events.put(("error", job.worker, f"{type(exc).__name__}: {exc}",
                     traceback.format_exc()))
@@ -382,12 +362,12 @@ class _Env:
             os.environ[self.key] = self.old
 
 
-def run_workers(jobs: Sequence[ShardJob], progress: Callable[[int], None] | None = None, *,
+def run_workers(jobs: Sequence[WorkerJob], progress: Callable[[int], None] | None = None, *,
                 poll_s: float = 0.2, target: Callable | None = None
                 ) -> list[tuple[list[SceneResult], float]]:
     """Run each job in its own spawned process; returns per job (in ``jobs`` order) its
     results and its seconds of work. ``progress(worker)`` is called once per sampler
-    iteration of any worker. A worker that raises or dies raises :class:`ShardError` here
+    iteration of any worker. A worker that raises or dies raises :class:`WorkerError` here
     (the first failure reported), after the other workers are stopped; so does Ctrl-C
     (KeyboardInterrupt, re-raised). ``target`` replaces :func:`worker_main` (tests)."""
     import multiprocessing as mp
@@ -417,7 +397,7 @@ def run_workers(jobs: Sequence[ShardJob], progress: Callable[[int], None] | None
                     msg = events.get(timeout=1.0)
                 except queue.Empty:
                     job, p = dead[0]
-                    raise ShardError(f"{job.describe()} died with exit code {p.exitcode} "
+                    raise WorkerError(f"{job.describe()} died with exit code {p.exitcode} "
                                      "before reporting a result") from None
             kind, worker = msg[0], msg[1]
             if kind == "progress":
@@ -426,7 +406,7 @@ def run_workers(jobs: Sequence[ShardJob], progress: Callable[[int], None] | None
             elif kind == "done":
                 done[worker] = (msg[2], msg[3])
             elif kind == "error":
-                raise ShardError(f"{by_worker[worker].describe()} failed: {msg[2]}", msg[3])
+                raise WorkerError(f"{by_worker[worker].describe()} failed: {msg[2]}", msg[3])
         for p in procs:
             p.join()
         return [done[job.worker] for job in jobs]

@@ -11,7 +11,7 @@ under test; L_Q is the rotation angle [rad]. f(t) is the *resultant* force on th
 hand's contact force plus gravity, so that a = 0 (the paper's static target) is met exactly by
 an object the hand holds still: f = 0. tau(t) is the hand's contact torque about the object's
 centre of mass (gravity has none there). The paper's torque normaliser ||I_o alpha||^2 is zero
-for its alpha = 0; here tau_ref = M ||g|| L (see :class:`~hoe_train.physics.config.CostConfig`).
+for its alpha = 0; here tau_ref = M ||g|| L (see :class:`~hoe_train.refine.config.CostConfig`).
 Units: C_S mixes metres and radians as the paper does; C_R is dimensionless.
 """
 
@@ -21,16 +21,12 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .config import CostConfig
-from .mjcf import quat_from_matrix
-from .rollout import RolloutResult, quat_angle
-from .scene import Scene
+from ..physics.mjcf import quat_from_matrix
+from ..physics.rollout import RolloutResult, quat_angle
+from ..physics.scene import Scene
+from .config import TERMS, CostConfig
 
 __all__ = ["StabilityCost", "stability_cost", "TERMS"]
-
-TERMS = ("object_translation", "object_rotation", "hand_pose", "hand_translation", "force",
-         "torque", "contacts")
-
 
 class StabilityCost(NamedTuple):
     """Per-rollout cost (W,) and each term (W,) before switching (so a report can show the

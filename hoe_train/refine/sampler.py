@@ -25,9 +25,9 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .config import CostConfig, SamplerConfig
-from .cost import TERMS, StabilityCost, stability_cost
-from .scene import Scene, clamp_pose
+from ..physics.scene import Scene, clamp_pose
+from .config import TERMS, CostConfig, SamplerConfig
+from .cost import StabilityCost, stability_cost
 
 __all__ = ["RefineResult", "refine"]
 

@@ -1,7 +1,8 @@
-"""``hoe-refine`` over several worker processes (``physics/shard.py``), on the CPU with MuJoCo C:
+"""``hoe-refine`` over several worker processes (``refine/workers.py``), on the CPU with MuJoCo C:
 per-scene results do not depend on the sharding or the batching, the merge keeps input order,
 a failing worker fails the run without an output file, and bad flags are named."""
 
+import dataclasses
 import json
 import os
 import random
@@ -15,27 +16,27 @@ import pytest
 import torch
 from fixture_scenes import grasp_states
 
-from hoe_train.physics import refine_io
-from hoe_train.physics.config import CostConfig, PhysicsConfig, SamplerConfig
-from hoe_train.physics.refine_cli import main
-from hoe_train.physics.refine_io import load_scenes
-from hoe_train.physics.sampler import refine
-from hoe_train.physics.shard import (
+from hoe_train.physics.config import PhysicsConfig
+from hoe_train.refine import io as refine_io
+from hoe_train.refine.cli import main
+from hoe_train.refine.config import RefineConfig, SamplerConfig, parse_devices, parse_workers
+from hoe_train.refine.io import load_scenes
+from hoe_train.refine.sampler import refine
+from hoe_train.refine.workers import (
     SceneResult,
-    ShardError,
+    WorkerError,
     WorkerSpec,
     make_jobs,
     merge,
-    parse_devices,
-    parse_workers,
     plan_workers,
-    refine_shard,
+    refine_job,
     run_workers,
     split,
 )
 
 TINY = ["--iterations", "2", "--samples", "8", "--steps", "10"]
 SAMPLER = SamplerConfig(iterations=2, samples=8, steps=10)
+CONFIG = RefineConfig(iterations=2, samples=8, steps=10, backend="mujoco")
 N_SCENES = 5
 
 
@@ -102,11 +103,12 @@ def test_merge_keeps_input_order_whatever_the_completion_order():
 def test_parse_and_plan_flags(monkeypatch):
     assert parse_workers("3") == 3 and parse_workers("auto") == "auto"
     for bad in ("0", "-1", "two"):
-        with pytest.raises(ValueError, match="--workers"):
+        with pytest.raises(ValueError, match="workers must be"):
             parse_workers(bad)
-    assert parse_devices("cuda:0,cuda:2") == [0, 2] and parse_devices("all") == "all"
+    assert parse_devices("cuda:0,cuda:2") == (0, 2) and parse_devices("all") == "all"
+    assert parse_devices([1, "cuda:3"]) == (1, 3)
     for bad in ("gpu0", "cuda:0,cuda:0", "cuda:"):
-        with pytest.raises(ValueError, match="--devices"):
+        with pytest.raises(ValueError, match="devices must"):
             parse_devices(bad)
 
     # MuJoCo C: the cores shared out; auto is one process on all of them.
@@ -116,7 +118,7 @@ def test_parse_and_plan_flags(monkeypatch):
     assert len(specs) == 4 and {s.threads for s in specs} == {2}
     assert len(plan_workers("mujoco", workers=4, n_scenes=3, cores=8)) == 3
     assert plan_workers("mujoco", workers=2, threads=5, cores=8)[0].threads == 5
-    with pytest.raises(ValueError, match="--devices needs --backend warp"):
+    with pytest.raises(ValueError, match="devices: the 'mujoco' backend runs on CPU threads"):
         plan_workers("mujoco", devices=[0])
 
     # mujoco-warp on (pretend) GPUs: one pinned process per card.
@@ -136,13 +138,13 @@ def test_parse_and_plan_flags(monkeypatch):
     monkeypatch.setenv("CUDA_VISIBLE_DEVICES", "4,5,6,7")  # the parent's own selection
     assert [s.cuda_visible for s in plan_workers("warp", devices=[0, 3], cuda_count=4)] == [
         "4", "7"]
-    with pytest.raises(ValueError, match=r"--devices: cuda:5 is not visible \(4 CUDA"):
+    with pytest.raises(ValueError, match=r"devices: cuda:5 is not visible \(4 CUDA"):
         plan_workers("warp", devices=[0, 5], cuda_count=4)
-    with pytest.raises(ValueError, match="--devices: no CUDA device is visible"):
+    with pytest.raises(ValueError, match="devices: no CUDA device is visible"):
         plan_workers("warp", devices="all", cuda_count=0)
-    with pytest.raises(ValueError, match="cannot go with --device cpu"):
+    with pytest.raises(ValueError, match="cannot go with device 'cpu'"):
         plan_workers("warp", device="cpu", devices=[0], cuda_count=2)
-    with pytest.raises(ValueError, match="--device must be cpu, cuda or cuda:N"):
+    with pytest.raises(ValueError, match="device must be cpu, cuda or cuda:N"):
         plan_workers("warp", device="gpu", workers=2, cuda_count=2)
     # mujoco-warp without a GPU: CPU processes.
     assert [s.device for s in plan_workers("warp", workers=2, cuda_count=0)] == ["cpu", "cpu"]
@@ -174,8 +176,8 @@ def test_results_do_not_depend_on_the_batch(scenes):
 
 def test_batch_scenes_1_and_5_give_identical_results(scenes):
     specs = [WorkerSpec("mujoco", None, 2, None, "cpu")]
-    runs = [refine_shard(make_jobs(scenes, specs, SAMPLER, CostConfig(), PhysicsConfig(),
-                                   batch)[0]) for batch in (1, 2, 5)]
+    runs = [refine_job(make_jobs(scenes, specs, dataclasses.replace(CONFIG, batch_scenes=batch),
+                                 PhysicsConfig())[0]) for batch in (1, 2, 5)]
     for run in runs[1:]:
         assert [r.index for r in run] == list(range(N_SCENES))
         for a, b in zip(runs[0], run, strict=True):
@@ -222,7 +224,7 @@ def _report_env(job, events):
 def test_workers_start_pinned_to_their_device(scenes, monkeypatch):
     monkeypatch.setenv("CUDA_VISIBLE_DEVICES", "parent")
     specs = [WorkerSpec("warp", "cuda:0", None, v, f"cuda:{k}") for k, v in enumerate("73")]
-    jobs = make_jobs(scenes, specs, SAMPLER, CostConfig(), PhysicsConfig(), 2)
+    jobs = make_jobs(scenes, specs, dataclasses.replace(CONFIG, batch_scenes=2), PhysicsConfig())
     ticks = []
     parts = run_workers(jobs, progress=ticks.append, target=_report_env)
     merged = merge(N_SCENES, [p for p, _ in parts])
@@ -244,13 +246,13 @@ def test_a_worker_that_raises_fails_the_run(scenes, scene_45):
     """Scene 4 of the other DoF form: the sampler raises inside worker 1."""
     bad = [*scenes[:4], scene_45]
     specs = plan_workers("mujoco", workers=2, cores=2)
-    jobs = make_jobs(bad, specs, SAMPLER, CostConfig(), PhysicsConfig(), 5)
-    with pytest.raises(ShardError, match=r"worker 1 \(cpu 1 threads, scenes 3-4\) failed: "
+    jobs = make_jobs(bad, specs, CONFIG, PhysicsConfig())
+    with pytest.raises(WorkerError, match=r"worker 1 \(cpu 1 threads, scenes 3-4\) failed: "
                                          r"ValueError: refine: scene 'grasp3' has dof 45") as e:
         run_workers(jobs)
     assert "Traceback" in e.value.remote_traceback and "sampler.py" in e.value.remote_traceback
     # Both workers die; whichever the parent sees dead first is reported (a race by design).
-    with pytest.raises(ShardError, match=r"worker [01] .* died with exit code 3"):
+    with pytest.raises(WorkerError, match=r"worker [01] .* died with exit code 3"):
         run_workers(jobs, target=_die)
 
 
@@ -265,18 +267,18 @@ def test_cli_worker_error_exits_nonzero_without_output(states, scene_45, tmp_pat
 
     monkeypatch.setattr(refine_io, "load_scenes", with_a_bad_scene)
     out = tmp_path / "never.json"
-    assert main([str(states), "--out", str(out), *TINY, "--workers", "2"]) == 1
+    assert main([str(states), "--out", str(out), *TINY, "--workers", "2"]) == 2
     err = capsys.readouterr().err
-    assert "worker 1 (cpu" in err and "has dof 45, the sampler dof 20" in err
-    assert "nothing written" in err and "Traceback" in err
+    assert ("1 scenes have another DoF form than refine.dof=20, e.g. scene 'grasp3' (index 4)"
+            in err and "Traceback" not in err)
     assert not out.exists() and not list(tmp_path.iterdir())
 
 
 @pytest.mark.parametrize("flags, message", [
-    (["--workers", "0"], "argument --workers: --workers must be a positive integer or 'auto', "
+    (["--workers", "0"], "argument --workers: workers must be a positive integer or 'auto', "
                          "got '0'"),
-    (["--workers", "many"], "argument --workers: --workers must be a positive integer"),
-    (["--devices", "gpu0"], "argument --devices: --devices must be 'all' or a comma-separated "
+    (["--workers", "many"], "argument --workers: workers must be a positive integer"),
+    (["--devices", "gpu0"], "argument --devices: devices must be 'all' or a comma-separated "
                             "list such as 'cuda:0,cuda:1', got 'gpu0'"),
 ])
 def test_cli_bad_flag_values_are_named(states, tmp_path, capsys, flags, message):
@@ -289,9 +291,10 @@ def test_cli_bad_flag_values_are_named(states, tmp_path, capsys, flags, message)
 
 
 @pytest.mark.parametrize("flags, message", [
-    (["--devices", "cuda:0"], "--devices needs --backend warp"),
+    (["--backend", "mujoco", "--devices", "cuda:0"],
+     "devices: the 'mujoco' backend runs on CPU threads"),
     (["--backend", "warp", "--device", "cpu", "--devices", "all"],
-     "--devices selects GPUs: it cannot go with --device cpu"),
+     "devices selects GPUs: it cannot go with device 'cpu'"),
 ])
 def test_cli_devices_misuse_is_named(states, tmp_path, capsys, flags, message):
     out = tmp_path / "never.json"
@@ -313,7 +316,7 @@ def test_ctrl_c_leaves_no_output(states, tmp_path):
     workers go too."""
     out = tmp_path / "never.json"
     env = dict(os.environ, PYTHONUNBUFFERED="1")
-    cmd = [sys.executable, "-m", "hoe_train.physics.refine_cli", str(states), "--out", str(out),
+    cmd = [sys.executable, "-m", "hoe_train.refine.cli", str(states), "--out", str(out),
            "--iterations", "5000", "--samples", "8", "--steps", "10", "--workers", "2"]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env,
                             start_new_session=True)

@@ -19,7 +19,7 @@ from .mjcf import root_pose
 from .rollout import RolloutResult
 from .scene import Scene, object_from_mesh
 
-__all__ = ["CanonicalScene", "canonical_scenes", "verdict", "PALM_UP", "PALM_DOWN", "SIDEWAYS"]
+__all__ = ["ValidationScene", "validation_scenes", "verdict", "PALM_UP", "PALM_DOWN", "SIDEWAYS"]
 
 # Root rotations (intrinsic XYZ Euler [rad]): the palm's volar side (-z of the palm frame) up
 # (-Y), down (+Y), or facing the camera's -z (sideways: gravity along the palm plane).
@@ -29,7 +29,7 @@ SIDEWAYS = (0.0, 0.0, 0.0)
 _FINGERS_BUT_THUMB_INDEX = np.arange(4, 16)  # hinge slots of the middle, pinky and ring fingers
 
 
-class CanonicalScene(NamedTuple):
+class ValidationScene(NamedTuple):
     scene: Scene
     held: bool  # the expected verdict
 
@@ -78,17 +78,17 @@ def _disk_on_palm() -> Scene:
     return Scene(tree, v, np.zeros(3), obj, "disk_on_palm")
 
 
-def canonical_scenes() -> dict[str, CanonicalScene]:
+def validation_scenes() -> dict[str, ValidationScene]:
     """name -> (scene, expected held verdict)."""
     return {
-        "palm_up": CanonicalScene(_grasp_scene("C1", 3, PALM_UP, name="palm_up"), True),
-        "sideways": CanonicalScene(_grasp_scene("C1", 3, SIDEWAYS, name="sideways"), True),
-        "palm_down": CanonicalScene(_grasp_scene("C1", 3, PALM_DOWN, name="palm_down"), True),
-        "open_hand": CanonicalScene(_grasp_scene("C1", 3, PALM_DOWN, np.arange(20),
+        "palm_up": ValidationScene(_grasp_scene("C1", 3, PALM_UP, name="palm_up"), True),
+        "sideways": ValidationScene(_grasp_scene("C1", 3, SIDEWAYS, name="sideways"), True),
+        "palm_down": ValidationScene(_grasp_scene("C1", 3, PALM_DOWN, name="palm_down"), True),
+        "open_hand": ValidationScene(_grasp_scene("C1", 3, PALM_DOWN, np.arange(20),
                                                  name="open_hand"), False),
-        "pinch": CanonicalScene(_grasp_scene("D2", 3, SIDEWAYS, _FINGERS_BUT_THUMB_INDEX,
+        "pinch": ValidationScene(_grasp_scene("D2", 3, SIDEWAYS, _FINGERS_BUT_THUMB_INDEX,
                                              name="pinch"), True),
-        "disk_on_palm": CanonicalScene(_disk_on_palm(), True),
+        "disk_on_palm": ValidationScene(_disk_on_palm(), True),
     }
 
 

@@ -35,9 +35,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .decompose import COLLISION, OBJECT_MODES
-from .link_meshes import LINK_MODES
-from .scene import Scene, object_from_mesh, scene_from_state
+from ..physics.decompose import COLLISION, OBJECT_MODES
+from ..physics.link_meshes import LINK_MODES
+from ..physics.scene import Scene, object_from_mesh, scene_from_state
 
 __all__ = ["load_scenes", "load_object_mesh", "write_results", "InputError"]
 

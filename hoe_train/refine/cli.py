@@ -1,12 +1,12 @@
 """``hoe-refine``: stability-driven refinement of estimated hand-object states (paper Sec. 3.2).
 
-    hoe-refine INPUT --out RESULTS.json [--backend mujoco|warp] [--device cpu|cuda]
+    hoe-refine INPUT --out RESULTS.json [--backend auto|mujoco|warp] [--device cpu|cuda]
                [--iterations 30] [--samples 300] [--steps 120] [--dof 20|45] [--seed 0]
                [--objective stability|displacement] [--without TERM ...]
                [--object mesh|ellipsoid] [--links ellipsoid|mesh] [--batch-scenes 64]
                [--limit N] [--threads T] [--workers N|auto] [--devices cuda:0,cuda:1|all]
 
-INPUT is a JSON file of states or a canonical-format dataset folder (see ``refine_io.py``).
+INPUT is a JSON file of states or a canonical-format dataset folder (see ``refine/io.py``).
 The output JSON holds, per scene, the refined pose (vartheta, root translation, theta), the cost
 and each of its terms before and after, the per-iteration history, the contact points and forces
 of the refined state, and the run's settings. Scenes are refined in batches of
@@ -20,15 +20,18 @@ within the physical bounds ``config.BOUNDS``), and each bad scene is listed by n
 (exit code 2). A scene whose every rollout failed (cost inf; the result is its estimate) is
 named in a warning.
 
-Several workers (``shard.py``): ``--workers N`` spawns N processes, each refining a contiguous
-shard of the scenes with the same settings and seed; the results are merged back into input
-order. Each scene draws from its own random stream (keyed by the seed and its input index), so
-a scene's result does not depend on ``--workers`` or ``--batch-scenes``. With ``--backend warp``
-on CUDA, ``--workers auto`` (or ``--devices all``) runs one process per visible GPU, each pinned
-to its card by CUDA_VISIBLE_DEVICES, and ``--devices cuda:0,cuda:2`` picks the cards; with
-MuJoCo C, N processes share the cores (``--threads`` each, default cores / N; ``auto``: one
-process on all cores). A worker's error fails the whole run with its message (exit code 1).
+The run is :func:`~hoe_train.refine.service.refine_states`, as in ``eval.py`` and ``hoe-infer
+--refine``. Several workers (``refine/workers.py``): ``--workers N`` spawns N processes, each
+refining a contiguous share of the scenes with the same settings and seed; the results are
+merged back into input order. Each scene draws from its own random stream (keyed by the seed and
+its input index), so a scene's result does not depend on ``--workers`` or ``--batch-scenes``.
+With ``--backend warp`` on CUDA, ``--workers auto`` (or ``--devices all``) runs one process per
+visible GPU, each pinned to its card by CUDA_VISIBLE_DEVICES, and ``--devices cuda:0,cuda:2``
+picks the cards; with MuJoCo C, N processes share the cores (``--threads`` each, default cores /
+N; ``auto``: one process on all cores). A worker's error fails the whole run with its message
+(exit code 1).
 
+``--backend auto`` (the default) is mujoco-warp on CUDA where a GPU is visible, else MuJoCo C.
 ``--links mesh`` is the paper's Table 3 ablation "w/o Ellipsoids": the hand links collide with
 the convex hulls of mesh segments (a JSON scene's ``link_points``, else the smoothed
 ellipsoid-hand mesh split by link, see ``link_meshes.py``) instead of their ellipsoids.
@@ -38,16 +41,11 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import re
 import sys
-import time
 from collections.abc import Callable
 
-from .decompose import OBJECT_MODES
-
 __all__ = ["main", "build_parser"]
-
-_TERMS = ("object_translation", "object_rotation", "hand_pose", "hand_translation", "force",
-          "torque", "contacts")
 
 
 def _flag(parse: Callable):
@@ -64,49 +62,68 @@ def _flag(parse: Callable):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from .config import BOUNDS
-    from .shard import parse_devices, parse_workers
+    from ..physics.backend import AUTO, backend_names
+    from ..physics.config import BOUNDS, LINK_MODES
+    from ..physics.decompose import OBJECT_MODES
+    from .config import TERMS, RefineConfig, parse_devices, parse_workers
 
-    b = BOUNDS
+    b, d = BOUNDS, RefineConfig()
     ap = argparse.ArgumentParser(
         prog="hoe-refine", description=__doc__.splitlines()[0],
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
         epilog="Every scene is checked before anything is simulated; one outside these bounds "
                f"refuses the run (exit 2), naming it: hand link radii {b.hand_radius} m, object "
                f"radii / half-extents {b.object_radius} m, object mass {b.object_mass} kg, "
                f"friction {b.friction}, object within {b.object_distance} m of the palm.")
     ap.add_argument("input", help="a JSON file of states or a canonical-format dataset folder")
     ap.add_argument("--out", required=True, help="the results JSON to write")
-    ap.add_argument("--backend", choices=("mujoco", "warp"), default="mujoco",
-                    help="mujoco: MuJoCo C on CPU threads; warp: mujoco-warp (CPU or CUDA)")
-    ap.add_argument("--device", default=None, help="for --backend warp: cpu or cuda")
-    ap.add_argument("--threads", type=int, default=None,
+    ap.add_argument("--backend", choices=(*backend_names(), AUTO), default=d.backend,
+                    help="mujoco: MuJoCo C on CPU threads; warp: mujoco-warp (CPU or CUDA); "
+                         "auto: warp on CUDA where a GPU is visible, else mujoco")
+    ap.add_argument("--device", default=d.device, help="for --backend warp: cpu or cuda")
+    ap.add_argument("--threads", type=int, default=d.threads,
                     help="MuJoCo C threads per worker (default: the cores divided among the "
                          "workers)")
-    ap.add_argument("--workers", type=_flag(parse_workers), default=None, metavar="N|auto",
+    ap.add_argument("--workers", type=_flag(parse_workers), default=d.workers, metavar="N|auto",
                     help="worker processes (default 1, or one per --devices entry); auto: one "
                          "per visible GPU with --backend warp on CUDA, else 1")
-    ap.add_argument("--devices", type=_flag(parse_devices), default=None,
+    ap.add_argument("--devices", type=_flag(parse_devices), default=d.devices,
                     metavar="cuda:0,cuda:1|all",
                     help="for --backend warp: the GPUs to spread the scenes over, one worker "
                          "process each (all: every visible GPU)")
-    ap.add_argument("--iterations", type=int, default=30)
-    ap.add_argument("--samples", type=int, default=300)
-    ap.add_argument("--steps", type=int, default=120)
-    ap.add_argument("--dof", type=int, choices=(20, 45), default=20)
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--objective", choices=("stability", "displacement"), default="stability")
-    ap.add_argument("--without", nargs="*", default=[], choices=_TERMS, metavar="TERM",
-                    help=f"cost terms to switch off (ablations): {', '.join(_TERMS)}")
-    ap.add_argument("--object", choices=OBJECT_MODES, default="mesh", dest="object_mode",
+    ap.add_argument("--iterations", type=int, default=d.iterations, help="sampler iterations K")
+    ap.add_argument("--samples", type=int, default=d.samples, help="samples per iteration N")
+    ap.add_argument("--steps", type=int, default=d.steps, help="simulated steps per sample T")
+    ap.add_argument("--dof", type=int, choices=(20, 45), default=d.dof, help="hinge DoFs")
+    ap.add_argument("--seed", type=int, default=d.seed, help="seed of every random draw")
+    ap.add_argument("--objective", choices=("stability", "displacement"), default=d.objective,
+                    help="the sampler's cost: C of Eqs. 5-6, or the object's displacement")
+    ap.add_argument("--without", nargs="*", default=list(d.without), choices=TERMS,
+                    metavar="TERM",
+                    help=f"cost terms to switch off (ablations): {', '.join(TERMS)}")
+    ap.add_argument("--object", choices=OBJECT_MODES, default=d.object, dest="object_mode",
                     help="collide with the object's mesh (mesh: its convex hull if convex, "
                          "else a V-HACD convex decomposition; hull or decompose: always that) "
                          "or its ellipsoid")
-    ap.add_argument("--links", choices=("ellipsoid", "mesh"), default="ellipsoid",
+    ap.add_argument("--links", choices=LINK_MODES, default=d.links,
                     help="hand links collide with their ellipsoids, or with the convex hulls "
                          "of mesh segments (the paper's 'w/o Ellipsoids' ablation)")
-    ap.add_argument("--batch-scenes", type=int, default=64)
+    ap.add_argument("--batch-scenes", type=int, default=d.batch_scenes,
+                    help="scenes whose samples share one backend launch")
     ap.add_argument("--limit", type=int, default=None, help="refine the first N scenes only")
     return ap
+
+
+def _flag_names(exc: Exception) -> str:
+    """A settings message ("refine.batch_scenes=0: ...", "devices: ...") in the CLI's flag
+    names ("--batch-scenes=0: ...", "--devices: ...")."""
+    text = str(exc)
+    m = re.match(r"(?:refine\.)?(iterations|samples|steps|dof|seed|objective|without|links|"
+                 r"object|backend|device|devices|threads|workers|batch_scenes)\b(?=[=: ])",
+                 text)
+    if m is None:
+        return text
+    return f"--{m.group(1).replace('_', '-')}{text[m.end():]}"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -123,56 +140,54 @@ def _run(args) -> int:
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
     from rich.table import Table
 
-    from .backend_mujoco import MujocoBackend
-    from .backend_warp import WarpBackend
-    from .config import CostConfig, PhysicsConfig, SamplerConfig
-    from .refine_io import InputError, load_scenes, write_results
-    from .scene import vartheta_to_theta_np
-    from .shard import ShardError, make_jobs, merge, plan_workers, refine_shard, run_workers
+    from ..physics.scene import vartheta_to_theta_np
+    from .config import RefineConfig
+    from .io import InputError, load_scenes, write_results
+    from .service import refine_states
+    from .workers import WorkerError, plan_workers
 
     console = Console(stderr=True)
-    plan = dict(device=args.device, workers=args.workers, devices=args.devices,
-                threads=args.threads)
     try:
-        sampler_cfg = SamplerConfig(iterations=args.iterations, samples=args.samples,
-                                    steps=args.steps, dof=args.dof, seed=args.seed)
-        cost_cfg = CostConfig(objective=args.objective, **{t: False for t in args.without})
-        if args.batch_scenes < 1:
-            raise ValueError(f"--batch-scenes must be >= 1, got {args.batch_scenes}")
-        plan_workers(args.backend, **plan)  # bad flags fail before the input is read
-        scenes, skipped = load_scenes(args.input, dof=args.dof, object_mode=args.object_mode,
-                                      limit=args.limit, links=args.links)
-        specs = plan_workers(args.backend, n_scenes=len(scenes) or None, **plan)
+        config = RefineConfig(
+            iterations=args.iterations, samples=args.samples, steps=args.steps, dof=args.dof,
+            seed=args.seed, objective=args.objective, without=tuple(args.without),
+            links=args.links, object=args.object_mode, backend=args.backend,
+            device=args.device, threads=args.threads, workers=args.workers,
+            devices=args.devices, batch_scenes=args.batch_scenes)
+        plan_workers(config.backend, device=config.device, workers=config.workers,
+                     devices=config.devices, threads=config.threads)  # before reading input
+        scenes, skipped = load_scenes(args.input, dof=config.dof, object_mode=config.object,
+                                      limit=args.limit, links=config.links)
     except (InputError, ValueError) as exc:
-        print(f"hoe-refine: {exc}", file=sys.stderr)
+        print(f"hoe-refine: {_flag_names(exc)}", file=sys.stderr)
         return 2
     if not scenes:
         print(f"hoe-refine: {args.input}: no scene to refine ({len(skipped)} skipped: "
               f"{'; '.join(skipped[:3])})", file=sys.stderr)
         return 2
-    physics = PhysicsConfig()
-    backend_name = MujocoBackend.name if args.backend == "mujoco" else WarpBackend.name
-    jobs = make_jobs(scenes, specs, sampler_cfg, cost_cfg, physics, args.batch_scenes)
-    t0 = time.perf_counter()
+    physics = config.physics()
     try:
         with Progress(TextColumn("[bold]refine[/bold] {task.description}"), BarColumn(),
                       TextColumn("{task.completed}/{task.total} iterations"),
                       TimeElapsedColumn(), console=console, transient=False) as bar:
-            task = bar.add_task(f"{len(scenes)} scenes, {len(jobs)} worker"
-                                f"{'s' if len(jobs) > 1 else ''}",
-                                total=sum(j.n_batches for j in jobs) * args.iterations)
-            if len(jobs) == 1:
-                parts = [(refine_shard(jobs[0], progress=lambda: bar.advance(task)),
-                          time.perf_counter() - t0)]
-            else:
-                parts = run_workers(jobs, progress=lambda worker: bar.advance(task))
-    except ShardError as exc:
+            task = bar.add_task(f"{len(scenes)} scenes", total=None)
+
+            def progress(done: int, total: int) -> None:
+                bar.update(task, completed=done, total=total)
+
+            report = refine_states(scenes, config, physics=physics, progress=progress)
+    except ValueError as exc:  # refused before anything was simulated
+        print(f"hoe-refine: {args.input}: {exc}; nothing written", file=sys.stderr)
+        return 2
+    except WorkerError as exc:
         if exc.remote_traceback:
             print(exc.remote_traceback.rstrip(), file=sys.stderr)
         print(f"hoe-refine: {exc}; nothing written", file=sys.stderr)
         return 1
-    elapsed = time.perf_counter() - t0
-    merged = merge(len(scenes), [results for results, _ in parts])
+    elapsed = report.seconds
+    merged = report.results
+    backend_name = report.backend
+    jobs = report.workers
 
     out_scenes = []
     for scene, (_, res, contacts) in zip(scenes, merged, strict=True):
@@ -189,11 +204,10 @@ def _run(args) -> int:
         format="hoe_train.refine/1", input=str(args.input), backend=backend_name,
         links=args.links,
         seconds=elapsed, scenes_per_second=len(scenes) / elapsed,
-        workers=[dict(worker=j.worker, device=j.spec.label, threads=j.spec.threads,
-                      scenes=len(j.indices), first_index=j.indices[0], seconds=sec)
-                 for j, (_, sec) in zip(jobs, parts, strict=True)],
-        sampler=dataclasses.asdict(sampler_cfg),
-        cost=dataclasses.asdict(cost_cfg), physics=dataclasses.asdict(physics),
+        workers=[dict(worker=w.worker, device=w.label, threads=w.threads, scenes=w.scenes,
+                      first_index=w.first_index, seconds=w.seconds) for w in jobs],
+        refine=dataclasses.asdict(config), sampler=dataclasses.asdict(config.sampler()),
+        cost=dataclasses.asdict(config.cost()), physics=dataclasses.asdict(physics),
         frame="scene frame: camera axes (+y down), palm centre at the origin, metres, radians",
         skipped=skipped, scenes=out_scenes)
     write_results(args.out, payload)
