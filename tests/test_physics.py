@@ -180,6 +180,23 @@ def test_sampler_is_deterministic(scenes, backend):
     assert a.cost == b.cost
 
 
+def test_convergence_stop(scenes, backend):
+    """Off by default; on, a run that stops after iteration k equals a run of k iterations."""
+    s = scenes["pinch"].scene
+    full = refine([s], backend, _small(k=3, n=16, seed=7))[0]
+    assert full.iterations == 3
+    # Patience 1 with a 99 % tolerance: anything short of halving the cost 100 times over is
+    # no progress, so the run ends after its second iteration.
+    early = refine([s], backend, _small(k=3, n=16, seed=7, stop_patience=1,
+                                        stop_tolerance=0.99))[0]
+    two = refine([s], backend, _small(k=2, n=16, seed=7))[0]
+    assert early.iterations == 2 and np.isinf(early.history[2]).all()
+    np.testing.assert_array_equal(early.vartheta, two.vartheta)
+    assert early.cost == two.cost
+    with pytest.raises(ValueError, match="stop_patience must be None or a positive integer"):
+        SamplerConfig(stop_patience=0)
+
+
 def _penetration(scene: Scene, vartheta: np.ndarray, translation=(0.0, 0.0, 0.0)) -> float:
     """Deepest hand-surface point inside the (ellipsoid) object [m], approximately."""
     from hoe_train.data.grasps import max_penetration_depth

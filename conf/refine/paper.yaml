@@ -9,6 +9,8 @@ samples: 300
 steps: 120
 dof: 20
 seed: 0
+stop_patience: null   # convergence stop (off): end once no best cost fell by stop_tolerance
+stop_tolerance: 0.01   #   (relative) over stop_patience iterations
 objective: stability   # or displacement
 without: []            # cost terms switched off
 links: ellipsoid       # or mesh (hand links as mesh segments)

@@ -96,6 +96,11 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--steps", type=int, default=d.steps, help="simulated steps per sample T")
     ap.add_argument("--dof", type=int, choices=(20, 45), default=d.dof, help="hinge DoFs")
     ap.add_argument("--seed", type=int, default=d.seed, help="seed of every random draw")
+    ap.add_argument("--stop-patience", type=int, default=d.stop_patience, metavar="P",
+                    help="convergence stop (off by default): end once no scene's best cost "
+                         "fell by more than --stop-tolerance over the last P iterations")
+    ap.add_argument("--stop-tolerance", type=float, default=d.stop_tolerance,
+                    help="relative fall of the best cost that counts as progress")
     ap.add_argument("--objective", choices=("stability", "displacement"), default=d.objective,
                     help="the sampler's cost: C of Eqs. 5-6, or the object's displacement")
     ap.add_argument("--without", nargs="*", default=list(d.without), choices=TERMS,
@@ -150,7 +155,9 @@ def _run(args) -> int:
     try:
         config = RefineConfig(
             iterations=args.iterations, samples=args.samples, steps=args.steps, dof=args.dof,
-            seed=args.seed, objective=args.objective, without=tuple(args.without),
+            seed=args.seed, stop_patience=args.stop_patience,
+            stop_tolerance=args.stop_tolerance, objective=args.objective,
+            without=tuple(args.without),
             links=args.links, object=args.object_mode, backend=args.backend,
             device=args.device, threads=args.threads, workers=args.workers,
             devices=args.devices, batch_scenes=args.batch_scenes)
@@ -198,7 +205,8 @@ def _run(args) -> int:
             initial_cost=res.initial_cost, initial_terms=res.initial_terms,
             history=dict(best=res.history[:, 0], median=res.history[:, 1],
                          mean=res.history[:, 2]),
-            failed_rollouts=res.failed, resets=res.resets, object_position=res.object_pos,
+            failed_rollouts=res.failed, resets=res.resets, iterations=res.iterations,
+            object_position=res.object_pos,
             object_quaternion_wxyz=res.object_quat, contacts=contacts))
     payload = dict(
         format="hoe_train.refine/1", input=str(args.input), backend=backend_name,

@@ -77,7 +77,9 @@ class SamplerConfig:
     temperature: weights are exp(-(C - C_min) / (temperature * (median(C) - C_min))), so the
     weighting does not depend on the cost's scale. min_std_*: floors that keep the search
     alive. The first iteration's sample 0 is the estimate itself, so the result never costs
-    more than the start. seed: every draw comes from it.
+    more than the start. seed: every draw comes from it. stop_patience (off: None): end the run
+    early once no scene's best cost has fallen by more than ``stop_tolerance`` (relative) over
+    the last ``stop_patience`` iterations (a scene with no finite cost yet has not converged).
     """
 
     iterations: int = 30
@@ -91,12 +93,21 @@ class SamplerConfig:
     temperature: float = 0.5
     sample_root_rotation: bool = True
     seed: int = 0
+    stop_patience: int | None = None
+    stop_tolerance: float = 0.01
 
     def __post_init__(self):
         for key in ("iterations", "samples", "steps"):
             v = getattr(self, key)
             if not (isinstance(v, int) and v >= 1):
                 raise ValueError(f"SamplerConfig.{key} must be a positive integer, got {v!r}")
+        p = self.stop_patience
+        if p is not None and not (isinstance(p, int) and not isinstance(p, bool) and p >= 1):
+            raise ValueError(f"SamplerConfig.stop_patience must be None or a positive integer, "
+                             f"got {p!r}")
+        if not (isinstance(self.stop_tolerance, (int, float)) and 0 <= self.stop_tolerance < 1):
+            raise ValueError("SamplerConfig.stop_tolerance must be in [0, 1), got "
+                             f"{self.stop_tolerance!r}")
         if self.dof not in (20, 45):
             raise ValueError(f"SamplerConfig.dof must be 20 or 45, got {self.dof}")
         positive("SamplerConfig", init_std_pose=self.init_std_pose,
@@ -144,7 +155,8 @@ class RefineConfig:
     how the scenes are spread over workers. ``refine_states`` (``service.py``) takes it;
     ``hoe-refine``'s flags, ``eval.py``'s ``refine`` group and ``hoe-infer --refine-*`` fill it.
 
-    iterations K, samples N, steps T, dof, seed: :class:`SamplerConfig`'s. objective and
+    iterations K, samples N, steps T, dof, seed, stop_patience and stop_tolerance (the
+    convergence stop, off by default): :class:`SamplerConfig`'s. objective and
     without (cost terms switched off, :data:`TERMS`): :class:`CostConfig`'s. links ("ellipsoid"
     or "mesh": the hand links as mesh segments, Table 3 "w/o Ellipsoids") and object ("mesh":
     its convex hull if convex, else a convex decomposition; "hull", "decompose", "ellipsoid"):
@@ -163,6 +175,8 @@ class RefineConfig:
     steps: int = SamplerConfig.steps
     dof: int = SamplerConfig.dof
     seed: int = SamplerConfig.seed
+    stop_patience: int | None = SamplerConfig.stop_patience
+    stop_tolerance: float = SamplerConfig.stop_tolerance
     objective: str = CostConfig.objective
     without: tuple[str, ...] = ()
     links: str = "ellipsoid"
@@ -187,6 +201,10 @@ class RefineConfig:
             need(key, isinstance(v, int) and not isinstance(v, bool) and v >= 1,
                  "an integer >= 1")
         need("seed", isinstance(self.seed, int) and self.seed >= 0, "an integer >= 0")
+        try:
+            self.sampler()
+        except ValueError as exc:
+            raise ValueError(f"refine.{str(exc).removeprefix('SamplerConfig.')}") from None
         need("dof", self.dof in (20, 45), "20 or 45")
         need("objective", self.objective in ("stability", "displacement"),
              "'stability' or 'displacement'")
@@ -222,7 +240,9 @@ class RefineConfig:
 
     def sampler(self) -> SamplerConfig:
         return SamplerConfig(iterations=self.iterations, samples=self.samples,
-                             steps=self.steps, dof=self.dof, seed=self.seed)
+                             steps=self.steps, dof=self.dof, seed=self.seed,
+                             stop_patience=self.stop_patience,
+                             stop_tolerance=self.stop_tolerance)
 
     def cost(self) -> CostConfig:
         return CostConfig(objective=self.objective, **{t: False for t in self.without})

@@ -39,7 +39,9 @@ class RefineResult(NamedTuple):
     terms: each cost term of it (dict of floats); initial_cost / initial_terms: the same for
     the estimate; history (K, 3): per iteration the best, median and mean finite cost; failed:
     rollouts that failed over the whole run; resets: object resets in the best rollout;
-    object_pos (3,) [m] and object_quat (4,): the object's pose after the best rollout.
+    object_pos (3,) [m] and object_quat (4,): the object's pose after the best rollout;
+    iterations: the iterations run (fewer than K after a convergence stop; history rows of
+    iterations not run are inf).
     """
 
     vartheta: np.ndarray
@@ -53,6 +55,7 @@ class RefineResult(NamedTuple):
     resets: int
     object_pos: np.ndarray
     object_quat: np.ndarray
+    iterations: int = 0
 
 
 def _terms(cost: StabilityCost, i: int) -> dict:
@@ -115,6 +118,8 @@ def refine(scenes: Sequence[Scene], backend, config: SamplerConfig | None = None
     init_cost, init_terms = np.full(n_scene, np.inf), [{} for _ in scenes]
     failed = np.zeros(n_scene, np.int64)
     history = np.full((cfg.iterations, n_scene, 3), np.inf)
+    best_seen = np.full((cfg.iterations, n_scene), np.inf)  # best cost after each iteration
+    run = 0
 
     for k in range(cfg.iterations):
         # Per scene: its pose draws, then its translation draws, from its own stream.
@@ -164,8 +169,17 @@ def refine(scenes: Sequence[Scene], backend, config: SamplerConfig | None = None
                     mean_v[s, :3], std_v[s, :3] = scenes[s].vartheta[:3], 0.0
         if progress is not None:
             progress(k, best_cost.copy())
+        best_seen[k] = best_cost
+        run = k + 1
+        p = cfg.stop_patience
+        if p is not None and k >= p:
+            was = best_seen[k - p]
+            gain = np.where(np.isfinite(was), was - best_cost, np.inf)
+            if (np.isfinite(best_cost) & (gain <= cfg.stop_tolerance * np.abs(was))).all():
+                break
 
     return [RefineResult(best_v[s].copy(), best_t[s].copy(), float(best_cost[s]), best_terms[s],
                          float(init_cost[s]), init_terms[s], history[:, s].copy(),
-                         int(failed[s]), int(best_resets[s]), best_pose[s][0], best_pose[s][1])
+                         int(failed[s]), int(best_resets[s]), best_pose[s][0], best_pose[s][1],
+                         run)
             for s in range(n_scene)]
