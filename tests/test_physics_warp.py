@@ -69,13 +69,11 @@ def cpu_backend():
 
 
 def _group_run(b, scenes, idx, steps):
-    """The cached run of the one batched launch of alike `scenes` (same mesh: one Model,
-    per-world fields), world w from scenes[idx[w]]: WarpBackend._run keys a group's run by its
-    members, its Model (which depends on the worlds per scene) and the world count."""
+    """The cached run of the one batched launch of `scenes` (one Model, per-world fields),
+    world w from scenes[idx[w]]: WarpBackend._run keys a group's run by its members, the worlds
+    per scene (the batched Model depends on them) and the steps."""
     counts = tuple(int(c) for c in np.bincount(idx, minlength=len(scenes)))
-    members = tuple(id(s) for s in scenes)
-    group = b._groups[("group", members, counts)]
-    return b._runs[(members, id(group.model), len(idx), steps)]
+    return b._runs[(tuple(id(s) for s in scenes), counts, steps)]
 
 
 def _reset_steps(r, w):
@@ -154,27 +152,27 @@ def test_cache_and_graph_replay(scenes, cpu_backend):
     held = scenes[0]
     v, t, _ = _worlds(held)
     first = cpu_backend.rollout([held], v[:4], t[:4], STEPS)
-    run = cpu_backend._runs[(id(held), 4, STEPS)]
+    run = _group_run(cpu_backend, [held], np.zeros(4, int), STEPS)
     graph = run.graph
     assert graph is not None
     # Same shapes: the cached Data and graph are replayed, the results repeat exactly.
     again = cpu_backend.rollout([held], v[:4], t[:4], STEPS)
-    assert cpu_backend._runs[(id(held), 4, STEPS)].graph is graph
+    assert _group_run(cpu_backend, [held], np.zeros(4, int), STEPS).graph is graph
     for a, b in zip(first, again, strict=True):
         np.testing.assert_array_equal(a, b)
     # New initial states through the same graph: world order reversed, results follow.
     rev = cpu_backend.rollout([held], v[3::-1], t[3::-1], STEPS)
-    assert cpu_backend._runs[(id(held), 4, STEPS)].graph is graph
+    assert _group_run(cpu_backend, [held], np.zeros(4, int), STEPS).graph is graph
     np.testing.assert_allclose(rev.obj_pos, first.obj_pos[::-1], atol=1e-6)
     np.testing.assert_array_equal(rev.reset, first.reset[::-1])
     # A different number of worlds builds a new entry; world by world the results agree.
     two = cpu_backend.rollout([held], v[[0, 2]], t[[0, 2]], STEPS)
-    assert (id(held), 2, STEPS) in cpu_backend._runs
+    assert _group_run(cpu_backend, [held], np.zeros(2, int), STEPS)
     np.testing.assert_allclose(two.obj_pos, first.obj_pos[[0, 2]], atol=1e-6)
     np.testing.assert_array_equal(two.reset, first.reset[[0, 2]])
     # Tighter reset limits reach the replayed graph: the held cube's settling now strays.
     tight = cpu_backend.rollout([held], v[:4], t[:4], STEPS, reset_distance=1e-4)
-    assert cpu_backend._runs[(id(held), 4, STEPS)].graph is graph
+    assert _group_run(cpu_backend, [held], np.zeros(4, int), STEPS).graph is graph
     assert tight.reset[:, 1:].any(1)[[0, 1]].all()
 
 
@@ -184,7 +182,7 @@ def test_plain_loop_matches_graph(scenes, cpu_backend):
     plain = WarpBackend(device="cpu", graph=False)
     try:
         a = plain.rollout([held], v[:3], t[:3], 40)
-        assert plain._runs[(id(held), 3, 40)].graph is None
+        assert _group_run(plain, [held], np.zeros(3, int), 40).graph is None
     finally:
         plain.close()
     b = cpu_backend.rollout([held], v[:3], t[:3], 40)
@@ -198,6 +196,25 @@ def test_capacity_overflow_raises(scenes):
     try:
         with pytest.raises(CapacityError, match="nconmax=1"):
             small.rollout([scenes[0]], v[:2], t[:2], 3)
+    finally:
+        small.close()
+
+
+@pytest.mark.parametrize("limit", [dict(nconmax=4), dict(njmax=24)])
+def test_capacity_error_names_the_scene(scenes, limit):
+    """One Model runs "away" (no contacts in its first steps) and "held" (9 contacts): with 4
+    contact slots a world, the shared pool (12) overflows, which mujoco-warp flags in every
+    world; with 24 constraint rows a world, held's worlds overflow (9 contacts x 4 pyramid rows)
+    and away's fit (at most 20 joint-limit rows). Either way the error names held and its index
+    in the scenes argument, not away."""
+    held, away = scenes
+    v, t, _ = _worlds(held)
+    small = WarpBackend(device="cpu", graph=False, **limit)
+    try:
+        with pytest.raises(CapacityError, match=r"scenes\[1\] 'held'") as err:
+            small.rollout([away, held], v[:3], t[:3], 3, scene_index=np.array([0, 1, 1]))
+        assert "'away'" not in str(err.value)
+        assert len(small._groups) == 1  # they did share one Model
     finally:
         small.close()
 
@@ -225,28 +242,100 @@ def test_bad_input(scenes, cpu_backend):
         WarpBackend(device="cpu", nconmax=0)
 
 
-def test_alike_scenes_share_one_launch(scenes, cpu_backend):
-    """Scenes with another hand shape or object pose batch into one Model (per-world fields);
-    a scene with another mesh runs as its own group. Each world's result is its scene's."""
+def _box(lo, hi):
+    return np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])
+                     for z in (lo[2], hi[2])])
+
+
+def _split(scene, name):
+    """``scene`` with its cube's collision shape given as two convex parts, its halves along
+    the local x axis (mass and inertia stay the solid cube's)."""
+    pts = np.concatenate(scene.obj.parts)
+    lo, hi = pts.min(0), pts.max(0)
+    mid = (lo + hi) / 2
+    parts = (_box(lo, np.array([mid[0], hi[1], hi[2]])), _box(np.array([mid[0], lo[1], lo[2]]), hi))
+    return dataclasses.replace(scene, obj=dataclasses.replace(scene.obj, parts=parts), name=name)
+
+
+def test_padding_keeps_mass():
+    """Padding geoms (mujoco-warp hides them per world) leave every body's inertial as it was."""
+    import mujoco
+
+    from hoe_train.physics.mjcf import scene_mjcf
+
+    held = canonical_scenes()["palm_up"].scene
+    m0 = mujoco.MjModel.from_xml_string(scene_mjcf(held))
+    m3 = mujoco.MjModel.from_xml_string(scene_mjcf(held, pad_parts=3))
+    assert m3.ngeom == m0.ngeom + 2 and m3.nmesh == m0.nmesh
+    for f in ("body_mass", "body_inertia", "body_ipos", "body_iquat", "body_subtreemass"):
+        np.testing.assert_array_equal(getattr(m3, f), getattr(m0, f), err_msg=f)
+    with pytest.raises(ValueError, match="pad_parts=1 needs .* it has 2"):
+        scene_mjcf(_split(held, "split"), pad_parts=1)
+
+
+def test_different_meshes_share_one_launch(scenes, cpu_backend, monkeypatch):
+    """Scenes of other hands and other object meshes (the cube C1, the cube as two convex parts,
+    the 1026-vertex sphere D2) run in one Model and one launch, and so do their mesh-link
+    variants (another, since only mesh geoms can be absent per world: the link geom type is
+    structural). Each world's result is its scene's alone, and agrees with MuJoCo C."""
+    import mujoco_warp
+
+    from hoe_train.physics.link_meshes import with_link_meshes
+
     held, away = scenes
     wide = dataclasses.replace(held, tree=hand_tree(np.full((16, 3), 0.04), dof=20),
                                name="wide")
-    pinch = canonical_scenes()["pinch"].scene  # another object (the sphere D2)
-    group = [held, wide, away, pinch]
+    split = _split(held, "split")
+    pinch = canonical_scenes()["pinch"].scene
+    ell = [held, wide, away, split, pinch]
+    mesh = [with_link_meshes(split), with_link_meshes(pinch)]
+    group = ell + mesh
+    n = len(group)
     v = np.stack([s.vartheta for s in group for _ in range(2)])
     v[1::2, 3:] += 0.02
-    t = np.zeros((8, 3))
-    idx = np.repeat(np.arange(4), 2)
+    t = np.zeros((2 * n, 3))
+    idx = np.repeat(np.arange(n), 2)
+    made = []
+    make_data = mujoco_warp.make_data
+    monkeypatch.setattr(mujoco_warp, "make_data", lambda *a, **k: made.append(1) or
+                        make_data(*a, **k))
     got = cpu_backend.rollout(group, v, t, 40, scene_index=idx)
-    assert sum(len(g.members) for g in cpu_backend._groups.values()) >= 3
+    assert len(made) == 2  # one Data (and launch) for each kind of hand link
+    by_kind = [g for g in cpu_backend._groups.values()
+               if {id(c.scene) for c in g.members} in ({id(s) for s in ell},
+                                                       {id(s) for s in mesh})]
+    assert len(by_kind) == 2
+    for g in by_kind:  # world rows select each scene's meshes, -1 hides padding
+        assert g.model.geom_dataid.shape == (2 * len(g.members), g.mjm.ngeom)
+    monkeypatch.undo()
     ref = MujocoBackend(threads=1).rollout(group, v, t, 40, scene_index=idx)
-    for w in range(8):
-        alone = cpu_backend.rollout([group[idx[w]]], v[w:w + 1], t[w:w + 1], 40)
-        np.testing.assert_allclose(got.obj_pos[w], alone.obj_pos[0], atol=1e-6)
-        np.testing.assert_array_equal(got.reset[w], alone.reset[0])
-        np.testing.assert_array_equal(got.reset[w], ref.reset[w])
-        if not ref.reset[w].any():
-            assert np.abs(got.obj_pos[w] - ref.obj_pos[w]).max() < 1e-3
+    assert not got.failed.any() and not ref.failed.any()
+    for i, scene in enumerate(group):
+        w = slice(2 * i, 2 * i + 2)
+        alone = cpu_backend.rollout([scene], v[w], t[w], 40)
+        # Warp's CPU device runs each kernel's threads in order and a world's contacts,
+        # constraints and solver are its own: the worlds of the shared Model execute the same
+        # float32 operations as alone (padding geoms are skipped before any arithmetic), so
+        # the results are bit-identical, not merely within float32 rounding.
+        for x, y in zip(got, alone, strict=True):
+            np.testing.assert_array_equal(x[w], y, err_msg=scene.name)
+        np.testing.assert_array_equal(got.reset[w], ref.reset[w], err_msg=scene.name)
+        for k in np.flatnonzero(~ref.reset[w].any(1)):
+            # as the warp-vs-C comparison above: trajectories within a millimetre
+            assert np.abs(got.obj_pos[w][k] - ref.obj_pos[w][k]).max() < 1e-3, scene.name
+
+
+def test_bad_mesh_names_scene_geom_and_cause(scenes, cpu_backend):
+    """A part MuJoCo cannot take the hull of (coplanar points) is a ValueError naming the
+    scene, the part's geom and mesh and MuJoCo's reason, in a batch with good scenes."""
+    held = scenes[0]
+    flat = np.array([[0.0, 0.0, 0.0], [0.01, 0.0, 0.0], [0.0, 0.01, 0.0], [0.01, 0.01, 0.0]])
+    bad = dataclasses.replace(held, obj=dataclasses.replace(
+        held.obj, parts=(held.obj.parts[0], flat)), name="flat")
+    v, t, _ = _worlds(held)
+    with pytest.raises(ValueError, match=r"scene 'flat'.*object part 1 \(geom 'object_geom1', "
+                                         r"mesh 'object_part1'\).*coplanar"):
+        cpu_backend.rollout([held, bad], v[:2], t[:2], 5, scene_index=np.array([0, 1]))
 
 
 @pytest.mark.cuda

@@ -53,7 +53,7 @@ from typing import Any
 import numpy as np
 
 from .config import PhysicsConfig
-from .mjcf import SENSOR_DIM, Layout, layout, scene_mjcf, world_states
+from .mjcf import SENSOR_DIM, Layout, compile_error, layout, mesh_assets, scene_mjcf, world_states
 from .rollout import EXPLODED_SPEED, RolloutResult, check_batch, hand_wrench, pre_step_pose
 from .scene import Scene
 
@@ -150,22 +150,47 @@ def _record_kernel():
 
 
 @dataclasses.dataclass
-class _Compiled:
-    """One scene on the device: the MjModel, the mujoco-warp Model and the buffer sizes."""
+@dataclasses.dataclass
+class _SceneModel:
+    """One scene compiled on the host for a group whose objects have ``pad`` mesh geoms."""
 
     scene: Scene  # kept alive so that its id() stays unique while cached
-    mjm: Any
-    model: Any
+    mjm: Any  # its MjModel, object padded to ``pad`` mesh geoms
+    arrays: dict  # mujoco-warp's batchable Model arrays of this scene (one world's row each)
+    meshes: dict  # mesh name -> content key (digest of its vertices)
+    pads: frozenset  # geom ids of the padding geoms (absent from this scene's worlds)
     sensor_adr: int
     nconmax: int
     njmax: int
-    signature: str = ""  # equal for scenes that can share one batched Model
-    members: tuple = ()  # the scenes of a batched group (kept alive)
+    fixed: str  # _fixed_digest of its Model
+
+    @property
+    def signature(self) -> str:
+        """Equal for scenes that can share one Model at this padding."""
+        return repr(_kind(self.scene)) + self.fixed
+
+
+@dataclasses.dataclass
+class _Group:
+    """Scenes that share one mujoco-warp Model: world w of scene members[i] for counts[i]
+    consecutive worlds, each taking its batched fields (meshes included) from its scene."""
+
+    members: tuple  # the _SceneModel of each member (keeps the scenes alive)
+    counts: tuple
+    mjm: Any  # the union MjModel: the first member's, plus every member's meshes
+    model: Any
+    sensor_adr: int
+    njmax: int  # per world
+    naconmax: int  # the contact pool of all worlds: sum of each world's scene nconmax
 
 
 # Model arrays that may differ within a batched group although mujoco-warp does not batch them:
 # dof_length only weights the velocity norm of the sleep feature, which these scenes leave off.
 _UNBATCHED_OK = frozenset({"dof_length"})
+# Fixed (unbatched) arrays that hold mesh data: the union Model holds every scene's meshes there,
+# which the batched geom_dataid selects per world.
+_MESH_PREFIXES = ("mesh_", "oct_")
+_SCENE_CACHE = 256  # compiled scenes kept on the host (MjModel and a few arrays each)
 
 
 @functools.lru_cache(maxsize=1)
@@ -180,14 +205,21 @@ def _model_array_fields() -> tuple[tuple[str, ...], tuple[str, ...]]:
     return tuple(batchable), tuple(fixed)
 
 
-def _signature(model, mjm) -> str:
-    """A digest of everything a batched Model cannot hold per world (sizes, topology, meshes)."""
+def _kind(scene: Scene) -> tuple:
+    """What mujoco-warp cannot batch, as the Scene shows it: the DoF form and the geom types
+    (object ellipsoid or mesh, links ellipsoid or mesh: only mesh geoms can be absent per world,
+    so object parts are padded to the group's most)."""
+    return scene.dof, bool(scene.obj.parts), scene.link_vertices is not None
+
+
+def _fixed_digest(model, mjm) -> str:
+    """A digest of the sizes and unbatched arrays other than mesh data (which a group's union
+    Model holds for all its scenes)."""
     h = hashlib.sha1()
-    h.update(repr((mjm.nq, mjm.nv, mjm.nu, mjm.nbody, mjm.ngeom, mjm.nmesh, mjm.nsensordata,
-                   mjm.nmeshvert, mjm.nmeshface)).encode())
+    h.update(repr((mjm.nq, mjm.nv, mjm.nu, mjm.nbody, mjm.ngeom, mjm.nsensordata)).encode())
     for name in _model_array_fields()[1]:
         arr = getattr(model, name, None)
-        if arr is None or name in _UNBATCHED_OK:
+        if arr is None or name in _UNBATCHED_OK or name.startswith(_MESH_PREFIXES):
             continue
         a = arr.numpy()
         h.update(name.encode() + repr(a.shape).encode() + np.ascontiguousarray(a).tobytes())
@@ -209,9 +241,13 @@ def _pair_contacts(mjm, g1: int, g2: int) -> int:
     return 4 if (a == b == box) or (multiccd and a in faced and b in faced) else 1
 
 
+# Union mesh data checked against each scene's own compile (same vertices, same processing).
+_MESH_CHECK = ("mesh_vertnum", "mesh_pos", "mesh_quat", "mesh_polynum", "mesh_facenum")
+
+
 @dataclasses.dataclass
 class _Run:
-    """Device state for rollouts of one (scene, nworld, steps): Data, histories, graph."""
+    """Device state for rollouts of one (group, steps): Data, histories, graph."""
 
     data: Any
     start: Any  # (n, 7) float32
@@ -236,8 +272,9 @@ class WarpBackend:
 
     graph: replay a captured graph of the T-step loop (default True; Warp captures on CPU too).
     nconmax / njmax: contacts / constraint rows allocated per world (default: sized from the
-    scene's hand-object geom pairs); a rollout that exceeds them raises :class:`CapacityError`.
-    cache_size: how many (scene, nworld, steps) device states to keep. On a GPU, contacts are
+    scene's hand-object geom pairs; the contact slots of all worlds form one pool); a rollout
+    that exceeds them raises :class:`CapacityError` naming the scenes. cache_size: how many
+    (group of scenes, worlds per scene, steps) device states to keep. On a GPU, contacts are
     gathered with atomics, so a repeated call matches the last one to float32 rounding only.
     """
 
@@ -264,85 +301,155 @@ class WarpBackend:
         self.graph = bool(graph)
         self._nconmax, self._njmax = nconmax, njmax
         self.cache_size = cache_size
-        self._models: dict[int, _Compiled] = {}
-        self._groups: dict[tuple, _Compiled] = {}
+        self._models: OrderedDict[tuple, _SceneModel] = OrderedDict()
+        self._groups: OrderedDict[tuple, _Group] = OrderedDict()
         self._runs: OrderedDict[tuple, _Run] = OrderedDict()
 
     # -- compiled scenes --------------------------------------------------------------------
 
-    def _compiled(self, scene: Scene) -> _Compiled:
-        key = id(scene)
-        if key not in self._models:
-            import mujoco
+    def _compiled(self, scene: Scene, pad: int = 0) -> _SceneModel:
+        """``scene`` compiled with its object padded to ``pad`` mesh geoms (0: its own)."""
+        key = (id(scene), max(pad, len(scene.obj.parts)))
+        if key in self._models:
+            self._models.move_to_end(key)
+            return self._models[key]
+        import mujoco
 
-            mjw = _mjw()
-            try:
-                mjm = mujoco.MjModel.from_xml_string(scene_mjcf(scene, self.config))
-            except ValueError as exc:
-                raise ValueError(f"scene {scene.name!r}: MuJoCo could not compile it: {exc}"
-                                 ) from exc
-            lay = layout(scene)
-            jnt = mujoco.mj_name2id(mjm, mujoco.mjtObj.mjOBJ_JOINT, "object_free")
-            sensor = mujoco.mj_name2id(mjm, mujoco.mjtObj.mjOBJ_SENSOR, "hand_on_object")
-            found = (mjm.nq, mjm.nv, mjm.nu, int(mjm.jnt_qposadr[jnt]) if jnt >= 0 else None,
-                     int(mjm.jnt_dofadr[jnt]) if jnt >= 0 else None,
-                     int(mjm.sensor_dim[sensor]) if sensor >= 0 else None)
-            wanted = (lay.nq, lay.nv, lay.n_hinge, lay.obj_qpos, lay.obj_qvel, SENSOR_DIM)
-            if found != wanted:
-                raise ValueError(f"scene {scene.name!r}: compiled model (nq, nv, nu, object qpos "
-                                 f"and dof address, sensor dim) = {found}, layout() says "
-                                 f"{wanted}")
-            nconmax, njmax = self._sizes(mjm)
-            with self._scoped_device():
-                model = mjw.put_model(mjm)
-            model.opt.warn_overflow = 0  # overflows are checked after the rollout and raised
-            if self._device.is_cuda and not _wp().is_conditional_graph_supported():
-                model.opt.graph_conditional = False
-            self._models[key] = _Compiled(scene, mjm, model, int(mjm.sensor_adr[sensor]),
-                                          nconmax, njmax, _signature(model, mjm), (scene,))
-        return self._models[key]
-
-    def _batched(self, members: list[Scene], counts: list[int]) -> _Compiled:
-        """One Model for the worlds of several alike scenes (same signature), world w taking
-        its batched fields from its scene; worlds are ordered scene by scene, counts[i] each."""
-        comps = [self._compiled(s) for s in members]
-        if len(comps) == 1:
-            return comps[0]
-        key = ("group", tuple(id(s) for s in members), tuple(counts))
-        if key in self._groups:
-            return self._groups[key]
         mjw = _mjw()
-        base = comps[0]
-        differing = [name for name in _model_array_fields()[0]
-                     if getattr(base.model, name, None) is not None
-                     and any(not np.array_equal(getattr(c.model, name).numpy(),
-                                                getattr(base.model, name).numpy())
-                             for c in comps[1:])]
-        n_world = int(sum(counts))
-        with self._scoped_device():
-            model = mjw.put_model(base.mjm, batch_sizes={k: n_world for k in differing})
-            for name in differing:
-                rows = [np.repeat(getattr(c.model, name).numpy()[:1], n, axis=0)
-                        for c, n in zip(comps, counts, strict=True)]
-                getattr(model, name).assign(np.concatenate(rows))
-        model.opt.warn_overflow = 0
-        if self._device.is_cuda and not _wp().is_conditional_graph_supported():
-            model.opt.graph_conditional = False
+        pad = key[1]
+        try:
+            mjm = mujoco.MjModel.from_xml_string(scene_mjcf(scene, self.config, pad_parts=pad))
+        except ValueError as exc:
+            raise compile_error(scene, exc) from exc
+        lay = layout(scene)
+        jnt = mujoco.mj_name2id(mjm, mujoco.mjtObj.mjOBJ_JOINT, "object_free")
+        sensor = mujoco.mj_name2id(mjm, mujoco.mjtObj.mjOBJ_SENSOR, "hand_on_object")
+        found = (mjm.nq, mjm.nv, mjm.nu, int(mjm.jnt_qposadr[jnt]) if jnt >= 0 else None,
+                 int(mjm.jnt_dofadr[jnt]) if jnt >= 0 else None,
+                 int(mjm.sensor_dim[sensor]) if sensor >= 0 else None)
+        wanted = (lay.nq, lay.nv, lay.n_hinge, lay.obj_qpos, lay.obj_qvel, SENSOR_DIM)
+        if found != wanted:
+            raise ValueError(f"scene {scene.name!r}: compiled model (nq, nv, nu, object qpos "
+                             f"and dof address, sensor dim) = {found}, layout() says "
+                             f"{wanted}")
+        pads = frozenset(mujoco.mj_name2id(mjm, mujoco.mjtObj.mjOBJ_GEOM, f"object_geom{i}")
+                         for i in range(len(scene.obj.parts), pad))
+        with _wp().ScopedDevice("cpu"):  # host copies: only its arrays are kept
+            model = mjw.put_model(mjm)
+        arrays = {name: getattr(model, name).numpy()[0] for name in _model_array_fields()[0]
+                  if getattr(model, name, None) is not None}
+        meshes = {name: hashlib.sha1(np.ascontiguousarray(v, dtype=np.float64).tobytes())
+                  .hexdigest() for name, v in mesh_assets(scene).items()}
+        nconmax, njmax = self._sizes(mjm, pads)
+        while len(self._models) >= _SCENE_CACHE:
+            self._models.popitem(last=False)
+        comp = _SceneModel(scene, mjm, arrays, meshes, pads, int(mjm.sensor_adr[sensor]),
+                           nconmax, njmax, _fixed_digest(model, mjm))
+        self._models[key] = comp
+        return comp
+
+    def _batched(self, members: list[Scene], counts: list[int]) -> _Group:
+        """The cached Model of a group: members share a signature (at the group's padding)."""
+        key = (tuple(id(s) for s in members), tuple(counts))
+        if key in self._groups:
+            self._groups.move_to_end(key)
+            return self._groups[key]
+        group = self._build(members, counts)
         while len(self._groups) >= self.cache_size:
-            self._groups.pop(next(iter(self._groups)))
-        group = _Compiled(members[0], base.mjm, model, base.sensor_adr,
-                          max(c.nconmax for c in comps), max(c.njmax for c in comps),
-                          base.signature, tuple(members))
+            self._groups.popitem(last=False)
         self._groups[key] = group
         return group
 
-    def _sizes(self, mjm) -> tuple[int, int]:
+    def _build(self, members: list[Scene], counts: list[int]) -> _Group:
+        """One Model for the worlds of ``members`` (counts[i] worlds each, scene by scene): the
+        union MjModel holds every member's meshes; batched fields (geom_dataid selecting each
+        world's meshes, -1 for padding; geom sizes, bounds, poses, masses...) hold each world's
+        scene's values."""
+        import mujoco
+
+        mjw = _mjw()
+        pad = max(len(s.obj.parts) for s in members)
+        comps = [self._compiled(s, pad) for s in members]
+        base = comps[0]
+        # The union: the first member's MJCF plus the other members' distinct meshes.
+        extra, names = {}, {}  # union mesh name -> vertices; content key -> union mesh name
+        for c in comps:
+            assets = None
+            for name, content in c.meshes.items():
+                if content in names:
+                    continue
+                if c is base:
+                    names[content] = name
+                    continue
+                if assets is None:
+                    assets = mesh_assets(c.scene)
+                names[content] = f"union_mesh{len(extra)}"
+                extra[names[content]] = assets[name]
+        if extra:
+            try:
+                mjm = mujoco.MjModel.from_xml_string(scene_mjcf(
+                    base.scene, self.config, pad_parts=pad, extra_meshes=extra))
+            except ValueError as exc:
+                raise ValueError(f"scenes {[s.name for s in members]}: MuJoCo could not compile "
+                                 f"their shared model: {exc}") from exc
+        else:
+            mjm = base.mjm
+        union_id = {name: mujoco.mj_name2id(mjm, mujoco.mjtObj.mjOBJ_MESH, name)
+                    for name in names.values()}
+        n_world = int(sum(counts))
+        dataid = []
+        for c in comps:
+            row = c.arrays["geom_dataid"].copy()
+            for g in np.flatnonzero(row >= 0):
+                own = mujoco.mj_id2name(c.mjm, mujoco.mjtObj.mjOBJ_MESH, int(row[g]))
+                row[g] = -1 if g in c.pads else union_id[names[c.meshes[own]]]
+                self._check_mesh(c, int(c.arrays["geom_dataid"][g]), mjm, int(row[g]))
+            dataid.append(row)
+        rows = {name: [c.arrays[name] for c in comps] for name in base.arrays}
+        rows["geom_dataid"] = dataid
+        differing = [name for name, r in rows.items()
+                     if any(not np.array_equal(x, r[0]) for x in r[1:])]
+        with self._scoped_device():
+            model = mjw.put_model(mjm, batch_sizes={k: n_world for k in differing})
+            for name, r in rows.items():
+                arr = getattr(model, name)
+                if name in differing:
+                    arr.assign(np.concatenate([np.repeat(x[None], n, axis=0)
+                                               for x, n in zip(r, counts, strict=True)]))
+                elif not np.array_equal(arr.numpy()[0], r[0]):  # the union's own differs
+                    arr.assign(r[0][None])
+        if _fixed_digest(model, mjm) != base.fixed:
+            raise RuntimeError(f"scenes {[s.name for s in members]}: their union model's "
+                               "unbatched arrays differ from the first scene's")
+        model.opt.warn_overflow = 0  # overflows are checked after the rollout and raised
+        if self._device.is_cuda and not _wp().is_conditional_graph_supported():
+            model.opt.graph_conditional = False
+        return _Group(tuple(comps), tuple(counts), mjm, model, base.sensor_adr,
+                      max(c.njmax for c in comps),
+                      int(sum(c.nconmax * n for c, n in zip(comps, counts, strict=True))))
+
+    @staticmethod
+    def _check_mesh(comp: _SceneModel, own: int, union, uid: int) -> None:
+        """The union's mesh ``uid`` is exactly ``comp``'s mesh ``own`` (same MuJoCo
+        processing of the same vertices), else RuntimeError."""
+        if uid < 0:
+            return
+        m = comp.mjm
+        same = all(np.array_equal(getattr(m, f)[own], getattr(union, f)[uid]) for f in _MESH_CHECK)
+        a, n = int(m.mesh_vertadr[own]), int(m.mesh_vertnum[own])
+        b = int(union.mesh_vertadr[uid])
+        if not (same and np.array_equal(m.mesh_vert[a:a + n], union.mesh_vert[b:b + n])):
+            raise RuntimeError(f"scene {comp.scene.name!r}: mesh {own} compiled differently in "
+                               "the batch's union model")
+
+    def _sizes(self, mjm, pads=frozenset()) -> tuple[int, int]:
         """(nconmax, njmax) per world: every hand-object geom pair in contact with its most
         contacts (:func:`_pair_contacts`), twice over (the pool is shared by all worlds),
         capped at 4 contacts per hand geom; rows per contact for the model's cone and largest
-        condim, plus one per limited hinge."""
+        condim, plus one per limited hinge. Padding geoms (``pads``) don't count."""
         hand = np.flatnonzero(mjm.geom_conaffinity & ~mjm.geom_contype & 1)
-        obj = np.flatnonzero(mjm.geom_contype & ~mjm.geom_conaffinity & 1)
+        obj = [g for g in np.flatnonzero(mjm.geom_contype & ~mjm.geom_conaffinity & 1)
+               if g not in pads]
         pairs = sum(_pair_contacts(mjm, h, o) for h in hand for o in obj)
         contacts = max(8, min(2 * pairs, 4 * len(hand)))
         condim = int(mjm.geom_condim.max())
@@ -368,47 +475,48 @@ class WarpBackend:
 
     # -- device states ----------------------------------------------------------------------
 
-    def _run(self, comp: _Compiled, n: int, steps: int) -> _Run:
-        if len(comp.members) == 1:
-            key = (id(comp.scene), n, steps)
-        else:  # a batched group: its Model depends on the worlds per scene too
-            key = (tuple(id(s) for s in comp.members), id(comp.model), n, steps)
+    def _new_run(self, group: _Group, steps: int) -> _Run:
+        wp, mjw = _wp(), _mjw()
+        n = int(sum(group.counts))
+        with self._scoped_device():
+            data = mjw.make_data(group.mjm, nworld=n, naconmax=group.naconmax,
+                                 njmax=group.njmax)
+            return _Run(data=data,
+                        start=wp.zeros((n, 7), dtype=wp.float32),
+                        limits=wp.zeros(2, dtype=wp.float32),
+                        step=wp.zeros(n, dtype=wp.int32),
+                        bad=wp.zeros(n, dtype=wp.int32),
+                        obj_hist=wp.zeros((n, steps, _OBJ_DIM), dtype=wp.float32),
+                        sensor_hist=wp.zeros((n, steps, SENSOR_DIM), dtype=wp.float32),
+                        reset_hist=wp.zeros((n, steps), dtype=wp.int32))
+
+    def _run(self, group: _Group, steps: int) -> _Run:
+        key = (tuple(id(c.scene) for c in group.members), group.counts, steps)
         if key in self._runs:
             self._runs.move_to_end(key)
             return self._runs[key]
-        wp, mjw = _wp(), _mjw()
         while len(self._runs) >= self.cache_size:
             self._runs.popitem(last=False)
-        with self._scoped_device():
-            data = mjw.make_data(comp.mjm, nworld=n, nconmax=comp.nconmax, njmax=comp.njmax)
-            run = _Run(data=data,
-                       start=wp.zeros((n, 7), dtype=wp.float32),
-                       limits=wp.zeros(2, dtype=wp.float32),
-                       step=wp.zeros(n, dtype=wp.int32),
-                       bad=wp.zeros(n, dtype=wp.int32),
-                       obj_hist=wp.zeros((n, steps, _OBJ_DIM), dtype=wp.float32),
-                       sensor_hist=wp.zeros((n, steps, SENSOR_DIM), dtype=wp.float32),
-                       reset_hist=wp.zeros((n, steps), dtype=wp.int32))
-        self._runs[key] = run
-        return run
+        self._runs[key] = self._new_run(group, steps)
+        return self._runs[key]
 
-    def _step(self, comp: _Compiled, run: _Run, lay: Layout) -> None:
+    def _step(self, group: _Group, run: _Run, lay: Layout) -> None:
         """One physics step of every world, then the record-and-reset kernel."""
         wp, mjw = _wp(), _mjw()
         d = run.data
-        mjw.step(comp.model, d)
+        mjw.step(group.model, d)
         wp.launch(_record_kernel(), dim=d.nworld,
-                  inputs=[d.qpos, d.qvel, d.qacc_warmstart, d.sensordata, comp.sensor_adr,
+                  inputs=[d.qpos, d.qvel, d.qacc_warmstart, d.sensordata, group.sensor_adr,
                           lay.obj_qpos, lay.obj_qvel, run.start, run.limits, run.step,
                           run.obj_hist, run.sensor_hist, run.reset_hist, run.bad])
 
-    def _start(self, comp: _Compiled, run: _Run, init: tuple[np.ndarray, ...]) -> None:
+    def _start(self, group: _Group, run: _Run, init: tuple[np.ndarray, ...]) -> None:
         """Reset the Data (time, warm start, contacts, overflow flags...) and write the initial
         states and reset limits."""
         mjw = _mjw()
         qpos, ctrl, mocap_pos, mocap_quat, start, limits = init
         d = run.data
-        mjw.reset_data(comp.model, d)
+        mjw.reset_data(group.model, d)
         d.qpos.assign(qpos)
         d.ctrl.assign(ctrl)
         d.mocap_pos.assign(mocap_pos[:, None])
@@ -418,29 +526,43 @@ class WarpBackend:
         run.step.zero_()
         run.bad.zero_()
 
-    def _simulate(self, comp: _Compiled, run: _Run, lay: Layout, steps: int,
-                  init: tuple[np.ndarray, ...]) -> None:
+    def _simulate(self, group: _Group, run: _Run, lay: Layout, steps: int,
+                  init: tuple[np.ndarray, ...], graph: bool) -> None:
         wp = _wp()
         with self._scoped_device():
             if not run.warm:  # build every kernel (and load its module) outside any capture
-                self._start(comp, run, init)
-                self._step(comp, run, lay)
+                self._start(group, run, init)
+                self._step(group, run, lay)
                 run.warm = True
-            self._start(comp, run, init)
-            if not self.graph:
+            self._start(group, run, init)
+            if not graph:
                 for _ in range(steps):
-                    self._step(comp, run, lay)
+                    self._step(group, run, lay)
                 return
             if run.graph is None:
                 # Every module was loaded by the warm-up step: capture without loading all of
                 # Warp's registered modules (mujoco-warp registers many this never uses).
                 with wp.ScopedCapture(device=self._device, force_module_load=False) as capture:
                     for _ in range(steps):
-                        self._step(comp, run, lay)
+                        self._step(group, run, lay)
                 run.graph = capture.graph
             wp.capture_launch(run.graph)
 
     # -- the rollout ------------------------------------------------------------------------
+
+    def _groups_of(self, scenes: Sequence[Scene], idx: np.ndarray) -> list[list[int]]:
+        """The used scenes' indices, grouped by what one Model can hold (see _kind), each
+        group compiled at its largest object's part count."""
+        kinds: dict[tuple, list[int]] = {}
+        for s in range(len(scenes)):
+            if (idx == s).any():
+                kinds.setdefault(_kind(scenes[s]), []).append(s)
+        groups: dict[tuple, list[int]] = {}
+        for k, members in kinds.items():
+            pad = max(len(scenes[s].obj.parts) for s in members)
+            for s in members:
+                groups.setdefault((k, self._compiled(scenes[s], pad).signature), []).append(s)
+        return list(groups.values())
 
     def rollout(self, scenes: Sequence[Scene], vartheta: np.ndarray, translation: np.ndarray,
                 steps: int, *, scene_index: np.ndarray | None = None,
@@ -451,7 +573,8 @@ class WarpBackend:
         vartheta (W, 3 + dof) [rad], translation (W, 3) [m]; scene_index (W,) int into
         ``scenes`` (default: all worlds of ``scenes[0]``). All scenes must share one DoF form.
         reset_distance [m], reset_angle [rad]: the reset rule. Raises ValueError for bad
-        arguments and :class:`CapacityError` if contacts or constraints overflowed.
+        arguments or a scene MuJoCo cannot compile, and :class:`CapacityError` if contacts or
+        constraints overflowed.
         """
         scenes, vartheta, translation, idx, steps, lay = check_batch(
             scenes, vartheta, translation, steps, scene_index, reset_distance, reset_angle)
@@ -466,33 +589,23 @@ class WarpBackend:
         start_quat = np.zeros((n_world, 4))
         com = np.zeros((n_world, 3))
         limits = np.array([reset_distance, reset_angle], dtype=np.float32)
-        f32 = functools.partial(np.ascontiguousarray, dtype=np.float32)
-        # Group the scenes that can share one batched Model; one launch per group.
-        groups: dict[str, list[int]] = {}
-        for s in range(len(scenes)):
-            if (idx == s).any():
-                groups.setdefault(self._compiled(scenes[s]).signature, []).append(s)
-        for members in groups.values():
+        for members in self._groups_of(scenes, idx):  # one Model, one launch per group
             per = [np.flatnonzero(idx == s) for s in members]
             rows = np.concatenate(per)
-            comp = self._batched([scenes[s] for s in members], [len(r) for r in per])
-            states = [world_states(scenes[s], vartheta[r], translation[r])
-                      for s, r in zip(members, per, strict=True)]
-            qpos = np.concatenate([w.qpos for w in states])
-            start = qpos[:, lay.obj_qpos:lay.obj_qpos + 7]
-            run = self._run(comp, len(rows), steps)
-            self._simulate(comp, run, lay, steps, (
-                f32(qpos), f32(np.concatenate([w.ctrl for w in states])),
-                f32(np.concatenate([w.mocap_pos for w in states])),
-                f32(np.concatenate([w.mocap_quat for w in states])), f32(start), limits))
+            group = self._batched([scenes[s] for s in members], [len(r) for r in per])
+            init = self._init(lay, [scenes[s] for s in members], vartheta, translation, per,
+                              limits)
+            run = self._run(group, steps)
+            self._simulate(group, run, lay, steps, init, self.graph)
             overflow = run.data.overflow.numpy()
-            self._check_overflow(comp, overflow)
+            if overflow.any():
+                self._check_overflow(group, overflow, members, lay, steps, init)
             obj[rows] = run.obj_hist.numpy()
             sensors[rows] = run.sensor_hist.numpy()
             reset[rows] = run.reset_hist.numpy() != 0
             bad[rows] = run.bad.numpy() != 0
             hand_qpos[rows] = run.data.qpos.numpy()[:, :lay.n_hinge]
-            start_pos[rows], start_quat[rows] = start[:, :3], start[:, 3:]
+            start_pos[rows], start_quat[rows] = init[4][:, :3], init[4][:, 3:]
             for s, r in zip(members, per, strict=True):
                 com[r] = scenes[s].obj.com
 
@@ -506,15 +619,57 @@ class WarpBackend:
                              hand_qpos, failed)
 
     @staticmethod
-    def _check_overflow(comp: _Compiled, overflow: np.ndarray) -> None:
-        hit = {name: int(((overflow & bit) != 0).sum())
-               for name, bit in _capacity_flags().items()}
-        hit = {k: v for k, v in hit.items() if v}
-        if hit:
-            worlds = ", ".join(f"{k} in {v} worlds" for k, v in hit.items())
-            names = ", ".join(repr(s.name) for s in comp.members[:3])
-            more = f" and {len(comp.members) - 3} more" if len(comp.members) > 3 else ""
-            raise CapacityError(f"scene(s) {names}{more}: mujoco-warp overflowed ({worlds}) with "
-                                f"nconmax={comp.nconmax}, njmax={comp.njmax} per world; contacts "
-                                "or constraint rows were dropped. Pass larger nconmax / njmax "
-                                "to WarpBackend.")
+    def _init(lay: Layout, members: list[Scene], vartheta: np.ndarray, translation: np.ndarray,
+              per: list[np.ndarray], limits: np.ndarray) -> tuple[np.ndarray, ...]:
+        """float32 (qpos, ctrl, mocap_pos, mocap_quat, start pose (n, 7), limits) of a group's
+        worlds (members[i]'s at rows per[i] of vartheta / translation)."""
+        f32 = functools.partial(np.ascontiguousarray, dtype=np.float32)
+        states = [world_states(s, vartheta[r], translation[r])
+                  for s, r in zip(members, per, strict=True)]
+        qpos = np.concatenate([w.qpos for w in states])
+        return (f32(qpos), f32(np.concatenate([w.ctrl for w in states])),
+                f32(np.concatenate([w.mocap_pos for w in states])),
+                f32(np.concatenate([w.mocap_quat for w in states])),
+                f32(qpos[:, lay.obj_qpos:lay.obj_qpos + 7]), limits)
+
+    def _check_overflow(self, group: _Group, overflow: np.ndarray, members: list[int],
+                        lay: Layout, steps: int, init: tuple[np.ndarray, ...]) -> None:
+        """Raise CapacityError naming the scenes (and their index in ``scenes``) whose worlds
+        overflowed. Per-world overflows (constraint rows) name their worlds; the shared contact
+        pool's (broad / narrow phase: mujoco-warp flags every world) are traced by rerunning
+        each scene's worlds alone against its own share of the pool."""
+        flags = _capacity_flags()
+        hit = np.zeros(len(overflow), dtype=np.int64)
+        for bit in flags.values():
+            hit |= overflow & bit
+        if not hit.any():
+            return
+        owner = np.repeat(np.arange(len(members)), group.counts)
+        pool = flags["BROADPHASE"] | flags["NARROWPHASE"]
+        culprits: dict[int, np.ndarray] = {}  # member position -> its worlds' flags
+        if (hit & pool).any() and len(members) > 1:
+            start = np.cumsum((0, *group.counts))
+            for i, comp in enumerate(group.members):
+                alone = self._build([comp.scene], [group.counts[i]])
+                run = self._new_run(alone, steps)
+                self._simulate(alone, run, lay, steps,
+                               tuple(a[start[i]:start[i + 1]] for a in init[:5]) + init[5:],
+                               graph=False)
+                own = run.data.overflow.numpy() & sum(flags.values())
+                if own.any():
+                    culprits[i] = own
+        for i in range(len(members)):
+            if i not in culprits and hit[owner == i].any() and not (hit & pool).any():
+                culprits[i] = hit[owner == i]
+        if not culprits:  # the pool ran out with no scene over its own share alone
+            culprits = {i: hit[owner == i] for i in range(len(members))}
+        parts = []
+        for i, h in culprits.items():
+            comp = group.members[i]
+            names = ", ".join(f"{k} in {int(((h & b) != 0).sum())} of {len(h)} worlds"
+                              for k, b in flags.items() if (h & b).any())
+            parts.append(f"scenes[{members[i]}] {comp.scene.name!r} ({names}; nconmax="
+                         f"{comp.nconmax}, njmax={comp.njmax} per world)")
+        raise CapacityError("mujoco-warp overflowed its preallocated contacts or constraint "
+                            "rows, so some were dropped, in " + "; ".join(parts)
+                            + ". Pass larger nconmax / njmax to WarpBackend.")

@@ -23,7 +23,9 @@ Everything is in the scene frame of ``scene.py`` (camera axes, palm at the origi
 
 from __future__ import annotations
 
+import re
 import xml.etree.ElementTree as ET
+from collections.abc import Mapping
 from typing import NamedTuple
 
 import numpy as np
@@ -35,8 +37,8 @@ from ..hand.tree import HandTree
 from .config import PhysicsConfig
 from .scene import Scene
 
-__all__ = ["scene_mjcf", "Layout", "layout", "world_states", "SENSOR_DIM", "root_pose",
-           "quat_from_matrix"]
+__all__ = ["scene_mjcf", "mesh_assets", "compile_error", "Layout", "layout", "world_states",
+           "SENSOR_DIM", "root_pose", "quat_from_matrix"]
 
 SENSOR_DIM = 10  # found, force (3), torque (3), pos (3)
 _HAND_BITS = dict(contype="0", conaffinity="1")
@@ -88,9 +90,50 @@ def _ellipsoid_inertial(radii: np.ndarray, density: float) -> dict[str, str]:
                                                         a * a + b * b])))
 
 
-def scene_mjcf(scene: Scene, cfg: PhysicsConfig | None = None) -> str:
-    """The MJCF of ``scene`` under ``cfg`` (defaults: :class:`PhysicsConfig`)."""
+def mesh_assets(scene: Scene) -> dict[str, np.ndarray]:
+    """The scene's mesh assets by MJCF name, (V, 3) [m] vertices each: ``object_part<i>``
+    (object part i, object frame), then ``<link>_mesh`` (``link_vertices``, link frames)."""
+    meshes = {f"object_part{i}": part for i, part in enumerate(scene.obj.parts)}
+    if scene.link_vertices is not None:
+        for link, verts in zip(scene.tree.links, scene.link_vertices, strict=True):
+            meshes[f"{link.name}_mesh"] = verts
+    return meshes
+
+
+def compile_error(scene: Scene, exc: Exception) -> ValueError:
+    """MuJoCo's compile error for ``scene`` as a ValueError naming the scene, the element
+    (object part / hand link, its geom and mesh) and MuJoCo's cause."""
+    cause = str(exc).strip()
+    found = re.search(r"Element name '([^']+)'", cause)
+    name = found.group(1) if found else ""
+    part = re.fullmatch(r"object_(?:part|geom)(\d+)", name)
+    link = re.fullmatch(r"(.+)_(?:mesh|geom)", name)
+    if part:
+        what = (f"object part {part.group(1)} (geom 'object_geom{part.group(1)}', mesh "
+                f"'object_part{part.group(1)}')")
+    elif link and any(li.name == link.group(1) for li in scene.tree.links):
+        what = f"hand link {link.group(1)} (geom '{link.group(1)}_geom', mesh '{name}')"
+    else:
+        what = f"element {name!r}" if name else "the model"
+    first = cause.splitlines()[0] if cause else type(exc).__name__
+    return ValueError(f"scene {scene.name!r}: MuJoCo could not compile {what}: "
+                      f"{first.removeprefix('Error: ')}")
+
+
+def scene_mjcf(scene: Scene, cfg: PhysicsConfig | None = None, *, pad_parts: int = 0,
+               extra_meshes: Mapping[str, np.ndarray] | None = None) -> str:
+    """The MJCF of ``scene`` under ``cfg`` (defaults: :class:`PhysicsConfig`).
+
+    For mujoco-warp's per-world meshes (``backend_warp``) only: ``pad_parts`` adds object mesh
+    geoms up to that many (on the mesh of part 0; the object's explicit inertial keeps its mass
+    and inertia), which the backend hides per world; ``extra_meshes`` (name -> (V, 3) [m])
+    adds unreferenced mesh assets.
+    """
     cfg = cfg or PhysicsConfig()
+    n_parts = len(scene.obj.parts)
+    if pad_parts and (not n_parts or pad_parts < n_parts):
+        raise ValueError(f"scene {scene.name!r}: pad_parts={pad_parts} needs a mesh object of at "
+                         f"most that many parts, it has {n_parts}")
     friction = scene.obj.friction if scene.obj.friction is not None else cfg.friction
     contact = dict(friction=f"{friction:.6g} 0.005 0.0001", solref=_fmt(cfg.solref),
                    condim=str(cfg.condim))
@@ -100,12 +143,9 @@ def scene_mjcf(scene: Scene, cfg: PhysicsConfig | None = None) -> str:
                   integrator=cfg.integrator, iterations=str(cfg.iterations),
                   ls_iterations=str(cfg.ls_iterations))
     asset = ET.SubElement(root, "asset")
-    for i, part in enumerate(scene.obj.parts):
-        ET.SubElement(asset, "mesh", name=f"object_part{i}", vertex=_fmt(part))
+    for name, verts in {**mesh_assets(scene), **(extra_meshes or {})}.items():
+        ET.SubElement(asset, "mesh", name=name, vertex=_fmt(verts))
     meshes = scene.link_vertices is not None
-    if meshes:
-        for link, verts in zip(scene.tree.links, scene.link_vertices, strict=True):
-            ET.SubElement(asset, "mesh", name=f"{link.name}_mesh", vertex=_fmt(verts))
     world = ET.SubElement(root, "worldbody")
 
     tree = scene.tree
@@ -147,9 +187,10 @@ def scene_mjcf(scene: Scene, cfg: PhysicsConfig | None = None) -> str:
     ET.SubElement(body, "inertial", pos=_fmt(obj.com), mass=f"{obj.mass:.9g}",
                   fullinertia=_fmt((i_[0, 0], i_[1, 1], i_[2, 2], i_[0, 1], i_[0, 2], i_[1, 2])))
     if obj.parts:
-        for i in range(len(obj.parts)):
+        for i in range(max(n_parts, pad_parts)):
             ET.SubElement(body, "geom", name=f"object_geom{i}", type="mesh",
-                          mesh=f"object_part{i}", **contact, **_OBJECT_BITS)
+                          mesh=f"object_part{i if i < n_parts else 0}", **contact,
+                          **_OBJECT_BITS)
     else:
         ET.SubElement(body, "geom", name="object_geom0", type="ellipsoid", size=_fmt(obj.radii),
                       **contact, **_OBJECT_BITS)
