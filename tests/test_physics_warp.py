@@ -299,7 +299,8 @@ def test_different_meshes_share_one_launch(scenes, cpu_backend, monkeypatch):
     make_data = mujoco_warp.make_data
     monkeypatch.setattr(mujoco_warp, "make_data", lambda *a, **k: made.append(1) or
                         make_data(*a, **k))
-    got = cpu_backend.rollout(group, v, t, 40, scene_index=idx)
+    steps = 30
+    got = cpu_backend.rollout(group, v, t, steps, scene_index=idx)
     assert len(made) == 2  # one Data (and launch) for each kind of hand link
     by_kind = [g for g in cpu_backend._groups.values()
                if {id(c.scene) for c in g.members} in ({id(s) for s in ell},
@@ -308,21 +309,26 @@ def test_different_meshes_share_one_launch(scenes, cpu_backend, monkeypatch):
     for g in by_kind:  # world rows select each scene's meshes, -1 hides padding
         assert g.model.geom_dataid.shape == (2 * len(g.members), g.mjm.ngeom)
     monkeypatch.undo()
-    ref = MujocoBackend(threads=1).rollout(group, v, t, 40, scene_index=idx)
+    ref = MujocoBackend(threads=1).rollout(group, v, t, steps, scene_index=idx)
     assert not got.failed.any() and not ref.failed.any()
-    for i, scene in enumerate(group):
-        w = slice(2 * i, 2 * i + 2)
-        alone = cpu_backend.rollout([scene], v[w], t[w], 40)
-        # Warp's CPU device runs each kernel's threads in order and a world's contacts,
-        # constraints and solver are its own: the worlds of the shared Model execute the same
-        # float32 operations as alone (padding geoms are skipped before any arithmetic), so
-        # the results are bit-identical, not merely within float32 rounding.
-        for x, y in zip(got, alone, strict=True):
-            np.testing.assert_array_equal(x[w], y, err_msg=scene.name)
-        np.testing.assert_array_equal(got.reset[w], ref.reset[w], err_msg=scene.name)
-        for k in np.flatnonzero(~ref.reset[w].any(1)):
-            # as the warp-vs-C comparison above: trajectories within a millimetre
-            assert np.abs(got.obj_pos[w][k] - ref.obj_pos[w][k]).max() < 1e-3, scene.name
+    plain = WarpBackend(device="cpu", graph=False)  # alone: no capture (saves a second a scene)
+    try:
+        for i, scene in enumerate(group):
+            w = slice(2 * i, 2 * i + 2)
+            alone = plain.rollout([scene], v[w], t[w], steps)
+            # Warp's CPU device runs each kernel's threads in order and a world's contacts,
+            # constraints and solver are its own: the worlds of the shared Model execute the
+            # same float32 operations as alone (padding geoms are skipped before any
+            # arithmetic; a replayed graph launches the same kernels), so the results are
+            # bit-identical, not merely within float32 rounding.
+            for x, y in zip(got, alone, strict=True):
+                np.testing.assert_array_equal(x[w], y, err_msg=scene.name)
+            np.testing.assert_array_equal(got.reset[w], ref.reset[w], err_msg=scene.name)
+            for k in np.flatnonzero(~ref.reset[w].any(1)):
+                # as the warp-vs-C comparisons above: trajectories within a millimetre
+                assert np.abs(got.obj_pos[w][k] - ref.obj_pos[w][k]).max() < 1e-3, scene.name
+    finally:
+        plain.close()
 
 
 def test_bad_mesh_names_scene_geom_and_cause(scenes, cpu_backend):

@@ -1,8 +1,8 @@
-"""mujoco-warp backend: many worlds of one scene stepped together on a GPU (or Warp's CPU device).
+"""mujoco-warp backend: many worlds of many scenes stepped together on a GPU (or Warp's CPU device).
 
 The same MJCF as the MuJoCo C backend (``mjcf.py``) is compiled by MuJoCo and put on the Warp
-device; the worlds of one scene share that Model and one batched Data (nworld = the number of
-worlds of the scene). Each of the T steps is ``mujoco_warp.step`` followed by one small kernel of
+device; the worlds of a group of scenes share that Model and one batched Data (nworld = the
+number of their worlds). Each of the T steps is ``mujoco_warp.step`` followed by one small kernel of
 this module, one thread per world, that
 
 - records the contact sensor's 10 values (computed in that step's forward pass, on the pre-step
@@ -13,13 +13,14 @@ this module, one thread per world, that
   start pose (its 7 qpos and 6 qvel slots; the world's solver warm start is cleared, as the
   MuJoCo backend's restart does) and ``reset[w, t]`` is set.
 
-Scenes that differ only in numbers mujoco-warp can batch per world (the hand's shape, the
-object's mass, pose and friction: body positions, masses and inertias, geom sizes and friction)
-share one Model whose batched fields hold each world's values (``put_model``'s
-``batch_sizes``), so many scenes x N samples run in one launch; scenes whose meshes differ (one
-object against another, or the mesh-segment hand links of ``Scene.link_vertices``, which follow
-each hand's shape and pose) run as separate groups, one launch each: mesh vertices are not
-batchable, and the group signature hashes them.
+Scenes share one Model and one launch unless their structure differs (DoF form; object and
+hand links ellipsoid or mesh: mujoco-warp can hide only mesh geoms per world). The Model is
+compiled from a union MjModel holding every scene's meshes (object parts, ``link_vertices``);
+its batched fields hold each world's scene values (``put_model``'s ``batch_sizes``):
+``geom_dataid`` picks the world's meshes, -1 hiding the padding geoms that give every object
+the group's most parts, and geom sizes, bounds and poses, body masses and inertias, friction
+are the scene's own. The contact slots of all worlds form one pool (sum of their scenes'
+shares); constraint rows are per world.
 
 Model, Data, the history buffers and the captured graph of the whole T-step loop are cached per
 (group of scenes, worlds per scene, steps), so repeated calls of one shape (the sampler's K
@@ -31,9 +32,9 @@ Why mujoco-warp itself and not Newton's SolverMuJoCo (../shared/reference/physic
 solver runs the same mujoco-warp underneath, behind a conversion from Newton's own model, and
 was slower there (0.26 s per 300-world iteration on an H200 against 0.17 s on an H100); the
 scenes here are already one MJCF, which MuJoCo compiles directly, and worlds that differ are
-batched per world or grouped by mesh as above. Newton's other solvers report wrong contact
-forces (XPBD 1.8x, VBD 3x m g) and its own ellipsoid contacts returned zero normals, so nothing
-in it serves this sampler better.
+batched per world as above. Newton's other solvers report wrong contact forces (XPBD 1.8x, VBD
+3x m g) and its own ellipsoid contacts returned zero normals, so nothing in it serves this
+sampler better.
 
 mujoco-warp computes in float32; the results are returned as float64 numpy arrays. Conventions
 and fields are those of :mod:`hoe_train.physics.rollout` (shared with :class:`MujocoBackend`).
