@@ -22,16 +22,17 @@ def git_commit(root: Path = ROOT) -> str:
 
 
 def run_logged(cmd: list[str], env: dict, log: Path, timeout: float, *,
-               header: str | None = None) -> int | None:
-    """``cmd`` in a subprocess of its own process group, stdout and stderr into ``log`` (after
-    ``header``, when given); its exit code, or None when it ran past ``timeout`` seconds. The
+               header: str | None = None, cwd: Path = ROOT) -> int | None:
+    """``cmd`` in a subprocess of its own process group (in folder ``cwd``), stdout and stderr
+    into ``log`` (after ``header``, when given); its exit code, or None when it ran past
+    ``timeout`` seconds. The
     whole group (the child's own workers or DDP ranks too) is killed on a timeout, Ctrl-C or
     SIGTERM (with :func:`on_sigterm` installed)."""
     with open(log, "w") as fh:
         if header is not None:
             fh.write(header)
             fh.flush()
-        proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=fh, stderr=subprocess.STDOUT,
+        proc = subprocess.Popen(cmd, cwd=cwd, env=env, stdout=fh, stderr=subprocess.STDOUT,
                                 start_new_session=True)
         try:
             return proc.wait(timeout=timeout)
