@@ -6,6 +6,7 @@
 #                                       train_compile_step quality
 #                                       quality_start quality_wait infer cuda_tests penetration
 #                                       multigpu multigpu_train multigpu_refine
+#                                       refine19 refine19_hull refine19_paper refine19_validate
 #                                       (default: synth physics); logs go to $OUT (or ./gpu_logs)
 #
 # Expects the Python packages the GPU machine lacks under /tmp/site (warp-lang, mujoco,
@@ -42,6 +43,20 @@
 # 350 s, 200 s per count) and multigpu_refine, in a call of its own, 32 (~500 s, limit 560 s).
 # These are estimates from one-GPU timings of another scene; the per-count lines in the logs
 # keep what finished if a step runs out.
+#
+# refine19 (issue 19, one call): bench/refine_profile.py on the palm-up scene at 300 and 19,200
+# worlds with the solver sweep (it pays the cold compile of mujoco-warp's kernels, 50-100 s;
+# limit 200 s), then bench/refine_mixed.py: hoe-refine on 64 scenes of 64 distinct objects and
+# on one scene, the old tree (.bench_old: `git archive OLD | tar -x -C .bench_old`, carried)
+# against the working tree, after the warm-ups (limit 380 s, 200 s a run). At K = 30 the old
+# tree's one launch per object needs about 64 x 30 x 0.18 s = 350 s for the 64 scenes alone,
+# so refine19 runs K = 10 (N = 300, T = 120): about 120-160 s old, 10-30 s new, plus start-up
+# and the warm-ups. refine19_paper: the working tree alone at the paper's K = 30 (limit 300
+# s). refine19_hull: refine_profile on the 64 mixed scenes at 19,200 worlds with maxhullvert
+# caps (the palm-up scene's box has 8 hull vertices: no cap bites there). refine19_validate:
+# physics_validation on MuJoCo C and mujoco-warp CUDA, and the CUDA tests of
+# tests/test_physics_warp.py (these need warp-clang, the third part: they compare against
+# Warp's CPU device).
 set -u
 out="${OUT:-gpu_logs}"
 mkdir -p "$out"
@@ -73,6 +88,11 @@ refine_scaling() {  # refine_scaling SCENES STEP_LIMIT_S PER_COUNT_LIMIT_S: scen
   step refine_scaling "$2" python3 bench/refine_scaling.py --gpus 1 2 4 8 --scenes "$1" \
     --iterations 30 --samples 300 --steps 120 --run-timeout "$3" --out-dir /tmp/refine_scaling
 }
+
+# refine19's trees: the old one where the caller carried it
+refine19_trees=(--trees new=.)
+if [ -d .bench_old/hoe_train ]; then refine19_trees+=(old=.bench_old)
+else echo "note: no .bench_old/hoe_train: refine19 measures the working tree alone"; fi
 
 nvidia-smi -L
 python3 -c "import torch, warp; print('torch', torch.__version__, 'warp', warp.__version__)"
@@ -145,10 +165,29 @@ for g in "${groups[@]}"; do
       ddp_scaling ;;
     multigpu_refine)  # a call of its own: twice the scenes
       refine_scaling 32 560 330 ;;
+    refine19)  # issue 19: the step's profile, then old vs new tree end to end
+      step refine19_profile 200 python3 bench/refine_profile.py --device cuda --worlds 300 19200 \
+        --steps 20 --solver 50/20 20/10 10/5 --maxhullvert 0 --out-dir "$out"
+      step refine19_mixed 380 python3 bench/refine_mixed.py "${refine19_trees[@]}" \
+        --scenes 64 1 --iterations 10 --samples 300 --steps 120 --run-timeout 200 \
+        --out-dir /tmp/refine19_mixed
+      cp /tmp/refine19_mixed/refine_mixed.json "$out/" 2>/dev/null ;;
+    refine19_hull)  # issue 19: hull vertex caps on the 64 distinct objects
+      step refine19_hull 300 python3 bench/refine_profile.py --device cuda --scenes mixed \
+        --mixed-scenes 64 --worlds 19200 --steps 20 --solver 50/20 --maxhullvert 0 64 32 16 ;;
+    refine19_paper)  # issue 19: the working tree at the paper's settings
+      step refine19_paper 300 python3 bench/refine_mixed.py --trees new=. --scenes 64 1 \
+        --iterations 30 --samples 300 --steps 120 --run-timeout 200 \
+        --out-dir /tmp/refine19_paper ;;
+    refine19_validate)  # issue 19: the refinement's physics still right (needs warp-clang)
+      step refine19_physics_validation 100 python3 bench/physics_validation.py \
+        --backends mujoco warp-cuda
+      step refine19_physics_cuda_tests 180 python3 -m pytest -q -m cuda \
+        tests/test_physics_warp.py -p no:cacheprovider ;;
     *) echo "unknown group $g (synth synth_tests physics physics_tests train train_compile"\
          "train_compile_step quality"\
          "quality_start"\
          "quality_wait infer cuda_tests penetration multigpu multigpu_train"\
-         "multigpu_refine)"; exit 2 ;;
+         "multigpu_refine refine19 refine19_hull refine19_paper refine19_validate)"; exit 2 ;;
   esac
 done
