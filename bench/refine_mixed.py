@@ -268,7 +268,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"| {r['tree']} | {r['scenes']} | {r['wall_seconds']:.1f} | "
               f"{r['json_seconds']:.1f} | {r['sps']:.3f} | {r['scenes'] / r['wall_seconds']:.3f} "
               f"| {'n/a' if r['tree'] == first else f'{d:.3g}'} |")
-    from hoe_train.atomic import atomic_open
+    from hoe_train.physics.refine_io import write_results  # atomic, non-finite -> null
 
     summary = dict(format="bench.refine_mixed/1", commit=git_commit(), input=str(data),
                    trees={k: str(v) for k, v in trees.items()},
@@ -276,8 +276,7 @@ def main(argv: list[str] | None = None) -> int:
                    sampler=dict(iterations=args.iterations, samples=args.samples,
                                 steps=args.steps), backend=args.backend, device=args.device,
                    batch_scenes=args.batch_scenes, rows=rows)
-    with atomic_open(out_dir / "refine_mixed.json", "w") as f:
-        json.dump(summary, f, indent=1, allow_nan=True)
+    write_results(out_dir / "refine_mixed.json", summary)
     print(f"\n# wrote {out_dir / 'refine_mixed.json'}")
     return 0 if all("error" not in r for r in rows) else 1
 

@@ -46,7 +46,6 @@ import argparse
 import contextlib
 import dataclasses
 import datetime
-import json
 import re
 import shlex
 import sys
@@ -298,6 +297,11 @@ def _breakdown_cpu(backend, scenes, starts, steps: int, wp) -> tuple[dict, dict]
     return phases, calls
 
 
+def _ms(graphed: float) -> str:
+    """ms/step for printing: a difference of two wall times, so noise can make it <= 0."""
+    return f"{graphed:.3f}" if graphed > 0 else f"n/a ({graphed:.3f}: noise, raise --steps)"
+
+
 def _table(phases: dict, title: str) -> None:
     total = sum(phases.values())
     print(f"\n{title}\n")
@@ -347,8 +351,8 @@ def main(argv: list[str] | None = None) -> int:
                                starts, args.steps, wp)
         phases, parts = breakdown(WarpBackend(first_cfg, device=args.device, graph=False),
                                   scenes, starts, args.steps, wp)
-        _table(phases, f"{n} worlds: {how}; ms/step with the graph {graphed:.3f} "
-                       f"({n / graphed * 1e3 / 1e6:.3f} M world-steps/s); "
+        rate = f" ({n / graphed * 1e3 / 1e6:.3f} M world-steps/s)" if graphed > 0 else ""
+        _table(phases, f"{n} worlds: {how}; ms/step with the graph {_ms(graphed)}{rate}; "
                        f"measured in {time.perf_counter() - t0:.1f} s")
         top = sorted(parts.items(), key=lambda kv: -kv[1])[:12]
         print("\n" + "\n".join(f"#   {ms:8.3f} ms  {k}" for k, ms in top))
@@ -368,7 +372,7 @@ def main(argv: list[str] | None = None) -> int:
         if base is not None:
             tot = sum(base["phases"].values())
             print(f"| {first_cfg.iterations}/{first_cfg.ls_iterations} | none | "
-                  f"{_hull_vertices(probe, scenes)} | {base['ms_per_step_graph']:.3f} | "
+                  f"{_hull_vertices(probe, scenes)} | {_ms(base['ms_per_step_graph'])} | "
                   f"{base['phases']['constraint solve'] / tot:.1%} | "
                   f"{(base['phases'][PHASES[0]] + base['phases'][PHASES[1]]) / tot:.1%} |")
         for it, ls, cap in variants:
@@ -381,18 +385,17 @@ def main(argv: list[str] | None = None) -> int:
                 phases, _ = breakdown(WarpBackend(cfg, device=args.device, graph=False),
                                       scenes, starts, args.steps, wp)
             tot = sum(phases.values())
-            print(f"| {it}/{ls} | {cap or 'none'} | {hull} | {graphed:.3f} | "
+            print(f"| {it}/{ls} | {cap or 'none'} | {hull} | {_ms(graphed)} | "
                   f"{phases['constraint solve'] / tot:.1%} | "
                   f"{(phases[PHASES[0]] + phases[PHASES[1]]) / tot:.1%} |")
             report["sweep"].append(dict(iterations=it, ls_iterations=ls, maxhullvert=cap,
                                         hull_vertices=hull, worlds=sweep_n,
                                         ms_per_step_graph=graphed, phases=phases))
     if args.out_dir:
-        from hoe_train.atomic import atomic_open
+        from hoe_train.physics.refine_io import write_results  # atomic, non-finite -> null
 
         out = Path(args.out_dir) / "profile.json"
-        with atomic_open(out, "w") as f:
-            json.dump(report, f, indent=1)
+        write_results(out, report)
         print(f"\n# wrote {out}")
     return 0
 
