@@ -29,7 +29,8 @@ Per world count, two figures:
   small kernels. On the CPU (Warp's CPU device runs kernels synchronously), the wall time of
   mujoco-warp's own calls instead: ``nxn_broadphase`` / ``sap_broadphase``, ``_narrowphase``,
   ``constraint.make_constraint``, ``solver.solve``, the rest of ``step``, and what the rollout
-  does outside ``step`` (the record kernel, resets, copies).
+  does outside ``step`` (the record kernel, resets, copies). At small world counts these CPU
+  times are mostly Warp's per-launch Python overhead, which the graph replay does not pay.
 
 Sweeps at ``--sweep-worlds`` (default: the largest of ``--worlds``), ms/step (graph) and the
 solve's share each: the solver caps ``PhysicsConfig.iterations`` / ``ls_iterations``
