@@ -6,7 +6,7 @@
                                  [--out-dir DIR] [--no-warmup] [--run-timeout 600]
 
 The input: ``max(--scenes)`` synthetic grasps with a DIFFERENT object in every scene, written as
-a ``hoe-refine`` JSON input (``refine_io.py``). The default synthetic set draws from 62 objects
+a ``hoe-refine`` JSON input (``refine/io.py``). The default synthetic set draws from 62 objects
 (the 22 CBF ones and 40 procedural) and repeats them, so the scenes come from
 ``synthetic.generate_columns`` with every sample a hand and an object and ``--random-objects``
 (default 62) procedural objects beside the CBF ones: batches of 32 of seed ``--data-seed`` are
@@ -16,7 +16,8 @@ Scene count n refines the first n of these scenes (``--limit``), so ``--scenes 1
 alone.
 
 Each source tree ``NAME=PATH`` (e.g. the working tree and an older commit unpacked with
-``git archive COMMIT | tar -x -C PATH``) runs ``python -m hoe_train.physics.refine_cli`` in a
+``git archive COMMIT | tar -x -C PATH``) runs ``python -m hoe_train.refine.cli`` (before the
+refine/ split of d32ffd0: ``hoe_train.physics.refine_cli``, found per tree) in a
 subprocess of its own with ``PYTHONPATH=PATH`` first and ``PATH`` as the working folder (``-m``
 puts the working folder first on sys.path), so every tree is measured on the same input in the
 same run; the script checks which ``hoe_train`` each tree imports. Before the timed runs, each
@@ -60,16 +61,29 @@ from _common import git_commit, on_sigterm, print_log_tail, run_logged  # noqa: 
 _BATCH = 32  # generation batch (the scenes depend on it)
 
 
+# hoe-refine's module, newest layout first (hoe_train/physics/refine_cli.py before d32ffd0)
+_ENTRIES = ("hoe_train.refine.cli", "hoe_train.physics.refine_cli")
+
+
 def _tree(text: str) -> tuple[str, Path]:
     name, sep, path = text.partition("=")
     if not sep or not name or not path:
         raise argparse.ArgumentTypeError(f"expected NAME=PATH, got {text!r}")
     root = Path(path).resolve()
-    if not (root / "hoe_train" / "physics" / "refine_cli.py").is_file():
+    if _entry(root) is None:
         raise argparse.ArgumentTypeError(
-            f"tree {name!r}: {root} holds no hoe_train/physics/refine_cli.py (expected a source "
-            "tree, e.g. from `git archive COMMIT | tar -x -C PATH`)")
+            f"tree {name!r}: {root} holds no hoe_train/refine/cli.py nor "
+            "hoe_train/physics/refine_cli.py (expected a source tree, e.g. from `git archive "
+            "COMMIT | tar -x -C PATH`)")
     return name, root
+
+
+def _entry(tree: Path) -> str | None:
+    """The module of ``hoe-refine`` in source tree ``tree`` (None: none there)."""
+    for mod in _ENTRIES:
+        if (tree / (mod.replace(".", "/") + ".py")).is_file():
+            return mod
+    return None
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -104,7 +118,7 @@ def mixed_input(data_dir: Path, count: int, seed: int = 0, random_objects: int =
     """A ``hoe-refine`` JSON input of ``count`` synthetic grasps, each with an object no earlier
     scene has (see the module docstring), cached in ``data_dir``; its path. Scene fields: beta,
     theta, phi, and the object's catalogue mesh, mass [kg], friction, rotation and position [m]
-    relative to the palm centre (what ``refine_io`` reads from a canonical dataset)."""
+    relative to the palm centre (what ``refine.io`` reads from a canonical dataset)."""
     from hoe_train.atomic import atomic_open
     from hoe_train.data.synthetic import GENERATOR_VERSION, SynthConfig, generate_columns
 
@@ -160,7 +174,7 @@ def _refine(args, tree: Path, data: Path, out: Path, log: Path, limit: int, *,
             iterations: int, samples: int, steps: int) -> tuple[int | None, float]:
     """One ``hoe-refine`` run of ``tree`` in a subprocess (its own process group, killed on a
     timeout, Ctrl-C or SIGTERM); (exit code or None on timeout, wall seconds)."""
-    cmd = [sys.executable, "-m", "hoe_train.physics.refine_cli", str(data), "--out", str(out),
+    cmd = [sys.executable, "-m", _entry(tree), str(data), "--out", str(out),
            "--backend", args.backend, "--iterations", str(iterations), "--samples",
            str(samples), "--steps", str(steps), "--batch-scenes", str(args.batch_scenes),
            "--seed", str(args.seed), "--limit", str(limit)]
@@ -268,7 +282,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"| {r['tree']} | {r['scenes']} | {r['wall_seconds']:.1f} | "
               f"{r['json_seconds']:.1f} | {r['sps']:.3f} | {r['scenes'] / r['wall_seconds']:.3f} "
               f"| {'n/a' if r['tree'] == first else f'{d:.3g}'} |")
-    from hoe_train.physics.refine_io import write_results  # atomic, non-finite -> null
+    from hoe_train.refine.io import write_results  # atomic, non-finite -> null
 
     summary = dict(format="bench.refine_mixed/1", commit=git_commit(), input=str(data),
                    trees={k: str(v) for k, v in trees.items()},

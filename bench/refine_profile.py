@@ -5,7 +5,7 @@
                                    [--solver 50/20 20/10 10/5] [--maxhullvert 0 64 32 16]
                                    [--sweep-worlds W] [--out-dir DIR]
 
-The scene batch: the canonical palm-up scene (``physics/canonical.py``) in every world, or
+The scene batch: the palm-up validation scene (``physics/validation_scenes.py``) in every world, or
 ``--scenes mixed``: the first ``--mixed-scenes`` scenes of ``bench/refine_mixed.py``'s input (a
 different object each), the worlds split evenly over them. The start states are one sampler
 iteration's draws around each scene's estimate (``SamplerConfig``'s spreads). Everything runs
@@ -95,12 +95,12 @@ def _parser() -> argparse.ArgumentParser:
 
 def _scenes(args):
     if args.scenes == "palm_up":
-        from hoe_train.physics.canonical import canonical_scenes
+        from hoe_train.physics.validation_scenes import validation_scenes
 
-        return [canonical_scenes()["palm_up"].scene]
+        return [validation_scenes()["palm_up"].scene]
     from refine_mixed import mixed_input
 
-    from hoe_train.physics.refine_io import load_scenes
+    from hoe_train.refine.io import load_scenes
 
     data_dir = Path(args.data_dir or Path(tempfile.gettempdir()) / "hoe_refine_mixed")
     path = mixed_input(data_dir, args.mixed_scenes)
@@ -109,8 +109,8 @@ def _scenes(args):
 
 def _starts(scenes, n_world: int, seed: int):
     """One sampler iteration's draws: (vartheta (W, D), translation (W, 3), scene_index (W,))."""
-    from hoe_train.physics.config import SamplerConfig
     from hoe_train.physics.scene import clamp_pose
+    from hoe_train.refine.config import SamplerConfig
 
     cfg = SamplerConfig()
     rng = np.random.default_rng(seed)
@@ -393,7 +393,7 @@ def main(argv: list[str] | None = None) -> int:
                                         hull_vertices=hull, worlds=sweep_n,
                                         ms_per_step_graph=graphed, phases=phases))
     if args.out_dir:
-        from hoe_train.physics.refine_io import write_results  # atomic, non-finite -> null
+        from hoe_train.refine.io import write_results  # atomic, non-finite -> null
 
         out = Path(args.out_dir) / "profile.json"
         write_results(out, report)

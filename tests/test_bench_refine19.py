@@ -26,7 +26,7 @@ refine_profile = _load("refine_profile")
 def test_mixed_input_distinct_objects_deterministic(tmp_path):
     import json
 
-    from hoe_train.physics.refine_io import load_scenes
+    from hoe_train.refine.io import load_scenes
 
     # 12 of the 22 CBF objects: 12 random draws would repeat one with probability 0.97
     a = refine_mixed.mixed_input(tmp_path / "a", 12, seed=0, random_objects=0)
@@ -45,11 +45,16 @@ def test_mixed_input_refuses_more_scenes_than_objects(tmp_path):
 
 
 def test_tree_argument(tmp_path):
-    with pytest.raises(argparse.ArgumentTypeError, match="holds no hoe_train"):
+    with pytest.raises(argparse.ArgumentTypeError, match="holds no hoe_train/refine/cli.py"):
         refine_mixed._tree(f"old={tmp_path}")
     with pytest.raises(argparse.ArgumentTypeError, match="NAME=PATH"):
         refine_mixed._tree(str(tmp_path))
     assert refine_mixed._tree(f"new={ROOT}") == ("new", ROOT)
+    assert refine_mixed._entry(ROOT) == "hoe_train.refine.cli"
+    old = tmp_path / "old" / "hoe_train" / "physics"  # the layout before the refine/ split
+    old.mkdir(parents=True)
+    (old / "refine_cli.py").write_text("")
+    assert refine_mixed._entry(tmp_path / "old") == "hoe_train.physics.refine_cli"
 
 
 def test_max_diff_nulls_and_infinities():
