@@ -123,11 +123,17 @@ def _starts(scenes, n_world: int, seed: int):
     return clamp_pose(v, dof), t, idx
 
 
+_OBJECT_MESHES = ("object_part", "union_mesh")  # mjcf.py's object meshes, backend_warp's union
+
+
 @contextlib.contextmanager
 def _hull_cap(cap: int):
-    """``maxhullvert="cap"`` on the object's mesh assets of every MJCF WarpBackend compiles."""
+    """``maxhullvert="cap"`` on the object mesh assets (the scene's parts and a batched group's
+    union meshes) of every MJCF WarpBackend compiles; yields the list of MJCFs capped, so that
+    a caller can check the backend did compile through it."""
+    capped_calls: list[int] = []
     if not cap:
-        yield
+        yield capped_calls
         return
     import xml.etree.ElementTree as ET
 
@@ -137,17 +143,18 @@ def _hull_cap(cap: int):
 
     def capped(*a, **k):
         root = ET.fromstring(orig(*a, **k))
-        meshes = [m for m in root.iter("mesh") if m.get("name", "").startswith("object_part")]
+        meshes = [m for m in root.iter("mesh") if m.get("name", "").startswith(_OBJECT_MESHES)]
         if not meshes:
-            raise SystemExit("refine_profile: the scene MJCF has no object_part* mesh asset "
-                             "to cap (did mjcf.py rename them?)")
+            raise SystemExit("refine_profile: the scene MJCF has no object mesh asset "
+                             f"({', '.join(_OBJECT_MESHES)}...) to cap: did mjcf.py rename them?")
         for m in meshes:
             m.set("maxhullvert", str(cap))
+        capped_calls.append(len(meshes))
         return ET.tostring(root, encoding="unicode")
 
     backend_warp.scene_mjcf = capped
     try:
-        yield
+        yield capped_calls
     finally:
         backend_warp.scene_mjcf = orig
 
@@ -163,7 +170,7 @@ def _hull_vertices(backend, scenes) -> str:
     for scene in scenes:
         mjm = mujoco.MjModel.from_xml_string(backend_warp.scene_mjcf(scene, backend.config))
         for i in range(mjm.nmesh):
-            if mujoco.mj_id2name(mjm, mujoco.mjtObj.mjOBJ_MESH, i).startswith("object_part"):
+            if mujoco.mj_id2name(mjm, mujoco.mjtObj.mjOBJ_MESH, i).startswith(_OBJECT_MESHES):
                 adr = int(mjm.mesh_graphadr[i])
                 counts.append(int(mjm.mesh_graph[adr]) if adr >= 0 else int(mjm.mesh_vertnum[i]))
     if len(counts) == 1:
@@ -378,13 +385,18 @@ def main(argv: list[str] | None = None) -> int:
                   f"{(base['phases'][PHASES[0]] + base['phases'][PHASES[1]]) / tot:.1%} |")
         for it, ls, cap in variants:
             cfg = dataclasses.replace(base_cfg, iterations=it, ls_iterations=ls)
-            with _hull_cap(cap):
+            with _hull_cap(cap) as capped:
                 hull = _hull_vertices(probe if cfg == first_cfg else WarpBackend(
                     cfg, device=args.device), scenes)
+                seen = len(capped)
                 graphed = _ms_per_step(WarpBackend(cfg, device=args.device, graph=True),
                                        scenes, starts, args.steps, wp)
                 phases, _ = breakdown(WarpBackend(cfg, device=args.device, graph=False),
                                       scenes, starts, args.steps, wp)
+                if cap and len(capped) == seen:
+                    raise SystemExit("refine_profile: WarpBackend compiled no MJCF through "
+                                     "backend_warp.scene_mjcf: the maxhullvert cap did not "
+                                     "reach it")
             tot = sum(phases.values())
             print(f"| {it}/{ls} | {cap or 'none'} | {hull} | {_ms(graphed)} | "
                   f"{phases['constraint solve'] / tot:.1%} | "
