@@ -7,6 +7,7 @@
 #                                       quality_start quality_wait infer cuda_tests penetration
 #                                       multigpu multigpu_train multigpu_refine
 #                                       refine19 refine19_hull refine19_paper refine19_validate
+#                                       refine19_new refine19_profile refine19_old
 #                                       (default: synth physics); logs go to $OUT (or ./gpu_logs)
 #
 # Expects the Python packages the GPU machine lacks under /tmp/site (warp-lang, mujoco,
@@ -57,6 +58,10 @@
 # physics_validation on MuJoCo C and mujoco-warp CUDA, and the CUDA tests of
 # tests/test_physics_warp.py (these need warp-clang, the third part: they compare against
 # Warp's CPU device).
+# The device calls of issue 19, as the package parts allow (p0 and p1 leave no room for
+# .bench_old beside them: 62 MiB + the tree is the 64 MiB limit): call 1 unpacks p0; call 2
+# unpacks p1 and runs refine19_new (the profile, then the paper settings); call 3 carries p2
+# and .bench_old and runs refine19_old (old against new at K = 10, then refine19_validate).
 set -u
 out="${OUT:-gpu_logs}"
 mkdir -p "$out"
@@ -178,7 +183,19 @@ for g in "${groups[@]}"; do
     refine19_paper)  # issue 19: the working tree at the paper's settings
       step refine19_paper 300 python3 bench/refine_mixed.py --trees new=. --scenes 64 1 \
         --iterations 30 --samples 300 --steps 120 --run-timeout 200 \
-        --out-dir /tmp/refine19_paper ;;
+        --out-dir /tmp/refine19_paper
+      cp /tmp/refine19_paper/refine_mixed.json "$out/refine_paper.json" 2>/dev/null ;;
+    refine19_new)  # issue 19, call 2: the profile, then the working tree at the paper's K
+      bash "$0" refine19_profile refine19_paper ;;
+    refine19_profile)
+      step refine19_profile 200 python3 bench/refine_profile.py --device cuda --worlds 300 19200 \
+        --steps 20 --solver 50/20 20/10 10/5 --maxhullvert 0 --out-dir "$out" ;;
+    refine19_old)  # issue 19, call 3 (with .bench_old and warp-clang): old against new
+      step refine19_mixed 380 python3 bench/refine_mixed.py "${refine19_trees[@]}" \
+        --scenes 64 1 --iterations 10 --samples 300 --steps 120 --run-timeout 200 \
+        --out-dir /tmp/refine19_mixed
+      cp /tmp/refine19_mixed/refine_mixed.json "$out/" 2>/dev/null
+      bash "$0" refine19_validate ;;
     refine19_validate)  # issue 19: the refinement's physics still right (needs warp-clang)
       step refine19_physics_validation 100 python3 bench/physics_validation.py \
         --backends mujoco warp-cuda
@@ -188,6 +205,7 @@ for g in "${groups[@]}"; do
          "train_compile_step quality"\
          "quality_start"\
          "quality_wait infer cuda_tests penetration multigpu multigpu_train"\
-         "multigpu_refine refine19 refine19_hull refine19_paper refine19_validate)"; exit 2 ;;
+         "multigpu_refine refine19 refine19_new refine19_profile refine19_old refine19_hull"\
+         "refine19_paper refine19_validate)"; exit 2 ;;
   esac
 done
