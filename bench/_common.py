@@ -12,13 +12,21 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def git_commit(root: Path = ROOT) -> str:
-    """The short HEAD commit of the checkout at ``root`` (default: this one), or "?" where git or
-    the repository is missing."""
+    """The short HEAD commit of the checkout at ``root`` (default: this one). A folder that is
+    not the top of a checkout (a ``git archive`` unpacked inside this one) names its commit in a
+    ``COMMIT`` file; "?" where neither says."""
+    root = Path(root).resolve()
     try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=root,
-                              capture_output=True, text=True, timeout=10).stdout.strip() or "?"
+        top = subprocess.run(["git", "rev-parse", "--show-toplevel"], cwd=root,
+                             capture_output=True, text=True, timeout=10).stdout.strip()
+        if top and Path(top).resolve() == root:
+            return subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=root,
+                                  capture_output=True, text=True,
+                                  timeout=10).stdout.strip() or "?"
     except (OSError, subprocess.SubprocessError):
-        return "?"
+        pass
+    marker = root / "COMMIT"
+    return marker.read_text().strip()[:12] or "?" if marker.is_file() else "?"
 
 
 def run_logged(cmd: list[str], env: dict, log: Path, timeout: float, *,

@@ -1,7 +1,7 @@
 """Carry Python packages to the GPU machine in as few device calls as possible.
 
     python bench/gpu_pack.py build --out .devpack --warp-wheel WHEEL WHEEL_DIR...
-    python bench/gpu_pack.py pack --out .devpack [--part-mb 62] [--first-mb 62] MEMBER...
+    python bench/gpu_pack.py pack --out .devpack [--part-mb 60] [--first-mb 60] MEMBER...
     python3 bench/gpu_pack.py unpack --stash /tmp/stash --site /tmp/site
 
 The GPU machine reaches no package registry and one device call carries at most 64 MiB, while
@@ -32,7 +32,8 @@ An interrupted unpack leaves no member marked done: the marker is written after 
 
 The figures of 2026-12-13: warp-lang 1.19.0's 149 MB wheel became 1.4 + 77.4 + 18.2 MiB, the
 20-odd other wheels (mujoco, mujoco-warp, hydra, trimesh, matplotlib, tensorboard, ...) 38 MiB:
-three parts of 62, 62 and 11 MiB, with 1.5 MiB of working tree beside each.
+three parts of 62, 62 and 11 MiB, with 1.5 MiB of working tree beside each. Parts are 60 MiB
+since 2026-12-21: 62 MiB beside a 2 MiB tree was refused as over the 64 MiB a call carries.
 """
 
 from __future__ import annotations
@@ -234,12 +235,12 @@ def main() -> None:
     b = sub.add_parser("build")
     b.add_argument("--out", type=Path, required=True)
     b.add_argument("--warp-wheel", type=Path, required=True)
-    b.add_argument("--part-mb", type=float, default=62.0)
+    b.add_argument("--part-mb", type=float, default=60.0)
     b.add_argument("wheel_dirs", nargs="+", type=Path)
     p = sub.add_parser("pack")
     p.add_argument("--out", type=Path, required=True)
-    p.add_argument("--part-mb", type=float, default=62.0)
-    p.add_argument("--first-mb", type=float, default=62.0)
+    p.add_argument("--part-mb", type=float, default=60.0)
+    p.add_argument("--first-mb", type=float, default=60.0)
     p.add_argument("members", nargs="+")
     u = sub.add_parser("unpack")
     u.add_argument("--stash", type=Path, required=True)

@@ -13,7 +13,7 @@
 # Expects the Python packages the GPU machine lacks under /tmp/site (warp-lang, mujoco,
 # mujoco-warp and their small deps, hydra-core, omegaconf, antlr4, trimesh, manifold3d, rtree,
 # pytorch-kinematics, safetensors, tensorboard, matplotlib, pytest). bench/gpu_pack.py carries
-# them in three calls of 62 MiB (xz members; see its docstring): the first call already unpacks
+# them in three calls of 60 MiB (xz members; see its docstring): the first call already unpacks
 # everything but warp (enough for `infer`), the second warp's CUDA library (enough for `synth`'s
 # benchmarks, `physics` and `train`: Warp then runs without its CPU compiler), the third
 # warp-clang (needed by the CUDA tests, which compare against Warp's CPU device). Expect a machine
@@ -59,7 +59,7 @@
 # tests/test_physics_warp.py (these need warp-clang, the third part: they compare against
 # Warp's CPU device).
 # The device calls of issue 19, as the package parts allow (p0 and p1 leave no room for
-# .bench_old beside them: 62 MiB + the tree is the 64 MiB limit): call 1 unpacks p0; call 2
+# .bench_old beside them: 60 MiB + the 2 MiB tree is nearly the 64 MiB limit): call 1 unpacks p0; call 2
 # unpacks p1 and runs refine19_new (the profile, then the paper settings); call 3 carries p2
 # and .bench_old and runs refine19_old (old against new at K = 10, then refine19_validate).
 set -u
