@@ -5,9 +5,12 @@ device; the worlds of a group of scenes share that Model and one batched Data (n
 number of their worlds). Each of the T steps is ``mujoco_warp.step`` followed by one small kernel of
 this module, one thread per world, that
 
-- records the contact sensor's 10 values (computed in that step's forward pass, on the pre-step
-  pose) and the object's post-step qpos (7) and linear velocity (3) at the world's step counter
-  (a device array, so the loop can be replayed as a graph), and flags non-finite states;
+- turns the contact sensor's values (computed in that step's forward pass, on the pre-step pose,
+  which the kernel keeps per world) into the hand's wrench on the object, as
+  ``rollout.hand_wrench`` does on the host for MuJoCo C (m, f, tau about the centre of mass:
+  7 floats a step instead of 10, and no host pass over W x T rows), and records it with the
+  object's post-step qpos (7) and linear velocity (3) at the world's step counter (a device
+  array, so the loop can be replayed as a graph), and flags non-finite states;
 - applies the reset rule of paper Sec. 3.2 exactly, after every step: an object farther than the
   reset distance from its start, or turned more than the reset angle, is put back at rest in its
   start pose (its 7 qpos and 6 qvel slots; the world's solver warm start is cleared, as the
@@ -56,12 +59,13 @@ import numpy as np
 from .backend import Backend, CapacityError
 from .config import PhysicsConfig
 from .mjcf import SENSOR_DIM, Layout, compile_error, layout, mesh_assets, scene_mjcf, world_states
-from .rollout import EXPLODED_SPEED, RolloutResult, check_batch, hand_wrench, pre_step_pose
+from .rollout import EXPLODED_SPEED, RolloutResult, check_batch
 from .scene import Scene
 
 __all__ = ["WarpBackend", "CapacityError"]
 
 _OBJ_DIM = 10  # per step: object qpos (position 3, quaternion w x y z 4), linear velocity (3)
+_WRENCH_DIM = 7  # per step: contacts m, force f (3) [N], torque tau (3) [N m] on the object
 
 
 def _wp():
@@ -99,10 +103,12 @@ def _record_kernel():
         qadr: int,
         vadr: int,
         start: wp.array2d(dtype=wp.float32),  # (nworld, 7): start position, quaternion
+        com: wp.array2d(dtype=wp.float32),  # (nworld, 3): centre of mass, object frame [m]
+        pre: wp.array2d(dtype=wp.float32),  # (nworld, 7): the object's pose before the step
         limits: wp.array(dtype=wp.float32),  # (2,): reset distance [m], reset angle [rad]
         step: wp.array(dtype=wp.int32),  # (nworld,): next step index of each world
         obj_hist: wp.array3d(dtype=wp.float32),  # (nworld, T, 10)
-        sensor_hist: wp.array3d(dtype=wp.float32),  # (nworld, T, 10)
+        wrench_hist: wp.array3d(dtype=wp.float32),  # (nworld, T, 7): m, f (3), tau (3)
         reset_hist: wp.array2d(dtype=wp.int32),  # (nworld, T)
         bad: wp.array(dtype=wp.int32),  # (nworld,): 1 once the state turned non-finite
     ):
@@ -111,8 +117,21 @@ def _record_kernel():
         if t >= reset_hist.shape[1]:
             return
         step[w] = t + 1
-        for i in range(10):
-            sensor_hist[w, t, i] = sensordata[w, sensor_adr + i]
+        # The contact sensor [m, F, tau_P, P] (the wrench on the hand, about the contacts'
+        # centroid P) of this step's forward pass, on the pre-step pose -> the object's
+        # (m, f, tau about its centre of mass): rollout.hand_wrench's rule.
+        a = sensor_adr
+        f = wp.vec3(sensordata[w, a + 1], sensordata[w, a + 2], sensordata[w, a + 3])
+        tau_p = wp.vec3(sensordata[w, a + 4], sensordata[w, a + 5], sensordata[w, a + 6])
+        point = wp.vec3(sensordata[w, a + 7], sensordata[w, a + 8], sensordata[w, a + 9])
+        q = wp.quat(pre[w, 4], pre[w, 5], pre[w, 6], pre[w, 3])  # x y z w from w x y z
+        centre = wp.vec3(pre[w, 0], pre[w, 1], pre[w, 2]) + wp.quat_rotate(
+            q, wp.vec3(com[w, 0], com[w, 1], com[w, 2]))
+        tau = -(tau_p + wp.cross(point - centre, f))
+        wrench_hist[w, t, 0] = sensordata[w, a]
+        for i in range(3):
+            wrench_hist[w, t, 1 + i] = -f[i]
+            wrench_hist[w, t, 4 + i] = tau[i]
         finite = wp.int32(1)
         for i in range(qpos.shape[1]):
             if not wp.isfinite(qpos[w, i]):
@@ -142,6 +161,8 @@ def _record_kernel():
             for i in range(qacc_warmstart.shape[1]):
                 qacc_warmstart[w, i] = 0.0
             reset_hist[w, t] = 1
+        for i in range(7):  # the next step starts from here
+            pre[w, i] = qpos[w, qadr + i]
 
     return record_and_reset
 
@@ -248,11 +269,13 @@ class _Run:
 
     data: Any
     start: Any  # (n, 7) float32
+    com: Any  # (n, 3) float32
+    pre: Any  # (n, 7) float32
     limits: Any  # (2,) float32
     step: Any  # (n,) int32
     bad: Any  # (n,) int32
     obj_hist: Any  # (n, T, 10) float32
-    sensor_hist: Any  # (n, T, 10) float32
+    wrench_hist: Any  # (n, T, 7) float32
     reset_hist: Any  # (n, T) int32
     warm: bool = False
     graph: Any = None
@@ -486,11 +509,13 @@ class WarpBackend(Backend):
                                  njmax=group.njmax)
             return _Run(data=data,
                         start=wp.zeros((n, 7), dtype=wp.float32),
+                        com=wp.zeros((n, 3), dtype=wp.float32),
+                        pre=wp.zeros((n, 7), dtype=wp.float32),
                         limits=wp.zeros(2, dtype=wp.float32),
                         step=wp.zeros(n, dtype=wp.int32),
                         bad=wp.zeros(n, dtype=wp.int32),
                         obj_hist=wp.zeros((n, steps, _OBJ_DIM), dtype=wp.float32),
-                        sensor_hist=wp.zeros((n, steps, SENSOR_DIM), dtype=wp.float32),
+                        wrench_hist=wp.zeros((n, steps, _WRENCH_DIM), dtype=wp.float32),
                         reset_hist=wp.zeros((n, steps), dtype=wp.int32))
 
     def _run(self, group: _Group, steps: int) -> _Run:
@@ -510,14 +535,14 @@ class WarpBackend(Backend):
         mjw.step(group.model, d)
         wp.launch(_record_kernel(), dim=d.nworld,
                   inputs=[d.qpos, d.qvel, d.qacc_warmstart, d.sensordata, group.sensor_adr,
-                          lay.obj_qpos, lay.obj_qvel, run.start, run.limits, run.step,
-                          run.obj_hist, run.sensor_hist, run.reset_hist, run.bad])
+                          lay.obj_qpos, lay.obj_qvel, run.start, run.com, run.pre, run.limits,
+                          run.step, run.obj_hist, run.wrench_hist, run.reset_hist, run.bad])
 
     def _start(self, group: _Group, run: _Run, init: tuple[np.ndarray, ...]) -> None:
         """Reset the Data (time, warm start, contacts, overflow flags...) and write the initial
         states and reset limits."""
         mjw = _mjw()
-        qpos, ctrl, mocap_pos, mocap_quat, start, limits = init
+        qpos, ctrl, mocap_pos, mocap_quat, start, com, limits = init
         d = run.data
         mjw.reset_data(group.model, d)
         d.qpos.assign(qpos)
@@ -525,6 +550,8 @@ class WarpBackend(Backend):
         d.mocap_pos.assign(mocap_pos[:, None])
         d.mocap_quat.assign(mocap_quat[:, None])
         run.start.assign(start)
+        run.pre.assign(start)
+        run.com.assign(com)
         run.limits.assign(limits)
         run.step.zero_()
         run.bad.zero_()
@@ -584,13 +611,10 @@ class WarpBackend(Backend):
         n_world = len(vartheta)
 
         obj = np.zeros((n_world, steps, _OBJ_DIM))
-        sensors = np.zeros((n_world, steps, SENSOR_DIM))
+        wrench = np.zeros((n_world, steps, _WRENCH_DIM))
         reset = np.zeros((n_world, steps), dtype=bool)
         bad = np.zeros(n_world, dtype=bool)
         hand_qpos = np.zeros((n_world, lay.n_hinge))
-        start_pos = np.zeros((n_world, 3))
-        start_quat = np.zeros((n_world, 4))
-        com = np.zeros((n_world, 3))
         limits = np.array([reset_distance, reset_angle], dtype=np.float32)
         for members in self._groups_of(scenes, idx):  # one Model, one launch per group
             per = [np.flatnonzero(idx == s) for s in members]
@@ -604,19 +628,16 @@ class WarpBackend(Backend):
             if overflow.any():
                 self._check_overflow(group, overflow, members, lay, steps, init)
             obj[rows] = run.obj_hist.numpy()
-            sensors[rows] = run.sensor_hist.numpy()
+            wrench[rows] = run.wrench_hist.numpy()
             reset[rows] = run.reset_hist.numpy() != 0
             bad[rows] = run.bad.numpy() != 0
             hand_qpos[rows] = run.data.qpos.numpy()[:, :lay.n_hinge]
-            start_pos[rows], start_quat[rows] = init[4][:, :3], init[4][:, 3:]
-            for s, r in zip(members, per, strict=True):
-                com[r] = scenes[s].obj.com
 
         obj_pos, obj_quat, obj_vel = obj[..., :3], obj[..., 3:7], obj[..., 7:10]
-        pre_pos, pre_quat = pre_step_pose(obj_pos, obj_quat, start_pos, start_quat, reset)
-        contacts, force, torque = hand_wrench(sensors, pre_pos, pre_quat, com[:, None])
+        contacts = np.rint(wrench[..., 0]).astype(np.int64)
+        force, torque = wrench[..., 1:4], wrench[..., 4:7]
         speed = np.linalg.norm(obj_vel, axis=-1)
-        failed = bad | ~np.isfinite(obj).all((1, 2)) | ~np.isfinite(sensors).all((1, 2))
+        failed = bad | ~np.isfinite(obj).all((1, 2)) | ~np.isfinite(wrench).all((1, 2))
         failed |= np.nan_to_num(speed, nan=np.inf).max(1, initial=0.0) > EXPLODED_SPEED
         return RolloutResult(contacts, force, torque, obj_pos.copy(), obj_quat.copy(), reset,
                              hand_qpos, failed)
@@ -624,8 +645,9 @@ class WarpBackend(Backend):
     @staticmethod
     def _init(lay: Layout, members: list[Scene], vartheta: np.ndarray, translation: np.ndarray,
               per: list[np.ndarray], limits: np.ndarray) -> tuple[np.ndarray, ...]:
-        """float32 (qpos, ctrl, mocap_pos, mocap_quat, start pose (n, 7), limits) of a group's
-        worlds (members[i]'s at rows per[i] of vartheta / translation)."""
+        """float32 (qpos, ctrl, mocap_pos, mocap_quat, start pose (n, 7), centre of mass (n, 3),
+        limits) of a group's worlds (members[i]'s at rows per[i] of vartheta / translation);
+        every entry but limits is per world."""
         f32 = functools.partial(np.ascontiguousarray, dtype=np.float32)
         states = [world_states(s, vartheta[r], translation[r])
                   for s, r in zip(members, per, strict=True)]
@@ -633,7 +655,9 @@ class WarpBackend(Backend):
         return (f32(qpos), f32(np.concatenate([w.ctrl for w in states])),
                 f32(np.concatenate([w.mocap_pos for w in states])),
                 f32(np.concatenate([w.mocap_quat for w in states])),
-                f32(qpos[:, lay.obj_qpos:lay.obj_qpos + 7]), limits)
+                f32(qpos[:, lay.obj_qpos:lay.obj_qpos + 7]),
+                f32(np.concatenate([np.broadcast_to(s.obj.com, (len(r), 3))
+                                    for s, r in zip(members, per, strict=True)])), limits)
 
     def _check_overflow(self, group: _Group, overflow: np.ndarray, members: list[int],
                         lay: Layout, steps: int, init: tuple[np.ndarray, ...]) -> None:
@@ -656,7 +680,7 @@ class WarpBackend(Backend):
                 alone = self._build([comp.scene], [group.counts[i]])
                 run = self._new_run(alone, steps)
                 self._simulate(alone, run, lay, steps,
-                               tuple(a[start[i]:start[i + 1]] for a in init[:5]) + init[5:],
+                               tuple(a[start[i]:start[i + 1]] for a in init[:6]) + init[6:],
                                graph=False)
                 own = run.data.overflow.numpy() & sum(flags.values())
                 if own.any():
