@@ -246,7 +246,7 @@ def main(argv: list[str] | None = None) -> int:
 
     rows = []
     for n in counts:
-        base = None
+        base, base_tree = None, None
         for name, tree in trees.items():
             out, log = out_dir / f"refine_{name}_{n}.json", out_dir / f"refine_{name}_{n}.log"
             out.unlink(missing_ok=True)
@@ -262,15 +262,17 @@ def main(argv: list[str] | None = None) -> int:
                 costs = [s["cost"] for s in payload["scenes"]]
                 row.update(json_seconds=payload["seconds"], sps=payload["scenes_per_second"],
                            costs=costs, backend=payload["backend"])
-                if base is None:
-                    base = costs
+                if base is None:  # the first tree that finished this count
+                    base, base_tree = costs, name
                 row["max_cost_diff"] = _max_diff(costs, base)
+                row["compared_with"] = base_tree
                 print(f"# {name}, {n} scenes: {wall:.1f} s wall, {payload['seconds']:.1f} s in "
                       f"the run, {payload['scenes_per_second']:.3f} scenes/s")
             rows.append(row)
 
     first = next(iter(trees))
-    print(f"\nhoe-refine {settings}; cost diff vs tree {first}:\n")
+    print(f"\nhoe-refine {settings}; cost diff vs the first tree that finished "
+          f"({first} when it did):\n")
     print("| tree | scenes | wall s | JSON s | scenes/s (JSON) | scenes/s (wall) | "
           "max abs cost diff |")
     print("|---|---|---|---|---|---|---|")
@@ -281,7 +283,7 @@ def main(argv: list[str] | None = None) -> int:
         d = r["max_cost_diff"]
         print(f"| {r['tree']} | {r['scenes']} | {r['wall_seconds']:.1f} | "
               f"{r['json_seconds']:.1f} | {r['sps']:.3f} | {r['scenes'] / r['wall_seconds']:.3f} "
-              f"| {'n/a' if r['tree'] == first else f'{d:.3g}'} |")
+              f"| {'n/a' if r['compared_with'] == r['tree'] else f'{d:.3g}'} |")
     from hoe_train.refine.io import write_results  # atomic, non-finite -> null
 
     summary = dict(format="bench.refine_mixed/1", commit=git_commit(), input=str(data),
