@@ -20,7 +20,12 @@ from hoe_train.physics.scene import (
     object_from_mesh,
     scene_from_state,
 )
-from hoe_train.physics.validation_scenes import validation_scenes, verdict
+from hoe_train.physics.validation_scenes import (
+    MAX_START_DEPTH,
+    start_depths,
+    validation_scenes,
+    verdict,
+)
 from hoe_train.refine.config import CostConfig, SamplerConfig
 from hoe_train.refine.cost import stability_cost
 from hoe_train.refine.sampler import refine
@@ -41,15 +46,15 @@ def backend():
 
 
 @pytest.fixture(scope="module")
-def canonical_runs(scenes, backend):
+def validation_runs(scenes, backend):
     return {k: backend.rollout([c.scene], c.scene.vartheta[None], np.zeros((1, 3)), 120)
             for k, c in scenes.items()}
 
 
 @pytest.mark.parametrize("name", ["palm_up", "sideways", "palm_down", "open_hand", "pinch",
                                   "disk_on_palm"])
-def test_canonical_verdicts(scenes, canonical_runs, name):
-    c, r = scenes[name], canonical_runs[name]
+def test_validation_verdicts(scenes, validation_runs, name):
+    c, r = scenes[name], validation_runs[name]
     assert not r.failed[0]
     assert verdict(r, c.scene)[0] == c.held
     if c.held:
@@ -64,10 +69,36 @@ def test_canonical_verdicts(scenes, canonical_runs, name):
         assert (r.contacts[0] == 0).mean() > 0.5
 
 
-def test_momentum_balance(scenes, canonical_runs):
+def test_validation_scenes_start_outside_the_object(scenes):
+    """No hand link starts deeper than MAX_START_DEPTH in the object (MuJoCo's contact
+    distances), so a held verdict is not the solver pushing interpenetrating solids apart."""
+    for name, c in scenes.items():
+        assert start_depths(c.scene).max() <= MAX_START_DEPTH, name
+
+
+def test_held_verdicts_carry_the_load(scenes, backend, validation_runs):
+    """Each held object falls without its hand (the hand 30 cm away) and is held with it; the
+    disk rests on the palm itself."""
+    from hoe_train.physics.backend_mujoco import contact_points
+
+    for name, c in scenes.items():
+        if not c.held:
+            continue
+        away = backend.rollout([c.scene], c.scene.vartheta[None], np.array([[0.0, 0.0, 0.3]]),
+                               120)
+        assert not verdict(away, c.scene)[0] and away.reset[0].any(), name
+        assert (away.contacts[0] == 0).all(), name
+        assert verdict(validation_runs[name], c.scene)[0], name
+    disk = scenes["disk_on_palm"].scene
+    links = {k["link"] for k in contact_points(backend, disk, disk.vartheta,
+                                               disk.translation, 120)}
+    assert "palm" in links, links
+
+
+def test_momentum_balance(scenes, validation_runs):
     """m (p[t] - 2 p[t-1] + p[t-2]) / dt^2 = f_hand(t) + m g for the free object (a cube, its
     centre of mass at its frame origin), step by step while nothing resets."""
-    c, r = scenes["palm_up"], canonical_runs["palm_up"]
+    c, r = scenes["palm_up"], validation_runs["palm_up"]
     assert np.linalg.norm(c.scene.obj.com) < 1e-9
     m, dt = c.scene.obj.mass, PhysicsConfig().timestep
     p = r.obj_pos[0]

@@ -198,8 +198,10 @@ def test_default_hulls_cover_the_ellipsoids(canon, name):
         outside = np.stack([(h.equations[:, :3] @ x.T + h.equations[:, 3:]).max(0)
                             for h in hulls])  # (16, 300): > 0 outside hull i [m]
         assert outside.min(0).max() < 2e-4, (LINK_NAMES[k], outside.min(0).max())
-        # Most of the ellipsoid is inside its own link's hull.
-        assert (outside[k] < 2e-4).mean() > 0.7, LINK_NAMES[k]
+        # Most of the ellipsoid is inside its own link's hull (half at least: where two
+        # links touch, as the pinch's index and thumb tips do, the nearest-ellipsoid split
+        # gives the contact region to either).
+        assert (outside[k] < 2e-4).mean() > 0.5, LINK_NAMES[k]
         scaled = np.linalg.norm(((pts[k] - c[k]) @ rot[k]) / r[k], axis=1)
         assert scaled.min() > 0.95 and scaled.max() < 2.5, (LINK_NAMES[k], scaled.max())
 

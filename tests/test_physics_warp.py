@@ -28,7 +28,7 @@ DROPPED = [2, 4]
 
 @pytest.fixture(scope="module")
 def scenes():
-    """The palm-up grasp of the 19 g cube C1 (held: 9 contacts), and the same hand with the cube
+    """The palm-up grasp of the 19 g cube C1 (held: 5 contacts), and the same hand with the cube
     8 cm away from it (it falls from the start)."""
     held = dataclasses.replace(validation_scenes()["palm_up"].scene, name="held")
     obj, tree, v = held.obj, held.tree, held.vartheta
@@ -100,14 +100,16 @@ def _compare(r, ref, scenes):
         # Same contact counts within one or two points, on average closer.
         assert np.abs(r.contacts[w] - ref.contacts[w]).max() <= 2
         assert np.abs(r.contacts[w] - ref.contacts[w]).mean() <= 0.5
-        # Trajectories agree to a millimetre, orientations to 10 mrad (world 3's cube rocks on
-        # the open palm on 1-3 contacts, the least constrained: 50 mrad).
+        # Trajectories agree to a millimetre, orientations to 20 mrad (the grasps hold the cube
+        # on 5-7 contacts; world 3's cube rocks on the open palm on 1-3, the least
+        # constrained: 50 mrad).
         assert np.abs(r.obj_pos[w] - ref.obj_pos[w]).max() < 1e-3
-        assert quat_angle(r.obj_quat[w], ref.obj_quat[w]).max() < (0.05 if w == 3 else 0.01)
-    assert r.contacts[0, -1] >= 7
+        assert quat_angle(r.obj_quat[w], ref.obj_quat[w]).max() < (0.05 if w == 3 else 0.02)
+    assert r.contacts[0, -1] >= 4  # the grasp holds the cube on several contacts to the end
     for w in DROPPED:
         assert len(_reset_steps(r, w)) >= 2  # dropped, put back, dropped again
-        assert (r.contacts[w] == 0).mean() > 0.8
+        # Mostly out of contact (the cube brushes the fingers as it falls past them).
+        assert (r.contacts[w] == 0).mean() > 0.6
         # Before the first reset the object falls the same way in both.
         first = _reset_steps(ref, w)[0]
         assert np.abs(r.obj_pos[w, :first] - ref.obj_pos[w, :first]).max() < 1e-3
@@ -181,7 +183,9 @@ def test_matches_mujoco_cpu(scenes, reference, cpu_backend):
     dt, m = cpu_backend.config.timestep, held.obj.mass
     p = r.obj_pos[0]
     acc = (p[2:] - 2 * p[1:-1] + p[:-2]) / dt**2
-    np.testing.assert_allclose(acc, r.force[0, 2:] / m + np.array([0.0, G, 0.0]),
+    # From step 4 on: in the first steps the contacts form (the grasp starts just outside the
+    # cube), and the float32 solve's residual is largest.
+    np.testing.assert_allclose(acc[2:], r.force[0, 4:] / m + np.array([0.0, G, 0.0]),
                                atol=2e-3 * G)
 
 
@@ -237,13 +241,13 @@ def test_capacity_overflow_raises(scenes):
         small.close()
 
 
-@pytest.mark.parametrize("limit", [dict(nconmax=4), dict(njmax=24)])
+@pytest.mark.parametrize("limit", [dict(nconmax=2), dict(njmax=12)])
 def test_capacity_error_names_the_scene(scenes, limit):
-    """One Model runs "away" (no contacts in its first steps) and "held" (9 contacts): with 4
-    contact slots a world, the shared pool (12) overflows, which mujoco-warp flags in every
-    world; with 24 constraint rows a world, held's worlds overflow (9 contacts x 4 pyramid rows)
-    and away's fit (at most 20 joint-limit rows). Either way the error names held and its index
-    in the scenes argument, not away."""
+    """One Model runs "away" (no contacts in its first steps) and "held" (5 contacts): with 2
+    contact slots a world, the shared pool (6) overflows, which mujoco-warp flags in every
+    world; with 12 constraint rows a world, held's worlds overflow (5 contacts x 4 pyramid rows)
+    and away's fit (its hinges inside their limits: no rows). Either way the error names held
+    and its index in the scenes argument, not away."""
     held, away = scenes
     v, t, _ = _worlds(held)
     small = WarpBackend(device="cpu", graph=False, **limit)

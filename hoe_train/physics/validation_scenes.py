@@ -4,10 +4,17 @@ Each scene has a known outcome: grasps of the built-in generator held palm up, s
 palm down; the same hand opened, palm down, which must drop the object; a thumb-index pinch of a
 sphere; a thin disk resting on the open palm. They are built from the synthetic grasp sampler
 with fixed seeds, in the scene frame (camera axes, +Y down, palm centre at the origin).
+
+Every scene starts with the hand at most :data:`MAX_START_DEPTH` inside the object (MuJoCo's
+contact distances at the start pose): the sampler's fingers close on the object's ellipsoid,
+not its mesh, so the hinges of each link deeper than that are backed off (:func:`backed_off`).
+A held verdict is then the hand carrying the load, not the contact solver pushing the solids
+apart (tests/test_physics.py drops each held object without its hand).
 """
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import numpy as np
@@ -19,7 +26,10 @@ from .mjcf import root_pose
 from .rollout import RolloutResult
 from .scene import Scene, object_from_mesh
 
-__all__ = ["ValidationScene", "validation_scenes", "verdict", "PALM_UP", "PALM_DOWN", "SIDEWAYS"]
+__all__ = ["ValidationScene", "validation_scenes", "verdict", "backed_off", "start_depths",
+           "MAX_START_DEPTH", "PALM_UP", "PALM_DOWN", "SIDEWAYS"]
+
+MAX_START_DEPTH = 5e-4  # [m]: the deepest a hand link may start inside the object
 
 # Root rotations (intrinsic XYZ Euler [rad]): the palm's volar side (-z of the palm frame) up
 # (-Y), down (+Y), or facing the camera's -z (sideways: gravity along the palm plane).
@@ -52,7 +62,7 @@ def _grasp_scene(object_id: str, seed: int, root, open_hinges=None, name: str = 
     obj = object_from_mesh(mesh, palm @ g.object_rotation[0].numpy(),
                            palm @ g.object_centre[0].numpy(), mass=spec.mass,
                            friction=spec.friction, name=object_id)
-    return Scene(tree, v, np.zeros(3), obj, name or f"{object_id}_seed{seed}")
+    return backed_off(Scene(tree, v, np.zeros(3), obj, name or f"{object_id}_seed{seed}"))
 
 
 def root_pose_of(tree, vartheta) -> tuple[np.ndarray, np.ndarray]:
@@ -75,11 +85,93 @@ def _disk_on_palm() -> Scene:
     gap = tree.links[0].radii[2] + spec.size[2] / 2 + 5e-4
     obj = object_from_mesh(mesh, palm, palm @ np.array([0.0, 0.0, -gap]), mass=spec.mass,
                            friction=spec.friction, name="E0")
-    return Scene(tree, v, np.zeros(3), obj, "disk_on_palm")
+    return backed_off(Scene(tree, v, np.zeros(3), obj, "disk_on_palm"))
+
+
+def start_depths(scene: Scene) -> np.ndarray:
+    """(n_links,) [m]: how deep each hand link starts inside the object (0 where it does not
+    touch it), from MuJoCo's contacts of the scene's start pose."""
+    import mujoco
+
+    from .mjcf import scene_mjcf
+
+    model = mujoco.MjModel.from_xml_string(scene_mjcf(scene))
+    return _depths(model, mujoco.MjData(model), scene, scene.vartheta)
+
+
+def _depths(model, data, scene: Scene, vartheta: np.ndarray) -> np.ndarray:
+    import mujoco
+
+    from .mjcf import world_states
+
+    ws = world_states(scene, vartheta[None], scene.translation[None])
+    data.qpos[:], data.qvel[:] = ws.qpos[0], 0.0
+    data.mocap_pos[:], data.mocap_quat[:] = ws.mocap_pos[0], ws.mocap_quat[0]
+    mujoco.mj_forward(model, data)
+    obj = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "object")
+    depth = np.zeros(len(scene.tree.links))
+    for c in data.contact[:data.ncon]:
+        g = c.geom1 if model.geom_bodyid[c.geom1] != obj else c.geom2
+        link = int(model.geom_bodyid[g]) - 1  # body 0 is the world, then the links in order
+        depth[link] = max(depth[link], -float(c.dist))
+    return depth
+
+
+def backed_off(scene: Scene, max_depth: float = MAX_START_DEPTH, step: float = 0.02,
+               max_rounds: int = 400) -> Scene:
+    """``scene`` with the hinges of every link deeper than ``max_depth`` [m] in the object
+    turned, ``step`` [rad] a round, whichever way (within the joint limits) makes that link
+    shallower, until none is; raises RuntimeError if ``max_rounds`` do not get there."""
+    import dataclasses
+
+    import mujoco
+
+    from ..hand.dof import hinges
+    from .mjcf import scene_mjcf
+
+    model = mujoco.MjModel.from_xml_string(scene_mjcf(scene))
+    data = mujoco.MjData(model)
+    table = hinges(scene.dof)
+    slots = {k: [i for i, h in enumerate(table) if h.link == k]
+             for k in range(len(scene.tree.links))}
+    v = scene.vartheta.copy()
+    for _ in range(max_rounds):
+        depth = _depths(model, data, scene, v)
+        deep = np.flatnonzero(depth > max_depth)
+        if not len(deep):
+            return dataclasses.replace(scene, vartheta=v)
+        for link in deep:
+            _turn_one_hinge(model, data, scene, v, int(link), depth[link], table, slots, step)
+    raise RuntimeError(f"validation scene {scene.name!r}: links {deep.tolist()} still start "
+                       f"deeper than {max_depth * 1e3:.1f} mm in the object after {max_rounds} "
+                       "rounds")
+
+
+def _turn_one_hinge(model, data, scene, v, link, depth, table, slots, step) -> None:
+    """Turn, by ``step``, the first hinge (the link's own, then its ancestors') whose turn
+    makes ``link`` shallower; v (3 + dof,) is updated in place."""
+    k = link
+    while k > 0:
+        for i in slots[k]:
+            h = table[i]
+            for d in (step, -step):
+                a = float(np.clip(v[3 + i] + d, h.lower, h.upper))
+                trial = v.copy()
+                trial[3 + i] = a
+                if _depths(model, data, scene, trial)[link] < depth:
+                    v[3 + i] = a
+                    return
+        k = scene.tree.links[k].parent
 
 
 def validation_scenes() -> dict[str, ValidationScene]:
-    """name -> (scene, expected held verdict)."""
+    """name -> (scene, expected held verdict); built once per process (backing the fingers
+    off takes seconds), a new dict each call."""
+    return dict(_validation_scenes())
+
+
+@functools.lru_cache(maxsize=1)
+def _validation_scenes() -> dict[str, ValidationScene]:
     return {
         "palm_up": ValidationScene(_grasp_scene("C1", 3, PALM_UP, name="palm_up"), True),
         "sideways": ValidationScene(_grasp_scene("C1", 3, SIDEWAYS, name="sideways"), True),
