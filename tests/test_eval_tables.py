@@ -170,7 +170,11 @@ def test_refined_estimate_is_placed_where_the_sampler_scored_it(samples):
     # started from; the refined state scored on its own has none. Every other term must agree.
     own = ref.cost_after - ref.terms_after["hand_pose"] - ref.terms_after["hand_translation"]
     np.testing.assert_allclose(m["stability_cost"], own, rtol=1e-6, atol=1e-6)
-    assert (ref.cost_after <= ref.cost_before + 1e-9).all()
+    # Never worse than the estimate, unless the estimate let the object go and the result holds
+    # it (a held sample wins over any that did not hold, whatever it costs).
+    switched = ref.held_after & ~ref.held_before
+    assert ((ref.cost_after <= ref.cost_before + 1e-9) | switched).all()
+    assert (ref.held_after | ~ref.held_before).all()  # a held estimate stays held
 
 
 def test_refine_config_names_the_bad_key():

@@ -98,7 +98,8 @@ def test_refine_adds_contacts_and_cost(setup, tmp_path):
                   refine_config=RefineConfig(iterations=1, samples=4, steps=20, threads=1,
                                               backend="mujoco"))[0]
     ref = r["refined"]
-    assert np.isfinite(ref["cost"]) and ref["cost"] <= ref["initial_cost"] + 1e-9
+    assert np.isfinite(ref["cost"]) and isinstance(ref["held"], bool)
+    assert ref["cost"] <= ref["initial_cost"] + 1e-9 or ref["held"]
     assert set(ref["terms"]) and ref["centres"].shape == (16, 3)
     write_json(r, tmp_path / "r.json")
     data = json.loads((tmp_path / "r.json").read_text())

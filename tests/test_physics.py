@@ -11,6 +11,7 @@ from hoe_train.geometry.sphere import sphere_directions
 from hoe_train.hand.dof import vartheta_to_theta
 from hoe_train.hand.model import HandModel
 from hoe_train.hand.tree import hand_tree
+from hoe_train.physics.backend import Backend
 from hoe_train.physics.backend_mujoco import MujocoBackend
 from hoe_train.physics.config import PhysicsConfig
 from hoe_train.physics.rollout import RolloutResult
@@ -211,6 +212,63 @@ def test_sampler_is_deterministic(scenes, backend):
     assert a.cost == b.cost
 
 
+class _HeldAbove(Backend):
+    """A stand-in engine: a rollout holds the object (still touched, unmoved, never reset)
+    exactly when its first hinge is above the estimate's, else the object falls 5 cm."""
+
+    name = "held_above"
+    threaded = True
+    device = "cpu"
+
+    def __init__(self, scene):
+        self.config, self.scene = PhysicsConfig(), scene
+
+    @property
+    def deterministic(self):
+        return True
+
+    def rollout(self, scenes, vartheta, translation, steps, *, scene_index=None,
+                reset_distance=0.1, reset_angle=0.3 * math.pi):
+        w = len(vartheta)
+        holds = vartheta[:, 3] > self.scene.vartheta[3]
+        pos = np.broadcast_to(self.scene.obj.position, (w, steps, 3)).copy()
+        pos[~holds, -1] += np.array([0.0, 0.05, 0.0])
+        zeros = np.zeros((w, steps, 3))
+        return RolloutResult(np.where(holds, 3, 0)[:, None].repeat(steps, 1), zeros, zeros, pos,
+                             np.tile([1.0, 0.0, 0.0, 0.0], (w, steps, 1)),
+                             np.zeros((w, steps), bool), vartheta[:, 3:], np.zeros(w, bool))
+
+
+def test_selection_prefers_held_samples(scenes, monkeypatch):
+    """Where the paper's cost favours samples that let the object go (here: the lower the first
+    hinge, the lower the cost), the result is the cheapest sample that held it."""
+    import hoe_train.refine.sampler as sampler
+
+    s = scenes["palm_up"].scene
+    real = sampler.stability_cost
+
+    def first_hinge_cost(result, scenes_, v, t, **kw):
+        c = real(result, scenes_, v, t, **kw)
+        return c._replace(total=v[:, 3] - s.vartheta[3] + 1.0)
+
+    monkeypatch.setattr(sampler, "stability_cost", first_hinge_cost)
+    (res,) = sampler.refine([s], _HeldAbove(s), _small(k=2, n=32))
+    assert res.held and not res.initial_held and not res.failure
+    assert res.vartheta[3] > s.vartheta[3] and res.cost > res.initial_cost
+    assert res.contacts == 3 and res.best_iteration in (0, 1) and res.hand_displacement > 0
+
+
+def test_a_result_that_holds_nothing_says_so(scenes, backend):
+    """The cube 8 cm from the hand: no sample can hold it; the result is marked, with why."""
+    s = scenes["palm_up"].scene
+    far = dataclasses.replace(s, obj=dataclasses.replace(
+        s.obj, position=s.obj.position + np.array([0.0, 0.0, 0.08])), name="far")
+    (res,) = refine([far], backend, SamplerConfig(iterations=1, samples=8, steps=60))
+    assert not res.held and not res.initial_held and res.contacts == 0
+    assert res.failure.startswith("no sample held the object (best: the object was reset")
+    assert "no hand contact at the end" in res.failure
+
+
 def test_convergence_stop(scenes, backend):
     """Off by default; on, a run that stops after iteration k equals a run of k iterations."""
     s = scenes["pinch"].scene
@@ -247,17 +305,19 @@ def _penetration(scene: Scene, vartheta: np.ndarray, translation=(0.0, 0.0, 0.0)
 
 
 def test_sampler_moves_hand_out_of_object(scenes, backend):
-    """An ellipsoid object pushed 16 mm into the palm: the refined hand leaves it."""
+    """An ellipsoid object pushed 16 mm into the palm: the refined hand leaves it, and still
+    holds it (the estimate holds too, pushing the object out: a sample must beat it among the
+    held ones, which takes more than 4 x 48 samples)."""
     s = scenes["palm_up"].scene
     p = s.obj.position - 0.016 * s.obj.position / np.linalg.norm(s.obj.position)
     obj = object_from_ellipsoid(s.obj.radii, s.obj.rotation, p, mass=s.obj.mass)
     deep = Scene(s.tree, s.vartheta, np.zeros(3), obj, "deep")
     before = _penetration(deep, deep.vartheta)
-    (res,) = refine([deep], backend, _small(k=4, n=48))
+    (res,) = refine([deep], backend, _small(k=8, n=96))
     after = _penetration(deep, res.vartheta, res.translation)
     assert before > 0.006
-    assert after < 0.5 * before
-    assert res.cost < res.initial_cost
+    assert after < 0.6 * before
+    assert res.held and res.initial_held and res.cost < res.initial_cost and not res.failure
 
 
 class _FailingBackend(MujocoBackend):

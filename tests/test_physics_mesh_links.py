@@ -258,7 +258,7 @@ def test_mesh_pinch_holds_the_sphere(canon, backend):
 def test_refine_mesh_links(mesh, backend):
     (res,) = refine([mesh], backend, SamplerConfig(iterations=2, samples=8, steps=10))
     assert np.isfinite(res.cost) and np.isfinite(res.initial_cost)
-    assert res.cost <= res.initial_cost
+    assert res.cost <= res.initial_cost or (res.held and not res.initial_held)
     assert np.isfinite(res.history).all() and res.history.shape == (2, 3)
     assert all(np.isfinite(v) for v in res.terms.values())
 
@@ -298,7 +298,7 @@ def test_cli_links_mesh(states_json, tmp_path):
     assert [s["name"] for s in res["scenes"]] == ["default", "given"]
     for s in res["scenes"]:
         assert s["cost"] is not None and np.isfinite(s["cost"])
-        assert s["cost"] <= s["initial_cost"]
+        assert s["cost"] <= s["initial_cost"] or (s["held"] and not s["initial_held"])
         assert {c["link"] for c in s["contacts"]} <= set(LINK_NAMES)
 
 

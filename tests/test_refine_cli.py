@@ -26,7 +26,9 @@ def test_json_in_results_out(states, tmp_path):
     assert [s["name"] for s in res["scenes"]] == ["grasp0", "grasp1", "ellipsoid"]
     for s in res["scenes"]:
         assert len(s["vartheta"]) == 23 and np.shape(s["theta"]) == (16, 3)
-        assert s["cost"] <= s["initial_cost"]
+        # Never worse than the estimate unless the result holds and the estimate did not.
+        assert s["cost"] <= s["initial_cost"] or (s["held"] and not s["initial_held"])
+        assert s["held"] or s["failure"].startswith("no sample held the object")
         assert set(s["terms"]) == {"object_translation", "object_rotation", "hand_pose",
                                    "hand_translation", "force", "torque", "contacts"}
         assert len(s["history"]["best"]) == 2

@@ -43,6 +43,8 @@ class Estimates:
     cost_before: np.ndarray | None = None  # (B,) the sampler's C at the estimate it refined
     cost_after: np.ndarray | None = None  # (B,) ... at its result (paper Eqs. 5-6)
     terms_after: dict | None = None  # term name -> (B,): each term of cost_after
+    held_before: np.ndarray | None = None  # (B,) bool: the estimate's rollout held the object
+    held_after: np.ndarray | None = None  # (B,) bool: the refined one's did
     # The HandTemplate that poses beta, theta (None: the default template), e.g. a bundle's.
     template: object | None = None
 
@@ -132,7 +134,8 @@ def refine_estimates(est: Estimates, scenes: list, settings, *, joint_regressor=
     devices included: :func:`~hoe_train.refine.service.refine_states`). The sampler moves the
     hand (root rotation, root translation, ``dof`` hinges); the object stays. Joints of the
     refined hand: ``joint_regressor`` (J(beta, theta)) when given, else the HandModel's.
-    Returns new Estimates with ``cost_before``/``cost_after``/``terms_after`` and
+    Returns new Estimates with ``cost_before``/``cost_after``/``terms_after``,
+    ``held_before``/``held_after`` (the rollouts' verdicts) and
     ``dof = settings.dof``. The sampler's hand terms of C_S measure the distance from the
     estimate it started from; scored as an estimate of its own (the metrics), a refined state
     has no such distance, so its SC is the sampler's cost less those two terms.
@@ -145,6 +148,7 @@ def refine_estimates(est: Estimates, scenes: list, settings, *, joint_regressor=
     rows = [i for i, s in enumerate(scenes) if s is not None]
     theta, palm = est.theta.copy(), est.palm.copy()
     before, after = _nan(len(est)), _nan(len(est))
+    held_before, held_after = np.zeros(len(est), bool), np.zeros(len(est), bool)
     terms: dict[str, np.ndarray] = {}
     if rows:
         # scene_ids: each row keeps its own random stream whatever else is refined with it.
@@ -156,6 +160,7 @@ def refine_estimates(est: Estimates, scenes: list, settings, *, joint_regressor=
             theta[i] = vartheta_to_theta_np(r.vartheta, settings.dof)
             palm[i] = est.palm[i] + r.translation  # scene frame = camera axes, palm at origin
             before[i], after[i] = r.initial_cost, r.cost
+            held_before[i], held_after[i] = r.initial_held, r.held
             for k, v in r.terms.items():
                 terms.setdefault(k, _nan(len(est)))[i] = v
     b = torch.as_tensor(np.nan_to_num(est.beta))
@@ -172,7 +177,8 @@ def refine_estimates(est: Estimates, scenes: list, settings, *, joint_regressor=
     joints = np.where(ok[:, None, None], joints, np.nan)
     return dataclasses.replace(est, theta=theta, palm=palm, joints=joints, ok=ok,
                                dof=settings.dof, cost_before=before, cost_after=after,
-                               terms_after=terms)
+                               terms_after=terms, held_before=held_before,
+                               held_after=held_after)
 
 
 def state_metrics(est: Estimates, samples: list[dict], gt: Estimates, *,

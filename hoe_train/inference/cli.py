@@ -168,6 +168,8 @@ def main(argv: list[str] | None = None) -> int:
                 if r.get("refine_error"):
                     console.print(f"warning: {f}: not refined: {r['refine_error']}",
                                   markup=False)
+                elif r.get("refined") and not r["refined"]["held"]:
+                    console.print(f"warning: {f}: {r['refined']['failure']}", markup=False)
                 done += 1
                 bar.advance(task)
     for line in skipped:

@@ -179,11 +179,12 @@ def refine_results(results: list[dict], config=None) -> None:
     N = 300, T = 120 on the "auto" backend) and add ``refined``: the sampler's pose
     (``vartheta``, root ``translation`` [m], ``theta``), the refined hand ellipsoids
     (``centres``/``radii``/``rotations`` of links 1..16, scene frame = palm-relative camera
-    axes), ``cost`` and ``terms`` before and after (Eqs. 5-6), and ``contacts`` (per contact
-    the hand link, position [m], normal and force [N]). The object is the estimated object
-    ellipsoid (no mesh is known from an image). A state whose scene cannot be built (a radius
-    or mass outside :data:`~hoe_train.physics.config.BOUNDS`) is left unrefined: ``refined``
-    None and ``refine_error`` the reason."""
+    axes), ``cost`` and ``terms`` before and after (Eqs. 5-6), ``contacts`` (per contact
+    the hand link, position [m], normal and force [N]), ``held`` (whether the refined grasp
+    holds the object; ``failure`` says why not) and ``hand_displacement`` [m]. The object is
+    the estimated object ellipsoid (no mesh is known from an image). A state whose scene
+    cannot be built (a radius or mass outside :data:`~hoe_train.physics.config.BOUNDS`) is left
+    unrefined: ``refined`` None and ``refine_error`` the reason."""
     from ..physics.scene import scene_from_state, vartheta_to_theta_np
     from ..refine.config import RefineConfig
     from ..refine.service import refine_states
@@ -221,5 +222,7 @@ def refine_results(results: list[dict], config=None) -> None:
             "initial_cost": res.initial_cost, "initial_terms": res.initial_terms,
             "failed_rollouts": res.failed, "object_position": res.object_pos,
             "object_quaternion_wxyz": res.object_quat, "contacts": item.contacts,
+            "held": res.held, "failure": res.failure,
+            "hand_displacement": res.hand_displacement,
             "backend": report.backend,
             "sampler": dataclasses.asdict(cfg.sampler())}

@@ -22,11 +22,14 @@ from .mjcf import SENSOR_DIM, Layout, layout
 from .scene import Scene
 
 __all__ = ["RolloutResult", "RolloutBatch", "check_batch", "hand_wrench", "pre_step_pose",
-           "quat_angle", "strayed", "EXPLODED_SPEED"]
+           "quat_angle", "strayed", "held", "EXPLODED_SPEED", "HELD_DISPLACEMENT"]
 
 # A rollout whose object moves faster than this [m/s], or whose state turns non-finite, failed:
 # nothing in a hand-held scene moves at 30 m/s (a dropped object reaches 5 m/s in 0.5 s).
 EXPLODED_SPEED = 30.0
+# A held object ends within this distance [m] of its start (and was never reset, and is still
+# touched): a grasp that lets the object slide 2 cm in half a second does not hold it.
+HELD_DISPLACEMENT = 0.02
 
 
 class RolloutResult(NamedTuple):
@@ -65,6 +68,16 @@ def strayed(pos: np.ndarray, quat: np.ndarray, pos0: np.ndarray, quat0: np.ndarr
             distance: float, angle: float) -> np.ndarray:
     """The paper's reset rule: ||p - p0|| > distance [m] or angle(q0^-1 q) > angle [rad]."""
     return (np.linalg.norm(pos - pos0, axis=-1) > distance) | (quat_angle(quat, quat0) > angle)
+
+
+def held(result: RolloutResult, start_pos: np.ndarray,
+         max_displacement: float = HELD_DISPLACEMENT) -> np.ndarray:
+    """The held-or-dropped verdict (W,) bool of W rollouts: not failed, never reset, in contact
+    at the last step, and the object's final position within ``max_displacement`` [m] of
+    ``start_pos`` ((W, 3) or (3,), scene frame)."""
+    disp = np.linalg.norm(result.obj_pos[:, -1] - start_pos, axis=-1)
+    return (~result.failed & ~result.reset.any(1) & (result.contacts[:, -1] > 0)
+            & (disp < max_displacement))
 
 
 def hand_wrench(sensordata: np.ndarray, pre_pos: np.ndarray, pre_quat: np.ndarray,

@@ -23,7 +23,7 @@ import torch
 from ..geometry.rotations import quaternion_to_matrix
 from ..hand.tree import hand_tree
 from .mjcf import root_pose
-from .rollout import RolloutResult
+from .rollout import HELD_DISPLACEMENT, RolloutResult, held
 from .scene import Scene, object_from_mesh
 
 __all__ = ["ValidationScene", "validation_scenes", "verdict", "backed_off", "start_depths",
@@ -184,11 +184,8 @@ def _validation_scenes() -> dict[str, ValidationScene]:
     }
 
 
-def verdict(result: RolloutResult, scene: Scene, *, max_displacement: float = 0.02
+def verdict(result: RolloutResult, scene: Scene, *, max_displacement: float = HELD_DISPLACEMENT
             ) -> np.ndarray:
-    """Held (True) per rollout: no reset, not failed, in contact at the end, and the object's
-    final position within ``max_displacement`` [m] of its start. result: W rollouts of
-    ``scene``."""
-    disp = np.linalg.norm(result.obj_pos[:, -1] - scene.obj.position, axis=-1)
-    return (~result.failed & ~result.reset.any(1) & (result.contacts[:, -1] > 0)
-            & (disp < max_displacement))
+    """Held (True) per rollout of ``scene`` (W rollouts): :func:`~hoe_train.physics.rollout.held`
+    against the scene's object start."""
+    return held(result, scene.obj.position, max_displacement)

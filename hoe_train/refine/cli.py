@@ -205,6 +205,9 @@ def _run(args) -> int:
             initial_cost=res.initial_cost, initial_terms=res.initial_terms,
             history=dict(best=res.history[:, 0], median=res.history[:, 1],
                          mean=res.history[:, 2]),
+            held=res.held, initial_held=res.initial_held, failure=res.failure,
+            final_contacts=res.contacts, best_iteration=res.best_iteration,
+            hand_displacement_mm=res.hand_displacement * 1e3,
             failed_rollouts=res.failed, resets=res.resets, iterations=res.iterations,
             object_position=res.object_pos,
             object_quaternion_wxyz=res.object_quat, contacts=contacts))
@@ -223,17 +226,25 @@ def _run(args) -> int:
     table = Table(title=f"hoe-refine: {len(scenes)} scenes in {elapsed:.1f} s "
                         f"({backend_name}, {len(jobs)} worker{'s' if len(jobs) > 1 else ''}), "
                         f"{len(skipped)} skipped")
-    for col in ("scene", "cost before", "cost after", "contacts", "failed rollouts"):
+    for col in ("scene", "held", "cost before", "cost after", "contacts", "hand moved mm",
+                "failed rollouts"):
         table.add_column(col, justify="right")
     for s in out_scenes[:20]:
-        table.add_row(s["name"], f"{s['initial_cost']:.3f}", f"{s['cost']:.3f}",
-                      str(len(s["contacts"])), str(s["failed_rollouts"]))
+        table.add_row(s["name"], "yes" if s["held"] else "NO", f"{s['initial_cost']:.3f}",
+                      f"{s['cost']:.3f}", str(len(s["contacts"])),
+                      f"{s['hand_displacement_mm']:.1f}", str(s["failed_rollouts"]))
     if len(out_scenes) > 20:
         table.add_row("...", "", "", "", "")
     console.print(table)
     for line in skipped[:10]:
         console.print(f"skipped {line}", markup=False, soft_wrap=True)
+    n_held = sum(s["held"] for s in out_scenes)
+    console.print(f"{n_held} of {len(out_scenes)} refined grasps hold their object",
+                  markup=False)
     for s in out_scenes:
+        if s["cost"] < float("inf") and not s["held"]:
+            console.print(f"warning: scene {s['name']!r}: {s['failure']}", markup=False,
+                          soft_wrap=True)
         if not s["cost"] < float("inf"):
             console.print(f"warning: scene {s['name']!r}: every rollout failed (cost "
                           f"{s['cost']}), its result is the unrefined estimate", markup=False,

@@ -201,10 +201,6 @@ class RefineConfig:
             need(key, isinstance(v, int) and not isinstance(v, bool) and v >= 1,
                  "an integer >= 1")
         need("seed", isinstance(self.seed, int) and self.seed >= 0, "an integer >= 0")
-        try:
-            self.sampler()
-        except ValueError as exc:
-            raise ValueError(f"refine.{str(exc).removeprefix('SamplerConfig.')}") from None
         need("dof", self.dof in (20, 45), "20 or 45")
         need("objective", self.objective in ("stability", "displacement"),
              "'stability' or 'displacement'")
@@ -228,6 +224,10 @@ class RefineConfig:
                 object.__setattr__(self, key, parse(getattr(self, key)))
             except ValueError as exc:
                 raise ValueError(f"refine.{exc}") from None
+        try:  # the sampler's own rules (stop_patience, stop_tolerance)
+            self.sampler()
+        except ValueError as exc:
+            raise ValueError(f"refine.{str(exc).removeprefix('SamplerConfig.')}") from None
 
     @classmethod
     def from_mapping(cls, values) -> RefineConfig:

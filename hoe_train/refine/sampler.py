@@ -8,9 +8,13 @@ weighted by exp(-(C - C_min) / (temperature * (median(C) - C_min))): the weighte
 weighted per-dimension standard deviation, floored. The paper says that lower-cost samples get
 greater weight and that the variances are refitted before resampling; the weighting and the
 mean update are this implementation's choice (the cross-entropy / MPPI family). The result is
-the lowest-cost sample seen, which is never worse than the estimate: the first iteration's
-sample 0 is the estimate itself. Failed rollouts (non-finite or exploded) cost inf, get zero
-weight and are counted.
+the lowest-cost sample seen among those whose rollout *held* the object
+(:func:`~hoe_train.physics.rollout.held`: never reset, still touched, within 2 cm of its
+start), else, where no sample held, the lowest-cost sample, marked ``held=False`` with the
+reason in ``failure``: a rollout that let the object go and was reset cannot win over one that
+held it, however low the paper's cost scores it. Among held samples the result never costs
+more than a held estimate (the first iteration's sample 0 is the estimate itself). Failed
+rollouts (non-finite or exploded) cost inf, get zero weight and are counted.
 
 Random streams are per scene: scene i's draws come from ``SeedSequence(seed, spawn_key=(i,))``
 (the i-th child of ``SeedSequence(seed)``), i its index in the input (``scene_ids``), so a
@@ -25,6 +29,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from ..physics.rollout import held
 from ..physics.scene import Scene, clamp_pose
 from .config import TERMS, CostConfig, SamplerConfig
 from .cost import StabilityCost, stability_cost
@@ -41,7 +46,11 @@ class RefineResult(NamedTuple):
     rollouts that failed over the whole run; resets: object resets in the best rollout;
     object_pos (3,) [m] and object_quat (4,): the object's pose after the best rollout;
     iterations: the iterations run (fewer than K after a convergence stop; history rows of
-    iterations not run are inf).
+    iterations not run are inf). held: the best rollout's verdict; initial_held: the
+    estimate's; failure: "" when held, else why the result is not a held grasp; contacts: hand
+    contacts at the best rollout's last step; best_iteration: the iteration (0-based) of the
+    best sample; hand_displacement [m]: the largest displacement of a hand link's origin from
+    the estimate's.
     """
 
     vartheta: np.ndarray
@@ -56,6 +65,12 @@ class RefineResult(NamedTuple):
     object_pos: np.ndarray
     object_quat: np.ndarray
     iterations: int = 0
+    held: bool = False
+    initial_held: bool = False
+    failure: str = ""
+    contacts: int = 0
+    best_iteration: int = -1
+    hand_displacement: float = 0.0
 
 
 def _terms(cost: StabilityCost, i: int) -> dict:
@@ -115,10 +130,16 @@ def refine(scenes: Sequence[Scene], backend, config: SamplerConfig | None = None
     best_terms: list[dict] = [{} for _ in scenes]
     best_pose = [(s.obj.position.copy(), np.array([1.0, 0, 0, 0])) for s in scenes]
     best_resets = np.zeros(n_scene, np.int64)
+    best_held = np.zeros(n_scene, bool)
+    best_contacts = np.zeros(n_scene, np.int64)
+    best_iter = np.full(n_scene, -1)
+    init_held = np.zeros(n_scene, bool)
+    start_pos = np.stack([s.obj.position for s in scenes])[scene_index]
     init_cost, init_terms = np.full(n_scene, np.inf), [{} for _ in scenes]
     failed = np.zeros(n_scene, np.int64)
     history = np.full((cfg.iterations, n_scene, 3), np.inf)
     best_seen = np.full((cfg.iterations, n_scene), np.inf)  # best cost after each iteration
+    held_seen = np.zeros((cfg.iterations, n_scene), bool)  # and whether it held
     run = 0
 
     for k in range(cfg.iterations):
@@ -136,6 +157,7 @@ def refine(scenes: Sequence[Scene], backend, config: SamplerConfig | None = None
         cost = stability_cost(result, scenes, v, t, scene_index=scene_index, gravity=gravity,
                               config=ccfg)
         c = cost.total.reshape(n_scene, n)
+        kept = held(result, start_pos).reshape(n_scene, n)
         vs, ts = v.reshape(n_scene, n, dim), t.reshape(n_scene, n, 3)
         for s in range(n_scene):
             rows = slice(s * n, (s + 1) * n)
@@ -144,16 +166,23 @@ def refine(scenes: Sequence[Scene], backend, config: SamplerConfig | None = None
             if k == 0:
                 init_cost[s] = c[s, 0]
                 init_terms[s] = _terms(cost, s * n)
+                init_held[s] = kept[s, 0]
             if ok.any():
                 j = int(np.argmin(np.where(ok, c[s], np.inf)))
                 history[k, s] = (c[s, j], np.median(c[s, ok]), c[s, ok].mean())
-                if c[s, j] < best_cost[s]:
-                    best_cost[s] = c[s, j]
+                good = ok & kept[s]
+                if good.any():  # a held sample beats any that let the object go
+                    j = int(np.argmin(np.where(good, c[s], np.inf)))
+                better = (kept[s, j] and not best_held[s]) or (
+                    kept[s, j] == best_held[s] and c[s, j] < best_cost[s])
+                if better:
+                    best_cost[s], best_held[s], best_iter[s] = c[s, j], kept[s, j], k
                     best_v[s], best_t[s] = vs[s, j], ts[s, j]
                     best_terms[s] = _terms(cost, s * n + j)
                     best_pose[s] = (result.obj_pos[rows][j, -1].copy(),
                                     result.obj_quat[rows][j, -1].copy())
                     best_resets[s] = int(result.reset[rows][j].sum())
+                    best_contacts[s] = int(result.contacts[rows][j, -1])
                 # Refit the Gaussian to the weighted finite samples.
                 cs = c[s, ok]
                 spread = max(float(np.median(cs) - cs.min()), 1e-12)
@@ -169,17 +198,50 @@ def refine(scenes: Sequence[Scene], backend, config: SamplerConfig | None = None
                     mean_v[s, :3], std_v[s, :3] = scenes[s].vartheta[:3], 0.0
         if progress is not None:
             progress(k, best_cost.copy())
-        best_seen[k] = best_cost
+        best_seen[k], held_seen[k] = best_cost, best_held
         run = k + 1
         p = cfg.stop_patience
         if p is not None and k >= p:
             was = best_seen[k - p]
             gain = np.where(np.isfinite(was), was - best_cost, np.inf)
-            if (np.isfinite(best_cost) & (gain <= cfg.stop_tolerance * np.abs(was))).all():
+            same = held_seen[k - p] == best_held  # turning held is progress
+            if (np.isfinite(best_cost) & same & (gain <= cfg.stop_tolerance * np.abs(was))).all():
                 break
 
     return [RefineResult(best_v[s].copy(), best_t[s].copy(), float(best_cost[s]), best_terms[s],
                          float(init_cost[s]), init_terms[s], history[:, s].copy(),
                          int(failed[s]), int(best_resets[s]), best_pose[s][0], best_pose[s][1],
-                         run)
+                         run, bool(best_held[s]), bool(init_held[s]),
+                         "" if best_held[s] else _why_not_held(scenes[s], best_resets[s],
+                                                               best_contacts[s], best_pose[s][0],
+                                                               best_cost[s]),
+                         int(best_contacts[s]), int(best_iter[s]),
+                         _hand_displacement(scenes[s], best_v[s], best_t[s]))
             for s in range(n_scene)]
+
+
+def _why_not_held(scene: Scene, resets: int, contacts: int, position, cost: float) -> str:
+    """Why the best sample is no held grasp (no sample held the object)."""
+    from ..physics.rollout import HELD_DISPLACEMENT
+
+    if not np.isfinite(cost):
+        return "every rollout failed (non-finite or exploded)"
+    moved = float(np.linalg.norm(np.asarray(position) - scene.obj.position))
+    why = []
+    if resets:
+        why.append(f"the object was reset {resets} times")
+    if contacts == 0:
+        why.append("no hand contact at the end")
+    if moved >= HELD_DISPLACEMENT:
+        why.append(f"the object ended {moved * 1e3:.0f} mm from its start")
+    return "no sample held the object (best: " + (", ".join(why) or "dropped") + ")"
+
+
+def _hand_displacement(scene: Scene, vartheta: np.ndarray, translation: np.ndarray) -> float:
+    """The largest distance [m] between a hand link's origin at (vartheta, translation) and at
+    the scene's estimate."""
+    from ..physics.link_meshes import link_frames
+
+    _, a = link_frames(scene.tree, vartheta, translation)
+    _, b = link_frames(scene.tree, scene.vartheta, scene.translation)
+    return float(np.linalg.norm(a - b, axis=1).max())
