@@ -70,6 +70,10 @@ def test_eval_py_writes_every_row_of_the_three_tables(runs):
     assert (out / "refinement_synthetic.png").stat().st_size > 1000
     assert "Table 3: ablations on synthetic" in proc.stdout
     assert not list(out.glob(".*.tmp"))
+    assert not (out / ".work").exists()  # the exported bundles are scratch, removed
+    # The run's log (Hydra's eval.log) holds what stderr said, left-out samples included.
+    log = max(runs.rglob("eval.log"), key=lambda p: p.stat().st_mtime).read_text()
+    assert "table 1 synthetic: refining" in log and "network estimates placed" in log
 
 
 @pytest.mark.slow

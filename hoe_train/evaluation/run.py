@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import logging
 import sys
 from pathlib import Path
 
@@ -46,7 +47,13 @@ class EvalError(ValueError):
 
 
 def _log(msg: str) -> None:
+    """One line to stderr and to the run's log file (Hydra's ``eval.log``: the root logger's
+    file handlers; the console already has the line)."""
     print(f"eval.py: {msg}", file=sys.stderr, flush=True)
+    record = logging.LogRecord("eval.py", logging.INFO, __file__, 0, msg, None, None)
+    for handler in logging.getLogger().handlers:
+        if isinstance(handler, logging.FileHandler):
+            handler.handle(record)
 
 
 # -- checkpoints and the runs of the training ablations --------------------------------------
@@ -188,6 +195,8 @@ def _refined(est, samples, gt, settings, joint_regressor, label: str):
     n = sum(s is not None for s in scenes)
     _log(f"{label}: refining {n} scenes (K={settings.iterations}, N={settings.samples}, "
          f"T={settings.steps}, {settings.backend}); {len(skipped)} left out")
+    for line in skipped:
+        _log(f"{label}: left out {line}")
     if n == 0:  # the row stays in its table, every cell counted missing ("-")
         _log(f"{label}: WARNING no sample can be refined ({'; '.join(skipped[:3])})")
         nan = np.full(len(est), np.nan)
@@ -238,7 +247,17 @@ def sim2real(cfg, out: Path, backend) -> list[Path]:
 
 
 def evaluate(cfg, out: Path) -> dict:
-    """Run the configured evaluation; returns the summary dict written to summary.json."""
+    """Run the configured evaluation; returns the summary dict written to summary.json. The
+    scratch folder ``out/.work`` (exported bundles) is removed at the end, failed or not."""
+    import shutil
+
+    try:
+        return _evaluate(cfg, out)
+    finally:
+        shutil.rmtree(Path(out) / ".work", ignore_errors=True)
+
+
+def _evaluate(cfg, out: Path) -> dict:
     from ..physics.backend_mujoco import MujocoBackend
     from ..physics.config import PhysicsConfig
     from . import plots
