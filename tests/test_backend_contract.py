@@ -202,3 +202,31 @@ def test_no_backend_switch_outside_the_registry():
              for p in root.rglob("*.py") if p.name != "backend.py"
              for i, line in enumerate(p.read_text().splitlines(), 1) if pattern.search(line)]
     assert not found, "\n".join(found)
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_friction_model_settings_reach_every_engine(name, scenes):
+    """cone, impratio and noslip_iterations of PhysicsConfig are the compiled model's, and
+    every backend runs them, agreeing with MuJoCo C as at the defaults."""
+    import mujoco
+
+    from hoe_train.physics.mjcf import scene_mjcf
+
+    cfg = PhysicsConfig(cone="elliptic", impratio=10.0, noslip_iterations=3)
+    m = mujoco.MjModel.from_xml_string(scene_mjcf(scenes[0], cfg))
+    assert (m.opt.cone, m.opt.impratio, m.opt.noslip_iterations) == (
+        mujoco.mjtCone.mjCONE_ELLIPTIC, 10.0, 3)
+    cls = backend_class(name)
+    b = make_backend(name, cfg, device="cpu" if cls.uses_devices else None,
+                     threads=1 if cls.threaded else None)
+    ref = make_backend("mujoco", cfg, threads=1)
+    v, t, idx = _batch(scenes)
+    r, want = (x.rollout(scenes, v, t, STEPS, scene_index=idx) for x in (b, ref))
+    assert not r.failed.any()
+    np.testing.assert_array_equal(r.reset, want.reset)
+    for w in (0, 1, 3):  # as test_rollout_agrees_with_mujoco_c: the verdicts' scale
+        assert np.linalg.norm(r.obj_pos[w, -1] - want.obj_pos[w, -1]) < 5e-4
+    with pytest.raises(ValueError, match="cone must be 'pyramidal' or 'elliptic'"):
+        PhysicsConfig(cone="round")
+    with pytest.raises(ValueError, match="noslip_iterations must be an integer >= 0"):
+        PhysicsConfig(noslip_iterations=-1)

@@ -80,7 +80,12 @@ class PhysicsConfig:
     contact softness; physics.md measured 3.6 mm palm penetration at MuJoCo's default and 1.5 mm
     at (0.01, 1). condim: 3 (sliding friction) or 4 (plus torsional) or 6 (plus rolling).
     iterations / ls_iterations: the constraint solver's caps. MuJoCo has no restitution
-    coefficient (the paper sets 1.0 in Bullet): contacts here are inelastic.
+    coefficient (the paper sets 1.0 in Bullet): contacts here are inelastic. The friction model:
+    cone "pyramidal" or "elliptic", impratio (frictional-to-normal impedance ratio; above 1
+    makes friction stiffer, so held objects creep less) and noslip_iterations (a post-solve
+    that removes slip; 0: off). The defaults are MuJoCo's (pyramidal, 1, 0); issue 20 measured
+    an elliptic cone with impratio 10 agreeing better with PyBullet (81 % of verdicts against
+    72 %), to be settled by bench measurement before the defaults change.
     """
 
     timestep: float = 1.0 / 240.0
@@ -94,6 +99,9 @@ class PhysicsConfig:
     iterations: int = 50
     ls_iterations: int = 20
     integrator: str = "implicitfast"
+    cone: str = "pyramidal"
+    impratio: float = 1.0
+    noslip_iterations: int = 0
 
     def __post_init__(self):
         positive("PhysicsConfig", timestep=self.timestep, kp=self.kp, kv=self.kv,
@@ -103,6 +111,14 @@ class PhysicsConfig:
             raise ValueError(f"PhysicsConfig.gravity must be 3 finite numbers, got {self.gravity}")
         if self.condim not in (3, 4, 6):
             raise ValueError(f"PhysicsConfig.condim must be 3, 4 or 6, got {self.condim}")
+        if self.cone not in ("pyramidal", "elliptic"):
+            raise ValueError(f"PhysicsConfig.cone must be 'pyramidal' or 'elliptic', got "
+                             f"{self.cone!r}")
+        positive("PhysicsConfig", impratio=self.impratio)
+        n = self.noslip_iterations
+        if not (isinstance(n, int) and not isinstance(n, bool) and n >= 0):
+            raise ValueError(f"PhysicsConfig.noslip_iterations must be an integer >= 0, got "
+                             f"{n!r}")
         if self.integrator not in ("euler", "implicitfast", "implicit"):
             raise ValueError("PhysicsConfig.integrator must be euler, implicitfast or implicit, "
                              f"got {self.integrator!r}")

@@ -141,7 +141,9 @@ def scene_mjcf(scene: Scene, cfg: PhysicsConfig | None = None, *, pad_parts: int
     ET.SubElement(root, "compiler", angle="radian", autolimits="true")
     ET.SubElement(root, "option", timestep=f"{cfg.timestep:.9g}", gravity=_fmt(cfg.gravity),
                   integrator=cfg.integrator, iterations=str(cfg.iterations),
-                  ls_iterations=str(cfg.ls_iterations))
+                  ls_iterations=str(cfg.ls_iterations), cone=cfg.cone,
+                  impratio=f"{cfg.impratio:.9g}",
+                  noslip_iterations=str(cfg.noslip_iterations))
     asset = ET.SubElement(root, "asset")
     for name, verts in {**mesh_assets(scene), **(extra_meshes or {})}.items():
         ET.SubElement(asset, "mesh", name=name, vertex=_fmt(verts))
