@@ -1,4 +1,4 @@
-"""Validation: the canonical scenes on every backend, side by side with MuJoCo C.
+"""Validation: the validation scenes on every backend, side by side with MuJoCo C.
 
     python bench/physics_validation.py [--backends mujoco warp-cpu warp-cuda] [--steps 120]
 

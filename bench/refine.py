@@ -3,7 +3,7 @@
     python bench/refine.py [--backend mujoco|warp] [--device cpu|cuda] [--scenes 1 64]
                            [--iterations 30] [--samples 300] [--steps 120] [--threads T]
 
-The scenes are the canonical palm-up grasp (a 16-ellipsoid hand holding the 29 mm CBF cube C1)
+The scenes are the palm-up validation grasp (a 16-ellipsoid hand holding the 29 mm CBF cube C1)
 with the fingers perturbed per scene (seeded), so every scene runs the same physics. For each
 scene count S the whole sampler runs once as warm-up at 2 iterations (Warp compiles and captures
 its graphs there), then timed at the given settings: all S x N samples of an iteration go into

@@ -178,11 +178,11 @@ def test_refined_estimate_is_placed_where_the_sampler_scored_it(samples):
 
 
 def test_refine_config_names_the_bad_key():
-    from hoe_train.refine.config import RefineConfig as RefineSettings
+    from hoe_train.refine.config import RefineConfig
 
     with pytest.raises(ValueError, match=r"refine.dof=7: expected 20 or 45"):
-        RefineSettings(dof=7)
+        RefineConfig(dof=7)
     with pytest.raises(ValueError, match=r"unknown terms \['grip'\]"):
-        RefineSettings(without=("grip",))
+        RefineConfig(without=("grip",))
     with pytest.raises(ValueError, match=r"unknown keys \['speed'\]"):
-        RefineSettings.from_mapping({"speed": 1})
+        RefineConfig.from_mapping({"speed": 1})

@@ -33,14 +33,14 @@ mujoco = pytest.importorskip("mujoco")
 
 
 @pytest.fixture(scope="module")
-def canon():
+def validation():
     return validation_scenes()
 
 
 @pytest.fixture(scope="module")
-def ell(canon):
+def ell(validation):
     """The palm-up grasp of the cube C1 (a mesh object), ellipsoid links."""
-    return canon["palm_up"].scene
+    return validation["palm_up"].scene
 
 
 @pytest.fixture(scope="module")
@@ -181,14 +181,14 @@ def test_given_segments_are_reproduced_in_the_world():
 
 
 @pytest.mark.parametrize("name", ["palm_up", "pinch", "open_hand"])
-def test_default_hulls_cover_the_ellipsoids(canon, name):
+def test_default_hulls_cover_the_ellipsoids(validation, name):
     """The default segments' convex hulls together contain every link ellipsoid's surface
     (within the 48-segment tessellation's chord, 0.2 mm), and each hull stays near its own
     ellipsoid (every vertex within 2.5x its scaled distance: the crease fill of a flexed
     finger), so the segmentation follows the links."""
     from scipy.spatial import ConvexHull
 
-    s = canon[name].scene
+    s = validation[name].scene
     pts = default_link_points(s.tree, s.vartheta, s.translation)
     hulls = [ConvexHull(p) for p in pts]
     c, r, rot = link_ellipsoids(s.tree, s.vartheta, s.translation)
@@ -242,12 +242,12 @@ def test_rollouts_and_model_cache(ell, mesh, backend):
     assert both.contacts[1].max() >= 4  # the mesh hand touches the cube on several links
 
 
-def test_mesh_pinch_holds_the_sphere(canon, backend):
+def test_mesh_pinch_holds_the_sphere(validation, backend):
     """The thumb-index pinch of the sphere D2 with mesh links: held for 120 steps, the hand's
     force balancing the weight. (The palm-up cube grasp is not: the mesh hand, with its
     crease fill, is fatter than the ellipsoids the grasp was made for, and pushes the cube out
     twice in 120 steps.)"""
-    s = with_link_meshes(canon["pinch"].scene)
+    s = with_link_meshes(validation["pinch"].scene)
     r = backend.rollout([s], s.vartheta[None], np.zeros((1, 3)), 120)
     assert not r.failed[0] and not r.reset[0].any()
     assert r.contacts[0, -1] >= 3
