@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import os
 import signal
 import subprocess
@@ -85,3 +86,22 @@ def seconds_per_call(fn, calls: int, device, *, warmup: int = 3) -> float:
         fn()
     sync(device)
     return (time.perf_counter() - t0) / calls
+
+
+def cost_diff(costs: list, base: list) -> tuple[float, list[str]]:
+    """Two runs' refined costs (per scene, in the same order): the largest |cost - base cost|
+    over the scenes (inf where only one of the two is finite; a cost the JSON holds as null is
+    a NaN: every rollout failed) and the indices of the scenes that differ by more than 1e-9
+    relative."""
+    worst, differ = 0.0, []
+    for i, (a, b) in enumerate(zip(costs, base, strict=True)):
+        a = math.nan if a is None else float(a)
+        b = math.nan if b is None else float(b)
+        if math.isfinite(a) and math.isfinite(b):
+            d = abs(a - b)
+        else:
+            d = 0.0 if math.isfinite(a) == math.isfinite(b) else math.inf
+        worst = max(worst, d)
+        if d > 1e-9 * max(abs(b) if math.isfinite(b) else 0.0, 1.0):
+            differ.append(str(i))
+    return worst, differ

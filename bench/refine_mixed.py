@@ -43,7 +43,6 @@ from __future__ import annotations
 import argparse
 import datetime
 import json
-import math
 import os
 import shlex
 import signal
@@ -56,7 +55,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
-from _common import git_commit, on_sigterm, print_log_tail, run_logged  # noqa: E402
+from _common import cost_diff, git_commit, on_sigterm, print_log_tail, run_logged  # noqa: E402
 
 _BATCH = 32  # generation batch (the scenes depend on it)
 
@@ -186,20 +185,6 @@ def _refine(args, tree: Path, data: Path, out: Path, log: Path, limit: int, *,
     return rc, time.perf_counter() - t0
 
 
-def _max_diff(costs: list, base: list) -> float:
-    """max |cost - base| over the scenes (null costs are NaN: every rollout failed; inf where
-    only one of a pair is finite)."""
-    worst = 0.0
-    for a, b in zip(costs, base, strict=True):
-        a = math.nan if a is None else float(a)
-        b = math.nan if b is None else float(b)
-        if math.isfinite(a) and math.isfinite(b):
-            worst = max(worst, abs(a - b))
-        elif math.isfinite(a) != math.isfinite(b):
-            worst = math.inf
-    return worst
-
-
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     signal.signal(signal.SIGTERM, on_sigterm)
@@ -264,7 +249,7 @@ def main(argv: list[str] | None = None) -> int:
                            costs=costs, backend=payload["backend"])
                 if base is None:  # the first tree that finished this count
                     base, base_tree = costs, name
-                row["max_cost_diff"] = _max_diff(costs, base)
+                row["max_cost_diff"] = cost_diff(costs, base)[0]
                 row["compared_with"] = base_tree
                 print(f"# {name}, {n} scenes: {wall:.1f} s wall, {payload['seconds']:.1f} s in "
                       f"the run, {payload['scenes_per_second']:.3f} scenes/s")

@@ -53,7 +53,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
-from _common import git_commit, on_sigterm, print_log_tail, run_logged  # noqa: E402
+from _common import cost_diff, git_commit, on_sigterm, print_log_tail, run_logged  # noqa: E402
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -106,24 +106,6 @@ def _report_failure(n, rc, log: Path, timeout: float) -> str:
     return why
 
 
-def _cost_diff(costs: list, base: list) -> tuple[float, list[str]]:
-    """The largest |cost - base cost| over the scenes (inf where only one of the two is finite;
-    a cost the JSON holds as null is a NaN: every rollout failed) and the indices of the scenes
-    that differ by more than 1e-9 relative."""
-    worst, differ = 0.0, []
-    for i, (a, b) in enumerate(zip(costs, base, strict=True)):
-        a = math.nan if a is None else float(a)
-        b = math.nan if b is None else float(b)
-        if math.isfinite(a) and math.isfinite(b):
-            d = abs(a - b)
-        else:
-            d = 0.0 if math.isfinite(a) == math.isfinite(b) else math.inf
-        worst = max(worst, d)
-        if d > 1e-9 * max(abs(b) if math.isfinite(b) else 0.0, 1.0):
-            differ.append(str(i))
-    return worst, differ
-
-
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     signal.signal(signal.SIGTERM, on_sigterm)
@@ -134,7 +116,7 @@ def main(argv: list[str] | None = None) -> int:
         raise SystemExit("refine_scaling: counts and --scenes must be >= 1")
     counts = []
     if warp:
-        from hoe_train.refine.workers import visible_cuda_count  # no CUDA context
+        from hoe_train.physics.backend import visible_cuda_count  # no CUDA context
 
         visible = visible_cuda_count()
         for n in dict.fromkeys(wanted):
@@ -214,7 +196,7 @@ def main(argv: list[str] | None = None) -> int:
             continue
         ws = [w["seconds"] for w in r["workers"]]
         eff = r["sps"] / (n * base["sps"]) if base else math.nan
-        diff, differ = _cost_diff(r["costs"], base["costs"]) if base else (math.nan, [])
+        diff, differ = cost_diff(r["costs"], base["costs"]) if base else (math.nan, [])
         if differ and n != 1 and not warp:  # mujoco-warp differs by float32 atomics
             notes.append(f"# note: with {n} {label}, {len(differ)} scene(s) differ from the "
                          f"1-{label[:-1]} run (first: {', '.join(differ[:5])}); the results "

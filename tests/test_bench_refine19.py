@@ -21,6 +21,7 @@ def _load(name: str):
 
 refine_mixed = _load("refine_mixed")
 refine_profile = _load("refine_profile")
+common = _load("_common")
 
 
 def test_mixed_input_distinct_objects_deterministic(tmp_path):
@@ -58,9 +59,9 @@ def test_tree_argument(tmp_path):
 
 
 def test_max_diff_nulls_and_infinities():
-    assert refine_mixed._max_diff([1.0, 2.5], [1.0, 2.0]) == 0.5
-    assert refine_mixed._max_diff([None, 1.0], [None, 1.0]) == 0.0  # both failed: no difference
-    assert math.isinf(refine_mixed._max_diff([math.inf], [1.0]))
+    assert common.cost_diff([1.0, 2.5], [1.0, 2.0])[0] == 0.5
+    assert common.cost_diff([None, 1.0], [None, 1.0])[0] == 0.0  # both failed: no difference
+    assert math.isinf(common.cost_diff([math.inf], [1.0])[0])
 
 
 @pytest.mark.parametrize("module, key, phase", [

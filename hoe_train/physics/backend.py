@@ -28,7 +28,7 @@ if TYPE_CHECKING:  # numpy only; torch and the engines stay out of this module's
     from .scene import Scene
 
 __all__ = ["Backend", "CapacityError", "register_backend", "backend_class", "backend_names",
-           "make_backend", "resolve_backend", "AUTO"]
+           "make_backend", "resolve_backend", "visible_cuda_count", "AUTO"]
 
 AUTO = "auto"  # mujoco-warp on CUDA where a GPU is visible, else MuJoCo C
 
@@ -124,10 +124,11 @@ def backend_class(name: str) -> type[Backend]:
     return entry
 
 
-def _cuda_visible() -> bool:
+def visible_cuda_count() -> int:
+    """The CUDA devices torch sees (0 without CUDA); creates no CUDA context."""
     import torch
 
-    return bool(torch.cuda.is_available())
+    return int(torch.cuda.device_count()) if torch.cuda.is_available() else 0
 
 
 def resolve_backend(name: str, device: str | None = None) -> tuple[str, str | None]:
@@ -138,7 +139,7 @@ def resolve_backend(name: str, device: str | None = None) -> tuple[str, str | No
         return name, device
     if device is not None and device.strip().lower() == "cpu":
         return "mujoco", None
-    if device is not None or _cuda_visible():
+    if device is not None or visible_cuda_count() > 0:
         return "warp", device or "cuda"
     return "mujoco", None
 

@@ -1,4 +1,4 @@
-"""Canonical validation scenes for the physics backends, and the held-or-dropped verdict.
+"""Validation scenes for the physics backends, and the held-or-dropped verdict.
 
 Each scene has a known outcome: grasps of the built-in generator held palm up, sideways and
 palm down; the same hand opened, palm down, which must drop the object; a thumb-index pinch of a

@@ -191,13 +191,8 @@ def _run(args) -> int:
             print(exc.remote_traceback.rstrip(), file=sys.stderr)
         print(f"hoe-refine: {exc}; nothing written", file=sys.stderr)
         return 1
-    elapsed = report.seconds
-    merged = report.results
-    backend_name = report.backend
-    jobs = report.workers
-
     out_scenes = []
-    for scene, (_, res, contacts) in zip(scenes, merged, strict=True):
+    for scene, (_, res, contacts) in zip(scenes, report.results, strict=True):
         out_scenes.append(dict(
             name=scene.name, vartheta=res.vartheta, translation=res.translation,
             theta=vartheta_to_theta_np(res.vartheta, args.dof),
@@ -212,19 +207,20 @@ def _run(args) -> int:
             object_position=res.object_pos,
             object_quaternion_wxyz=res.object_quat, contacts=contacts))
     payload = dict(
-        format="hoe_train.refine/1", input=str(args.input), backend=backend_name,
+        format="hoe_train.refine/1", input=str(args.input), backend=report.backend,
         links=args.links,
-        seconds=elapsed, scenes_per_second=len(scenes) / elapsed,
+        seconds=report.seconds, scenes_per_second=len(scenes) / report.seconds,
         workers=[dict(worker=w.worker, device=w.label, threads=w.threads, scenes=w.scenes,
-                      first_index=w.first_index, seconds=w.seconds) for w in jobs],
+                      first_index=w.first_index, seconds=w.seconds) for w in report.workers],
         refine=dataclasses.asdict(config), sampler=dataclasses.asdict(config.sampler()),
         cost=dataclasses.asdict(config.cost()), physics=dataclasses.asdict(physics),
         frame="scene frame: camera axes (+y down), palm centre at the origin, metres, radians",
         skipped=skipped, scenes=out_scenes)
     write_results(args.out, payload)
 
-    table = Table(title=f"hoe-refine: {len(scenes)} scenes in {elapsed:.1f} s "
-                        f"({backend_name}, {len(jobs)} worker{'s' if len(jobs) > 1 else ''}), "
+    table = Table(title=f"hoe-refine: {len(scenes)} scenes in {report.seconds:.1f} s "
+                        f"({report.backend}, {len(report.workers)} worker"
+                        f"{'s' if len(report.workers) > 1 else ''}), "
                         f"{len(skipped)} skipped")
     for col in ("scene", "held", "cost before", "cost after", "contacts", "hand moved mm",
                 "failed rollouts"):

@@ -77,9 +77,10 @@ class SamplerConfig:
     temperature: weights are exp(-(C - C_min) / (temperature * (median(C) - C_min))), so the
     weighting does not depend on the cost's scale. min_std_*: floors that keep the search
     alive. The first iteration's sample 0 is the estimate itself, so the result never costs
-    more than the start. seed: every draw comes from it. stop_patience (off: None): end the run
-    early once no scene's best cost has fallen by more than ``stop_tolerance`` (relative) over
-    the last ``stop_patience`` iterations (a scene with no finite cost yet has not converged).
+    more than a start that held (``sampler.py``: held samples win). seed: every draw comes
+    from it. stop_patience (off: None): end the run early once no scene's best cost has fallen
+    by more than ``stop_tolerance`` (relative) over the last ``stop_patience`` iterations (a
+    scene with no finite cost yet has not converged).
     """
 
     iterations: int = 30

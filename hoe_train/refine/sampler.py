@@ -40,7 +40,8 @@ __all__ = ["RefineResult", "refine"]
 class RefineResult(NamedTuple):
     """The refined state of one scene.
 
-    vartheta (3 + dof,) [rad] and translation (3,) [m]: the lowest-cost sample; cost: its C;
+    vartheta (3 + dof,) [rad] and translation (3,) [m]: the lowest-cost held sample (else the
+    lowest-cost one: see the module); cost: its C;
     terms: each cost term of it (dict of floats); initial_cost / initial_terms: the same for
     the estimate; history (K, 3): per iteration the best, median and mean finite cost; failed:
     rollouts that failed over the whole run; resets: object resets in the best rollout;

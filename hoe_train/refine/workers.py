@@ -37,7 +37,13 @@ from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 
-from ..physics.backend import backend_class, backend_names, make_backend, resolve_backend
+from ..physics.backend import (
+    backend_class,
+    backend_names,
+    make_backend,
+    resolve_backend,
+    visible_cuda_count,
+)
 from ..physics.config import PhysicsConfig
 from ..process_guard import die_with_parent
 from .config import RefineConfig
@@ -48,7 +54,7 @@ if TYPE_CHECKING:  # torch: imported by the workers, not by `hoe-refine --help`
 
 __all__ = ["WorkerSpec", "WorkerJob", "SceneResult", "WorkerError", "split", "merge",
            "plan_workers", "make_jobs", "refine_job", "worker_main", "run_workers",
-           "visible_cuda_count", "available_cores"]
+           "available_cores"]
 
 
 class WorkerSpec(NamedTuple):
@@ -157,13 +163,6 @@ def merge(n: int, parts: Iterable[Sequence[tuple[int, Any]]]) -> list:
 
 
 # -- planning ---------------------------------------------------------------------------------
-
-def visible_cuda_count() -> int:
-    """The CUDA devices torch sees (0 without CUDA); creates no CUDA context."""
-    import torch
-
-    return int(torch.cuda.device_count()) if torch.cuda.is_available() else 0
-
 
 def _cuda_visible_entry(k: int) -> str:
     """The CUDA_VISIBLE_DEVICES value that pins a child to the parent's device ``cuda:k``."""
