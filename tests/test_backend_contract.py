@@ -187,6 +187,18 @@ def test_bad_arguments_are_named(backend, scenes, change, message):
                         **kw)
 
 
+def test_a_mesh_the_engine_cannot_compile_is_named(backend, scenes):
+    """A coplanar object part (no hull): a ValueError naming the scene, the part's geom and
+    mesh and MuJoCo's cause, not MuJoCo's traceback, on every backend."""
+    held = scenes[0]
+    flat = np.array([[0.0, 0.0, 0.0], [0.01, 0.0, 0.0], [0.0, 0.01, 0.0], [0.01, 0.01, 0.0]])
+    bad = dataclasses.replace(held, obj=dataclasses.replace(
+        held.obj, parts=(held.obj.parts[0], flat)), name="flat")
+    with pytest.raises(ValueError, match=r"scene 'flat'.*object part 1 \(geom 'object_geom1', "
+                                         r"mesh 'object_part1'\).*coplanar"):
+        backend.rollout([bad], held.vartheta[None], np.zeros((1, 3)), 2)
+
+
 def test_capacity_error_names_scenes():
     e = CapacityError("full", [(3, "mug")])
     assert isinstance(e, RuntimeError) and e.scenes == [(3, "mug")]

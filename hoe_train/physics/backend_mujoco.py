@@ -22,7 +22,7 @@ import numpy as np
 
 from .backend import Backend
 from .config import PhysicsConfig
-from .mjcf import SENSOR_DIM, layout, scene_mjcf, world_states
+from .mjcf import SENSOR_DIM, compile_error, layout, scene_mjcf, world_states
 from .rollout import (
     EXPLODED_SPEED,
     RolloutResult,
@@ -75,8 +75,7 @@ class MujocoBackend(Backend):
             try:
                 model = mj.MjModel.from_xml_string(scene_mjcf(scene, self.config))
             except ValueError as exc:  # MuJoCo's compile errors name the element
-                raise ValueError(f"scene {scene.name!r}: MuJoCo could not compile it: {exc}"
-                                 ) from exc
+                raise compile_error(scene, exc) from exc
             self._models[key] = (scene, model)  # keep the scene alive: its id stays unique
         return self._models[key][1]
 
