@@ -117,8 +117,9 @@ def _starts(scenes, n_world: int, seed: int):
     idx = np.arange(n_world) * len(scenes) // n_world
     mean_v = np.stack([s.vartheta for s in scenes])[idx]
     mean_t = np.stack([s.translation for s in scenes])[idx]
-    v = mean_v + cfg.init_std_pose * rng.standard_normal(mean_v.shape)
-    t = mean_t + cfg.init_std_translation * rng.standard_normal(mean_t.shape)
+    spread_v, spread_t = cfg.initial_spread("paper")  # the spread the profiles were taken at
+    v = mean_v + spread_v * rng.standard_normal(mean_v.shape)
+    t = mean_t + spread_t * rng.standard_normal(mean_t.shape)
     dof = mean_v.shape[1] - 3
     return clamp_pose(v, dof), t, idx
 

@@ -158,7 +158,9 @@ def test_refined_estimate_is_placed_where_the_sampler_scored_it(samples):
     gt = gt_estimates(samples)
     # Pull the hand 2 cm back along the camera axis: the object drops, the sampler has work.
     away = dataclasses.replace(gt, palm=gt.palm + np.array([0.0, 0.0, 0.02]))
-    settings = RefineConfig(iterations=3, samples=24, steps=120, seed=3, backend="mujoco")
+    # The metric SC is Eq. 6 as published, so the sampler scores in that form here.
+    settings = RefineConfig(iterations=3, samples=24, steps=120, seed=3, backend="mujoco",
+                            cost="paper")
     scenes, skipped = scenes_of(away, samples, settings, gt=gt)
     assert not skipped
     ref = refine_estimates(away, scenes, settings)

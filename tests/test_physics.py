@@ -14,6 +14,7 @@ from hoe_train.hand.tree import hand_tree
 from hoe_train.physics.backend import Backend
 from hoe_train.physics.backend_mujoco import MujocoBackend
 from hoe_train.physics.config import PhysicsConfig
+from hoe_train.physics.link_meshes import hand_keypoints
 from hoe_train.physics.rollout import RolloutResult
 from hoe_train.physics.scene import (
     Scene,
@@ -161,31 +162,75 @@ def _rollout(n, t, *, contacts=0, force=None, pos=None):
 
 
 def test_cost_terms_by_hand(scenes):
-    """Eq. 6 on constructed rollouts: held still -> C_R = e^-m only; no contact -> force 1."""
+    """Eq. 6 as published (form "paper") on constructed rollouts: held still -> C_R = e^-m
+    only; no contact -> force 1; the terms in metres and radians."""
+    paper = CostConfig(form="paper")
     s = scenes["palm_up"].scene
     s = dataclasses.replace(s, obj=dataclasses.replace(s.obj, position=np.zeros(3),
                                                        rotation=np.eye(3)))
     mg = s.obj.mass * G
     held = _rollout(1, 10, contacts=3, force=np.tile([0.0, -mg, 0.0], (1, 10, 1)))
-    c = stability_cost(held, s, s.vartheta[None], np.zeros((1, 3)))
+    c = stability_cost(held, s, s.vartheta[None], np.zeros((1, 3)), config=paper)
     assert c.force[0] == pytest.approx(0.0, abs=1e-12)
     assert c.contacts[0] == pytest.approx(math.exp(-3))
     assert c.total[0] == pytest.approx(math.exp(-3))
     free = _rollout(1, 10, pos=np.tile([0.0, 0.03, 0.04], (1, 10, 1)))
     v = s.vartheta[None] + 0.23
-    c = stability_cost(free, s, v, np.array([[0.0, 0.0, 0.02]]))
+    c = stability_cost(free, s, v, np.array([[0.0, 0.0, 0.02]]), config=paper)
     assert c.force[0] == pytest.approx(1.0)
     assert c.contacts[0] == pytest.approx(1.0)
     assert c.object_translation[0] == pytest.approx(0.05)
     assert c.hand_pose[0] == pytest.approx(0.23)
     assert c.hand_translation[0] == pytest.approx(0.02)
     assert c.total[0] == pytest.approx(2.0 + 0.05 + 0.23 + 0.02)
-    no_force = CostConfig(force=False, contacts=False)
+    no_force = CostConfig(form="paper", force=False, contacts=False)
     assert stability_cost(free, s, v, np.array([[0.0, 0.0, 0.02]]),
                           config=no_force).total[0] == pytest.approx(0.3)
-    disp = CostConfig(objective="displacement")
-    assert stability_cost(free, s, v, np.zeros((1, 3)),
-                          config=disp).total[0] == pytest.approx(0.05)
+    for form in ("paper", "held"):  # "Opt. with Disp.": the final distance [m] either way
+        disp = CostConfig(objective="displacement", form=form)
+        assert stability_cost(free, s, v, np.zeros((1, 3)),
+                              config=disp).total[0] == pytest.approx(0.05)
+
+
+def test_held_cost_terms_by_hand(scenes):
+    """The default form "held": object terms are the largest excursion over tolerances, so a
+    rollout that strayed and was reset pays for it; hand terms are the keypoints' mean squared
+    displacement over hand_scale^2; C_R is the paper's."""
+    cfg = CostConfig()
+    assert cfg.form == "held"
+    s = scenes["palm_up"].scene
+    s = dataclasses.replace(s, obj=dataclasses.replace(s.obj, position=np.zeros(3),
+                                                       rotation=np.eye(3)))
+    mg = s.obj.mass * G
+    # Pushed out hard for one step (10 m g up), then held still: (10 m g)^2 / (m g)^2 / 10.
+    force = np.tile([0.0, -mg, 0.0], (1, 10, 1))
+    force[0, 0, 1] = -11 * mg
+    held = _rollout(1, 10, contacts=3, force=force)
+    c = stability_cost(held, s, s.vartheta[None], np.zeros((1, 3)), config=cfg)
+    assert c.force[0] == pytest.approx(10.0)
+    assert c.object_translation[0] == 0 and c.hand_pose[0] == 0 and c.hand_translation[0] == 0
+    # Strayed 12 cm at step 4, was reset (back at the start), ended at the start: the paper's
+    # final-pose term is 0, the held form's 0.12 / 0.02 = 6.
+    pos = np.zeros((1, 10, 3))
+    pos[0, 4] = [0.0, 0.12, 0.0]
+    reset = np.zeros((1, 10), bool)
+    reset[0, 4] = True
+    strayed = _rollout(1, 10, pos=pos)._replace(reset=reset)
+    assert stability_cost(strayed, s, s.vartheta[None], np.zeros((1, 3)),
+                          config=CostConfig(form="paper")).object_translation[0] == 0
+    c = stability_cost(strayed, s, s.vartheta[None], np.zeros((1, 3)), config=cfg)
+    assert c.object_translation[0] == pytest.approx(0.12 / cfg.displacement_scale)
+    assert c.total[0] > c.force[0] + c.contacts[0] + 5
+    # The root 1 cm off: every keypoint shifts 1 cm, so the translation term is exactly 1.
+    c = stability_cost(held, s, s.vartheta[None], np.array([[0.0, 0.01, 0.0]]), config=cfg)
+    assert c.hand_translation[0] == pytest.approx(1.0) and c.hand_pose[0] == 0
+    # A pose change: the keypoints' own mean squared displacement over (1 cm)^2.
+    v = s.vartheta[None] + 0.1
+    keys = hand_keypoints(s.tree, v[0], s.translation)
+    ref = hand_keypoints(s.tree, s.vartheta, s.translation)
+    want = np.square(keys - ref).sum(-1).mean() / cfg.hand_scale**2
+    c = stability_cost(held, s, v, np.zeros((1, 3)), config=cfg)
+    assert c.hand_pose[0] == pytest.approx(want, rel=1e-12) and want > 1
 
 
 def _small(k=4, n=32, **kw):

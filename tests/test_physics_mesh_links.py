@@ -12,11 +12,12 @@ import torch
 from hoe_train.geometry.sphere import sphere_directions
 from hoe_train.hand.dof import vartheta_to_theta
 from hoe_train.hand.model import HandModel
-from hoe_train.hand.topology import LINK_NAMES
+from hoe_train.hand.topology import LINK_NAMES, OPENPOSE_FROM_MANO21
 from hoe_train.physics.backend_mujoco import MujocoBackend
 from hoe_train.physics.config import PhysicsConfig
 from hoe_train.physics.link_meshes import (
     default_link_points,
+    hand_keypoints,
     link_ellipsoids,
     link_frames,
     with_link_meshes,
@@ -137,6 +138,32 @@ def test_mjcf_has_16_hand_mesh_geoms(ell, mesh):
     np.testing.assert_allclose(mm.body_ipos, me.body_ipos, atol=1e-12)
     np.testing.assert_allclose(mm.body_iquat, me.body_iquat, atol=1e-12)
     assert (mm.nq, mm.nv, mm.nu, mm.nsensordata) == (me.nq, me.nv, me.nu, me.nsensordata)
+
+
+def test_link_frames_batch_and_keypoints_are_the_hand_models(ell):
+    """A batch (2, 3, D) of poses gives each pose's own frames, and the 21 keypoints are
+    HandModel's 21 joints at the same pose, in the MANO+tips order."""
+    rng = np.random.default_rng(4)
+    v = ell.vartheta + 0.2 * rng.standard_normal((2, 3, len(ell.vartheta)))
+    t = 0.02 * rng.standard_normal((2, 3, 3))
+    rots, origins = link_frames(ell.tree, v, t)
+    assert rots.shape == (2, 3, 16, 3, 3) and origins.shape == (2, 3, 16, 3)
+    one_r, one_o = link_frames(ell.tree, v[1, 2], t[1, 2])
+    # The same float64 operations per pose: equal to rounding of a 16-link product chain.
+    np.testing.assert_allclose(rots[1, 2], one_r, rtol=0, atol=64 * np.finfo(float).eps)
+    np.testing.assert_allclose(origins[1, 2], one_o, rtol=0, atol=64 * np.finfo(float).eps)
+    keys = hand_keypoints(ell.tree, v, t)
+    assert keys.shape == (2, 3, 21, 3)
+    beta = torch.as_tensor(np.log(np.stack([lk.radii for lk in ell.tree.links])
+                                  / HandModel().template.radii))[None]
+    model = HandModel().double()
+    st = model(beta.expand(6, -1, -1), vartheta_to_theta(torch.as_tensor(v.reshape(6, -1)),
+                                                         ell.dof),
+               translation=torch.as_tensor(t.reshape(6, 3)))
+    order = np.argsort(OPENPOSE_FROM_MANO21)  # OpenPose back to the MANO+tips order
+    np.testing.assert_allclose(keys.reshape(6, 21, 3), st.joints.numpy()[:, order], atol=1e-9)
+    with pytest.raises(ValueError, match="translation"):
+        link_frames(ell.tree, v, t[0])
 
 
 def test_link_frames_are_mujocos_and_the_hand_models(ell):

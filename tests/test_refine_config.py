@@ -26,7 +26,7 @@ def test_conf_refine_agrees_with_the_defaults(path):
 
 def test_defaults_come_from_the_sampler_and_cost():
     d = RefineConfig()
-    assert d.sampler() == SamplerConfig() and d.cost() == CostConfig()
+    assert d.sampler() == SamplerConfig() and d.cost_config() == CostConfig()
 
 
 def test_cli_defaults_are_the_config_defaults():

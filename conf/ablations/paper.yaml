@@ -9,7 +9,7 @@
 # written as "not run" with the command that trains it).
 require_runs: false
 rows: [no_lin, no_pretrain, no_cs, no_contacts, no_force, no_torque, no_cstab, displacement,
-       mesh_links, dof45, full]
+       mesh_links, dof45, paper_cost, full]
 defs:
   no_lin:
     label: w/o L_in
@@ -49,6 +49,10 @@ defs:
     label: with 45 hinge DoFs (|vartheta| = 48)
     refine: {dof: 45}
     override: refine.dof=45
+  paper_cost:
+    label: Eq. 6 as published (C_S in m and rad, final pose)
+    refine: {cost: paper}
+    override: refine.cost=paper
   full:
     label: Ours
     refine: {}

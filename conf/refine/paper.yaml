@@ -12,6 +12,7 @@ seed: 0
 stop_patience: null   # convergence stop (off): end once no best cost fell by stop_tolerance
 stop_tolerance: 0.01   #   (relative) over stop_patience iterations
 objective: stability   # or displacement
+cost: held             # or paper (Eq. 6 as published; see hoe_train.refine.config.CostConfig)
 without: []            # cost terms switched off
 links: ellipsoid       # or mesh (hand links as mesh segments)
 object: mesh           # the reference mesh (hull if convex, convex decomposition if not), hull, decompose or ellipsoid

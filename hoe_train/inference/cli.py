@@ -3,7 +3,8 @@
     hoe-infer IMAGES_OR_FOLDERS... --bundle BUNDLE --out DIR [--refine] [--batch 16]
               [--device cpu|cuda] [--intrinsics FX FY CX CY] [--no-glb]
               [--refine-iterations 30 --refine-samples 300 --refine-steps 120]
-              [--refine-backend auto|mujoco|warp] [--refine-device cuda] [--threads T]
+              [--refine-cost held|paper] [--refine-backend auto|mujoco|warp]
+              [--refine-device cuda] [--threads T]
 
 Folders are listed (not recursively, hidden files left out, sorted by name). Files that are not
 readable images, and images under 32 px on the short side (the network's square crop is resized
@@ -26,7 +27,7 @@ __all__ = ["main", "build_parser", "list_inputs"]
 
 def build_parser() -> argparse.ArgumentParser:
     from ..physics.backend import AUTO, backend_names
-    from ..refine.config import RefineConfig
+    from ..refine.config import COST_FORMS, RefineConfig
     from .image_size import IMAGE_SIZE, MIN_IMAGE_SIDE
 
     ap = argparse.ArgumentParser(prog="hoe-infer", description=__doc__.splitlines()[0])
@@ -52,6 +53,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="samples per iteration N")
     ap.add_argument("--refine-steps", type=int, default=d.steps,
                     help="simulated steps per sample T")
+    ap.add_argument("--refine-cost", choices=COST_FORMS, default=d.cost,
+                    help="the sampler cost's form: held (a held grasp near the estimate) or "
+                         "paper (Eq. 6 as published)")
     ap.add_argument("--refine-backend", choices=(*backend_names(), AUTO), default=d.backend,
                     help="physics backend of --refine (auto: mujoco-warp on CUDA where a GPU "
                          "is visible, else MuJoCo C)")
@@ -120,7 +124,7 @@ def main(argv: list[str] | None = None) -> int:
         try:
             refine_config = RefineConfig(
                 iterations=args.refine_iterations, samples=args.refine_samples,
-                steps=args.refine_steps, backend=args.refine_backend,
+                steps=args.refine_steps, cost=args.refine_cost, backend=args.refine_backend,
                 device=args.refine_device, threads=args.threads)
         except ValueError as exc:
             console.print(f"hoe-infer: {exc}", markup=False)

@@ -151,7 +151,8 @@ def state_stability_cost(scenes, backend=None, *, steps: int = PAPER_STEPS, conf
     scenes: a Scene or a sequence of S (one DoF form). Each estimate is clipped to the joint
     limits (as :func:`~hoe_train.refine.sampler.refine` does before sampling, so the hand-pose
     term is 0 at the estimate) and simulated once for ``steps`` steps with the reset rule of
-    ``config`` (:class:`~hoe_train.refine.config.CostConfig`, default the paper's), then scored
+    ``config`` (:class:`~hoe_train.refine.config.CostConfig`, default Eq. 6 as published:
+    ``form="paper"``, the metric SC of Table 2), then scored
     by :func:`~hoe_train.refine.cost.stability_cost` with the backend's gravity. Returns its
     :class:`~hoe_train.refine.cost.StabilityCost`, one row per scene: ``total`` (S,) is C (C_S
     mixes metres and radians as the paper does, C_R is dimensionless; inf where the rollout
@@ -163,7 +164,7 @@ def state_stability_cost(scenes, backend=None, *, steps: int = PAPER_STEPS, conf
 
     scenes = _scenes(scenes)
     steps = _steps(steps)
-    cfg = config or CostConfig()
+    cfg = config or CostConfig(form="paper")
     if not isinstance(cfg, CostConfig):
         raise ValueError(f"config must be a CostConfig, got {type(cfg).__name__}")
     scenes = [dataclasses.replace(s, vartheta=clamp_pose(s.vartheta[None], s.dof)[0])

@@ -47,7 +47,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import torch
 
-from ..geometry.rotations import euler_to_matrix
+from ..geometry.rotations import axis_rotation, euler_to_matrix
 from ..hand.dof import ROOT_ORDER
 from ..hand.topology import LINK_NAMES, N_LINKS
 from .config import LINK_MODES
@@ -56,50 +56,58 @@ if TYPE_CHECKING:
     from ..hand.tree import HandTree
     from .scene import Scene
 
-__all__ = ["LINK_MODES", "MIN_THICKNESS", "DEFAULT_MAX_EDGE", "link_frames", "link_ellipsoids",
-           "assign_to_links", "default_link_points", "ellipsoid_points", "to_link_frames",
-           "check_link_vertices", "with_link_meshes"]
+__all__ = ["LINK_MODES", "MIN_THICKNESS", "DEFAULT_MAX_EDGE", "link_frames", "hand_keypoints",
+           "link_ellipsoids", "assign_to_links", "default_link_points", "ellipsoid_points",
+           "to_link_frames", "check_link_vertices", "with_link_meshes"]
 
 MIN_THICKNESS = 1e-5  # m: RMS spread of a segment along its thinnest principal axis
 _FALLBACK_POINTS = 200  # ellipsoid surface points of a degenerate default segment
 DEFAULT_MAX_EDGE = 2e-3  # m: the default segmentation's longest mesh edge
 
 
-def _axis_rotation(axis: int, angle: float) -> np.ndarray:
-    """Rotation (3, 3) by ``angle`` [rad] about the local ``axis`` (0 x, 1 y, 2 z)."""
-    c, s = np.cos(angle), np.sin(angle)
-    i, j = (axis + 1) % 3, (axis + 2) % 3
-    rot = np.eye(3)
-    rot[i, i] = rot[j, j] = c
-    rot[j, i], rot[i, j] = s, -s
-    return rot
-
-
 def link_frames(tree: HandTree, vartheta, translation) -> tuple[np.ndarray, np.ndarray]:
-    """Scene-frame poses of the 16 link bodies at one pose.
+    """Scene-frame poses of the 16 link bodies at one pose or a batch of poses.
 
-    tree: the hand; vartheta (3 + dof,) [rad] (root XYZ Euler, then the hinges of
-    :func:`~hoe_train.hand.dof.hinges` in order, as qpos[:dof] of the MJCF); translation (3,)
-    [m]. Returns rotations (16, 3, 3) link-to-scene and origins (16, 3) [m], MANO link order:
-    the body frames MuJoCo computes for the MJCF of ``mjcf.py`` (``xmat``, ``xpos``).
+    tree: the hand; vartheta (..., 3 + dof) [rad] (root XYZ Euler, then the hinges of
+    :func:`~hoe_train.hand.dof.hinges` in order, as qpos[:dof] of the MJCF); translation (..., 3)
+    [m], the same leading shape. Returns rotations (..., 16, 3, 3) link-to-scene and origins
+    (..., 16, 3) [m], MANO link order: the body frames MuJoCo computes for the MJCF of
+    ``mjcf.py`` (``xmat``, ``xpos``).
     """
     vartheta = np.asarray(vartheta, dtype=np.float64)
     translation = np.asarray(translation, dtype=np.float64)
-    if vartheta.shape != (3 + tree.dof,) or translation.shape != (3,):
-        raise ValueError(f"link_frames: vartheta must be ({3 + tree.dof},) and translation "
-                         f"(3,), got {vartheta.shape} and {translation.shape}")
-    root = euler_to_matrix(torch.as_tensor(vartheta[None, :3]), ROOT_ORDER)[0].numpy()
-    rots = [tree.links[0].joint_rotation @ root]
-    origins = [translation.copy()]
-    q = iter(vartheta[3:])  # the hinges in link order, as MuJoCo numbers the joints
+    lead = vartheta.shape[:-1]
+    if vartheta.shape[-1:] != (3 + tree.dof,) or translation.shape != (*lead, 3):
+        raise ValueError(f"link_frames: vartheta must be (..., {3 + tree.dof}) and translation "
+                         f"the same (..., 3), got {vartheta.shape} and {translation.shape}")
+    q = torch.tensor(vartheta.reshape(-1, 3 + tree.dof))
+    root = euler_to_matrix(q[:, :3], ROOT_ORDER)
+    rots = [torch.as_tensor(tree.links[0].joint_rotation) @ root]
+    origins = [torch.tensor(translation.reshape(-1, 3))]
+    col = 3  # the hinges in link order, as MuJoCo numbers the joints
     for link in tree.links[1:]:
         r_parent, p_parent = rots[link.parent], origins[link.parent]
-        rot = r_parent @ link.joint_rotation
+        rot = r_parent @ torch.as_tensor(link.joint_rotation)
         for h in link.hinges:
-            rot = rot @ _axis_rotation(h.axis, float(next(q)))
+            rot = rot @ axis_rotation(h.axis, q[:, col])
+            col += 1
         rots.append(rot)
-        origins.append(p_parent + r_parent @ link.joint_xyz)
-    return np.stack(rots), np.stack(origins)
+        origins.append(p_parent + r_parent @ torch.as_tensor(link.joint_xyz))
+    return (torch.stack(rots, 1).numpy().reshape(*lead, N_LINKS, 3, 3),
+            torch.stack(origins, 1).numpy().reshape(*lead, N_LINKS, 3))
+
+
+def hand_keypoints(tree: HandTree, vartheta, translation) -> np.ndarray:
+    """The hand's 21 keypoints [m] in the scene frame at one pose or a batch, in the MANO+tips
+    order: the wrist, the 15 finger joints (the origins of links 1-15) and the 5 fingertips
+    (``tree.tips``: thumb, index, middle, ring, pinky). vartheta (..., 3 + dof) [rad],
+    translation (..., 3) [m] -> (..., 21, 3). They stand for the 21 joints of MPJPE: how far a
+    pose moves the hand."""
+    rots, origins = link_frames(tree, vartheta, translation)
+    wrist = origins[..., 0, :] + rots[..., 0, :, :] @ tree.wrist
+    tips = [origins[..., k, :] + rots[..., k, :, :] @ point for k, point in tree.tips]
+    return np.concatenate((wrist[..., None, :], origins[..., 1:, :],
+                           np.stack(tips, -2)), -2)
 
 
 def link_ellipsoids(tree: HandTree, vartheta, translation

@@ -2,7 +2,7 @@
 
     hoe-refine INPUT --out RESULTS.json [--backend auto|mujoco|warp] [--device cpu|cuda]
                [--iterations 30] [--samples 300] [--steps 120] [--dof 20|45] [--seed 0]
-               [--objective stability|displacement] [--without TERM ...]
+               [--objective stability|displacement] [--cost held|paper] [--without TERM ...]
                [--object mesh|ellipsoid] [--links ellipsoid|mesh] [--batch-scenes 64]
                [--limit N] [--threads T] [--workers N|auto] [--devices cuda:0,cuda:1|all]
 
@@ -65,7 +65,7 @@ def build_parser() -> argparse.ArgumentParser:
     from ..physics.backend import AUTO, backend_names
     from ..physics.config import BOUNDS, LINK_MODES
     from ..physics.decompose import OBJECT_MODES
-    from .config import TERMS, RefineConfig, parse_devices, parse_workers
+    from .config import COST_FORMS, TERMS, RefineConfig, parse_devices, parse_workers
 
     b, d = BOUNDS, RefineConfig()
     ap = argparse.ArgumentParser(
@@ -103,6 +103,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help="relative fall of the best cost that counts as progress")
     ap.add_argument("--objective", choices=("stability", "displacement"), default=d.objective,
                     help="the sampler's cost: C of Eqs. 5-6, or the object's displacement")
+    ap.add_argument("--cost", choices=COST_FORMS, default=d.cost,
+                    help="the cost's form: held (every term in units of a tolerance: letting "
+                         "the object go never pays, the hand stays near the estimate) or paper "
+                         "(Eq. 6 as published)")
     ap.add_argument("--without", nargs="*", default=list(d.without), choices=TERMS,
                     metavar="TERM",
                     help=f"cost terms to switch off (ablations): {', '.join(TERMS)}")
@@ -123,7 +127,7 @@ def _flag_names(exc: Exception) -> str:
     """A settings message ("refine.batch_scenes=0: ...", "devices: ...") in the CLI's flag
     names ("--batch-scenes=0: ...", "--devices: ...")."""
     text = str(exc)
-    m = re.match(r"(?:refine\.)?(iterations|samples|steps|dof|seed|objective|without|links|"
+    m = re.match(r"(?:refine\.)?(iterations|samples|steps|dof|seed|objective|cost|without|links|"
                  r"object|backend|device|devices|threads|workers|batch_scenes)\b(?=[=: ])",
                  text)
     if m is None:
@@ -156,7 +160,7 @@ def _run(args) -> int:
         config = RefineConfig(
             iterations=args.iterations, samples=args.samples, steps=args.steps, dof=args.dof,
             seed=args.seed, stop_patience=args.stop_patience,
-            stop_tolerance=args.stop_tolerance, objective=args.objective,
+            stop_tolerance=args.stop_tolerance, objective=args.objective, cost=args.cost,
             without=tuple(args.without),
             links=args.links, object=args.object_mode, backend=args.backend,
             device=args.device, threads=args.threads, workers=args.workers,
@@ -213,7 +217,7 @@ def _run(args) -> int:
         workers=[dict(worker=w.worker, device=w.label, threads=w.threads, scenes=w.scenes,
                       first_index=w.first_index, seconds=w.seconds) for w in report.workers],
         refine=dataclasses.asdict(config), sampler=dataclasses.asdict(config.sampler()),
-        cost=dataclasses.asdict(config.cost()), physics=dataclasses.asdict(physics),
+        cost=dataclasses.asdict(config.cost_config()), physics=dataclasses.asdict(physics),
         frame="scene frame: camera axes (+y down), palm centre at the origin, metres, radians",
         skipped=skipped, scenes=out_scenes)
     write_results(args.out, payload)

@@ -15,24 +15,46 @@ import math
 from ..physics.config import LINK_MODES, PhysicsConfig, positive
 from ..physics.decompose import OBJECT_MODES
 
-__all__ = ["CostConfig", "SamplerConfig", "RefineConfig", "TERMS", "parse_workers",
-           "parse_devices"]
+__all__ = ["CostConfig", "SamplerConfig", "RefineConfig", "TERMS", "COST_FORMS", "INITIAL_SPREAD",
+           "parse_workers", "parse_devices"]
 
 # The cost terms of C = C_S + C_R (Eqs. 5-6), in the order results list them.
 TERMS = ("object_translation", "object_rotation", "hand_pose", "hand_translation", "force",
          "torque", "contacts")
 
 
+# The forms of the cost: "held" (this project's default) or "paper" (Eq. 6 as published).
+COST_FORMS = ("held", "paper")
+# The sampler's initial spread (pose [rad], root translation [m]) for each form: the paper's
+# "0.1 pi" and "0.05"; for "held", the trust region's own scale (CostConfig.hand_scale, 1 cm,
+# and a tenth of a radian), since samples outside it cannot win.
+INITIAL_SPREAD = {"paper": (0.1 * math.pi, 0.05), "held": (0.1, 0.01)}
+
+
 @dataclasses.dataclass(frozen=True)
 class CostConfig:
     """The stability cost C = C_S + C_R (paper Eqs. 5-6); each term can be switched off.
 
-    Terms of C_S: ``object_translation`` ||p_hat - p_tilde|| [m], ``object_rotation`` the angle
-    of q_hat^-1 q_tilde [rad], ``hand_pose`` ||vartheta_hat - vartheta_tilde||_1 / |vartheta|,
-    ``hand_translation`` ||t_hat - t_tilde|| [m]. Terms of C_R (means over the T steps):
-    ``force`` ||f(t) - M a||^2 / ||M g||^2 with f(t) the resultant force on the object (hand
-    contacts plus gravity) and a = 0; ``torque`` ||tau(t) - I alpha||^2 / tau_ref^2 with tau the
-    contact torque about the object's centre of mass and alpha = 0; ``contacts`` exp(-m(t)).
+    ``form`` "paper" is Eq. 6 as published. Terms of C_S: ``object_translation``
+    ||p_hat - p_tilde|| [m] and ``object_rotation`` the angle of q_hat^-1 q_tilde [rad], both
+    after the last step (so after the last reset); ``hand_pose``
+    ||vartheta_hat - vartheta_tilde||_1 / |vartheta| [rad], ``hand_translation``
+    ||t_hat - t_tilde|| [m]. Terms of C_R (means over the T steps): ``force`` ||f(t) - M a||^2 /
+    ||M g||^2 with f(t) the resultant force on the object (hand contacts plus gravity) and
+    a = 0; ``torque`` ||tau(t) - I alpha||^2 / tau_ref^2 with tau the contact torque about the
+    object's centre of mass and alpha = 0; ``contacts`` exp(-m(t)).
+
+    ``form`` "held" (the default) keeps the terms' names and meaning but puts every one in units
+    of a tolerance, so that letting the object go never pays and the hand stays near the
+    estimate: the object terms are the *largest* excursion over the rollout (a reset happens at
+    or beyond ``reset_distance``, so a rollout that was reset pays at least ``reset_distance /
+    displacement_scale``) over ``displacement_scale`` [m] and ``rotation_scale`` [rad]; the hand
+    terms are the mean squared displacement of the 21 hand keypoints
+    (:func:`~hoe_train.physics.link_meshes.hand_keypoints`) from the estimate's, by the pose
+    (root translation held) and by the root translation, over ``hand_scale``^2 [m^2]: a trust
+    region of the estimate's uncertainty. C_R is the paper's: its force term is what pushes a
+    penetrating hand out. Where no sample holds the object, none is chosen as held anyway
+    (``sampler.py``).
 
     The paper divides the torque term by ||I_o alpha||^2 with alpha = 0, which is undefined.
     Here ``tau_ref = M ||g|| L`` (the object's weight acting at arm L): ``torque_length``
@@ -56,14 +78,24 @@ class CostConfig:
     objective: str = "stability"
     reset_distance: float = 0.1
     reset_angle: float = 0.3 * math.pi
+    form: str = "held"
+    # What a held grasp tolerates: the held verdict's 2 cm (physics.rollout.HELD_DISPLACEMENT)
+    # and about 11 degrees; a network's hand error: the paper's MPJPE is 9-11 mm (Table 1).
+    displacement_scale: float = 0.02
+    rotation_scale: float = 0.2
+    hand_scale: float = 0.01
 
     def __post_init__(self):
         if self.objective not in ("stability", "displacement"):
             raise ValueError("CostConfig.objective must be 'stability' or 'displacement', got "
                              f"{self.objective!r}")
+        if self.form not in COST_FORMS:
+            raise ValueError(f"CostConfig.form must be one of {COST_FORMS}, got {self.form!r}")
         if self.torque_length != "size":
             positive("CostConfig", torque_length=self.torque_length)
-        positive("CostConfig", reset_distance=self.reset_distance, reset_angle=self.reset_angle)
+        positive("CostConfig", reset_distance=self.reset_distance, reset_angle=self.reset_angle,
+                 displacement_scale=self.displacement_scale,
+                 rotation_scale=self.rotation_scale, hand_scale=self.hand_scale)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -71,9 +103,10 @@ class SamplerConfig:
     """The iterative sampler (paper "Iterative sampling").
 
     iterations K, samples N, steps T (paper: 30, 300, 120). init_std_pose [rad] and
-    init_std_translation [m]: the initial spread of vartheta and t (the paper's "0.1 pi" and
-    "0.05"; it calls them variances, but a variance of 0.1 pi rad^2, a 32-degree deviation, would
-    throw the fingers across their whole range, so they are read as standard deviations).
+    init_std_translation [m]: the initial spread of vartheta and t; None: the cost form's
+    (:data:`INITIAL_SPREAD`: for "paper" its "0.1 pi" and "0.05", which it calls variances, but
+    a variance of 0.1 pi rad^2, a 32-degree deviation, would throw the fingers across their
+    whole range, so they are read as standard deviations).
     temperature: weights are exp(-(C - C_min) / (temperature * (median(C) - C_min))), so the
     weighting does not depend on the cost's scale. min_std_*: floors that keep the search
     alive. The first iteration's sample 0 is the estimate itself, so the result never costs
@@ -87,8 +120,8 @@ class SamplerConfig:
     samples: int = 300
     steps: int = 120
     dof: int = 20
-    init_std_pose: float = 0.1 * math.pi
-    init_std_translation: float = 0.05
+    init_std_pose: float | None = None
+    init_std_translation: float | None = None
     min_std_pose: float = 0.005
     min_std_translation: float = 0.001
     temperature: float = 0.5
@@ -111,10 +144,17 @@ class SamplerConfig:
                              f"{self.stop_tolerance!r}")
         if self.dof not in (20, 45):
             raise ValueError(f"SamplerConfig.dof must be 20 or 45, got {self.dof}")
-        positive("SamplerConfig", init_std_pose=self.init_std_pose,
-                  init_std_translation=self.init_std_translation,
-                  min_std_pose=self.min_std_pose, min_std_translation=self.min_std_translation,
-                  temperature=self.temperature)
+        given = {k: getattr(self, k) for k in ("init_std_pose", "init_std_translation")
+                 if getattr(self, k) is not None}
+        positive("SamplerConfig", **given, min_std_pose=self.min_std_pose,
+                 min_std_translation=self.min_std_translation, temperature=self.temperature)
+
+    def initial_spread(self, form: str) -> tuple[float, float]:
+        """(pose [rad], translation [m]) standard deviations of the first iteration, for the
+        cost form ``form`` where not set here."""
+        pose, trans = INITIAL_SPREAD[form]
+        return (pose if self.init_std_pose is None else self.init_std_pose,
+                trans if self.init_std_translation is None else self.init_std_translation)
 
 
 def parse_workers(text) -> int | str | None:
@@ -157,8 +197,9 @@ class RefineConfig:
     ``hoe-refine``'s flags, ``eval.py``'s ``refine`` group and ``hoe-infer --refine-*`` fill it.
 
     iterations K, samples N, steps T, dof, seed, stop_patience and stop_tolerance (the
-    convergence stop, off by default): :class:`SamplerConfig`'s. objective and
-    without (cost terms switched off, :data:`TERMS`): :class:`CostConfig`'s. links ("ellipsoid"
+    convergence stop, off by default): :class:`SamplerConfig`'s. objective, cost (the cost's
+    form: "held", or "paper" for Eq. 6 as published) and without (cost terms switched off,
+    :data:`TERMS`): :class:`CostConfig`'s. links ("ellipsoid"
     or "mesh": the hand links as mesh segments, Table 3 "w/o Ellipsoids") and object ("mesh":
     its convex hull if convex, else a convex decomposition; "hull", "decompose", "ellipsoid"):
     how callers build scenes from states. backend: a registered name
@@ -179,6 +220,7 @@ class RefineConfig:
     stop_patience: int | None = SamplerConfig.stop_patience
     stop_tolerance: float = SamplerConfig.stop_tolerance
     objective: str = CostConfig.objective
+    cost: str = CostConfig.form
     without: tuple[str, ...] = ()
     links: str = "ellipsoid"
     object: str = "mesh"
@@ -205,6 +247,7 @@ class RefineConfig:
         need("dof", self.dof in (20, 45), "20 or 45")
         need("objective", self.objective in ("stability", "displacement"),
              "'stability' or 'displacement'")
+        need("cost", self.cost in COST_FORMS, " or ".join(map(repr, COST_FORMS)))
         need("links", self.links in LINK_MODES, " or ".join(map(repr, LINK_MODES)))
         need("object", self.object in OBJECT_MODES, " or ".join(map(repr, OBJECT_MODES)))
         names = (*backend_names(), AUTO)
@@ -245,8 +288,9 @@ class RefineConfig:
                              stop_patience=self.stop_patience,
                              stop_tolerance=self.stop_tolerance)
 
-    def cost(self) -> CostConfig:
-        return CostConfig(objective=self.objective, **{t: False for t in self.without})
+    def cost_config(self) -> CostConfig:
+        return CostConfig(objective=self.objective, form=self.cost,
+                          **{t: False for t in self.without})
 
     def physics(self) -> PhysicsConfig:
         """The simulated scene's settings (every entry point simulates the defaults)."""

@@ -12,7 +12,10 @@ hand's contact force plus gravity, so that a = 0 (the paper's static target) is 
 an object the hand holds still: f = 0. tau(t) is the hand's contact torque about the object's
 centre of mass (gravity has none there). The paper's torque normaliser ||I_o alpha||^2 is zero
 for its alpha = 0; here tau_ref = M ||g|| L (see :class:`~hoe_train.refine.config.CostConfig`).
-Units: C_S mixes metres and radians as the paper does; C_R is dimensionless.
+Units: C_S mixes metres and radians as the paper does; C_R is dimensionless. That is
+``CostConfig.form="paper"``; the default form "held" (see :class:`CostConfig`) measures every
+term in units of a tolerance, so that a rollout that lets the object go, or a hand far from the
+estimate, can never score below one that holds it near the estimate.
 """
 
 from __future__ import annotations
@@ -30,8 +33,9 @@ __all__ = ["StabilityCost", "stability_cost", "TERMS"]
 
 class StabilityCost(NamedTuple):
     """Per-rollout cost (W,) and each term (W,) before switching (so a report can show the
-    terms an ablation left out); ``total`` sums the switched-on terms, or is the displacement
-    for ``objective="displacement"``; inf for failed rollouts."""
+    terms an ablation left out), in the units of ``CostConfig.form``; ``total`` sums the
+    switched-on terms, or is the final displacement [m] for ``objective="displacement"``; inf
+    for failed rollouts."""
 
     total: np.ndarray
     object_translation: np.ndarray
@@ -78,20 +82,47 @@ def stability_cost(result: RolloutResult, scenes: list[Scene] | Scene, vartheta:
 
     g = np.asarray(gravity, dtype=np.float64)
     weight = mass * np.linalg.norm(g)  # ||M g|| [N]
-    obj_t = np.linalg.norm(result.obj_pos[:, -1] - p0, axis=-1)
-    obj_r = quat_angle(result.obj_quat[:, -1], q0)
-    hand_p = np.abs(np.asarray(vartheta) - v0).sum(-1) / v0.shape[-1]
-    hand_t = np.linalg.norm(np.asarray(translation) - t0, axis=-1)
     resultant = result.force + mass[:, None, None] * g  # hand contacts plus gravity [N]
     force = (np.square(resultant).sum(-1) / np.square(weight)[:, None]).mean(1)
     torque = (np.square(result.torque).sum(-1) / np.square(weight * arm)[:, None]).mean(1)
+    if cfg.form == "paper":
+        obj_t = np.linalg.norm(result.obj_pos[:, -1] - p0, axis=-1)
+        obj_r = quat_angle(result.obj_quat[:, -1], q0)
+        hand_p = np.abs(np.asarray(vartheta) - v0).sum(-1) / v0.shape[-1]
+        hand_t = np.linalg.norm(np.asarray(translation) - t0, axis=-1)
+    else:  # "held": C_S in tolerances: the largest excursion, a trust region
+        obj_t = np.linalg.norm(result.obj_pos - p0[:, None], axis=-1).max(1) \
+            / cfg.displacement_scale
+        obj_r = quat_angle(result.obj_quat, q0[:, None]).max(1) / cfg.rotation_scale
+        hand_p, hand_t = _hand_terms(scenes, idx, np.asarray(vartheta, dtype=np.float64),
+                                     np.asarray(translation, dtype=np.float64), cfg.hand_scale)
     contacts = np.exp(-result.contacts.astype(np.float64)).mean(1)
 
     terms = dict(object_translation=obj_t, object_rotation=obj_r, hand_pose=hand_p,
                  hand_translation=hand_t, force=force, torque=torque, contacts=contacts)
-    if cfg.objective == "displacement":
-        total = obj_t.copy()
+    if cfg.objective == "displacement":  # the object's final distance [m], either form
+        total = np.linalg.norm(result.obj_pos[:, -1] - p0, axis=-1)
     else:
         total = sum(np.where(getattr(cfg, k), v, 0.0) for k, v in terms.items())
     total = np.where(result.failed | ~np.isfinite(total), np.inf, total)
     return StabilityCost(total, **terms)
+
+
+def _hand_terms(scenes: list[Scene], idx: np.ndarray, vartheta: np.ndarray,
+                translation: np.ndarray, scale: float) -> tuple[np.ndarray, np.ndarray]:
+    """The held form's hand terms (W,) each: the mean squared displacement of the 21 hand
+    keypoints from the estimate's, by the pose at the estimate's root translation and by the
+    root translation alone (a rigid shift of every keypoint), over scale^2 [m^2]."""
+    from ..physics.link_meshes import hand_keypoints
+
+    pose = np.empty(len(idx))
+    for s in np.unique(idx):
+        rows = idx == s
+        sc = scenes[s]
+        ref = hand_keypoints(sc.tree, sc.vartheta, sc.translation)  # (21, 3)
+        keys = hand_keypoints(sc.tree, vartheta[rows],
+                              np.broadcast_to(sc.translation, (int(rows.sum()), 3)))
+        pose[rows] = np.square(keys - ref).sum(-1).mean(-1)
+    t0 = np.stack([s.translation for s in scenes])[idx]
+    shift = np.square(translation - t0).sum(-1)
+    return pose / scale**2, shift / scale**2

@@ -50,8 +50,8 @@ class RefineResult(NamedTuple):
     iterations not run are inf). held: the best rollout's verdict; initial_held: the
     estimate's; failure: "" when held, else why the result is not a held grasp; contacts: hand
     contacts at the best rollout's last step; best_iteration: the iteration (0-based) of the
-    best sample; hand_displacement [m]: the largest displacement of a hand link's origin from
-    the estimate's.
+    best sample; hand_displacement [m]: the largest displacement of a hand keypoint (wrist,
+    joints, fingertips) from the estimate's.
     """
 
     vartheta: np.ndarray
@@ -118,12 +118,13 @@ def refine(scenes: Sequence[Scene], backend, config: SamplerConfig | None = None
 
     mean_v = np.stack([s.vartheta for s in scenes])  # (S, D)
     mean_t = np.stack([s.translation for s in scenes])  # (S, 3)
-    std_v = np.full((n_scene, dim), cfg.init_std_pose)
+    spread_v, spread_t = cfg.initial_spread(ccfg.form)
+    std_v = np.full((n_scene, dim), spread_v)
     floor_v = np.full(dim, cfg.min_std_pose)
     if not cfg.sample_root_rotation:
         std_v[:, :3] = 0.0
         floor_v[:3] = 0.0
-    std_t = np.full((n_scene, 3), cfg.init_std_translation)
+    std_t = np.full((n_scene, 3), spread_t)
     scene_index = np.repeat(np.arange(n_scene), n)
 
     best_cost = np.full(n_scene, np.inf)
@@ -239,10 +240,11 @@ def _why_not_held(scene: Scene, resets: int, contacts: int, position, cost: floa
 
 
 def _hand_displacement(scene: Scene, vartheta: np.ndarray, translation: np.ndarray) -> float:
-    """The largest distance [m] between a hand link's origin at (vartheta, translation) and at
+    """The largest distance [m] between a hand keypoint (the 21 of
+    :func:`~hoe_train.physics.link_meshes.hand_keypoints`) at (vartheta, translation) and at
     the scene's estimate."""
-    from ..physics.link_meshes import link_frames
+    from ..physics.link_meshes import hand_keypoints
 
-    _, a = link_frames(scene.tree, vartheta, translation)
-    _, b = link_frames(scene.tree, scene.vartheta, scene.translation)
-    return float(np.linalg.norm(a - b, axis=1).max())
+    a = hand_keypoints(scene.tree, vartheta, translation)
+    b = hand_keypoints(scene.tree, scene.vartheta, scene.translation)
+    return float(np.linalg.norm(a - b, axis=-1).max())

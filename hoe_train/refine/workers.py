@@ -293,7 +293,7 @@ def refine_job(job: WorkerJob, progress: Callable[[], None] | None = None
     spec, cfg = job.spec, job.config
     backend = make_backend(spec.backend, job.physics, device=spec.device, threads=spec.threads)
     reference = backend if isinstance(backend, MujocoBackend) else None
-    sampler, cost = cfg.sampler(), cfg.cost()
+    sampler, cost = cfg.sampler(), cfg.cost_config()
     step = None if progress is None else (lambda k, best: progress())
     out: list[SceneResult] = []
     try:
