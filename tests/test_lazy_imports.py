@@ -68,6 +68,8 @@ PUBLIC = {
     "hoe_train.metrics": {
         "contact": ["ContactGeometry", "contact_geometry", "intersection_volume",
                     "intersection_volume_voxels", "max_penetration", "scene_contact_geometry"],
+        "hasson": ["HassonSimulation", "hasson_displacement", "hasson_simulation",
+                   "require_pybullet"],
         "pose": ["ROOT_MIDDLE_MCP", "ROOT_WRIST", "MetricSummary", "align_reference_mesh",
                  "mask_iou", "mpjpe_mm", "mpvpe_mm", "state_masks", "summarise"],
         "simulation": ["HASSON_STEPS", "PAPER_STEPS", "SimulationDisplacement",
@@ -106,7 +108,7 @@ PUBLIC = {
 # Top-level packages that neither a package import nor a CLI's --help may load.
 HEAVY = ("torch", "torchvision", "warp", "mujoco", "mujoco_warp", "lightning",
          "pytorch_lightning", "pytorch_kinematics", "hydra", "scipy", "trimesh", "matplotlib",
-         "skimage", "onnx", "onnxruntime")
+         "skimage", "onnx", "onnxruntime", "pybullet")
 
 
 def _loaded_heavy(code: str) -> subprocess.CompletedProcess:

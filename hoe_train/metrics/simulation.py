@@ -41,11 +41,12 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
+from .hasson import STEPS as HASSON_STEPS  # obman_train's 35 steps of 1/240 s
+
 __all__ = ["PAPER_STEPS", "HASSON_STEPS", "SimulationDisplacement", "simulation_displacement",
            "state_stability_cost"]
 
 PAPER_STEPS = 120  # the seed paper's T (Sec. 3.2)
-HASSON_STEPS = 35  # obman_train's simulate.py: 35 steps of 1/240 s
 # No reset during the displacement rollout: a distance no object travels in T steps, and an
 # angle above pi (the largest rotation angle there is).
 _NO_RESET_DISTANCE = 1e9  # [m]
