@@ -49,7 +49,7 @@ def test_eval_py_writes_every_row_of_the_three_tables(runs):
     for name in ("table1", "table2", "table3"):
         assert (out / f"{name}.md").is_file() and (out / f"{name}.csv").is_file()
     t3 = list(csv.DictReader(open(out / "table3.csv")))
-    assert [r["row"] for r in t3][::4] == defs["rows"]  # four columns per row, in order
+    assert [r["row"] for r in t3][::5] == defs["rows"]  # five columns per row, in order
     md3 = (out / "table3.md").read_text()
     for key in defs["rows"]:
         assert defs["defs"][key]["label"].replace("|", "\\|") in md3
@@ -64,6 +64,9 @@ def test_eval_py_writes_every_row_of_the_three_tables(runs):
     t2 = {(r["row"], r["column"]): r for r in csv.DictReader(open(out / "table2.csv"))}
     assert int(t2[("stability_cost", "synthetic GT.")]["count"]) == 2
     assert np.isfinite(float(t2[("displacement_mm", "synthetic Ours‡")]["mean"]))
+    assert int(t2[("displacement_hasson_mm", "synthetic GT.")]["count"]) == 2
+    md2 = (out / "table2.md").read_text()
+    assert "| Disp. (T=120) (mm) ↓ |" in md2 and "| Disp. (Hasson) (mm) ↓ |" in md2
     z = np.load(out / "per_sample.npz")
     assert z["table1/synthetic/full/mpjpe_mm"].shape == (2,)
     assert (out / "histograms_synthetic.png").stat().st_size > 1000

@@ -177,6 +177,56 @@ def test_refined_estimate_is_placed_where_the_sampler_scored_it(samples):
     assert (ref.held_after | ~ref.held_before).all()  # a held estimate stays held
 
 
+def test_table2_shows_both_displacements_and_hasson_without_pybullet_as_not_computed(
+        samples, monkeypatch, capsys):
+    """Disp. (T=120) and Disp. (Hasson) side by side on the ground truth; without pybullet the
+    Hasson row stays, every cell counted missing, and the log says why once."""
+    import dataclasses
+    import sys
+
+    from hoe_train.evaluation.estimates import gt_estimates
+    from hoe_train.evaluation.run import hasson_ready
+    from hoe_train.evaluation.simulate import contact_metrics, scenes_of
+    from hoe_train.evaluation.tables import table2
+    from hoe_train.refine.config import RefineConfig
+
+    gt = gt_estimates(samples)
+    metric = dataclasses.replace(RefineConfig(), links="ellipsoid", dof=gt.dof)
+    scenes, skipped = scenes_of(gt, samples, metric, gt=gt, is_gt=True)
+    assert not skipped
+    kw = {"gt": gt, "is_gt": True, "segments": 16}
+
+    def cells(m):
+        t = table2({"ds": {"gt": m, "refined": m}})
+        rows = {r["row"]: r for r in csv.DictReader(io.StringIO(t.to_csv()))
+                if r["column"] == "ds GT."}
+        return t.to_markdown(), rows
+
+    assert hasson_ready()
+    m = contact_metrics(gt, samples, scenes, **kw)
+    assert np.isfinite(m["displacement_mm"]).all()
+    assert np.isfinite(m["displacement_hasson_mm"]).all()
+    assert not np.array_equal(m["displacement_mm"], m["displacement_hasson_mm"])
+    md, rows = cells(m)
+    assert "| Disp. (T=120) (mm) ↓ |" in md and "| Disp. (Hasson) (mm) ↓ |" in md
+    assert rows["displacement_mm"]["count"] == rows["displacement_hasson_mm"]["count"] == "3"
+
+    monkeypatch.setitem(sys.modules, "pybullet", None)  # import pybullet -> ImportError
+    capsys.readouterr()
+    assert not hasson_ready()
+    said = capsys.readouterr().err
+    assert said.count("Disp. (Hasson) needs pybullet: pip install -e .[hasson]") == 1
+    with pytest.raises(ImportError, match=r"pip install -e \.\[hasson\]"):
+        contact_metrics(gt, samples, scenes, **kw)
+    off = contact_metrics(gt, samples, scenes, hasson=False, **kw)
+    np.testing.assert_array_equal(off["displacement_mm"], m["displacement_mm"])
+    md, rows = cells(off)
+    assert rows["displacement_hasson_mm"]["count"] == "0"
+    assert rows["displacement_hasson_mm"]["missing"] == "3"
+    row = next(line for line in md.splitlines() if line.startswith("| Disp. (Hasson)"))
+    assert row.split("|")[2].strip() == "-"
+
+
 def test_refine_config_names_the_bad_key():
     from hoe_train.refine.config import RefineConfig
 

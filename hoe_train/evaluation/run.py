@@ -39,7 +39,7 @@ import yaml
 
 from ..atomic import atomic_open, write_text
 
-__all__ = ["main", "EvalError", "find_run", "override_matches"]
+__all__ = ["main", "EvalError", "find_run", "hasson_ready", "override_matches"]
 
 
 class EvalError(ValueError):
@@ -171,7 +171,21 @@ def _settings(base: dict, change: dict):
         raise EvalError(str(exc)) from exc
 
 
-def _metrics(est, samples, gt, settings, *, state: bool, segments: int, backend) -> dict:
+def hasson_ready() -> bool:
+    """Whether "Disp. (Hasson)" can be computed (pybullet, the ``hasson`` extra, imports);
+    where not, says why (once per call) and its rows are reported as not computed (n = 0)."""
+    from ..metrics.hasson import require_pybullet
+
+    try:
+        require_pybullet()
+    except ImportError as exc:
+        _log(f"WARNING {exc}; its rows are reported as not computed (n = 0)")
+        return False
+    return True
+
+
+def _metrics(est, samples, gt, settings, *, state: bool, segments: int, backend,
+             hasson: bool) -> dict:
     from .estimates import state_metrics
     from .simulate import contact_metrics, scenes_of
 
@@ -179,7 +193,7 @@ def _metrics(est, samples, gt, settings, *, state: bool, segments: int, backend)
     metric = dataclasses.replace(settings, links="ellipsoid", dof=est.dof)
     scenes, _ = scenes_of(est, samples, metric, gt=gt, is_gt=est is gt)
     out = contact_metrics(est, samples, scenes, gt=gt, is_gt=est is gt, backend=backend,
-                          segments=segments)
+                          segments=segments, hasson=hasson)
     if state:
         out |= state_metrics(est, samples, gt, segments=segments)
     if est.cost_after is not None:
@@ -295,6 +309,7 @@ def _evaluate(cfg, out: Path) -> dict:
     predictor = _predictor(main_ckpt, device, work)
     full = _settings(base, {})
     seg = int(cfg.segments)
+    hasson = hasson_ready()
 
     per: dict[str, dict] = {}
     t1, t2 = {}, {}
@@ -315,15 +330,16 @@ def _evaluate(cfg, out: Path) -> dict:
                            f"table 1 {name}")
             refined[(name, str(main_ckpt), full)] = ref
             t1[name] = {"network": _metrics(net, samples, gt, full, state=True,
-                                            segments=seg, backend=backend),
+                                            segments=seg, backend=backend, hasson=hasson),
                         "full": _metrics(ref, samples, gt, full, state=True, segments=seg,
-                                         backend=backend)}
+                                         backend=backend, hasson=hasson)}
         if 2 in tables:
             gref = _refined(gt, samples, gt, full, None, f"table 2 {name}")
             gref_metrics = _metrics(gref, samples, gt, full, state=False, segments=seg,
-                                    backend=backend)
+                                    backend=backend, hasson=hasson)
             t2[name] = {"gt": _metrics(gt, samples, gt, full, state=False, segments=seg,
-                                       backend=backend), "refined": gref_metrics}
+                                       backend=backend, hasson=hasson),
+                        "refined": gref_metrics}
         per[name] = {"samples": len(samples), "gt_ok": int(gt.ok.sum())}
 
     t3_rows = []
@@ -360,7 +376,8 @@ def _evaluate(cfg, out: Path) -> dict:
                 refined[cached] = _refined(nets[(ds, str(ck))], samples, gt, settings,
                                            p.joint_regressor, f"table 3 {key}")
             est = refined[cached]
-            m = _metrics(est, samples, gt, full, state=False, segments=seg, backend=backend)
+            m = _metrics(est, samples, gt, full, state=False, segments=seg, backend=backend,
+                         hasson=hasson)
             t3_rows.append((key, str(d["label"]), how, m))
 
     arrays = {}

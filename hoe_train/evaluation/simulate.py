@@ -10,10 +10,12 @@ has no mesh or ``object="ellipsoid"``; mass and friction are the sample's ``obje
 where annotated, else density 500 kg/m^3 and the engine's default friction (paper Sec. 3.2).
 
 Metrics always use the paper's full settings, whatever an ablation changed in the sampler: the
-stability cost SC is C = C_S + C_R of Eqs. 5-6 with every term, T = 120; Disp. is Hasson's
-simulation displacement over T = 120 steps of 1/240 s (hand fixed); Max Pene. and Inter. use
+stability cost SC is C = C_S + C_R of Eqs. 5-6 with every term, T = 120; "Disp. (T=120)" is
+Hasson's simulation displacement over T = 120 steps of 1/240 s on the sampler's engine (hand
+fixed, :func:`~hoe_train.metrics.simulation.simulation_displacement`); Max Pene. and Inter. use
 the ellipsoid hand converted to its convex-hull-smoothed mesh (paper Sec. 4.1) against the posed
-object mesh.
+object mesh, and so does "Disp. (Hasson)", obman_train's own protocol on PyBullet (35 steps,
+1 kg, friction 3: :func:`~hoe_train.metrics.hasson.hasson_displacement`; the ``hasson`` extra).
 """
 
 from __future__ import annotations
@@ -130,21 +132,29 @@ def _object_trimesh(sample: dict, est, i: int, gt, is_gt: bool, segments: int):
 
 
 def contact_metrics(est, samples: list[dict], scenes: list, *, gt=None, is_gt: bool = False,
-                    backend=None, segments: int = 32, simulate: bool = True) -> dict:
+                    backend=None, segments: int = 32, simulate: bool = True,
+                    hasson: bool = True) -> dict:
     """Per-sample contact quality (arrays (B,), NaN where a row has no estimate or scene):
     ``max_penetration_mm``, ``intersection_volume_cm3`` (exact), ``intersection_volume_hasson_cm3``
     (5 mm surface voxels, for published tables), and with ``simulate``: ``displacement_mm``
-    (Hasson, T = 120) and ``stability_cost`` (C of Eqs. 5-6, every term, T = 120) on
-    ``backend`` (default MuJoCo C). ``scenes``: :func:`scenes_of` of the same rows with the
+    ("Disp. (T=120)") and ``stability_cost`` (C of Eqs. 5-6, every term, T = 120) on
+    ``backend`` (default MuJoCo C), and ``displacement_hasson_mm`` ("Disp. (Hasson)", PyBullet,
+    on the meshes of Max Pene. and Inter.; all NaN without ``hasson``; ImportError naming the
+    extra where pybullet is missing). ``scenes``: :func:`scenes_of` of the same rows with the
     *paper's* link and DoF settings of the estimate."""
     from ..hand.mesh import hand_mesh
     from ..metrics.contact import contact_geometry
+    from ..metrics.hasson import hasson_displacement, require_pybullet
     from ..metrics.simulation import simulation_displacement, state_stability_cost
     from .estimates import state_of
 
     n = len(est)
-    out = {k: np.full(n, np.nan) for k in ("max_penetration_mm", "intersection_volume_cm3",
-                                           "intersection_volume_hasson_cm3")}
+    keys = ["max_penetration_mm", "intersection_volume_cm3", "intersection_volume_hasson_cm3"]
+    if simulate:
+        keys += ["displacement_mm", "displacement_hasson_mm", "stability_cost"]
+        if hasson:
+            require_pybullet()  # before any work
+    out = {k: np.full(n, np.nan) for k in keys}
     rows = [i for i in range(n) if est.ok[i]]
     if rows:
         state = state_of(est, rows)
@@ -153,9 +163,10 @@ def contact_metrics(est, samples: list[dict], scenes: list, *, gt=None, is_gt: b
             obj = _object_trimesh(samples[i], est, i, gt, is_gt, segments)
             for k, v in contact_geometry(hand, obj).as_dict().items():
                 out[k][i] = v
+            if simulate and hasson:
+                out["displacement_hasson_mm"][i] = 1e3 * hasson_displacement(
+                    hand.vertices, hand.faces, obj.vertices, obj.faces)
     if simulate:
-        out["displacement_mm"] = np.full(n, np.nan)
-        out["stability_cost"] = np.full(n, np.nan)
         sim = [i for i in range(n) if scenes[i] is not None]
         if sim:
             picked = [scenes[i] for i in sim]

@@ -4,9 +4,14 @@
   full pipeline ("Ours", network + stability-driven refinement); rows mIoU_H, MPJPE_H (absolute
   and root-relative), mIoU_O, MPVPE_O, Max Pene., Inter. (exact and Hasson's voxels).
 - Table 2 (contact quality, paper Table 2): per dataset the ground truth ("GT.") and the ground
-  truth refined ("Ours‡", optimisation only); rows Max Pene., Inter., Disp., SC.
+  truth refined ("Ours‡", optimisation only); rows Max Pene., Inter., Disp. (T=120),
+  Disp. (Hasson), SC.
 - Table 3 (ablations, paper Table 3): one row per named configuration with the override that
-  reproduces it; columns Inter., Disp., SC. (and Max Pene.).
+  reproduces it; columns Inter., Disp. (T=120), Disp. (Hasson), SC. (and Max Pene.).
+
+Two displacements with Hasson's name: "Disp. (T=120)" on the sampler's engine as the seed paper
+runs it (:func:`~hoe_train.metrics.simulation.simulation_displacement`) and "Disp. (Hasson)",
+obman_train's own protocol (:func:`~hoe_train.metrics.hasson.hasson_displacement`).
 
 Every cell is the mean over the samples that have the value; the CSV (long form: one line per
 table, column, row) also holds the median, the count and the missing count, so nothing is
@@ -37,15 +42,16 @@ METRICS: dict[str, tuple[str, str, float, str]] = {
     "max_penetration_mm": ("Max Pene.", "mm", 1.0, "down"),
     "intersection_volume_cm3": ("Inter.", "cm3", 1.0, "down"),
     "intersection_volume_hasson_cm3": ("Inter. (Hasson voxels)", "cm3", 1.0, "down"),
-    "displacement_mm": ("Disp.", "mm", 1.0, "down"),
+    "displacement_mm": ("Disp. (T=120)", "mm", 1.0, "down"),
+    "displacement_hasson_mm": ("Disp. (Hasson)", "mm", 1.0, "down"),
     "stability_cost": ("SC.", "", 1.0, "down"),
 }
 TABLE1_ROWS = ("miou_hand", "mpjpe_mm", "mpjpe_rr_mm", "miou_object", "mpvpe_object_mm",
                "max_penetration_mm", "intersection_volume_cm3", "intersection_volume_hasson_cm3")
 TABLE2_ROWS = ("max_penetration_mm", "intersection_volume_cm3", "intersection_volume_hasson_cm3",
-               "displacement_mm", "stability_cost")
-TABLE3_COLUMNS = ("intersection_volume_cm3", "displacement_mm", "stability_cost",
-                  "max_penetration_mm")
+               "displacement_mm", "displacement_hasson_mm", "stability_cost")
+TABLE3_COLUMNS = ("intersection_volume_cm3", "displacement_mm", "displacement_hasson_mm",
+                  "stability_cost", "max_penetration_mm")
 
 
 def plot_name(key: str) -> str:
@@ -168,7 +174,10 @@ def table2(per_dataset: dict[str, dict[str, dict]]) -> Table:
     return _metric_table("table2", "Table 2: hand-object contact quality", TABLE2_ROWS,
                          columns, "GT.: the annotated states; Ours‡: the same refined "
                          "(optimisation only). SC.: the stability cost C (Eqs. 5-6, every "
-                         "term); Disp.: Hasson's simulation displacement; both T = 120.")
+                         "term) and Disp. (T=120): Hasson's simulation displacement, both on "
+                         "the sampler's engine with T = 120 and the object's own mass and "
+                         "friction; Disp. (Hasson): obman_train's protocol (PyBullet, 35 "
+                         "steps, static hand mesh, 1 kg, friction 3).")
 
 
 def table3(rows: list[tuple[str, str, str, dict]], dataset: str) -> Table:
@@ -180,5 +189,5 @@ def table3(rows: list[tuple[str, str, str, dict]], dataset: str) -> Table:
     return Table("table3", f"Table 3: ablations on {dataset}", [r[0] for r in rows],
                  [r[1] for r in rows], cols, cells, notes={r[0]: r[2] for r in rows},
                  footer="Each row refines the network's estimates of the same samples; SC. "
-                        "and Disp. always use the full cost and T = 120, whatever the row "
-                        "optimised.")
+                        "and Disp. (T=120) always use the full cost and T = 120, and Disp. "
+                        "(Hasson) obman_train's protocol, whatever the row optimised.")
