@@ -1,7 +1,8 @@
 # Table 3's rows (paper Sec. 4.4). Each entry: the paper's label; `train`: the train.py overrides
 # its network was trained with (rows without one use `checkpoint`); `refine`: the sampler fields
 # it changes (conf/refine); `override`: the eval.py override that reproduces the row alone.
-# SC. and Disp. are always measured with the full cost. C_S is the state-change part of Eq. 5
+# SC. and Disp. (T=120) are always measured with the full cost, Disp. (Hasson) with
+# obman_train's protocol. C_S is the state-change part of Eq. 5
 # (object translation and rotation, hand pose and translation), C_R the physical part (force,
 # torque, contacts); the paper's "w/o C_stab" is read as "without C_R": only the state change
 # drives the sampler.
