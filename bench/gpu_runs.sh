@@ -8,6 +8,7 @@
 #                                       multigpu multigpu_train multigpu_refine
 #                                       refine19 refine19_hull refine19_paper refine19_validate
 #                                       refine19_new refine19_profile refine19_old
+#                                       refine20_cpu refine20_gpu refine20_validate
 #                                       (default: synth physics); logs go to $OUT (or ./gpu_logs)
 #
 # Expects the Python packages the GPU machine lacks under /tmp/site (warp-lang, mujoco,
@@ -62,8 +63,20 @@
 # .bench_old beside them: 60 MiB + the 2 MiB tree is nearly the 64 MiB limit): call 1 unpacks p0; call 2
 # unpacks p1 and runs refine19_new (the profile, then the paper settings); call 3 carries p2
 # and .bench_old and runs refine19_old (old against new at K = 10, then refine19_validate).
+# refine20_* (issue 20 and the re-measure of issue 19, 2026-12-21, eleventh session). The
+# synthetic input of 64 distinct objects is made here (generating it needs warp-clang) and
+# carried: .cache/bench/mixed-g2-n64-seed0-r62-b32.json (REFINE_INPUT). Call 1 carries p0 (every
+# package but warp) and runs refine20_cpu: bench/refine_held.py on MuJoCo C on the machine's
+# cores, 32 scenes, both cost forms, paper settings (about 35 M world-steps a form: 2-4 min on
+# 16 cores), useful alone. Call 2 carries p1 (warp's CUDA library) and runs refine20_gpu: the
+# same on mujoco-warp CUDA, 64 scenes (the cold kernel compile, 50-100 s, comes first). Call 3
+# carries p2 (warp-clang) and runs refine20_validate: issue 19's end-to-end figures again
+# (refine19_paper: the record kernel now computes the wrench on the device), physics_validation
+# on the new validation scenes, and the CUDA physics tests. Disp. (Hasson) needs pybullet, which
+# the packages lack: `python bench/refine_held.py --rescore FILE` adds it on the CPU afterwards.
 set -u
 out="${OUT:-gpu_logs}"
+refine_input="${REFINE_INPUT:-.cache/bench/mixed-g2-n64-seed0-r62-b32.json}"
 mkdir -p "$out"
 export PYTHONPATH="/tmp/site:$PWD${PYTHONPATH:+:$PYTHONPATH}" PYTHONUNBUFFERED=1
 export WARP_CACHE_PATH="${WARP_CACHE_PATH:-/tmp/wcache}" MPLCONFIGDIR="${MPLCONFIGDIR:-/tmp/mpl}"
@@ -196,6 +209,18 @@ for g in "${groups[@]}"; do
         --out-dir /tmp/refine19_mixed
       cp /tmp/refine19_mixed/refine_mixed.json "$out/" 2>/dev/null
       bash "$0" refine19_validate ;;
+    refine20_cpu)  # issue 20, call 1 (p0 only: no warp): MuJoCo C on every core
+      step refine20_cpu 560 python3 bench/refine_held.py --scenes 32 --backend mujoco \
+        --input "$refine_input" --out "$out/refine_held_cpu.json" ;;
+    refine20_gpu)  # issue 20, call 2 (p1): mujoco-warp on CUDA, 64 scenes
+      step refine20_gpu 570 python3 bench/refine_held.py --scenes 64 --backend warp \
+        --device cuda --input "$refine_input" --out "$out/refine_held_gpu.json" ;;
+    refine20_validate)  # issue 20, call 3 (p2): issue 19 again, validation, CUDA tests
+      step refine19_paper 300 python3 bench/refine_mixed.py --trees new=. --scenes 64 1 \
+        --iterations 30 --samples 300 --steps 120 --run-timeout 200 \
+        --data-dir "$(dirname "$refine_input")" --out-dir /tmp/refine19_paper
+      cp /tmp/refine19_paper/refine_mixed.json "$out/refine_paper.json" 2>/dev/null
+      bash "$0" refine19_validate ;;
     refine19_validate)  # issue 19: the refinement's physics still right (needs warp-clang)
       step refine19_physics_validation 100 python3 bench/physics_validation.py \
         --backends mujoco warp-cuda
@@ -206,6 +231,7 @@ for g in "${groups[@]}"; do
          "quality_start"\
          "quality_wait infer cuda_tests penetration multigpu multigpu_train"\
          "multigpu_refine refine19 refine19_new refine19_profile refine19_old refine19_hull"\
-         "refine19_paper refine19_validate)"; exit 2 ;;
+         "refine19_paper refine19_validate refine20_cpu refine20_gpu refine20_validate)"
+       exit 2 ;;
   esac
 done

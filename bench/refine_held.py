@@ -2,7 +2,8 @@
 
     python bench/refine_held.py [--scenes 64] [--forms held paper] [--iterations 30]
                                 [--samples 300] [--steps 120] [--backend auto] [--device DEV]
-                                [--seed 0] [--data-dir DIR] [--out FILE]
+                                [--seed 0] [--data-dir DIR] [--input FILE] [--out FILE]
+    python bench/refine_held.py --rescore FILE [--input FILE] [--out FILE]
 
 The input: ``--scenes`` synthetic ground-truth grasps, a different object in each
 (``refine_mixed.mixed_input``), perturbed as issue 20 prescribes: every hinge by N(0, 0.1 rad),
@@ -24,7 +25,9 @@ Per form it prints, against the perturbed input (and the ground truth, for refer
 
 Targets (issue 20, at paper settings K = 30, N = 300, T = 120): held >= 90 %, no zero-contact
 state, median hand displacement <= 10 mm, MPJPE no worse than the input's, the ratios above.
-Results: ``--out`` (JSON, written at the end, atomically). CPU smoke test: ``--scenes 2
+Results: ``--out`` (JSON, written at the end, atomically). A backend other than MuJoCo C first
+runs an untimed warm-up (1 iteration of 8 samples of 10 steps), so that no form's time holds
+Warp's kernel compile. CPU smoke test: ``--scenes 2
 --iterations 1 --samples 8 --steps 20``.
 """
 
@@ -70,6 +73,9 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--input", type=Path, default=None,
                     help="a hoe-refine JSON input made by refine_mixed.mixed_input (default: "
                          "made, or found, in --data-dir)")
+    ap.add_argument("--rescore", type=Path, default=None, metavar="FILE",
+                    help="add Disp. (Hasson) to a results file of a machine without pybullet "
+                         "(same --input / --data-dir), then print and write --out")
     ap.add_argument("--out", type=Path, default=ROOT / "outputs" / "bench" / "refine_held.json",
                     help="the results (JSON)")
     return ap
@@ -112,8 +118,9 @@ def _pose(rot, pos) -> np.ndarray:
 
 
 def state_metrics(scenes: list, meshes: list, gt: list) -> dict:
-    """Per scene: MPJPE of the keypoints vs the ground truth [mm], Inter. [cm3], Disp. (T=120)
-    [mm], SC (Eq. 6 as published) and the held verdict of one rollout at the state itself."""
+    """Per scene: the state (vartheta, translation), MPJPE of the keypoints vs the ground truth
+    [mm], Inter. [cm3], Disp. (T=120) [mm], SC (Eq. 6 as published) and Disp. (Hasson) [mm]
+    (:func:`hasson_metric`)."""
     from hoe_train.geometry.meshing import ellipsoids_to_mesh
     from hoe_train.hand.mesh import SMOOTHING_PAIRS
     from hoe_train.metrics.contact import intersection_volume
@@ -130,8 +137,33 @@ def state_metrics(scenes: list, meshes: list, gt: list) -> dict:
         inter.append(intersection_volume(hand, m) * 1e6)
     disp = simulation_displacement(scenes)
     sc = state_stability_cost(scenes)
-    return dict(mpjpe_mm=mpjpe, inter_cm3=inter, disp_mm=disp.displacement_mm.tolist(),
-                sc=np.where(np.isfinite(sc.total), sc.total, np.nan).tolist())
+    return dict(vartheta=[s.vartheta.tolist() for s in scenes],
+                translation=[s.translation.tolist() for s in scenes], mpjpe_mm=mpjpe,
+                inter_cm3=inter, disp_mm=disp.displacement_mm.tolist(),
+                sc=np.where(np.isfinite(sc.total), sc.total, np.nan).tolist(),
+                disp_hasson_mm=hasson_metric(scenes, meshes))
+
+
+def hasson_metric(scenes: list, meshes: list) -> list:
+    """Disp. (Hasson) [mm] of each state (``metrics.hasson``: PyBullet, the ``hasson`` extra),
+    on the smoothed hand mesh and the object mesh of Inter.; NaN for all where pybullet is
+    missing (the GPU machine's packages lack it: ``--rescore`` adds it afterwards)."""
+    from hoe_train.geometry.meshing import ellipsoids_to_mesh
+    from hoe_train.hand.mesh import SMOOTHING_PAIRS
+    from hoe_train.metrics.hasson import hasson_displacement, require_pybullet
+    from hoe_train.physics.link_meshes import link_ellipsoids
+
+    try:
+        require_pybullet()
+    except ImportError as exc:
+        print(f"refine_held: no Disp. (Hasson): {exc}", flush=True)
+        return [float("nan")] * len(scenes)
+    out = []
+    for s, m in zip(scenes, meshes, strict=True):
+        c, r, rot = link_ellipsoids(s.tree, s.vartheta, s.translation)
+        hand = ellipsoids_to_mesh(c, r, rot, segments=32, hull_pairs=SMOOTHING_PAIRS)
+        out.append(1e3 * hasson_displacement(hand.vertices, hand.faces, m.vertices, m.faces))
+    return out
 
 
 def _mean(x) -> float:
@@ -139,25 +171,101 @@ def _mean(x) -> float:
     return float(np.nanmean(x)) if np.isfinite(x).any() else float("nan")
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = _parser().parse_args(argv)
+def _summary(rows: dict) -> dict:
+    """Per row the figures of the module docstring, and the input / row ratios of the means."""
+    inp = rows["input"]
+    summary = {}
+    for name, m in rows.items():
+        s = dict(mpjpe_mm=_mean(m["mpjpe_mm"]), inter_cm3=_mean(m["inter_cm3"]),
+                 disp_mm=_mean(m["disp_mm"]), disp_median_mm=_median(m["disp_mm"]),
+                 disp_hasson_mm=_mean(m["disp_hasson_mm"]), sc=_mean(m["sc"]))
+        for k in ("inter_cm3", "disp_mm", "disp_hasson_mm", "sc"):
+            s[f"ratio_{k}"] = _mean(inp[k]) / s[k] if s[k] > 0 else float("nan")
+        if "held" in m:
+            s.update(held=float(np.mean(m["held"])),
+                     zero_contact=int(sum(c == 0 for c in m["contacts"])),
+                     hand_displacement_median_mm=_median(m["hand_displacement_mm"]),
+                     best_iteration_median=_median(m["best_iteration"]))
+        summary[name] = s
+    return summary
+
+
+def _median(x) -> float:
+    x = np.asarray(x, dtype=float)
+    return float(np.nanmedian(x)) if np.isfinite(x).any() else float("nan")
+
+
+def _print(summary: dict) -> None:
+    print(f"\n{'row':<7} {'held':>5} {'0-cnt':>5} {'hand':>6} {'MPJPE':>6} {'Inter.':>6} "
+          f"{'Disp.':>7} {'Disp.H':>6} {'SC':>6} | {'x Int':>5} {'x Disp':>6} {'x D.H':>5} "
+          f"{'x SC':>5}")
+    print(f"{'':<7} {'%':>5} {'':>5} {'mm med':>6} {'mm':>6} {'cm3':>6} {'mm':>7} {'mm':>6}")
+    for name, s in summary.items():
+        held = f"{100 * s['held']:.0f}" if "held" in s else ""
+        zero = str(s.get("zero_contact", ""))
+        hand = f"{s['hand_displacement_median_mm']:.1f}" if "held" in s else ""
+        print(f"{name:<7} {held:>5} {zero:>5} {hand:>6} {s['mpjpe_mm']:>6.2f} "
+              f"{s['inter_cm3']:>6.2f} {s['disp_mm']:>7.1f} {s['disp_hasson_mm']:>6.1f} "
+              f"{s['sc']:>6.3f} | {s['ratio_inter_cm3']:>5.2f} {s['ratio_disp_mm']:>6.2f} "
+              f"{s['ratio_disp_hasson_mm']:>5.2f} {s['ratio_sc']:>5.2f}")
+
+
+def _write(out: dict, path: Path) -> None:
+    from hoe_train.atomic import atomic_open
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_open(path, "w") as f:
+        json.dump(out, f, indent=1)
+    print(f"\nrefine_held: wrote {path}")
+
+
+def _load(args) -> tuple[Path, list, list]:
     from refine_mixed import mixed_input
 
-    from hoe_train.atomic import atomic_open
-    from hoe_train.refine.config import RefineConfig
     from hoe_train.refine.io import load_scenes
-    from hoe_train.refine.service import refine_states
 
     data = args.input or mixed_input(args.data_dir, args.scenes)
     gt, skipped = load_scenes(data, limit=args.scenes)
     if skipped:
         raise SystemExit(f"refine_held: {len(skipped)} scenes skipped: {skipped[:3]}")
+    return data, gt, _object_meshes(data, gt)
+
+
+def rescore(args) -> int:
+    """``--rescore FILE``: add Disp. (Hasson) to a results file made where pybullet was
+    missing (its states are stored), print the table and write ``--out``."""
+    out = json.loads(args.rescore.read_text())
+    args.scenes = len(out["scenes"])
+    _, gt, meshes = _load(args)
+    for m in out["rows"].values():
+        scenes = [dataclasses.replace(s, vartheta=np.asarray(v), translation=np.asarray(t))
+                  for s, v, t in zip(gt, m["vartheta"], m["translation"], strict=True)]
+        m["disp_hasson_mm"] = hasson_metric(scenes, meshes)
+    out["summary"] = _summary(out["rows"])
+    out["rescored"] = dict(date=datetime.date.today().isoformat(), commit=git_commit())
+    _print(out["summary"])
+    _write(out, args.out)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    if args.rescore is not None:
+        return rescore(args)
+    from hoe_train.refine.config import RefineConfig
+    from hoe_train.refine.service import refine_states
+
+    data, gt, meshes = _load(args)
     est = perturb(gt, args.seed)
-    meshes = _object_meshes(data, gt)
     t0 = time.perf_counter()
     rows = {"gt": state_metrics(gt, meshes, gt), "input": state_metrics(est, meshes, gt)}
     print(f"refine_held: {len(gt)} scenes; metrics of gt and input in "
           f"{time.perf_counter() - t0:.1f} s", flush=True)
+    if args.backend != "mujoco":  # Warp compiles its kernels on first use (50-100 s cold)
+        t0 = time.perf_counter()
+        refine_states(est, RefineConfig(iterations=1, samples=8, steps=10, backend=args.backend,
+                                        device=args.device, contacts=False))
+        print(f"refine_held: untimed warm-up in {time.perf_counter() - t0:.1f} s", flush=True)
     runs = {}
     for form in args.forms:
         cfg = RefineConfig(iterations=args.iterations, samples=args.samples, steps=args.steps,
@@ -176,37 +284,11 @@ def main(argv: list[str] | None = None) -> int:
         rows[form] = m
         runs[form] = dict(seconds=report.seconds, backend=report.backend)
         print(f"refine_held: form {form}: {report.seconds:.1f} s on {report.backend}", flush=True)
-
-    inp = rows["input"]
-    print(f"\n{'row':<8} {'held':>6} {'0-contact':>9} {'disp. hand':>10} {'MPJPE':>7} "
-          f"{'Inter.':>7} {'Disp.':>8} {'SC':>7} {'x Inter.':>8} {'x Disp.':>8} {'x SC':>6}")
-    print(f"{'':<8} {'%':>6} {'':>9} {'mm (med)':>10} {'mm':>7} {'cm3':>7} {'mm':>8} {'':>7}")
-    summary = {}
-    for name, m in rows.items():
-        held = m.get("held")
-        zero = "" if held is None else str(sum(c == 0 for c in m["contacts"]))
-        hd = "" if held is None else f"{np.median(m['hand_displacement_mm']):.1f}"
-        ratios = [_mean(inp[k]) / _mean(m[k]) if _mean(m[k]) > 0 else float("inf")
-                  for k in ("inter_cm3", "disp_mm", "sc")]
-        s = dict(held=None if held is None else float(np.mean(held)),
-                 zero_contact=None if held is None else int(zero),
-                 hand_displacement_median_mm=None if held is None else float(hd),
-                 mpjpe_mm=_mean(m["mpjpe_mm"]), inter_cm3=_mean(m["inter_cm3"]),
-                 disp_mm=_mean(m["disp_mm"]), disp_median_mm=float(np.nanmedian(m["disp_mm"])),
-                 sc=_mean(m["sc"]), ratio_inter=ratios[0], ratio_disp=ratios[1],
-                 ratio_sc=ratios[2])
-        summary[name] = s
-        held_txt = "" if held is None else f"{100 * s['held']:.0f}"
-        print(f"{name:<8} {held_txt:>6} {zero:>9} {hd:>10} {s['mpjpe_mm']:>7.2f} "
-              f"{s['inter_cm3']:>7.2f} {s['disp_mm']:>8.1f} {s['sc']:>7.3f} "
-              f"{ratios[0]:>8.2f} {ratios[1]:>8.2f} {ratios[2]:>6.2f}")
-    out = dict(date=datetime.date.today().isoformat(), commit=git_commit(),
-               argv=sys.argv[1:], scenes=[s.name for s in gt], runs=runs, summary=summary,
-               rows=rows)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    with atomic_open(args.out, "w") as f:
-        json.dump(out, f, indent=1)
-    print(f"\nrefine_held: wrote {args.out}")
+    summary = _summary(rows)
+    _print(summary)
+    _write(dict(date=datetime.date.today().isoformat(), commit=git_commit(),
+                argv=sys.argv[1:], input=str(data), scenes=[s.name for s in gt], runs=runs,
+                summary=summary, rows=rows), args.out)
     return 0
 
 
