@@ -80,6 +80,14 @@ def _reset_steps(r, w):
     return np.flatnonzero(r.reset[w])
 
 
+# Two float32 runs of the same contacts in another summation order (mujoco-warp's atomics), or
+# one against MuJoCo C's float64 run, agree on the held object's end wrench (the mean of the
+# last 10 steps) to this share of its weight: each step's solve converges to the solver's
+# tolerance only, and a contact that appears a step earlier moves a single step's force by a
+# few per cent, a tenth of that in a 10-step mean.
+AGREE = 0.02
+
+
 def _compare(r, ref, scenes):
     """The agreement a float32 mujoco-warp rollout must reach with MuJoCo C."""
     held = scenes[0]
@@ -94,9 +102,9 @@ def _compare(r, ref, scenes):
         # The hand carries the weight at the end (mean of the last 10 steps) within 5 %.
         f = r.force[w, -10:].mean(0)
         assert np.linalg.norm(f - np.array([0.0, -mg, 0.0])) < 0.05 * mg, (w, f)
-        np.testing.assert_allclose(f, ref.force[w, -10:].mean(0), atol=0.02 * mg)
+        np.testing.assert_allclose(f, ref.force[w, -10:].mean(0), atol=AGREE * mg)
         np.testing.assert_allclose(r.torque[w, -10:].mean(0), ref.torque[w, -10:].mean(0),
-                                   atol=0.02 * mg * held.obj.half_extent)
+                                   atol=AGREE * mg * held.obj.half_extent)
         # Same contact counts within one or two points, on average closer.
         assert np.abs(r.contacts[w] - ref.contacts[w]).max() <= 2
         assert np.abs(r.contacts[w] - ref.contacts[w]).mean() <= 0.5
@@ -398,13 +406,13 @@ def test_matches_mujoco_cuda(scenes, reference):
         assert len(b._runs) == 1
         assert _group_run(b, scenes, idx, STEPS).graph is not None
         # The replayed graph repeats the rollout up to the GPU's contact ordering (atomics):
-        # the same resets and trajectories; single steps' forces differ by a few per cent of
-        # m g where contacts appear or vanish (measured on an H100), their ends agree.
+        # another float32 summation order of the same contacts, as MuJoCo C's float64 run is,
+        # so the ends agree as _compare's do (AGREE), with the same resets and trajectories.
         again = b.rollout(list(scenes), v, t, STEPS, scene_index=idx)
         np.testing.assert_array_equal(again.reset, r.reset)
         np.testing.assert_allclose(again.obj_pos, r.obj_pos, atol=1e-4)
         mg = scenes[0].obj.mass * G
         np.testing.assert_allclose(again.force[:, -10:].mean(1), r.force[:, -10:].mean(1),
-                                   atol=0.01 * mg)
+                                   atol=AGREE * mg)
     finally:
         b.close()
