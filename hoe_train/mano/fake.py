@@ -28,9 +28,10 @@ from scipy.spatial import ConvexHull
 from scipy.spatial.transform import Rotation
 
 from hoe_train.hand.template import default_template
-from hoe_train.hand.topology import N_LINKS, PARENTS
+from hoe_train.hand.topology import FINGERS, N_LINKS, PARENTS
 
-__all__ = ["fake_mano_raw", "TEMPLATE_TO_MANO", "MANO_WRIST"]
+__all__ = ["fake_mano_raw", "reproportioned_mano_raw", "TEMPLATE_TO_MANO", "MANO_WRIST",
+           "REPROPORTION", "BASE_SHIFT"]
 
 N_VERTS = 778
 N_FACES = 1538
@@ -268,3 +269,77 @@ def _faces(verts: np.ndarray, part: np.ndarray, joints: np.ndarray) -> np.ndarra
     if extra:
         faces = np.concatenate((faces, np.array(extra)))
     return faces[:N_FACES]
+
+
+# The default proportions of :func:`reproportioned_mano_raw`: bone-length factors per finger
+# (each 10-20 % off, two shorter and three longer: a pattern that no overall scale or
+# finger-length blend shape gives), the palm's width factor, and each finger's base moved along
+# the hand [m] (+: towards the fingertips; the knuckle arch, which the template fixes).
+REPROPORTION = {"index": 1.15, "middle": 0.85, "pinky": 1.20, "ring": 0.88, "thumb": 1.12,
+                "palm_width": 1.15}
+BASE_SHIFT = {"index": 0.004, "middle": 0.006, "pinky": -0.005, "ring": 0.002, "thumb": -0.004}
+
+
+def reproportioned_mano_raw(raw: dict | None = None, factors: dict | None = None,
+                            base_shift: dict | None = None) -> dict:
+    """A MANO-layout dict (the keys, shapes and dtypes of :func:`fake_mano_raw`) whose hand has
+    proportions the ellipsoid template has not: FOR TESTS AND BENCHMARKS ONLY.
+
+    ``raw``: a MANO-layout dict (default ``fake_mano_raw(0)``); ``factors``: each finger's
+    bone-length factor and the palm's width factor (default :data:`REPROPORTION`);
+    ``base_shift``: each finger's base moved along the hand [m] (default :data:`BASE_SHIFT`).
+    Made from the rest mesh, skinning weights and joint regressor alone, never the template:
+    joints ``J = J_regressor @ v_template``; finger link k gets the affine map ``A_k(x) = J'_k +
+    S_k (x - J_k)``, stretching by its finger's factor along its bone (joint to child joint; the
+    distal link to manopth's fingertip vertex); the palm's ``A_0`` stretches by the width factor
+    across the hand (pinky MCP towards index MCP, square to the wrist-to-middle-MCP line) about
+    the wrist; each joint follows its parent, ``J'_k = A_parent(J_k)`` (plus the base shift for
+    the five attached to the palm), so the parts stay joined. Vertices move by the maps blended
+    with their skinning weights, ``v' = sum_k w_vk A_k(v)`` (MANO's linear blend skinning,
+    ``smplx.lbs.lbs``'s ``T = W A``, with affine maps for rigid ones), the shape and pose blend
+    shapes by the blend of the maps' linear parts. Faces, weights, J_regressor (J recomputed),
+    kinematic tree, PCA basis and mean pose are kept.
+    """
+    raw = fake_mano_raw(0) if raw is None else raw
+    factors = dict(REPROPORTION if factors is None else factors)
+    shift = dict(BASE_SHIFT if base_shift is None else base_shift)
+    for name, given, keys in (("factors", factors, REPROPORTION), ("base_shift", shift,
+                                                                   BASE_SHIFT)):
+        if set(given) != set(keys):
+            raise ValueError(f"reproportioned_mano_raw: {name} must have the keys "
+                             f"{sorted(keys)}, got {sorted(given)}")
+        if not all(np.isfinite(x) for x in given.values()):
+            raise ValueError(f"reproportioned_mano_raw: {name} must be finite, got {given}")
+    if not all(x > 0 for x in factors.values()):
+        raise ValueError(f"reproportioned_mano_raw: factors must be > 0, got {factors}")
+    v = np.asarray(raw["v_template"], dtype=np.float64)
+    jreg = sp.csc_matrix(raw["J_regressor"])
+    weights = np.asarray(raw["weights"], dtype=np.float64)
+    joints = jreg @ v
+    fwd = joints[4] - joints[0]  # wrist to middle MCP
+    fwd /= np.linalg.norm(fwd)
+    across = joints[1] - joints[7]  # pinky MCP to index MCP
+    across -= fwd * (across @ fwd)
+    across /= np.linalg.norm(across)
+    lin = np.tile(np.eye(3), (N_LINKS, 1, 1))  # S_k
+    lin[0] += (factors["palm_width"] - 1.0) * np.outer(across, across)
+    new_joints = joints.copy()
+    for finger, links in FINGERS.items():
+        for i, k in enumerate(links):
+            end = v[_TIP_VERTS[k]] if i == 2 else joints[links[i + 1]]
+            bone = (end - joints[k]) / np.linalg.norm(end - joints[k])
+            lin[k] += (factors[finger] - 1.0) * np.outer(bone, bone)
+            p = PARENTS[k]  # parents come first
+            new_joints[k] = new_joints[p] + lin[p] @ (joints[k] - joints[p])
+        new_joints[links[0]] += shift[finger] * fwd
+        for k in links[1:]:  # the finger's later joints again, after its base moved
+            p = PARENTS[k]
+            new_joints[k] = new_joints[p] + lin[p] @ (joints[k] - joints[p])
+    mapped = np.einsum("kij,vkj->vki", lin, v[:, None] - joints[None]) + new_joints[None]
+    blend = np.einsum("vk,kij->vij", weights, lin)  # (778, 3, 3) the linear part per vertex
+    out = dict(raw)
+    out["v_template"] = np.einsum("vk,vki->vi", weights, mapped)
+    out["J"] = jreg @ out["v_template"]
+    out["shapedirs"] = np.einsum("vij,vjb->vib", blend, raw["shapedirs"])
+    out["posedirs"] = np.einsum("vij,vjb->vib", blend, raw["posedirs"])
+    return out
