@@ -116,3 +116,123 @@ def test_inverse_prefers_connectivity_for_flexed_fingers():
     rot[0, 5] = rot[0, 5] @ half_turn
     inv = state_from_ellipsoids(s.centres, s.radii, rot, model=model)
     torch.testing.assert_close(inv.theta[0, 5], theta[0, 5])
+
+
+# ---------------------------------------------------------------------------------------------
+# The least-squares fit to the boxes (refine=True)
+
+F64 = torch.float64
+EPS = torch.finfo(F64).eps
+
+
+def _poles(centres, radii, rotations):
+    """The six poles c +- R_i r_i (B, 16, 6, 3) of each link (module docstring of inverse)."""
+    axes = (rotations * radii[..., None, :]).transpose(-1, -2)  # (B, 16, i, 3)
+    return centres[..., None, :] + torch.cat((axes, -axes), -2)
+
+
+def _dense(palm, fingers):
+    """The (B, 192, 99) Jacobian from jacobian_blocks' blocks: rows link-major (centre 3, half-
+    axes 9), columns beta (16 x 3), delta (16 x 3), palm centre (3)."""
+    from hoe_train.hand.topology import FINGERS
+
+    out = palm.new_zeros(palm.shape[0], 192, 99)
+    palm_cols = torch.tensor([0, 1, 2, 48, 49, 50, 96, 97, 98])
+    out[:, :12, palm_cols] = palm
+    for f, links in enumerate(FINGERS.values()):
+        cols = torch.tensor([c for k in (0, *links) for c in (*range(3 * k, 3 * k + 3),
+                                                              *range(48 + 3 * k, 51 + 3 * k))]
+                            + [96, 97, 98])
+        rows = torch.tensor([12 * m + i for m in links for i in range(12)])
+        out[:, rows[:, None], cols[None]] = fingers[:, f]
+    return out
+
+
+def _disconnected(gen, batch):
+    """Ellipsoids of posed hands (object first) with every link moved by up to 4 mm, its radii
+    by up to 10 % and its axes by up to 3 degrees: boxes that no hand of the model joins."""
+    model = HandModel()
+    beta, theta, phi = _state(gen, batch)
+    s = model(beta, theta, phi, translation=0.1 * torch.randn(batch, 3, generator=gen, dtype=F64))
+    centres = s.centres + 4e-3 * (2 * torch.rand(s.centres.shape, generator=gen, dtype=F64) - 1)
+    radii = s.radii * torch.exp(0.1 * (2 * torch.rand(s.radii.shape, generator=gen,
+                                                       dtype=F64) - 1))
+    turn = torch.deg2rad(torch.tensor(3.0, dtype=F64)) * (
+        2 * torch.rand(s.centres.shape, generator=gen, dtype=F64) - 1) / 3 ** 0.5
+    return model, centres, radii, s.rotations @ axis_angle_to_matrix(turn)
+
+
+def test_jacobian_blocks_are_the_models_derivatives(gen):
+    from hoe_train.hand.inverse import jacobian_blocks
+
+    model, batch = HandModel(), 3
+    beta, theta, _ = _state(gen, batch)
+    rots = axis_angle_to_matrix(theta)
+    t = 0.1 * torch.randn(batch, 3, generator=gen, dtype=F64)
+
+    def outputs(x):
+        s = model.pose(beta + x[:, :48].view(batch, 16, 3),
+                       rots @ axis_angle_to_matrix(x[:, 48:96].view(batch, 16, 3)),
+                       translation=t + x[:, 96:]).hand
+        return torch.cat((s.centres, (s.rotations * s.radii[..., None, :]).flatten(-2)),
+                         -1).flatten(1)
+
+    full = torch.autograd.functional.jacobian(outputs, torch.zeros(batch, 99, dtype=F64))
+    want = torch.stack([full[b, :, b] for b in range(batch)])  # samples are independent
+    got = _dense(*jacobian_blocks(model, model.pose(beta, rots, translation=t)))
+    # Both are exact derivatives evaluated in float64 through a few dozen operations on values
+    # of at most 1 (rotations) and 0.1 m: they agree to some 100 ulps of the largest entry.
+    torch.testing.assert_close(got, want, rtol=0, atol=100 * EPS * float(want.abs().max()))
+    assert (want.abs() > 1e-3).sum() > 1000  # not a comparison of zeros
+
+
+def test_fit_lowers_every_samples_pole_error_and_keeps_connected_input(gen):
+    model, centres, radii, rots = _disconnected(gen, 16)
+    closed = state_from_ellipsoids(centres, radii, rots, model=model, refine=False)
+    fit = state_from_ellipsoids(centres, radii, rots, model=model)
+    assert closed.axis_error.max() < 1e-12  # the closed form keeps every box's axes
+    # The closed form places each link from its parent, so the 4 mm moves add up down a finger.
+    assert closed.centre_error.max() > 8e-3 and fit.centre_error.max() < 0.5 * \
+        closed.centre_error.max()
+    # The fit lowers every sample's pole error (the residual it minimises) ...
+    boxes = _poles(centres[:, 1:], radii[:, 1:], rots[:, 1:])
+    cost = {}
+    for name, inv in (("closed", closed), ("fit", fit)):
+        s = model(inv.beta, inv.theta, inv.phi, translation=inv.translation)
+        # ... with the descriptions the inverse picked: compare as sets of poles per link
+        d = (_poles(s.centres[:, 1:], s.radii[:, 1:], s.rotations[:, 1:])[..., :, None, :]
+             - boxes[..., None, :, :]).norm(dim=-1).amin(-1)
+        cost[name] = d.square().sum((1, 2))
+        # phi re-poses the object exactly, relative to whichever palm the hand got
+        torch.testing.assert_close(s.centres[:, 0], centres[:, 0])
+    assert (cost["fit"] < cost["closed"]).all()
+    # A connected hand is a fixed point of the fit: its closed form is exact already.
+    beta, theta, phi = _state(gen, 4)
+    s = model(beta, theta, phi)
+    inv = state_from_ellipsoids(s.centres, s.radii, s.rotations, model=model)
+    torch.testing.assert_close(inv.beta, beta)
+    assert inv.centre_error.max() < 1e-9 and inv.axis_error.max() < 1e-9
+
+
+def test_fit_is_per_sample_whatever_the_batch(gen):
+    from hoe_train.hand.inverse import jacobian_blocks
+
+    model, centres, radii, rots = _disconnected(gen, 24)
+    whole = state_from_ellipsoids(centres, radii, rots, model=model)
+    again = state_from_ellipsoids(centres, radii, rots, model=model)
+    torch.testing.assert_close(again.beta, whole.beta, rtol=0, atol=0)  # deterministic
+    for part in (slice(3, 4), slice(5, 19)):
+        alone = state_from_ellipsoids(centres[part], radii[part], rots[part], model=model)
+        # A sample's steps use its own rows only, so the batch changes no more than rounding
+        # in the batched products: bounded by eps times the condition number of its normal
+        # equations at the solution (the sensitivity of a least-squares solution to a relative
+        # perturbation of its data), times 10 for the few products on the way.
+        s = model(alone.beta, alone.theta, translation=alone.translation)
+        jac = _dense(*jacobian_blocks(model, s))
+        cond = torch.linalg.cond(jac.transpose(1, 2) @ jac)  # (n,)
+        tol = 10 * EPS * cond[:, None, None]
+        for key in ("beta", "theta"):
+            diff = (getattr(alone, key) - getattr(whole, key)[part]).abs()
+            assert (diff <= tol).all(), (key, diff.max(), tol.min())
+        torch.testing.assert_close(alone.translation, whole.translation[part], rtol=0,
+                                   atol=float(tol.max()) * 0.1)
