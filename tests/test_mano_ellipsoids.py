@@ -21,7 +21,7 @@ from hoe_train.geometry import axis_angle_to_matrix, ellipsoid_matrix, rotation_
 from hoe_train.geometry.obb_batched import box_agreement
 from hoe_train.hand import HandModel
 from hoe_train.mano import ManoLayer, detect_side, load_mano
-from hoe_train.mano.fake import TEMPLATE_TO_MANO, fake_mano_raw
+from hoe_train.mano.fake import TEMPLATE_TO_MANO, fake_mano_raw, reproportioned_mano_raw
 from hoe_train.mano.to_ellipsoids import (
     fit_hand_ellipsoids,
     mano_to_state,
@@ -41,10 +41,10 @@ def _one_thread():
     torch.set_num_threads(before)
 
 
-def write_fake_mano(path, seed=0, side="right", **kw):
-    """The fake model as a MANO-style pickle at ``path``; returns the path."""
+def write_fake_mano(path, seed=0, side="right", raw=None, **kw):
+    """The fake model (or ``raw``) as a MANO-style pickle at ``path``; returns the path."""
     with open(path, "wb") as f:
-        pickle.dump(fake_mano_raw(seed, side, **kw), f, protocol=2)
+        pickle.dump(fake_mano_raw(seed, side, **kw) if raw is None else raw, f, protocol=2)
     return path
 
 
@@ -55,6 +55,17 @@ def models(tmp_path_factory):
         warnings.simplefilter("ignore")  # "not a known MANO file": it is not
         return {side: load_mano(write_fake_mano(root / f"MANO_{side.upper()}.pkl", side=side))
                 for side in ("right", "left")}
+
+
+@pytest.fixture(scope="module")
+def reproportioned(tmp_path_factory):
+    """The fake hand re-proportioned (fake.reproportioned_mano_raw), right and left."""
+    root = tmp_path_factory.mktemp("mano_reproportioned")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return {side: load_mano(write_fake_mano(
+            root / f"MANO_{side.upper()}.pkl", raw=reproportioned_mano_raw(fake_mano_raw(
+                0, side)))) for side in ("right", "left")}
 
 
 def _pose(layer, batch, seed, spread=0.25):
@@ -234,3 +245,46 @@ def test_bad_input_is_refused(models):
         mano_to_state(verts, labels, object=np.zeros((8, 3)))
     with pytest.raises(ValueError, match=r"rotation must have shape \(2, 3, 3\), got \(3, 3\)"):
         mano_to_state(verts, labels, object=(np.zeros((8, 3)), np.eye(3), np.zeros((2, 3))))
+
+
+def test_reproportioned_hand_has_other_proportions(models, reproportioned):
+    """Its boxes at rest: fingers 0.85-1.2 times as long, the palm 15 % wider, as made."""
+    boxes = {}
+    for name, group in (("fake", models), ("reproportioned", reproportioned)):
+        model = group["right"]
+        boxes[name] = fit_hand_ellipsoids(torch.tensor(model.v_template)[None],
+                                          segment_labels(model.weights),
+                                          reference=model.v_template)[1][0]
+    ratio = boxes["reproportioned"] / boxes["fake"]  # radii ascending: [:, 2] the longest
+    assert ratio[0, 1] == pytest.approx(1.15, abs=0.01)  # the palm's width
+    for links, factor in ((2, 1.15), (5, 0.85), (8, 1.2), (11, 0.88), (14, 1.12)):
+        assert ratio[links, 2] == pytest.approx(factor, abs=0.01)  # a middle segment's length
+    raw = reproportioned_mano_raw()
+    np.testing.assert_allclose(raw["J"], raw["J_regressor"] @ raw["v_template"])
+    mesh = trimesh.Trimesh(raw["v_template"], raw["f"], process=False)
+    assert mesh.area_faces.min() > 0 and mesh.volume > 0
+    with pytest.raises(ValueError, match="factors must have the keys"):
+        reproportioned_mano_raw(factors={"index": 1.1})
+
+
+@pytest.mark.parametrize("side", ["right", "left"])
+def test_label_residual_on_a_reproportioned_hand(reproportioned, side):
+    """Issue 20.7's target: the model's link centres from the fitted (beta, theta) within 2 mm
+    of the boxes on average and 5 mm at most, at rest and in random poses, on a hand whose
+    proportions the template has not (the closed form alone misses by up to a centimetre)."""
+    model = reproportioned[side]
+    labels = segment_labels(model.weights)
+    posed, _ = _pose(ManoLayer(model), 32, seed=5)
+    for name, verts in (("rest", torch.tensor(model.v_template)[None]), ("posed", posed)):
+        err = {}
+        for refine in (False, True):
+            gt, fit = mano_to_state(verts, labels, side=side, reference=model.v_template,
+                                    return_fit=True, refine=refine)
+            err[refine] = fit["centre_error"].numpy()
+            # the residual is the stored state's: its centres against the fitted boxes
+            np.testing.assert_allclose(err[refine], np.linalg.norm(
+                gt["centres"][:, 1:] - fit["centres"][:, 1:].numpy(), axis=-1), atol=1e-6)
+        # the closed form misses the target (so that this test can fail)
+        assert err[False].mean() > 2e-3 or err[False].max() > 5e-3, name
+        assert err[True].mean() <= 2e-3 and err[True].max() <= 5e-3, (name, err[True].max())
+        assert (fit["axis_error"].numpy() < 1e-2).all()  # what the fit gives up: < 1 cm

@@ -14,8 +14,9 @@ the ground truth of beta*, theta*." Here:
 - :func:`object_ellipsoid`: the object's ellipsoid from its rest-pose axis-aligned bounding box,
   posed by the dataset's 6-DoF pose (paper Sec. 3.1: "the object ellipsoid ... bounding box");
 - :func:`mano_to_state`: beta*, theta*, phi* (phi relative to the palm E_1) through
-  :func:`~hoe_train.hand.inverse.state_from_ellipsoids`, object first, with the field names of
-  the canonical format (:mod:`hoe_train.data.schema`).
+  :func:`~hoe_train.hand.inverse.state_from_ellipsoids` (its closed form, then a least-squares
+  fit to the boxes), object first, with the field names of the canonical format
+  (:mod:`hoe_train.data.schema`), and the label residual (model ellipsoids vs boxes).
 
 Frames: whatever frame the vertices are in (the camera frame for ground truth, or MANO's), metres.
 The template is a right hand: left hands are mirrored in x first (``side="left"``, see
@@ -263,7 +264,7 @@ def object_ellipsoid(rest_points, rotation, translation):
 
 def mano_to_state(vertices, labels, object=None, *, side: str = "right", reference=None,
                   method: str = "batched", model: HandModel | None = None,
-                  return_fit: bool = False):
+                  return_fit: bool = False, refine: bool = True):
     """Ground truth of the canonical format from posed MANO hands (paper Sec. 3.1 and Eq. 2).
 
     vertices: (B, 778, 3) [m], camera frame; labels (778,) (:func:`segment_labels`); object:
@@ -278,11 +279,13 @@ def mano_to_state(vertices, labels, object=None, *, side: str = "right", referen
     (B, 17, 3) [m], ``radii`` (B, 17, 3) [m], ``rotations`` (B, 17, 3, 3), object first (row 0
     NaN without an object); with an object also ``object_centre_3d`` (B, 3) [m] (the mesh
     frame's origin, the translation) and ``object_rotation`` (B, 3, 3). The 16 hand ellipsoids
-    are those of the model, connected by construction; they differ from the fitted boxes by the
-    fit's disconnection (``centre_error``). With ``return_fit`` the result is ``(dict, fit)``,
-    fit holding the fitted ``centres``, ``radii``, ``rotations`` (B, 17, ...) torch float64 and
-    ``centre_error`` (B, 16) [m] (:class:`~hoe_train.hand.inverse.InverseResult`), in the
-    frame of the state (mirrored for a left hand).
+    are those of the model, connected by construction, fitted to the boxes by least squares
+    (``refine``, :func:`~hoe_train.hand.inverse.state_from_ellipsoids`; False: its closed
+    form); they differ from the boxes by the label residual. With ``return_fit`` the result is
+    ``(dict, fit)``, fit holding the fitted boxes' ``centres``, ``radii``, ``rotations``
+    (B, 17, ...) torch float64 and that residual, ``centre_error`` and ``axis_error``
+    (B, 16) [m] (:class:`~hoe_train.hand.inverse.InverseResult`), in the frame of the state
+    (mirrored for a left hand).
 
     ``side="left"``: the template is a right hand, so everything is mirrored in x first
     (vertices, the object's pose as ``S R S`` and ``S t``, and its rest points, ``S =
@@ -321,7 +324,7 @@ def mano_to_state(vertices, labels, object=None, *, side: str = "right", referen
         out["object_centre_3d"] = o_t * mirror
         out["object_rotation"] = o_rot
     model = model or HandModel().to(v.device)
-    inv = state_from_ellipsoids(c, r, rot, model=model)
+    inv = state_from_ellipsoids(c, r, rot, model=model, refine=refine)
     has_object = object is not None
     posed = model(inv.beta, inv.theta, inv.phi, translation=inv.translation)
     nan = torch.full((), float("nan"), dtype=torch.float64)
@@ -335,8 +338,9 @@ def mano_to_state(vertices, labels, object=None, *, side: str = "right", referen
     result = {k: val.detach().cpu().numpy().astype(np.float32) for k, val in out.items()}
     if not return_fit:
         return result
-    fit = {"centres": c, "radii": r, "rotations": rot, "centre_error": inv.centre_error}
+    fit = {"centres": c, "radii": r, "rotations": rot}
     if not has_object:
-        fit = {k: (torch.cat((torch.full_like(x[:, :1], float("nan")), x), 1)
-                   if k != "centre_error" else x) for k, x in fit.items()}
+        fit = {k: torch.cat((torch.full_like(x[:, :1], float("nan")), x), 1)
+               for k, x in fit.items()}
+    fit.update(centre_error=inv.centre_error, axis_error=inv.axis_error)
     return result, fit
