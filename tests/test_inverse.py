@@ -219,8 +219,14 @@ def test_fit_is_per_sample_whatever_the_batch(gen):
 
     model, centres, radii, rots = _disconnected(gen, 24)
     whole = state_from_ellipsoids(centres, radii, rots, model=model)
-    again = state_from_ellipsoids(centres, radii, rots, model=model)
-    torch.testing.assert_close(again.beta, whole.beta, rtol=0, atol=0)  # deterministic
+    before = torch.get_num_threads()
+    try:  # deterministic, whatever the threads: a resumed conversion must reproduce a whole one
+        torch.set_num_threads(1 if before > 1 else 2)
+        again = state_from_ellipsoids(centres, radii, rots, model=model)
+    finally:
+        torch.set_num_threads(before)
+    for key in ("beta", "theta", "translation"):
+        torch.testing.assert_close(getattr(again, key), getattr(whole, key), rtol=0, atol=0)
     for part in (slice(3, 4), slice(5, 19)):
         alone = state_from_ellipsoids(centres[part], radii[part], rots[part], model=model)
         # A sample's steps use its own rows only, so the batch changes no more than rounding

@@ -303,13 +303,14 @@ def _fit(model: HandModel, beta, joint_rots, translation, c, r, rot, iterations:
         h_fp = h_f[:, :, own_cols][..., palm_cols]  # (B, 5, 18, 9)
         h_pp = h_pp + lam * torch.diag_embed(torch.diagonal(h_pp, dim1=-2, dim2=-1))
         h_ff = h_ff + lam[..., None] * torch.diag_embed(torch.diagonal(h_ff, dim1=-2, dim2=-1))
-        chol_f, _ = torch.linalg.cholesky_ex(h_ff)
-        rhs = torch.cat((h_fp, g_f[:, :, own_cols, None]), -1)
-        sol = torch.cholesky_solve(rhs, chol_f)  # H_ff^-1 [H_fp, g_f]
+        # H_ff^-1 [H_fp, g_f] through the inverse: LAPACK's solve with several right-hand sides
+        # (trsm) rounds differently with the thread count, and a converted dataset must not.
+        inv_f = torch.cholesky_inverse(torch.linalg.cholesky_ex(h_ff)[0])
+        sol = inv_f @ torch.cat((h_fp, g_f[:, :, own_cols, None]), -1)
         schur = h_pp - (h_fp.transpose(-1, -2) @ sol[..., :9]).sum(1)
         chol_p, _ = torch.linalg.cholesky_ex(schur)
         x_p = torch.cholesky_solve(g_p[..., None] - (h_fp.transpose(-1, -2) @ sol[..., 9:]).sum(1),
-                                   chol_p)  # (B, 9, 1)
+                                   chol_p)  # (B, 9, 1), one right-hand side
         x_f = sol[..., 9] - (sol[..., :9] @ x_p[:, None])[..., 0]  # (B, 5, 18)
         d_beta, d_rot = c.new_zeros(batch, n, 3), c.new_zeros(batch, n, 3)
         d_beta[:, 0], d_rot[:, 0] = -x_p[:, 0:3, 0], -x_p[:, 3:6, 0]
