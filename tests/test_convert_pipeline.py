@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import os
 import pickle
+import shutil
 import subprocess
 import sys
 import warnings
@@ -294,14 +295,59 @@ def test_ellipsoids_and_joints_reproduce_the_hand(basic, mano):
                              reference=mano["right"].v_template)
         for k in ("beta", "theta", "phi", "palm_centre", "centres", "radii", "rotations"):
             np.testing.assert_allclose(x[k], want[k][0], atol=1e-5, err_msg=k)
-        # ... and they sit on the hand: the palm on the palm segment, every link near its
-        # segment (the model's links are connected, the fitted boxes are not quite: see
-        # to_ellipsoids' centre_error, about 1-3 cm on this fake hand).
+        # ... and they sit on the hand: every link on its segment within the label target of
+        # 5 mm (issue 20.7; the model's links are connected, the fitted boxes are not quite,
+        # so the least-squares fit shares the difference out, the palm's centre included).
         centroids = np.stack([verts[labels == k].mean(0) for k in range(16)])
         err = np.linalg.norm(x["centres"][1:] - centroids, axis=1)
-        assert err[0] < 1e-3 and err.max() < 0.05, err  # [m]
+        assert err.max() < 5e-3, err  # [m]
         np.testing.assert_allclose(x["palm_centre"], x["centres"][1], atol=1e-6)
         assert np.isfinite(x["theta"]).all()
+
+
+def test_label_residual_is_stored_per_hand_and_summarised(basic, mano):
+    """Each hand's label residual (the ellipsoids of its fitted beta*, theta* against the boxes
+    of its mesh segments) is in convert/residual-<chunk>.json, per link, in the shard's order;
+    the chunk's record and the summary give its distribution."""
+    specs, _, out, summary = basic
+    s = samples(out)
+    labels = mano["right"].weights.argmax(1)
+    table = json.loads((out / "convert" / "residual-00000.json").read_text())
+    assert table["unit"] == "mm" and table["links"][0] == "palm" and len(table["links"]) == 16
+    assert table["sample_ids"] == ["both", "render", "hand"]  # chunk 0's hands, shard order
+    assert not (out / "convert" / "residual-00001.json").exists()  # object only, and "bad"
+    for row, fid in enumerate(table["sample_ids"]):
+        spec = next(x for x in specs if x["id"] == fid)
+        h = spec["hand"]
+        verts, _ = posed(mano, "right", h["pose"], h["betas"], h["transl"])
+        obj = None if spec["object"] is None else (
+            np.array(spec["object"]["rest"]), np.array([spec["object"]["R"]]),
+            np.array([spec["object"]["t"]]))
+        _, fit = mano_to_state(np.round(verts, 9)[None], labels, obj,
+                               reference=mano["right"].v_template, return_fit=True)
+        # the stored centres (float32: 3e-8 m at 0.5 m) against the boxes, and the table's
+        # 1e-4 mm steps
+        dist = np.linalg.norm(s[fid]["centres"][1:] - fit["centres"][0, 1:].numpy(), axis=-1)
+        np.testing.assert_allclose(table["centre_error"][row], 1e3 * dist, atol=2e-4)
+        np.testing.assert_allclose(table["axis_error"][row], 1e3 * fit["axis_error"][0].numpy(),
+                                   atol=1e-4)
+    centre = np.array(table["centre_error"])
+    chunks = json.loads((out / INDEX).read_text())["convert"]["chunks"]
+    assert chunks["0"]["residual"] == {"hands": 3, "centre_error_mean_mm": pytest.approx(
+        centre.mean(), abs=1e-4), "centre_error_max_mm": pytest.approx(centre.max(), abs=1e-4)}
+    assert chunks["1"]["residual"] is None
+    r = summary.residual
+    assert r["hands"] == 3 and r["missing"] == []
+    assert r["centre_max"]["max"] == pytest.approx(centre.max())
+    assert r["centre_mean"]["median"] == pytest.approx(np.median(centre.mean(1)))
+    assert r["axis_max"]["p95"] == pytest.approx(np.percentile(np.max(table["axis_error"], 1),
+                                                               95))
+    worst = np.unravel_index(centre.argmax(), centre.shape)
+    assert r["worst"] == (table["sample_ids"][worst[0]], table["links"][worst[1]],
+                          pytest.approx(centre.max()))
+    text = str(summary)
+    assert "label residual of 3 hands [mm]" in text and "centre error, worst link" in text
+    assert f"{centre.max():.2f}" in text and "residual-*.json" in text
 
 
 def test_object_fields(basic, wedge):
@@ -535,7 +581,8 @@ def test_resume_after_interruption_gives_the_same_dataset(five, mano, tmp_path):
     index = json.loads((out / INDEX).read_text())
     assert list(index["convert"]["chunks"]) == ["0"]
     assert [s["name"] for s in index["shards"]] == ["shard-00000"]
-    assert sorted(p.name for p in out.iterdir()) == ["index.json", "shard-00000"]
+    assert sorted(p.name for p in out.iterdir()) == ["convert", "index.json", "shard-00000"]
+    assert [p.name for p in (out / "convert").iterdir()] == ["residual-00000.json"]
     assert validate_dataset(out) == 2  # what is listed is complete
     kept = (out / "shard-00000" / "image.npy").stat()
     (out / "shard-00001").mkdir()  # debris of a commit cut between rename and index
@@ -548,6 +595,10 @@ def test_resume_after_interruption_gives_the_same_dataset(five, mano, tmp_path):
     assert not (out / ".shard-00002.abc.tmp").exists()
     assert validate_dataset(out) == 5
     assert_same_dataset(full, out)
+    for k in range(3):  # the label residuals too
+        name = f"convert/residual-{k:05d}.json"
+        assert (out / name).read_text() == (full / name).read_text()
+    assert summary.residual["hands"] == 5
     again = convert(TinyParser(root), mano, out, workers=1, shard_frames=2, progress=False,
                     resume=True)  # nothing left to do
     assert again.resumed_chunks == 3 and again.converted == 5
@@ -578,6 +629,13 @@ def test_resume_into_another_conversion_is_refused(five, mano, tmp_path):
         args = {"shard_frames": 2, **kw}
         with pytest.raises(ConvertError, match=f"refusing to resume.*{what}"):
             convert(TinyParser(root), mano, full, workers=1, progress=False, resume=True, **args)
+    older = tmp_path / "older"  # labels fitted another way (before the least squares)
+    shutil.copytree(full, older)
+    index = json.loads((older / INDEX).read_text())
+    del index["convert"]["identity"]["label_fit"]
+    (older / INDEX).write_text(json.dumps(index))
+    with pytest.raises(ConvertError, match="refusing to resume.*label_fit: None there"):
+        convert(TinyParser(root), mano, older, workers=1, shard_frames=2, resume=True)
     other = tmp_path / "copy"
     other.mkdir()
     for p in root.iterdir():
@@ -604,6 +662,7 @@ def test_cli_in_process_with_workers_matches_the_inline_run(five, mano_dir, tmp_
     assert main([*argv, "--out", str(tmp_path / "cli"), "--workers", "2"]) == 0
     captured = capsys.readouterr()
     assert "5 frames converted, 0 skipped" in captured.out
+    assert "label residual of 5 hands [mm]" in captured.out  # its distribution, printed
     assert "warning" in captured.err and "md5" in captured.err  # unknown MANO files: one line
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")

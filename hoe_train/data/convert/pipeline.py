@@ -10,9 +10,16 @@ one, ``workers=1``) loads a chunk's frames from the parser, makes their samples
 ``skipped``: ContactPose's cameras without extracted images, GRAB's sequences without contact);
 the skipped frames with their messages go to ``convert/chunk-<k>.json``; each chunk's record
 also counts its converted frames that lack an optional label (``without``: a mask the dataset
-gives for some frames only, :data:`OPTIONAL_LABELS`), which the summary reports. Resuming keeps the
-finished chunks, removes anything unlisted and redoes the rest; it is refused when the identity
-(dataset, root, parser options, frame list, MANO models, options) differs.
+gives for some frames only, :data:`OPTIONAL_LABELS`), which the summary reports. The label
+residual (each hand link's ellipsoid from the fitted beta*, theta* against the box fitted to its
+mesh segment, :func:`~hoe_train.mano.to_ellipsoids.mano_to_state`) goes to
+``convert/residual-<k>.json`` per chunk: ``{"unit": "mm", "links": [16 names], "sample_ids":
+[...], "centre_error": [[16 per hand]], "axis_error": [[16 per hand]]}`` in the shard's order
+(centre distance; the largest half-axis difference), 0.1 um steps; the chunk's record keeps
+its hand count, mean and max centre error (``residual``), and the summary the distribution.
+Resuming keeps the finished chunks, removes anything unlisted and redoes the rest; it is
+refused when the identity (dataset, root, parser options, frame list, MANO models, options,
+how the labels are fitted) differs.
 
 The progress bar counts frames: each frame advances it once it is converted or skipped
 (workers report through a queue), and a chunk's commit makes up any it did not report.
@@ -41,12 +48,15 @@ from ..schema import FLAGS
 from ..shards import INDEX, new_index, read_index, write_index, write_shard
 from .frame import Frame, FrameError
 from .registry import DatasetParser
-from .sample import SampleMaker, make_samples
+from .sample import RESIDUAL_KEYS, SampleMaker, make_samples
 
 __all__ = ["OPTIONAL_LABELS", "ConvertError", "ConvertSummary", "convert"]
 
 _FORMAT = 1  # of the index's "convert" record
 _EXAMPLES = 3  # examples per reason in the summary
+_RESIDUAL_DECIMALS = 4  # [mm] in the residual side files: 0.1 um
+# How (beta*, theta*) are fitted, part of a run's identity: a resume never mixes two kinds.
+_LABEL_FIT = "closed form, then least squares on the six poles (hoe_train.hand.inverse)"
 # Labels a dataset may give for some frames only (HO3D's masks, FreiHAND's evaluation split):
 # the summary counts the converted frames without each, so that none goes missing unnoticed.
 OPTIONAL_LABELS: tuple[str, ...] = ("hand_mask", "object_mask")
@@ -67,7 +77,11 @@ class ConvertSummary:
     reason to its count, examples a reason to its first (frame id, message) pairs;
     listing_skipped what the parser left out while listing frames ({what: reason}); without
     maps an optional label (:data:`OPTIONAL_LABELS`) to the number of converted frames that lack
-    it, without_examples to the first of their ids."""
+    it, without_examples to the first of their ids. residual: the label residual's distribution
+    over the converted hands [mm] (empty without one): ``hands``; ``centre_mean``,
+    ``centre_max``, ``axis_max`` (each {mean, median, p95, max} over the hands of a hand's mean
+    centre error over its 16 links, its largest, its largest half-axis error); ``worst``
+    (sample id, link, centre error); ``missing``, side files that could not be read."""
 
     out: str
     converted: int
@@ -79,6 +93,7 @@ class ConvertSummary:
     listing_skipped: dict[str, str] = dataclasses.field(default_factory=dict)
     without: dict[str, int] = dataclasses.field(default_factory=dict)
     without_examples: dict[str, list[str]] = dataclasses.field(default_factory=dict)
+    residual: dict = dataclasses.field(default_factory=dict)
 
     @property
     def n_skipped(self) -> int:
@@ -95,6 +110,7 @@ class ConvertSummary:
             more = ", ..." if n > len(ex) else ""
             lines.append(f"  {n} of the {self.converted} converted frames have no {label} (the "
                          f"dataset gives none for them): {', '.join(ex)}{more}")
+        lines += self._residual_lines()
         if self.skipped:
             width = max(len("reason"), *map(len, self.skipped))
             lines.append(f"  {'reason':<{width}}  {'frames':>7}  first")
@@ -116,6 +132,25 @@ class ConvertSummary:
                 lines.append(f"  {'':<29}           {why}")
         return "\n".join(lines)
 
+    def _residual_lines(self) -> list[str]:
+        r = self.residual
+        if not r.get("hands"):
+            return [f"  label residual: unreadable ({', '.join(r['missing'])})"] if r else []
+        lines = [f"  label residual of {r['hands']} hands [mm] (the ellipsoids of the fitted "
+                 "beta*, theta* vs the boxes of the mesh segments):",
+                 f"  {'':<28}{'mean':>8}{'median':>8}{'p95':>8}{'max':>8}"]
+        for key, what in (("centre_mean", "centre error, link mean"),
+                          ("centre_max", "centre error, worst link"),
+                          ("axis_max", "half-axis error, worst link")):
+            lines.append(f"  {what:<28}" + "".join(f"{r[key][q]:>8.2f}" for q in
+                                                     ("mean", "median", "p95", "max")))
+        sid, link, mm = r["worst"]
+        lines.append(f"  worst: {link} of {sid!r} ({mm:.2f} mm); every hand and link in "
+                     f"{Path(self.out) / 'convert'}/residual-*.json")
+        if r.get("missing"):
+            lines.append(f"  (unreadable, left out: {', '.join(r['missing'])})")
+        return lines
+
 
 @dataclasses.dataclass
 class _Job:
@@ -136,9 +171,11 @@ def _message(frame_id: str, e: Exception) -> str:
     return msg if isinstance(e, FrameError) or frame_id in msg else f"frame {frame_id!r}: {msg}"
 
 
-def _convert_frames(job: _Job, ids: list[str], tick=None) -> tuple[list[dict], list[list[str]]]:
+def _convert_frames(job: _Job, ids: list[str], tick=None, residuals: dict | None = None
+                    ) -> tuple[list[dict], list[list[str]]]:
     """Samples of the frames ``ids`` (in order) and the skipped ones [id, reason, message];
-    ``tick()`` once per frame converted or skipped."""
+    ``tick()`` once per frame converted or skipped; ``residuals`` filled as by
+    :func:`~.sample.make_samples`."""
     skipped: list[list[str]] = []
 
     def fail(fid: str, e: Exception, reason: str | None = None) -> None:
@@ -163,19 +200,45 @@ def _convert_frames(job: _Job, ids: list[str], tick=None) -> tuple[list[dict], l
         except Exception as e:  # noqa: BLE001 - reported per frame
             fail(fid, e)
     samples = make_samples(job.maker, frames, fail,
-                           None if tick is None else lambda _fid: tick())
+                           None if tick is None else lambda _fid: tick(), residuals)
     return samples, skipped
 
 
 def _chunk(job: _Job, k: int, ids: list[str], tick=None) -> dict:
     """Convert chunk ``k``; its shard is staged (published by the main process)."""
+    residuals: dict = {}
     try:
-        samples, skipped = _convert_frames(job, ids, tick)
+        samples, skipped = _convert_frames(job, ids, tick, residuals)
     except _Stop as e:
         return {"chunk": k, "error": str(e)}
     tmp = write_shard(job.maker.out, _shard_name(k), samples, staged=True) if samples else None
     return {"chunk": k, "tmp": None if tmp is None else str(tmp), "count": len(samples),
-            "frames": len(ids), "skipped": skipped, "without": _without(samples)}
+            "frames": len(ids), "skipped": skipped, "without": _without(samples),
+            "residual": _residual_table(samples, residuals)}
+
+
+def _residual_table(samples: list[dict], residuals: dict) -> dict | None:
+    """A chunk's label residuals as its side file holds them (module docstring), in the
+    shard's sample order; None without a hand."""
+    from hoe_train.hand.topology import LINK_NAMES
+
+    ids = [s["sample_id"] for s in samples if s["sample_id"] in residuals]
+    if not ids:
+        return None
+    table = {"unit": "mm", "links": list(LINK_NAMES), "sample_ids": ids}
+    for key in RESIDUAL_KEYS:
+        mm = np.stack([residuals[i][key] for i in ids]).astype(np.float64) * 1e3
+        table[key] = np.round(mm, _RESIDUAL_DECIMALS).tolist()
+    return table
+
+
+def _residual_path(out: Path, k: int) -> Path:
+    return out / "convert" / f"residual-{k:05d}.json"
+
+
+def _stats(x: np.ndarray) -> dict[str, float]:
+    return {"mean": float(x.mean()), "median": float(np.median(x)),
+            "p95": float(np.percentile(x, 95)), "max": float(x.max())}
 
 
 def _without(samples: list[dict]) -> dict[str, list]:
@@ -340,9 +403,17 @@ def _commit(out: Path, index: dict, res: dict) -> None:
         counts[reason] += 1
     if res["skipped"]:
         write_text(out / "convert" / f"chunk-{k:05d}.json", json.dumps(res["skipped"], indent=0))
+    table, record = res["residual"], None
+    if table is not None:
+        write_text(_residual_path(out, k), json.dumps(table))
+        centre = np.array(table["centre_error"])
+        record = {"hands": len(centre), "centre_error_mean_mm": round(float(centre.mean()), 4),
+                  "centre_error_max_mm": round(float(centre.max()), 4)}
+    else:
+        _residual_path(out, k).unlink(missing_ok=True)  # of an interrupted run's try
     chunks = index["convert"]["chunks"]
     chunks[str(k)] = {"shard": name, "count": res["count"], "frames": res["frames"],
-                      "skipped": dict(counts), "without": res["without"]}
+                      "skipped": dict(counts), "without": res["without"], "residual": record}
     index["shards"] = [{"name": c["shard"], "count": c["count"]}
                        for _, c in sorted(chunks.items(), key=lambda kv: int(kv[0]))
                        if c["shard"]]
@@ -371,7 +442,39 @@ def _summary(out: Path, index: dict, seconds: float, resumed: int, n_chunks: int
                           dict(examples), seconds, n_chunks, resumed,
                           dict(index["convert"].get("listing_skipped", {})),
                           {k: without[k] for k in OPTIONAL_LABELS if k in without},
-                          {k: without_examples[k] for k in OPTIONAL_LABELS if k in without})
+                          {k: without_examples[k] for k in OPTIONAL_LABELS if k in without},
+                          _residual_summary(out, chunks))
+
+
+def _residual_summary(out: Path, chunks: dict) -> dict:
+    """:attr:`ConvertSummary.residual` from the side files of the chunks with hands."""
+    ids, centre, axis, missing = [], [], [], []
+    for k, c in sorted(chunks.items(), key=lambda kv: int(kv[0])):
+        if not (c.get("residual") or {}).get("hands"):
+            continue
+        path = _residual_path(out, int(k))
+        try:
+            table = json.loads(path.read_text())
+            rows = [np.asarray(table[key], dtype=np.float64).reshape(-1, 16)
+                    for key in RESIDUAL_KEYS]
+            if not len(rows[0]) == len(rows[1]) == len(table["sample_ids"]):
+                raise ValueError("rows and sample_ids differ in length")
+        except (OSError, ValueError, KeyError, TypeError) as e:
+            missing.append(f"{path.name} ({e})")
+            continue
+        ids += table["sample_ids"]
+        centre.append(rows[0])
+        axis.append(rows[1])
+    if not ids:
+        return {"missing": missing} if missing else {}
+    from hoe_train.hand.topology import LINK_NAMES
+
+    centre, axis = np.concatenate(centre), np.concatenate(axis)
+    worst = np.unravel_index(int(centre.argmax()), centre.shape)
+    return {"hands": len(ids), "centre_mean": _stats(centre.mean(1)),
+            "centre_max": _stats(centre.max(1)), "axis_max": _stats(axis.max(1)),
+            "worst": (ids[worst[0]], LINK_NAMES[worst[1]], float(centre[worst])),
+            "missing": missing}
 
 
 def convert(parser: DatasetParser, mano: dict, out, *, workers: int = 2,
@@ -417,7 +520,8 @@ def convert(parser: DatasetParser, mano: dict, out, *, workers: int = 2,
         raise ConvertError(f"{parser.name}: frame_ids() repeats ids; they must be unique")
     out = Path(out)
     identity = _identity(parser, mano, ids, shard_frames=shard_frames,
-                         max_distance_mm=max_distance_mm, margin=margin, limit=limit)
+                         max_distance_mm=max_distance_mm, margin=margin, limit=limit,
+                         label_fit=_LABEL_FIT)
     index = _prepare(out, identity, resume, parser.name, _listing_skipped(parser))
     n_chunks = -(-len(ids) // shard_frames)
     done = index["convert"]["chunks"]

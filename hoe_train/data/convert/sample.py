@@ -12,7 +12,8 @@
 3. Ellipsoids (paper Sec. 3.1, "Mesh conversion") from :mod:`hoe_train.mano.to_ellipsoids`, in
    the layout of :mod:`hoe_train.data.synthetic`: ellipsoid 0 the object (its rest-pose box,
    posed), 1..16 the hand links; batched over hands that share a template and an object, each
-   fitted against its template, from vertices rounded to 1 nm (see _place).
+   fitted against its template, from vertices rounded to 1 nm (see _place); (beta*, theta*)
+   fitted to the boxes by least squares, whose residual per link is reported (``residuals``).
 4. The crop: the square box (``margin`` x its longer side) around the projected hand vertices
    and posed object rest points (:func:`~hoe_train.render.crop_to_box`, :mod:`.crop`). Frames
    without an image (GRAB) are rendered at ``K_crop``: the hand as its 16 ellipsoids, the
@@ -47,13 +48,15 @@ from ...physics.config import PhysicsConfig
 from ..schema import FLAGS, IMAGE_SIZE, check_sample, empty_sample
 from .frame import Frame, FrameError
 
-__all__ = ["SampleMaker", "make_samples"]
+__all__ = ["SampleMaker", "make_samples", "RESIDUAL_KEYS"]
 
 _M = np.array([-1.0, 1.0, 1.0])  # the mirror taking a left hand to a right one (camera x)
 _FRICTION = PhysicsConfig.friction  # 0.8, paper Sec. 3.2, for objects without a measured one
 _DENSITY = 500.0  # [kg/m3] paper Sec. 3.2 (as hoe_train.physics.scene.DEFAULT_DENSITY)
 _SKIN, _OBJECT_RGB = (0.80, 0.58, 0.42), (0.35, 0.55, 0.75)
 _DECIMALS = 9  # hand vertices are rounded to 1e-9 m before the fit (see _place)
+# The label residual per hand link [m] (InverseResult's): centre distance, largest half-axis one.
+RESIDUAL_KEYS = ("centre_error", "axis_error")
 
 
 @dataclasses.dataclass
@@ -187,8 +190,9 @@ def _states(items: list, fail) -> dict[str, dict]:
     [(frame, hand or None, object or None)]: :func:`~hoe_train.mano.to_ellipsoids.
     mano_to_state` batched over hands that share a template and an object, each batch fitted
     against its template (``reference``), so that a frame's result does not depend on its
-    batch; object-only frames get rows 0 of centres, radii, rotations. A failing batch is
-    redone frame by frame to name the frame."""
+    batch, with the label residual (:data:`RESIDUAL_KEYS`, (16,) [m]) for a hand; object-only
+    frames get rows 0 of centres, radii, rotations. A failing batch is redone frame by frame to
+    name the frame."""
     from hoe_train.mano.to_ellipsoids import mano_to_state, object_ellipsoid
 
     groups = defaultdict(list)
@@ -209,8 +213,10 @@ def _states(items: list, fail) -> dict[str, dict]:
             return out
         obj = None if o0 is None else (o0.rest, np.stack([o.R for _, _, o in batch]),
                                        np.stack([o.t for _, _, o in batch]))
-        res = mano_to_state(np.stack([h.vertices for _, h, _ in batch]), h0.labels, obj,
-                            reference=h0.reference)
+        res, fit = mano_to_state(np.stack([h.vertices for _, h, _ in batch]), h0.labels, obj,
+                                 reference=h0.reference, return_fit=True)
+        for key in RESIDUAL_KEYS:
+            res[key] = fit[key].numpy().astype(np.float32)
         return {f.frame_id: {k: v[b] for k, v in res.items()} for b, (f, _, _) in
                 enumerate(batch)}
 
@@ -430,12 +436,16 @@ def _sample(maker: SampleMaker, f: Frame, hand: _Hand | None, state: dict,
     return check_sample(s, where=f"frame {f.frame_id!r}")
 
 
-def make_samples(maker: SampleMaker, frames: list[Frame], fail, done=None) -> list[dict]:
+def make_samples(maker: SampleMaker, frames: list[Frame], fail, done=None,
+                 residuals: dict | None = None) -> list[dict]:
     """The canonical samples of ``frames`` (validated Frames, in order; batched where they
     share a MANO layer, template and object). A frame that cannot be converted is reported as
     ``fail(frame_id, exception, reason=None)`` (reason: the summary's group, else from the
     exception) and left out; ``done(frame_id)`` is called for each sample made. ``fail`` may
-    raise to stop the run."""
+    raise to stop the run. ``residuals``: a dict to fill with each sample's label residual that
+    has a hand, ``{sample_id: {key: (16,) float32 [m]}}`` for the keys of
+    :data:`RESIDUAL_KEYS` (the hand ellipsoids of the fitted (beta*, theta*) against the boxes
+    fitted to the mesh segments, :func:`~hoe_train.mano.to_ellipsoids.mano_to_state`)."""
     items = []
     for f in frames:
         try:
@@ -466,11 +476,14 @@ def make_samples(maker: SampleMaker, frames: list[Frame], fail, done=None) -> li
     samples = []
     for f, hand, obj in keep:
         if f.frame_id in states:
+            state = states[f.frame_id]
             try:
-                samples.append(_sample(maker, f, hand, states[f.frame_id], obj))
+                samples.append(_sample(maker, f, hand, state, obj))
             except Exception as e:  # noqa: BLE001
                 fail(f.frame_id, e)
                 continue
+            if residuals is not None and hand is not None:
+                residuals[f.frame_id] = {k: state[k] for k in RESIDUAL_KEYS}
             if done is not None:
                 done(f.frame_id)
     return samples
