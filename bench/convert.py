@@ -16,8 +16,9 @@ the load average is printed and comparing 2 with 1 thread in one run is worth it
 - ``fit batched``: :func:`hoe_train.mano.to_ellipsoids.fit_hand_ellipsoids`, 16 OBB ellipsoids
   per frame, with the warm starts of the reference (MANO's v_template) already cached; the
   one-off reference search is its own row;
-- ``inverse``: state_from_ellipsoids + HandModel on the fitted ellipsoids (mano_to_state's
-  remaining work);
+- ``inverse``: state_from_ellipsoids (its closed form, then the least-squares fit to the boxes)
+  on the fitted ellipsoids (mano_to_state's remaining work; the label residual before and
+  after the fit is ``bench/label_residual.py``'s);
 - ``trimesh`` rows: on the first ``--subset`` frames, the per-segment reference paths:
   ``fit_obb_ellipsoid`` (trimesh's default search + Nelder-Mead, ``method="trimesh"``) and
   ``trimesh.bounds.oriented_bounds(angle_digits=6)``, the accuracy reference.
@@ -67,11 +68,13 @@ def _median_time(fn, repeats: int) -> float:
     return statistics.median(times)
 
 
-def _model(seed: int, exponent: float):
+def _model(seed: int, exponent: float, raw: dict | None = None):
+    """The fake right MANO (or ``raw``) loaded as a ManoModel."""
     with tempfile.TemporaryDirectory() as tmp:
         path = os.path.join(tmp, "MANO_RIGHT.pkl")
         with open(path, "wb") as f:
-            pickle.dump(fake_mano_raw(seed, exponent=exponent), f, protocol=2)
+            pickle.dump(fake_mano_raw(seed, exponent=exponent) if raw is None else raw, f,
+                        protocol=2)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # not a known MANO md5: it is the fake
             return load_mano(path)
