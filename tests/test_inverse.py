@@ -232,7 +232,8 @@ def test_fit_is_per_sample_whatever_the_batch(gen):
         # A sample's steps use its own rows only, so the batch changes no more than rounding
         # in the batched products: bounded by eps times the condition number of its normal
         # equations at the solution (the sensitivity of a least-squares solution to a relative
-        # perturbation of its data), times 10 for the few products on the way.
+        # perturbation of its data; some 5e5 here), times 10 for the few products on the way,
+        # relative to parameters of size ~1 (beta, theta [rad]).
         s = model(alone.beta, alone.theta, translation=alone.translation)
         jac = _dense(*jacobian_blocks(model, s))
         cond = torch.linalg.cond(jac.transpose(1, 2) @ jac)  # (n,)
@@ -240,5 +241,6 @@ def test_fit_is_per_sample_whatever_the_batch(gen):
         for key in ("beta", "theta"):
             diff = (getattr(alone, key) - getattr(whole, key)[part]).abs()
             assert (diff <= tol).all(), (key, diff.max(), tol.min())
+        # the palm centre [m]: the same bound relative to its size
         torch.testing.assert_close(alone.translation, whole.translation[part], rtol=0,
-                                   atol=float(tol.max()) * 0.1)
+                                   atol=float(tol.max() * alone.translation.abs().max()))
