@@ -121,7 +121,8 @@ def test_cpf_measures_to_the_nearest_object_vertex(pushed_boxes):
     # On a finely tessellated sphere the two agree to the vertex spacing (~1 mm here).
     ball = sphere(0.03)
     probe = sphere(0.01, (0.035, 0.0, 0.0), subdivisions=3)
-    surf, near = max_penetration(probe, ball), max_penetration(probe, ball, method="cpf")
+    surf = max_penetration(probe, ball, method="vertices")
+    near = max_penetration(probe, ball, method="cpf")
     assert surf == pytest.approx(0.005, abs=1e-4)
     assert surf <= near < surf + 1e-3
 
@@ -142,9 +143,13 @@ def test_scene_contact_geometry_units_and_zeros(scenes):
     d = got.as_dict()
     assert set(d) == {"max_penetration_mm", "intersection_volume_cm3",
                       "intersection_volume_hasson_cm3"}
-    # The palm's pole is 10 mm from the far side of a 30 mm thick object; the overlap of two
-    # ellipsoids of ~250 cm3 (measured 9.99 mm, 66.6 cm3 exact, 38.5 cm3 Hasson).
-    assert 8.0 < d["max_penetration_mm"] < 12.0
+    # The palm's pole is 10 mm from the far side of a 30 mm thick object, so the object's
+    # middle, 15 mm deep, is inside the palm (measured 14.99 mm; 9.99 mm on the hand's
+    # surface); the overlap of two ellipsoids of ~250 cm3 (66.6 cm3 exact, 38.5 cm3 Hasson).
+    assert 14.0 < d["max_penetration_mm"] <= 15.0
+    surface = max_penetration(hand_mesh(scenes, 0, smooth=True, segments=48),
+                              object_mesh(scenes, 0, segments=48), method="faces")
+    assert 8.0 < surface * 1e3 < 12.0
     assert 40.0 < d["intersection_volume_cm3"] < 100.0
     assert 0.0 < d["intersection_volume_hasson_cm3"] < d["intersection_volume_cm3"]
     far = scene_contact_geometry(scenes, 1)
@@ -182,5 +187,154 @@ def test_bad_inputs_raise_naming_the_argument():
         intersection_volume(good, trimesh.Trimesh())
     with pytest.raises(ValueError, match="method must be"):
         max_penetration(good, good, method="vertex")
+    with pytest.raises(ValueError, match="tol must be positive"):
+        max_penetration(good, good, tol=0.0)
+    with pytest.raises(ValueError, match="hand mesh is not watertight"):
+        max_penetration(open_mesh, good)  # the default measures faces: a closed hand
+    inner = open_mesh.copy().apply_scale(0.5)  # vertices 15 mm deep: an open hand is fine
+    assert max_penetration(inner, good, method="vertices") == pytest.approx(0.015, abs=1e-3)
     with pytest.raises(ValueError, match="pitch must be positive"):
         intersection_volume_voxels(good, good, pitch=0.0)
+
+
+# -- max penetration over the hand's faces and solid ------------------------------------------
+
+def corner_down(edge, depth, into):
+    """A cube of side ``edge`` standing on a corner: its body diagonal along z, the corner
+    ``depth`` below the plane z = ``into``. Near that corner the depth below the cube's surface
+    of a point on the plane is its distance to the nearest of three faces, largest (depth /
+    sqrt 3) on the diagonal."""
+    cube = trimesh.creation.box(extents=(edge, edge, edge))
+    cube.apply_transform(trimesh.geometry.align_vectors([1.0, 1.0, 1.0], [0.0, 0.0, 1.0]))
+    cube.apply_translation((0.0, 0.0, into - depth - cube.vertices[:, 2].min()))
+    return cube
+
+
+def dense_depth(hand, obj, n):
+    """The largest depth inside ``obj`` of a barycentric grid of n subdivisions on every hand
+    face (trimesh's signed distance, positive inside), and h: the grid's covering radius, the
+    farthest any point of the hand's surface is from a grid point. The depth is 1-Lipschitz,
+    so the true maximum over the faces lies in [sampled, sampled + h]."""
+    i, j = np.meshgrid(np.arange(n + 1), np.arange(n + 1), indexing="ij")
+    keep = i + j <= n
+    lam = np.stack((i[keep], j[keep], n - i[keep] - j[keep]), 1) / n
+    tris = hand.triangles
+    pts = np.einsum("ck,tkd->tcd", lam, tris).reshape(-1, 3)
+    sd = trimesh.proximity.signed_distance(obj, pts)
+    edge = np.linalg.norm(tris - np.roll(tris, 1, axis=1), axis=2).max() / n
+    return max(float(sd.max()), 0.0), edge / math.sqrt(3)  # sub-triangles' circumradius bound
+
+
+def test_faces_find_an_object_corner_between_hand_vertices():
+    """The issue's case: vertices read far less than the faces. A 6 cm cube's corner 12 mm
+    into the top face of a hand box whose only vertices are its 8 corners."""
+    hand = box((0.08, 0.08, 0.03), (0.0, 0.0, 0.0))
+    obj = corner_down(0.06, 0.012, 0.015)
+    exact = 0.012 / math.sqrt(3)  # 6.93 mm
+    assert max_penetration(hand, obj, method="vertices") == 0.0
+    for method in ("faces", "solid"):
+        # the result is a depth some point has, at most tol below the maximum; float64
+        # throughout except the boolean's float32 vertices (~1e-9 m here)
+        got = max_penetration(hand, obj, method=method)
+        assert exact - 1e-6 - 1e-8 <= got <= exact + 1e-8
+
+
+@pytest.fixture(scope="module")
+def coarse_hand():
+    """A coarse palm-sized ellipsoid (an 80-face icosphere scaled to 90 x 80 x 30 mm) and a
+    cube corner pushed 8 mm into it between vertices (face 0's centroid)."""
+    hand = trimesh.creation.icosphere(subdivisions=1, radius=1.0)
+    hand.apply_scale((0.045, 0.04, 0.015))
+    f = hand.faces[0]
+    centre, normal = hand.vertices[f].mean(0), hand.face_normals[0]
+    obj = corner_down(0.05, 0.008, 0.0)
+    obj.apply_transform(trimesh.geometry.align_vectors([0.0, 0.0, -1.0], -normal))
+    obj.apply_translation(centre)
+    return hand, obj
+
+
+def test_faces_match_dense_sampling_of_a_coarse_hand(coarse_hand):
+    hand, obj = coarse_hand
+    got = max_penetration(hand, obj, method="faces")
+    sampled, h = dense_depth(hand, obj, 40)
+    # the grid's max is a true depth (<= got + tol); got is a true depth (<= sampled + h)
+    assert sampled - 1e-6 <= got <= sampled + h + 1e-9
+    assert got > 3e-3  # the corner's 8 mm push, tilted: ~4.6 mm
+    assert max_penetration(hand, obj, method="vertices") < 0.5 * got
+    assert max_penetration(hand, obj) == pytest.approx(got, abs=1e-12)  # the core is outside
+
+
+def test_solid_counts_an_object_the_hand_encloses():
+    """A ball wholly inside the hand: no hand surface point is inside it, so the surface
+    measures read 0; the solid's deepest point is the ball's centre, its inner radius deep."""
+    hand = sphere(0.03, subdivisions=3)
+    ball = sphere(0.008, (0.004, 0.0, 0.0), subdivisions=2)
+    inner = np.min(np.abs(np.einsum("ij,ij->i", ball.face_normals,
+                                    ball.triangles[:, 0] - (0.004, 0.0, 0.0))))
+    assert max_penetration(hand, ball, method="faces") == 0.0
+    assert max_penetration(hand, ball, method="vertices") == 0.0
+    # the inner-ball programme (HiGHS, solved in mm) to ~1e-9 m
+    assert max_penetration(hand, ball) == pytest.approx(inner, abs=1e-8)
+
+
+def dumbbell(centre, radius):
+    """A non-convex object: two balls 3 radii apart joined by a rod a third as thick."""
+    c = np.asarray(centre, dtype=np.float64)
+    a, b = sphere(radius, c, subdivisions=2), sphere(radius, c + (3 * radius, 0, 0), 2)
+    rod = trimesh.creation.cylinder(radius=radius / 3, height=3 * radius, sections=12)
+    rod.apply_transform(trimesh.geometry.align_vectors([0, 0, 1], [1, 0, 0]))
+    rod.apply_translation(c + (1.5 * radius, 0, 0))
+    out = trimesh.boolean.union([a, b, rod], engine="manifold")
+    assert out.is_watertight and not out.is_convex
+    return out
+
+
+def test_solid_search_finds_the_core_of_a_non_convex_object():
+    # One ball of the dumbbell inside the hand, the rod leaving it: the deepest hand-surface
+    # point is on the rod (<= 2 mm), the deepest solid point the ball's centre (~6 mm).
+    hand = sphere(0.012, subdivisions=3)
+    obj = dumbbell((0.0, 0.0, 0.0), 0.006)
+    faces = max_penetration(hand, obj, method="faces")
+    assert 0.0 < faces <= 0.002 + 1e-6
+    centre_depth = trimesh.proximity.closest_point(obj, np.zeros((1, 3)))[1][0]
+    got = max_penetration(hand, obj)
+    # a true depth, at most tol = 1e-6 below the maximum, which is at least the centre's
+    assert centre_depth - 1e-6 <= got <= 0.006
+    # the search's answer is also a true depth of a point inside both: no overestimate
+    sampled = trimesh.proximity.signed_distance(obj, hand.sample(20000, seed=0) * 0.999)
+    assert got >= sampled.max() - 1e-6
+
+
+@pytest.fixture(scope="module")
+def crease_scenes():
+    """The template hand with its index finger flexed and a 6 mm ball at the joint between
+    its proximal and middle segments (links 1 and 2), moved -4, 0 and +4 mm along x."""
+    model = HandModel()
+    beta, theta, phi = (x.double() for x in model.zeros(3))
+    theta[:, 2, 2] = theta[:, 3, 2] = 0.9
+    with torch.no_grad():
+        st = model(beta, theta, phi)
+    centres, radii = st.centres.clone(), st.radii.clone()
+    joint = 0.5 * (centres[0, 2] + centres[0, 3])
+    for k, dx in enumerate((-0.004, 0.0, 0.004)):
+        centres[k, 0] = joint + torch.tensor([dx, 0.0, 0.0], dtype=torch.float64)
+        radii[k, 0] = 0.006
+    return type(st)(centres, radii, st.rotations, st.joints)
+
+
+def test_smoothing_never_lowers_the_solid_penetration(crease_scenes):
+    """The smoothed hand (segments and their convex hulls) contains the raw one, so its
+    deepest point inside the object is at least as deep. The surface measures are not
+    monotone: the hull can enclose the ball (faces read 0 where the raw hand reads ~4 mm)."""
+    faces_drop = 0.0
+    for k in range(3):
+        raw = scene_contact_geometry(crease_scenes, k, smooth=False, segments=24)
+        smooth = scene_contact_geometry(crease_scenes, k, smooth=True, segments=24)
+        assert raw.max_penetration_mm > 1.0
+        # tol = 1e-6 m on each side, in mm
+        assert smooth.max_penetration_mm >= raw.max_penetration_mm - 2e-3
+        hands = [hand_mesh(crease_scenes, k, smooth=s, segments=24) for s in (False, True)]
+        obj = object_mesh(crease_scenes, k, segments=24)
+        f_raw, f_smooth = (max_penetration(h, obj, method="faces") for h in hands)
+        faces_drop = max(faces_drop, f_raw - f_smooth)
+    assert faces_drop > 2e-3
