@@ -18,14 +18,66 @@ def test_table_cells_are_means_over_present_values_and_csv_has_counts():
     t = table1({"ds": {"network": m, "full": {"mpjpe_mm": np.array([np.nan] * 3)}}})
     md = t.to_markdown()
     row = next(line for line in md.splitlines() if line.startswith("| MPJPE_H abs."))
-    assert row.split("|")[2].strip() == "15.00"  # (10 + 20) / 2, the NaN left out
-    assert row.split("|")[3].strip() == "-"  # no value at all
+    assert row.split("|")[2].strip() == "15.00 (2/3)"  # (10 + 20) / 2 over 2 of 3 samples
+    assert row.split("|")[3].strip() == "- (0/3)"  # no value at all
     iou = next(line for line in md.splitlines() if line.startswith("| mIoU_H"))
-    assert iou.split("|")[2].strip() == "75.00"  # in percent
+    assert iou.split("|")[2].strip() == "75.00"  # in percent, every sample: no n/N
+    # a metric the column does not have at all is missing for each of its 3 samples
+    assert iou.split("|")[3].strip() == "- (0/3)"
     rows = list(csv.DictReader(io.StringIO(t.to_csv())))
     got = next(r for r in rows if r["row"] == "mpjpe_mm" and r["column"] == "ds Ours†")
     assert (got["count"], got["missing"], float(got["median"])) == ("2", "1", 15.0)
+    iou_full = next(r for r in rows if r["row"] == "miou_hand" and r["column"] == "ds Ours")
+    assert (iou_full["count"], iou_full["missing"]) == ("0", "3")
     assert len(rows) == len(t.row_keys) * len(t.columns)
+
+
+def test_table1_reports_no_absolute_error_without_a_known_camera():
+    # A network's estimates: no camera-frame position known, so its absolute errors are NaN
+    # (state_metrics); the rows of absolute errors go, the footer says why.
+    nan = np.full(2, np.nan)
+    m = {"mpjpe_mm": nan, "mpjpe_rr_mm": np.array([30.0, 50.0]), "mpvpe_object_mm": nan,
+         "mpvpe_object_rr_mm": np.array([1.0, 3.0])}
+    t = table1({"ds": {"network": m, "full": m}})
+    assert "mpjpe_mm" not in t.row_keys and "mpvpe_object_mm" not in t.row_keys
+    assert {"mpjpe_rr_mm", "mpvpe_object_rr_mm"} <= set(t.row_keys)
+    md = t.to_markdown()
+    assert "| MPJPE_H abs." not in md and "| MPVPE_O (mm)" not in md
+    assert "No absolute (camera-frame) error is reported without a known camera" in md
+    assert "MPJPE_H abs. and MPVPE_O left out" in md
+    # one column with a known position keeps the row, the other column shows what it lacks
+    known = dict(m, mpjpe_mm=np.array([5.0, np.nan]))
+    t = table1({"ds": {"network": m, "full": known}})
+    row = next(line for line in t.to_markdown().splitlines()
+               if line.startswith("| MPJPE_H abs."))
+    assert [c.strip() for c in row.split("|")[2:4]] == ["- (0/2)", "5.00 (1/2)"]
+
+
+def test_identical_rows_are_flagged_and_named():
+    a = {"stability_cost": np.array([0.5, 1.5]), "displacement_mm": np.array([1.0, 3.0])}
+    same = {"stability_cost": np.array([0.5, 1.5 + 1e-6]),  # the same to the printed 2 dp
+            "displacement_mm": np.array([1.0, 3.0])}
+    other = {"stability_cost": np.array([0.5, 1.7]), "displacement_mm": np.array([1.0, 3.0])}
+    fewer = {"stability_cost": np.array([1.0, np.nan]),  # same mean, over fewer samples
+             "displacement_mm": np.array([2.0, np.nan])}
+    t = table3([("full", "Ours", "", a), ("k10", "K = 10", "refine.iterations=10", same),
+                ("k5", "K = 5", "refine.iterations=5", other),
+                ("dof45", "45 DoF", "refine.dof=45", fewer),
+                ("no_lin", "w/o L_in", "not run: train.py ...", {}),
+                ("scratch", "no pretraining", "not run: train.py ...", {})], "synthetic")
+    assert t.identical_rows() == [["full", "k10"]]  # the not-run rows hold no value
+    md = t.to_markdown()
+    flagged = [line.split("|")[1].strip() for line in md.splitlines()
+               if line.startswith("| ") and "≡" in line.split("|")[1]]
+    assert flagged == ["Ours ≡", "K = 10 ≡"]
+    assert '≡ identical rows: "Ours" = "K = 10" print the same in every column' in md
+    row = next(line for line in md.splitlines() if line.startswith("| 45 DoF"))
+    assert "1.00 (1/2)" in row  # n/N: the means agree with Ours' SC but not the count
+    nr = next(line for line in md.splitlines() if line.startswith("| w/o L_in"))
+    assert nr.count("- (0/2)") == 4  # N from the rows that ran: the same samples
+    rows = list(csv.DictReader(io.StringIO(t.to_csv())))
+    got = next(r for r in rows if r["row"] == "no_lin")
+    assert (got["count"], got["missing"]) == ("0", "2")
 
 
 def test_table3_escapes_pipes_and_writes_atomically(tmp_path):
@@ -126,6 +178,31 @@ def test_state_metrics_of_the_ground_truth(samples):
     # The images' hands are the 16 ellipsoids; the metric projects the smoothed hull mesh,
     # which covers a little more (see hoe_train.metrics.pose), so the IoU is high, not 1.
     assert (m["miou_hand"] > 0.85).all() and (m["miou_object"] > 0.7).all()
+
+
+def test_absolute_errors_need_a_known_camera_frame_position(samples):
+    """A network-like estimate: the ground truth moved 7 m along the camera axis with its
+    object (a collapsed 2D estimate's weak-perspective depth). Its position is not known, so
+    the absolute errors are NaN; the root-relative ones see a perfect estimate."""
+    import dataclasses
+
+    from hoe_train.evaluation.estimates import gt_estimates, state_metrics
+
+    gt = gt_estimates(samples)
+    shift = np.array([0.0, 0.0, 7.0])
+    far = dataclasses.replace(gt, palm=gt.palm + shift, object_centre=gt.object_centre + shift,
+                              joints=gt.joints + shift, absolute=None)
+    assert gt.known_position().all() and not far.known_position().any()
+    m = state_metrics(far, samples, gt)
+    assert np.isnan(m["mpjpe_mm"]).all() and np.isnan(m["mpvpe_object_mm"]).all()
+    # float64 of positions ~7 m: rounding ~1e-15 m, far below the 1e-9 mm asked. The ground
+    # truth's own MPVPE_O is not exactly 0 (the mesh rides on the float32 ellipsoid, ~1e-6 mm),
+    # and the shifted estimate's root-relative one is that same number.
+    own = state_metrics(gt, samples, gt)
+    np.testing.assert_allclose(m["mpjpe_rr_mm"], 0, atol=1e-9)
+    np.testing.assert_allclose(m["mpvpe_object_rr_mm"], own["mpvpe_object_mm"], atol=1e-9)
+    np.testing.assert_allclose(own["mpvpe_object_rr_mm"], own["mpvpe_object_mm"], atol=1e-9)
+    assert (own["mpvpe_object_mm"] < 1e-3).all()
 
 
 def test_object_meshes_make_the_masks_of_the_renderer(samples):

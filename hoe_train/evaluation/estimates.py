@@ -11,7 +11,11 @@ J(beta, theta) of the joint regressor for network estimates (paper Sec. 3.1), th
 the ground truth. ``ok`` (B,) says which rows hold an estimate at all (a network estimate needs
 the weak-perspective fit that places it; a ground-truth one needs the hand-ellipsoid and
 object-pose annotations). ``dof`` is the hinge form the pose is exact in (20 unless refined in
-45). Rows that are not ``ok`` hold NaN.
+45). Rows that are not ``ok`` hold NaN. ``absolute`` (B,) says which rows' camera-frame position
+is known, as an annotation's is; a network's is not: its palm depth is f / s, s the scale of
+the weak-perspective camera fitted to its own 2D joints, so a wrong or collapsed 2D estimate
+puts the hand metres away. Errors of absolute positions are computed for those rows only
+(:func:`state_metrics`), root-relative ones for every row.
 """
 
 from __future__ import annotations
@@ -47,6 +51,12 @@ class Estimates:
     held_after: np.ndarray | None = None  # (B,) bool: the refined one's did
     # The HandTemplate that poses beta, theta (None: the default template), e.g. a bundle's.
     template: object | None = None
+    absolute: np.ndarray | None = None  # (B,) bool: the camera-frame position is known
+
+    def known_position(self) -> np.ndarray:
+        """(B,) bool: rows with an estimate whose camera-frame position is known."""
+        known = np.zeros(len(self), bool) if self.absolute is None else self.absolute
+        return np.asarray(known, dtype=bool) & self.ok
 
     def __len__(self) -> int:
         return len(self.ok)
@@ -121,7 +131,7 @@ def gt_estimates(samples: list[dict]) -> Estimates:
                        for s in samples]).astype(np.float64)
     return Estimates(mask(g("beta")), mask(g("theta")), mask(g("palm_centre")),
                      mask(g("centres")[:, 0]), mask(g("radii")[:, 0]),
-                     mask(g("rotations")[:, 0]), joints, ok)
+                     mask(g("rotations")[:, 0]), joints, ok, absolute=ok.copy())
 
 
 def refine_estimates(est: Estimates, scenes: list, settings, *, joint_regressor=None,
@@ -188,9 +198,11 @@ def state_metrics(est: Estimates, samples: list[dict], gt: Estimates, *,
     (root-relative, wrist) of the 21 joints [mm]; ``miou_hand`` / ``miou_object``: IoU of the
     visible masks of the estimate (hand as its smoothed hull mesh, object as its reference mesh
     aligned with E_0, or E_0 where the sample has no mesh; ray-cast through the sample's K) with
-    the annotated masks; ``mpvpe_object_mm``: the reference mesh
-    aligned with the estimated E_0 against its true pose [mm] (samples with a mesh and an object
-    pose only)."""
+    the annotated masks; ``mpvpe_object_mm``: the reference mesh aligned with the estimated
+    E_0 against its true pose [mm] (samples with a mesh and an object pose only), and
+    ``mpvpe_object_rr_mm`` the same with each mesh relative to its hand's wrist (samples with
+    3D joints too). The absolute errors are NaN where the estimate's camera-frame position is
+    not known (``est.known_position()``: a network's is not)."""
     from ..metrics.pose import ROOT_WRIST, mask_iou, mpjpe_mm, mpvpe_mm, state_masks
     from .simulate import object_mesh_of, posed_object_mesh
 
@@ -198,7 +210,8 @@ def state_metrics(est: Estimates, samples: list[dict], gt: Estimates, *,
     flag = lambda name: np.array([_flag(s, name) for s in samples], dtype=bool)  # noqa: E731
     gt_joints = np.stack([s["joints_3d"] for s in samples]).astype(np.float64)
     valid = flag("hand_3d") & est.ok
-    out = {"mpjpe_mm": mpjpe_mm(est.joints, gt_joints, valid=valid),
+    known = est.known_position()
+    out = {"mpjpe_mm": mpjpe_mm(est.joints, gt_joints, valid=valid & known),
            "mpjpe_rr_mm": mpjpe_mm(est.joints, gt_joints, root=ROOT_WRIST, valid=valid)}
     out["miou_hand"], out["miou_object"] = np.full(n, np.nan), np.full(n, np.nan)
     rows = np.flatnonzero(est.ok)
@@ -212,16 +225,25 @@ def state_metrics(est: Estimates, samples: list[dict], gt: Estimates, *,
             truth = np.stack([samples[i][name] for i in rows])
             out[key][rows] = mask_iou(pred, truth, valid=flag(name)[rows])
     out["mpvpe_object_mm"] = np.full(n, np.nan)
+    out["mpvpe_object_rr_mm"] = np.full(n, np.nan)
 
     for i in rows:
         s = samples[i]
         mesh = object_mesh_of(s) if _flag(s, _OBJECT) and gt.ok[i] else None
         if mesh is None:
             continue
-        one = slice(i, i + 1)
-        out["mpvpe_object_mm"][i] = mpvpe_mm(
-            np.asarray(mesh.vertices), s["object_rotation"][None].astype(np.float64),
-            s["object_centre_3d"][None].astype(np.float64),
-            (gt.object_centre[one], gt.object_radii[one], gt.object_rotation[one]),
-            (est.object_centre[one], est.object_radii[one], est.object_rotation[one]))[0]
+        # Row 0 the estimate as placed, row 1 moved by its wrist's error: the posed mesh moves
+        # with E_0's centre, so row 1 compares the two meshes relative to their own wrists.
+        two = [i, i]
+        wrist = gt_joints[i, ROOT_WRIST] - est.joints[i, ROOT_WRIST]
+        err = mpvpe_mm(
+            np.asarray(mesh.vertices), s["object_rotation"][None].astype(np.float64).repeat(2, 0),
+            s["object_centre_3d"][None].astype(np.float64).repeat(2, 0),
+            (gt.object_centre[two], gt.object_radii[two], gt.object_rotation[two]),
+            (est.object_centre[two] + np.stack((np.zeros(3), wrist)), est.object_radii[two],
+             est.object_rotation[two]))
+        if known[i]:
+            out["mpvpe_object_mm"][i] = err[0]
+        if valid[i]:
+            out["mpvpe_object_rr_mm"][i] = err[1]
     return out

@@ -8,9 +8,15 @@
 - Table 3 (ablations, paper Table 3): one row per named configuration with the override that
   reproduces it; columns Inter., Disp., SC. (and Max Pene.).
 
-Every cell is the mean over the samples that have the value; the CSV (long form: one line per
-table, column, row) also holds the median, the count and the missing count, so nothing is
-averaged silently over a different set of samples.
+Every cell is the mean over the samples that have the value, shown with ``(n/N)`` where only n
+of the N samples it should cover have one (``- (0/N)``: none); the CSV (long form: one line per
+table, column, row) also holds the median, the count n and the missing count N - n, so nothing
+is averaged silently over a different set of samples. Rows whose cells all print the same as
+another row's (same values to the printed precision, same n) are flagged ``≡`` and named in the
+footer: they usually mean a setting changed nothing, or every sample failed the same way.
+Absolute (camera-frame) errors are reported only for estimates whose camera-frame position is
+known (:meth:`~hoe_train.evaluation.estimates.Estimates.known_position`); a row of them with no
+value in any column is left out, and the footer says so.
 """
 
 from __future__ import annotations
@@ -34,6 +40,7 @@ METRICS: dict[str, tuple[str, str, float, str]] = {
     "mpjpe_rr_mm": ("MPJPE_H root-rel.", "mm", 1.0, "down"),
     "miou_object": ("mIoU_O", "%", 100.0, "up"),
     "mpvpe_object_mm": ("MPVPE_O", "mm", 1.0, "down"),
+    "mpvpe_object_rr_mm": ("MPVPE_O root-rel.", "mm", 1.0, "down"),
     "max_penetration_mm": ("Max Pene.", "mm", 1.0, "down"),
     "intersection_volume_cm3": ("Inter.", "cm3", 1.0, "down"),
     "intersection_volume_hasson_cm3": ("Inter. (Hasson voxels)", "cm3", 1.0, "down"),
@@ -41,7 +48,11 @@ METRICS: dict[str, tuple[str, str, float, str]] = {
     "stability_cost": ("SC.", "", 1.0, "down"),
 }
 TABLE1_ROWS = ("miou_hand", "mpjpe_mm", "mpjpe_rr_mm", "miou_object", "mpvpe_object_mm",
-               "max_penetration_mm", "intersection_volume_cm3", "intersection_volume_hasson_cm3")
+               "mpvpe_object_rr_mm", "max_penetration_mm", "intersection_volume_cm3",
+               "intersection_volume_hasson_cm3")
+# Errors of camera-frame positions: only for estimates whose position is known.
+ABSOLUTE_KEYS = ("mpjpe_mm", "mpvpe_object_mm")
+IDENTICAL = "≡"  # the flag of a row that prints the same as another
 TABLE2_ROWS = ("max_penetration_mm", "intersection_volume_cm3", "intersection_volume_hasson_cm3",
                "displacement_mm", "stability_cost")
 TABLE3_COLUMNS = ("intersection_volume_cm3", "displacement_mm", "stability_cost",
@@ -68,7 +79,8 @@ def _label(key: str) -> str:
 
 @dataclasses.dataclass
 class Cell:
-    """One table entry: the summary of a metric over samples, in the table's unit."""
+    """One table entry: the summary of a metric over samples, in the table's unit; count: the
+    samples with a value (n), missing: those the cell should cover without one (N - n)."""
 
     mean: float
     median: float
@@ -76,12 +88,17 @@ class Cell:
     missing: int
 
     @classmethod
-    def of(cls, key: str, values) -> Cell:
+    def of(cls, key: str, values, expected: int = 0) -> Cell:
+        """The summary of ``values`` (per sample, NaN where missing) of metric ``key``, which
+        should cover ``expected`` samples (at least as many as ``values`` holds)."""
         s = summarise(np.asarray(values, dtype=np.float64) * METRICS[key][2])
-        return cls(s.mean, s.median, s.count, s.missing)
+        return cls(s.mean, s.median, s.count, max(s.count + s.missing, expected) - s.count)
 
     def text(self) -> str:
-        return "-" if self.count == 0 or not math.isfinite(self.mean) else f"{self.mean:.2f}"
+        """The mean to 2 decimals, with (n/N) where n < N; "-" without a value."""
+        n, total = self.count, self.count + self.missing
+        mean = f"{self.mean:.2f}" if n and math.isfinite(self.mean) else "-"
+        return mean if n == total else f"{mean} ({n}/{total})"
 
 
 @dataclasses.dataclass
@@ -99,20 +116,39 @@ class Table:
     note_header: str = "reproduce with"
     footer: str = ""
 
+    def identical_rows(self) -> list[list[str]]:
+        """Groups (row keys, in order) of two or more rows whose cells all print the same:
+        the same means to the printed precision over the same n. Rows without any value are
+        not compared."""
+        groups: dict[tuple, list[str]] = {}
+        for key in self.row_keys:
+            cells = [self.cells[key][c] for c in self.columns]
+            if any(c.count for c in cells):
+                groups.setdefault(tuple(c.text() for c in cells), []).append(key)
+        return [g for g in groups.values() if len(g) > 1]
+
     def to_markdown(self) -> str:
         esc = lambda t: str(t).replace("|", "\\|")  # noqa: E731 - a pipe would split a cell
+        same = self.identical_rows()
+        flagged = {k for g in same for k in g}
+        label_of = dict(zip(self.row_keys, self.row_labels, strict=True))
         head = ["", *map(esc, self.columns)] + ([self.note_header] if self.notes else [])
         lines = [f"**{self.title}**", "", "| " + " | ".join(head) + " |",
                  "|" + "|".join(["---"] + ["---:"] * len(self.columns)
                                 + (["---"] if self.notes else [])) + "|"]
         for key, label in zip(self.row_keys, self.row_labels, strict=True):
-            row = [esc(label)] + [self.cells[key][c].text() for c in self.columns]
+            flag = f" {IDENTICAL}" if key in flagged else ""
+            row = [esc(label) + flag] + [self.cells[key][c].text() for c in self.columns]
             if self.notes:
                 row.append(f"`{esc(self.notes[key])}`" if self.notes.get(key) else "")
             lines.append("| " + " | ".join(row) + " |")
-        counts = sorted({c.count for r in self.cells.values() for c in r.values() if c.count})
-        lines += ["", f"Means over the samples with a value (counts {counts[0]}-{counts[-1]}; "
-                      "the CSV has medians and counts per cell)." if counts else ""]
+        lines += ["", "Means over the samples with a value; (n/N): only n of the cell's N "
+                      "samples have one. The CSV has medians and counts per cell."]
+        for group in same:
+            names = " = ".join(f'"{esc(label_of[k])}"' for k in group)
+            lines += ["", f"{IDENTICAL} identical rows: {names} print the same in every "
+                          "column (same means over the same n): the difference between them "
+                          "changed nothing here, or every sample failed alike."]
         if self.footer:
             lines += ["", self.footer]
         return "\n".join(lines) + "\n"
@@ -139,10 +175,25 @@ class Table:
                 write_text(folder / f"{self.name}.csv", self.to_csv()))
 
 
+def _samples(metrics: dict) -> int:
+    """N of a set of per-sample metrics: the length of its arrays (0 without any)."""
+    return max((np.size(v) for k, v in metrics.items() if k in METRICS), default=0)
+
+
 def _metric_table(name: str, title: str, keys, columns: dict[str, dict], footer: str) -> Table:
-    cells = {k: {c: Cell.of(k, m.get(k, [])) for c, m in columns.items()} for k in keys}
-    return Table(name, title, list(keys), [_label(k) for k in keys], list(columns), cells,
-                 footer=footer)
+    cells = {k: {c: Cell.of(k, m.get(k, []), _samples(m)) for c, m in columns.items()}
+             for k in keys}
+    dropped = [k for k in keys if k in ABSOLUTE_KEYS
+               and not any(cell.count for cell in cells[k].values())]
+    keys = [k for k in keys if k not in dropped]
+    if dropped:
+        footer += (" No absolute (camera-frame) error is reported without a known camera: "
+                   f"{' and '.join(METRICS[k][0] for k in dropped)} left out, as no "
+                   "estimate here has a known camera-frame position (a network's palm depth "
+                   "is inferred from its fitted weak-perspective scale); the root-relative "
+                   "rows remain.")
+    return Table(name, title, list(keys), [_label(k) for k in keys], list(columns),
+                 {k: cells[k] for k in keys}, footer=footer)
 
 
 def table1(per_dataset: dict[str, dict[str, dict]]) -> Table:
@@ -155,8 +206,8 @@ def table1(per_dataset: dict[str, dict[str, dict]]) -> Table:
             columns[f"{ds} Ours"] = runs["full"]
     return _metric_table("table1", "Table 1: hand-object state estimation", TABLE1_ROWS,
                          columns, "Ours†: the network alone; Ours: network + stability-driven "
-                         "refinement. MPJPE abs.: camera frame (palm placed by the fitted "
-                         "weak-perspective camera); root-rel.: wrist-aligned.")
+                         "refinement. abs.: camera frame, only where the estimate's position "
+                         "is known; root-rel.: relative to the hand's wrist.")
 
 
 def table2(per_dataset: dict[str, dict[str, dict]]) -> Table:
@@ -174,8 +225,9 @@ def table2(per_dataset: dict[str, dict[str, dict]]) -> Table:
 def table3(rows: list[tuple[str, str, str, dict]], dataset: str) -> Table:
     """Table 3 from ``[(key, label, override, metrics), ...]`` on ``dataset``."""
     cols = [_label(k) for k in TABLE3_COLUMNS]
-    cells = {key: {c: Cell.of(k, m.get(k, [])) for c, k in zip(cols, TABLE3_COLUMNS,
-                                                                 strict=True)}
+    n = max((_samples(m) for *_, m in rows), default=0)  # every row refines the same samples
+    cells = {key: {c: Cell.of(k, m.get(k, []), n) for c, k in zip(cols, TABLE3_COLUMNS,
+                                                                    strict=True)}
              for key, _, _, m in rows}
     return Table("table3", f"Table 3: ablations on {dataset}", [r[0] for r in rows],
                  [r[1] for r in rows], cols, cells, notes={r[0]: r[2] for r in rows},
