@@ -59,13 +59,18 @@ def test_eval_py_writes_every_row_of_the_three_tables(runs):
     assert "/train/s2/" in summary["checkpoint"]
     t1 = list(csv.DictReader(open(out / "table1.csv")))
     assert {r["column"] for r in t1} == {"synthetic Ours†", "synthetic Ours"}
-    assert {r["row"] for r in t1} >= {"mpjpe_mm", "mpjpe_rr_mm", "miou_hand", "miou_object",
-                                      "mpvpe_object_mm", "intersection_volume_cm3"}
+    assert {r["row"] for r in t1} >= {"mpjpe_rr_mm", "miou_hand", "miou_object",
+                                      "mpvpe_object_rr_mm", "intersection_volume_cm3"}
+    # A network's camera-frame position is not known (its depth is the fitted weak-perspective
+    # scale's): no absolute error in the table, and the footer says why.
+    assert not {r["row"] for r in t1} & {"mpjpe_mm", "mpvpe_object_mm"}
+    assert "without a known camera" in (out / "table1.md").read_text()
     t2 = {(r["row"], r["column"]): r for r in csv.DictReader(open(out / "table2.csv"))}
     assert int(t2[("stability_cost", "synthetic GT.")]["count"]) == 2
     assert np.isfinite(float(t2[("displacement_mm", "synthetic Ours‡")]["mean"]))
     z = np.load(out / "per_sample.npz")
     assert z["table1/synthetic/full/mpjpe_mm"].shape == (2,)
+    assert np.isnan(z["table1/synthetic/full/mpjpe_mm"]).all()
     assert (out / "histograms_synthetic.png").stat().st_size > 1000
     assert (out / "refinement_synthetic.png").stat().st_size > 1000
     assert "Table 3: ablations on synthetic" in proc.stdout

@@ -53,6 +53,15 @@ def test_table1_reports_no_absolute_error_without_a_known_camera():
     assert [c.strip() for c in row.split("|")[2:4]] == ["- (0/2)", "5.00 (1/2)"]
 
 
+def test_plot_values_leave_out_metrics_without_a_value():
+    from hoe_train.evaluation.tables import plot_values
+
+    got = plot_values({"mpjpe_mm": np.full(2, np.nan), "miou_hand": np.array([0.5, np.nan]),
+                       "displacement_mm": np.array([]), "not_a_metric": np.ones(2)})
+    assert list(got) == ["mIoU_H [%]"]
+    np.testing.assert_array_equal(got["mIoU_H [%]"], [50.0, np.nan])
+
+
 def test_identical_rows_are_flagged_and_named():
     a = {"stability_cost": np.array([0.5, 1.5]), "displacement_mm": np.array([1.0, 3.0])}
     same = {"stability_cost": np.array([0.5, 1.5 + 1e-6]),  # the same to the printed 2 dp
@@ -77,7 +86,8 @@ def test_identical_rows_are_flagged_and_named():
     assert nr.count("- (0/2)") == 4  # N from the rows that ran: the same samples
     rows = list(csv.DictReader(io.StringIO(t.to_csv())))
     got = next(r for r in rows if r["row"] == "no_lin")
-    assert (got["count"], got["missing"]) == ("0", "2")
+    assert (got["count"], got["missing"], got["identical_to"]) == ("0", "2", "")
+    assert {r["identical_to"] for r in rows if r["row"] == "full"} == {"k10"}
 
 
 def test_table3_escapes_pipes_and_writes_atomically(tmp_path):

@@ -13,7 +13,8 @@ of the N samples it should cover have one (``- (0/N)``: none); the CSV (long for
 table, column, row) also holds the median, the count n and the missing count N - n, so nothing
 is averaged silently over a different set of samples. Rows whose cells all print the same as
 another row's (same values to the printed precision, same n) are flagged ``≡`` and named in the
-footer: they usually mean a setting changed nothing, or every sample failed the same way.
+footer (the CSV's ``identical_to``): they usually mean a setting changed nothing, or every
+sample failed the same way.
 Absolute (camera-frame) errors are reported only for estimates whose camera-frame position is
 known (:meth:`~hoe_train.evaluation.estimates.Estimates.known_position`); a row of them with no
 value in any column is left out, and the footer says so.
@@ -66,9 +67,11 @@ def plot_name(key: str) -> str:
 
 
 def plot_values(metrics: dict) -> dict:
-    """``{plot_name: values in the table's unit}`` of the known metrics of ``metrics``."""
-    return {plot_name(k): np.asarray(v, dtype=np.float64) * METRICS[k][2]
-            for k, v in metrics.items() if k in METRICS and np.size(v)}
+    """``{plot_name: values in the table's unit}`` of the known metrics of ``metrics`` that
+    have a value (a metric no sample has, e.g. an absolute error without a known camera, has
+    nothing to plot; its table cells say so)."""
+    out = {k: np.asarray(v, dtype=np.float64) for k, v in metrics.items() if k in METRICS}
+    return {plot_name(k): v * METRICS[k][2] for k, v in out.items() if np.isfinite(v).any()}
 
 
 def _label(key: str) -> str:
@@ -147,8 +150,8 @@ class Table:
         for group in same:
             names = " = ".join(f'"{esc(label_of[k])}"' for k in group)
             lines += ["", f"{IDENTICAL} identical rows: {names} print the same in every "
-                          "column (same means over the same n): the difference between them "
-                          "changed nothing here, or every sample failed alike."]
+                          "column (same means over the same n); usually a setting that changed "
+                          "nothing, or samples that all failed alike."]
         if self.footer:
             lines += ["", self.footer]
         return "\n".join(lines) + "\n"
@@ -157,13 +160,14 @@ class Table:
         buf = io.StringIO()
         w = csv.writer(buf, lineterminator="\n")
         w.writerow(["table", "row", "row_label", "column", "mean", "median", "count", "missing",
-                    "note"])
+                    "note", "identical_to"])
+        same = {k: " ".join(x for x in g if x != k) for g in self.identical_rows() for k in g}
         for key, label in zip(self.row_keys, self.row_labels, strict=True):
             for col in self.columns:
                 c = self.cells[key][col]
                 w.writerow([self.name, key, label, col, format(c.mean, ".10g"),
                             format(c.median, ".10g"), c.count, c.missing,
-                            self.notes.get(key, "")])
+                            self.notes.get(key, ""), same.get(key, "")])
         return buf.getvalue()
 
     def write(self, folder) -> tuple:
