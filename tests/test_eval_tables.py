@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import yaml
 
-from hoe_train.evaluation.tables import Table, table1, table3
+from hoe_train.evaluation.tables import TABLE3_COLUMNS, Table, table1, table3
 
 
 def test_table_cells_are_means_over_present_values_and_csv_has_counts():
@@ -83,7 +83,8 @@ def test_identical_rows_are_flagged_and_named():
     row = next(line for line in md.splitlines() if line.startswith("| 45 DoF"))
     assert "1.00 (1/2)" in row  # n/N: the means agree with Ours' SC but not the count
     nr = next(line for line in md.splitlines() if line.startswith("| w/o L_in"))
-    assert nr.count("- (0/2)") == 4  # N from the rows that ran: the same samples
+    # Every column; N from the rows that ran: the same samples.
+    assert nr.count("- (0/2)") == len(TABLE3_COLUMNS)
     rows = list(csv.DictReader(io.StringIO(t.to_csv())))
     got = next(r for r in rows if r["row"] == "no_lin")
     assert (got["count"], got["missing"], got["identical_to"]) == ("0", "2", "")
@@ -313,7 +314,7 @@ def test_table2_shows_both_displacements_and_hasson_without_pybullet_as_not_comp
     assert rows["displacement_hasson_mm"]["count"] == "0"
     assert rows["displacement_hasson_mm"]["missing"] == "3"
     row = next(line for line in md.splitlines() if line.startswith("| Disp. (Hasson)"))
-    assert row.split("|")[2].strip() == "-"
+    assert row.split("|")[2].strip() == "- (0/3)"  # not computed: n = 0 of N = 3
 
 
 def test_refine_config_names_the_bad_key():
