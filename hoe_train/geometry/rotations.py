@@ -20,7 +20,6 @@ from __future__ import annotations
 import torch
 
 __all__ = [
-    "axis_rotation",
     "axis_angle_to_matrix",
     "matrix_to_axis_angle",
     "axis_angle_to_quaternion",
@@ -152,8 +151,7 @@ def matrix_to_axis_angle(m: torch.Tensor) -> torch.Tensor:
     return quaternion_to_axis_angle(matrix_to_quaternion(m))
 
 
-def axis_rotation(axis: int, angle: torch.Tensor) -> torch.Tensor:
-    """Rotation (..., 3, 3) by ``angle`` (...) [rad] about the local ``axis`` (0 x, 1 y, 2 z)."""
+def _axis_rotation(axis: int, angle: torch.Tensor) -> torch.Tensor:
     c, s = torch.cos(angle), torch.sin(angle)
     o, i = torch.zeros_like(angle), torch.ones_like(angle)
     if axis == 0:
@@ -176,7 +174,7 @@ def euler_to_matrix(e: torch.Tensor, order: str = "xyz") -> torch.Tensor:
     """e: (..., 3) intrinsic Euler angles [rad] about the axes ``order`` (e.g. ``"yzx"``)
     -> ``R_order[0](e0) @ R_order[1](e1) @ R_order[2](e2)`` (..., 3, 3)."""
     i, j, k = _parse_order(order)
-    r0, r1, r2 = (axis_rotation(a, e[..., n]) for n, a in enumerate((i, j, k)))
+    r0, r1, r2 = (_axis_rotation(a, e[..., n]) for n, a in enumerate((i, j, k)))
     return r0 @ r1 @ r2
 
 

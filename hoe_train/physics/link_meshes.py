@@ -47,7 +47,6 @@ from typing import TYPE_CHECKING
 import numpy as np
 import torch
 
-from ..geometry.rotations import axis_rotation, euler_to_matrix
 from ..hand.dof import ROOT_ORDER
 from ..hand.topology import LINK_NAMES, N_LINKS
 from .config import LINK_MODES
@@ -80,21 +79,34 @@ def link_frames(tree: HandTree, vartheta, translation) -> tuple[np.ndarray, np.n
     if vartheta.shape[-1:] != (3 + tree.dof,) or translation.shape != (*lead, 3):
         raise ValueError(f"link_frames: vartheta must be (..., {3 + tree.dof}) and translation "
                          f"the same (..., 3), got {vartheta.shape} and {translation.shape}")
-    q = torch.tensor(vartheta.reshape(-1, 3 + tree.dof))
-    root = euler_to_matrix(q[:, :3], ROOT_ORDER)
-    rots = [torch.as_tensor(tree.links[0].joint_rotation) @ root]
-    origins = [torch.tensor(translation.reshape(-1, 3))]
+    q = vartheta.reshape(-1, 3 + tree.dof)
+    # Rotations are built by turning columns (R @ R_axis(q) mixes two of R's columns), which
+    # is elementwise over the batch: the sampler scores thousands of poses per iteration.
+    root = np.broadcast_to(tree.links[0].joint_rotation, (len(q), 3, 3)).copy()
+    for n, axis in enumerate("xyz".index(a) for a in ROOT_ORDER):
+        _turn(root, axis, q[:, n])
+    rots = [root]
+    origins = [translation.reshape(-1, 3)]
     col = 3  # the hinges in link order, as MuJoCo numbers the joints
     for link in tree.links[1:]:
         r_parent, p_parent = rots[link.parent], origins[link.parent]
-        rot = r_parent @ torch.as_tensor(link.joint_rotation)
+        rot = r_parent @ link.joint_rotation
         for h in link.hinges:
-            rot = rot @ axis_rotation(h.axis, q[:, col])
+            _turn(rot, h.axis, q[:, col])
             col += 1
         rots.append(rot)
-        origins.append(p_parent + r_parent @ torch.as_tensor(link.joint_xyz))
-    return (torch.stack(rots, 1).numpy().reshape(*lead, N_LINKS, 3, 3),
-            torch.stack(origins, 1).numpy().reshape(*lead, N_LINKS, 3))
+        origins.append(p_parent + r_parent @ link.joint_xyz)
+    return (np.stack(rots, 1).reshape(*lead, N_LINKS, 3, 3),
+            np.stack(origins, 1).reshape(*lead, N_LINKS, 3))
+
+
+def _turn(rot: np.ndarray, axis: int, angle: np.ndarray) -> None:
+    """rot (W, 3, 3) <- rot @ R_axis(angle) in place, angle (W,) [rad] about the local axis."""
+    i, j = (axis + 1) % 3, (axis + 2) % 3
+    c, s = np.cos(angle)[:, None], np.sin(angle)[:, None]
+    ci, cj = rot[:, :, i].copy(), rot[:, :, j]
+    rot[:, :, i] = ci * c + cj * s
+    rot[:, :, j] = cj * c - ci * s
 
 
 def hand_keypoints(tree: HandTree, vartheta, translation) -> np.ndarray:
