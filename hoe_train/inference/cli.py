@@ -1,20 +1,30 @@
-"""``hoe-infer``: images or folders of images -> per image a JSON, an overlay PNG and a GLB.
+"""hoe-infer: images or folders of images -> per image a JSON, an overlay PNG and a GLB.
 
-    hoe-infer IMAGES_OR_FOLDERS... --bundle BUNDLE --out DIR [--refine] [--batch 16]
-              [--device cpu|cuda] [--intrinsics FX FY CX CY] [--no-glb]
+    hoe-infer IMAGES_OR_FOLDERS... --bundle BUNDLE --out DIR [--bbox X0,Y0,X1,Y1 |
+              --bboxes BOXES.json] [--refine] [--batch 16] [--device cpu|cuda]
+              [--intrinsics FX FY CX CY] [--no-glb]
               [--refine-iterations 30 --refine-samples 300 --refine-steps 120]
               [--refine-cost held|paper] [--refine-backend auto|mujoco|warp]
               [--refine-device cuda] [--threads T]
 
+The network sees a 256 x 256 square crop. With a hand box (``--bbox`` for every image, or
+``--bboxes``: a JSON of one box per image, the layout in ``boxes.py``; ``hoe-export-images``
+writes one) the crop is the square of 1.3 x the box's longer side centred on it, the rule the
+training data are cropped by (``SynthConfig.margin``), padded with black where it leaves the
+image. Without one the image is centre-cropped, with a warning naming it: the estimate is good
+only where the hand and its object fill that square much as they fill a training crop.
+
 Folders are listed (not recursively, hidden files left out, sorted by name). Files that are not
-readable images, and images under 32 px on the short side (the network's square crop is resized
-to 256 x 256: below 32 px an 8x upsampling leaves nothing to see), are reported by name and
-skipped; images under 256 px on the short side are processed with a warning (upsampled). With
---refine (``refine.service.refine_states``, as hoe-refine and eval.py), a state that cannot be
+readable images, images under 32 px on the short side (the network's square crop is resized
+to 256 x 256: below 32 px an 8x upsampling leaves nothing to see), boxes that are bad or outside
+their image and images without an entry in ``--bboxes`` are reported by name and skipped; a crop
+under 256 px is processed with a warning (upsampled). With --refine
+(``refine.service.refine_states``, as hoe-refine and eval.py), a state that cannot be
 simulated (outside the physical bounds) is written unrefined, with a warning and its reason in
-the JSON. Outputs are ``DIR/<stem>.json``, ``DIR/<stem>.png`` and ``DIR/<stem>.glb`` (stems made
-unique with ``-1``, ``-2`` ...); keys and units of the JSON are in ``outputs.py``. Exit code 0
-when at least one image was processed, 1 when none was, 2 for a bad bundle or arguments. """
+the JSON. Outputs are ``DIR/<stem>.json``, ``DIR/<stem>.png`` (the overlay, drawn on the whole
+input image) and ``DIR/<stem>.glb`` (stems made unique with ``-1``, ``-2`` ...); keys and units
+of the JSON are in ``outputs.py``. Exit code 0 when at least one image was processed, 1 when
+none was, 2 for a bad bundle, box file or arguments. """
 
 from __future__ import annotations
 
@@ -30,21 +40,40 @@ def build_parser() -> argparse.ArgumentParser:
     from ..refine.config import COST_FORMS, RefineConfig
     from .image_size import IMAGE_SIZE, MIN_IMAGE_SIDE
 
-    ap = argparse.ArgumentParser(prog="hoe-infer", description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(
+        prog="hoe-infer", description=__doc__.splitlines()[0],
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        epilog="The crop: with a hand box, the square of 1.3 x the box's longer side centred "
+               "on it (the synthetic data's crop rule, SynthConfig.margin), black where it "
+               "leaves the image; without one, the central square of the image (a warning "
+               "names each such image). The overlay PNG is the whole input image: predicted "
+               "hand mask tinted red, object mask blue, the projected ellipsoid state outlined "
+               "yellow, 2D joints and bones white, object centre cyan, the network's crop "
+               "outlined magenta.")
 
     ap.add_argument("inputs", nargs="+",
                     help="image files or folders of images: at least "
                          f"{MIN_IMAGE_SIDE} px on the short side (smaller ones are skipped), "
-                         f"warned about below {IMAGE_SIZE} px (upsampled to the network's "
-                         f"{IMAGE_SIZE} x {IMAGE_SIZE} input)")
+                         f"warned about where the crop is below {IMAGE_SIZE} px (upsampled to "
+                         f"the network's {IMAGE_SIZE} x {IMAGE_SIZE} input)")
     ap.add_argument("--bundle", required=True, help="a folder written by hoe-export")
     ap.add_argument("--out", required=True, help="output folder")
+    where = ap.add_mutually_exclusive_group()
+    where.add_argument("--bbox", type=_bbox_arg, default=None, metavar="X0,Y0,X1,Y1",
+                       help="the box around the hand (and the object it holds) in pixels of "
+                            "the input image, for every input image; the crop is the square "
+                            "of 1.3 x its longer side centred on it (none: centre crop)")
+    where.add_argument("--bboxes", default=None, metavar="BOXES.json",
+                       help="a JSON object mapping each image (its path as given, absolute "
+                            "path or file name) to [x0, y0, x1, y1] in its pixels, to null "
+                            "(centre crop), or to {\"bbox\": [...], \"K\": 3 x 3}; the "
+                            "images.json of hoe-export-images is one")
     ap.add_argument("--refine", action="store_true", help="refine with the physics sampler")
     ap.add_argument("--batch", type=int, default=16, help="images per network batch")
     ap.add_argument("--device", default="cpu", help="cpu or cuda")
     ap.add_argument("--intrinsics", type=float, nargs=4, metavar=("FX", "FY", "CX", "CY"),
-                    default=None, help="pinhole intrinsics of the images [px]: gives the "
-                    "palm's camera-frame translation")
+                    default=None, help="pinhole intrinsics of every input image [px] (over "
+                    "the K of --bboxes entries): gives the palm's camera-frame translation")
     ap.add_argument("--no-glb", action="store_true", help="skip the GLB scenes")
     d = RefineConfig()
     ap.add_argument("--refine-iterations", type=int, default=d.iterations,
@@ -62,7 +91,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--refine-device", default=d.device,
                     help="Warp device of --refine-backend warp (cpu, cuda, cuda:N)")
     ap.add_argument("--threads", type=int, default=d.threads,
-                    help="MuJoCo C threads of --refine (default: all cores)")
+                    help="MuJoCo C threads of --refine (None: all cores)")
     return ap
 
 
@@ -81,9 +110,18 @@ def list_inputs(inputs) -> tuple[list[Path], list[str]]:
     return files, problems
 
 
-def _read(path: Path) -> tuple:
-    """((H, W, 3) uint8 RGB, a size warning or None), or raise ValueError naming the file (not
-    a readable image, or too small: :func:`~hoe_train.inference.image_size.check_image_size`)."""
+def _bbox_arg(text: str):
+    from .boxes import BoxError, parse_bbox
+
+    try:
+        return parse_bbox(text)
+    except BoxError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def _read(path: Path):
+    """(H, W, 3) uint8 RGB, or raise ValueError naming the file (not a readable image, or too
+    small: :func:`~hoe_train.inference.image_size.check_image_size`)."""
     import numpy as np
     from PIL import Image, UnidentifiedImageError
 
@@ -94,7 +132,33 @@ def _read(path: Path) -> tuple:
             image = np.asarray(im.convert("RGB"))
     except (UnidentifiedImageError, Image.DecompressionBombError, OSError, ValueError) as exc:
         raise ValueError(f"{path}: not a readable image ({type(exc).__name__}: {exc})") from exc
-    return image, check_image_size(*image.shape[:2], str(path))
+    check_image_size(*image.shape[:2], str(path))
+    return image
+
+
+def _crop_of(path: Path, image, args, boxes, margin) -> tuple:
+    """(box or None, K or None, warnings) of one image: its --bbox / --bboxes entry checked
+    against it (ValueError naming it: no entry, box outside it or too small)."""
+    from .boxes import check_box, lookup
+    from .image_size import check_image_size
+
+    h, w = image.shape[:2]
+    box, k = args.bbox, None
+    if boxes is not None:
+        entry = lookup(boxes, path, args.bboxes)
+        box, k = entry["bbox"], entry["K"]
+    if args.intrinsics is not None:
+        fx, fy, cx, cy = args.intrinsics
+        k = [[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]]
+    if box is None:
+        side = min(h, w)
+        notes = [f"{path}: no hand box (--bbox, --bboxes): centre-cropped to its central "
+                 f"{side} x {side} px square of the {w} x {h} px image; give the hand's box "
+                 "for a crop around the hand"]
+        size = check_image_size(h, w, str(path))
+        return None, k, notes + ([size] if size else [])
+    box, size = check_box(box, w, h, margin, str(path))
+    return box, k, [size] if size else []
 
 
 def _stems(files: list[Path]) -> list[str]:
@@ -113,6 +177,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from ..export.bundle import BundleError, load_bundle
     from ..refine.config import RefineConfig
+    from .boxes import BoxError, read_bboxes
     from .outputs import write_glb, write_json, write_png
 
     console = Console(stderr=True, soft_wrap=True)
@@ -129,16 +194,26 @@ def main(argv: list[str] | None = None) -> int:
         except ValueError as exc:
             console.print(f"hoe-infer: {exc}", markup=False)
             return 2
+    boxes = None
+    if args.bboxes is not None:
+        try:
+            boxes = read_bboxes(args.bboxes)
+        except BoxError as exc:
+            console.print(f"hoe-infer: --bboxes {exc}", markup=False)
+            return 2
+    margin = None
+    if args.bbox is not None or boxes is not None:
+        from ..data.synthetic import SynthConfig
+
+        margin = SynthConfig.margin
     try:
         predictor = load_bundle(args.bundle, device=args.device)
     except BundleError as exc:
         console.print(f"hoe-infer: {exc}", markup=False)
         return 2
-    K = None
-    if args.intrinsics is not None:
-        fx, fy, cx, cy = args.intrinsics
-        K = [[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]]
     files, skipped = list_inputs(args.inputs)
+    if args.bboxes is not None:  # hoe-export-images keeps images.json beside its images
+        files = [f for f in files if f.resolve() != Path(args.bboxes).resolve()]
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     stems = dict(zip(files, _stems(files), strict=True))
@@ -147,26 +222,29 @@ def main(argv: list[str] | None = None) -> int:
                   TimeElapsedColumn(), console=console) as bar:
         task = bar.add_task("images", total=len(files))
         for lo in range(0, len(files), args.batch):
-            images, names = [], []
+            images, names, crop_boxes, ks = [], [], [], []
             for f in files[lo:lo + args.batch]:
                 try:
-                    image, warning = _read(f)
-                    images.append(image)
-                    names.append(f)
-                    if warning:
-                        console.print(f"warning: {warning}", markup=False)
+                    image = _read(f)
+                    box, k, warnings = _crop_of(f, image, args, boxes, margin)
                 except ValueError as exc:
                     skipped.append(str(exc))
                     bar.advance(task)
+                    continue
+                images.append(image)
+                names.append(f)
+                crop_boxes.append(box)
+                ks.append(k)
+                for line in warnings:
+                    console.print(f"warning: {line}", markup=False)
             if not images:
                 continue
-            results = predictor.predict(images, K=None if K is None else [K] * len(images),
-                                        refine=args.refine, refine_config=refine_config,
-                                        batch_size=args.batch)
-            for f, r in zip(names, results, strict=True):
+            results = predictor.predict(images, K=ks, boxes=crop_boxes, refine=args.refine,
+                                        refine_config=refine_config, batch_size=args.batch)
+            for f, image, r in zip(names, images, results, strict=True):
                 stem = out / stems[f]
                 write_json(r, stem.with_suffix(".json"), source=str(f))
-                write_png(r, stem.with_suffix(".png"))
+                write_png(r, stem.with_suffix(".png"), image)
                 if not args.no_glb:
                     write_glb(r, stem.with_suffix(".glb"))
                 if r.get("refine_error"):

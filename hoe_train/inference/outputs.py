@@ -4,7 +4,9 @@ JSON (``format`` :data:`JSON_FORMAT`; metres, radians, newtons; 3D in camera axe
 palm centre at the origin, 2D in crop pixels of the 256 x 256 network input):
 
 - ``source``: the image file; ``crop``: ``source_size`` [w, h], ``offset`` [x0, y0] [px],
-  ``scale`` (crop px per source px); ``K_crop`` (3, 3) or null;
+  ``scale`` (crop px per source px; a crop pixel u' is the source's
+  ``(u' + 0.5) / scale - 0.5 + x0``), ``box`` [x0, y0, x1, y1] [px] (the hand box the crop was
+  made around) or null (centre crop); ``K_crop`` (3, 3) or null;
 - ``beta`` (16, 3) log-radius offsets, ``theta`` (16, 3) [rad] axis-angle, ``phi`` (9,): the
   state of paper Eq. 2;
 - ``ellipsoids``: ``centres`` (17, 3) [m], ``radii`` (17, 3) [m], ``rotations`` (17, 3, 3)
@@ -28,6 +30,7 @@ import numpy as np
 import torch
 
 from ..atomic import write_bytes
+from ..data.schema import IMAGE_SIZE as _CROP
 
 __all__ = ["JSON_FORMAT", "result_json", "write_json", "overlay", "write_png", "scene_glb",
            "write_glb"]
@@ -69,49 +72,79 @@ def write_json(result: dict, path, source: str | None = None) -> Path:
     return Path(path)
 
 
-def _line(img: np.ndarray, a, b, colour) -> None:
-    n = int(max(abs(b[0] - a[0]), abs(b[1] - a[1]), 1)) + 1
-    h, w = img.shape[:2]
-    for s in np.linspace(0.0, 1.0, n):
-        u, v = int(round(a[0] + s * (b[0] - a[0]))), int(round(a[1] + s * (b[1] - a[1])))
-        if 0 <= u < w and 0 <= v < h:
-            img[v, u] = colour
+def _crop_index(n: int, scale: float, offset: float) -> np.ndarray:
+    """(n,) the crop pixel (nearest; -1 outside the crop) of each of n source pixels along one
+    axis: ``u' = scale (u - offset + 1/2) - 1/2`` (``crop`` of :func:`prepare_images`)."""
+    j = np.floor(scale * (np.arange(n) - offset + 0.5)).astype(np.int64)  # floor(u' + 1/2)
+    return np.where((j >= 0) & (j < _CROP), j, -1)
 
 
-def overlay(result: dict) -> np.ndarray:
-    """(256, 256, 3) uint8: the crop with the predicted hand mask tinted red and the object mask
-    blue, the outline of the projected ellipsoid state (weak perspective fitted to the predicted
-    2D joints) in yellow, and the 2D joints and bones in white (object centre cyan)."""
+def overlay(result: dict, image: np.ndarray | None = None) -> np.ndarray:
+    """(H, W, 3) uint8: ``image`` (the full (H, W, 3) uint8 input the result was predicted
+    from; None: the 256 x 256 crop) with the predicted hand mask tinted red and the object mask
+    blue, the outline of the projected ellipsoid state (weak perspective fitted to the
+    predicted 2D joints) in yellow, the 2D joints and bones in white, the object centre cyan
+    and, on a full image, the network's square crop outlined in magenta. Crop-frame layers
+    are mapped back through ``crop`` (``offset``, ``scale``); lines and dots thicken with the
+    source pixels per crop pixel, so that they stay visible on a large photo."""
+    from PIL import Image, ImageDraw
+
     from ..losses.projection import project_masks
     from ..training.grid import draw_dots, mask_outline
 
-    img = result["image"].astype(np.float32)
+    if image is None:
+        img, offset, scale = result["image"].copy(), (0.0, 0.0), 1.0
+    else:
+        img = np.array(image, dtype=np.uint8, copy=True)
+        w, h = result["crop"]["source_size"]
+        if img.shape != (h, w, 3):
+            raise ValueError(f"overlay: image is {img.shape}, but the result was predicted "
+                             f"from a {w} x {h} RGB image")
+        offset, scale = result["crop"]["offset"], float(result["crop"]["scale"])
+    cols = _crop_index(img.shape[1], scale, offset[0])
+    rows = _crop_index(img.shape[0], scale, offset[1])
+    u_in, v_in = np.flatnonzero(cols >= 0), np.flatnonzero(rows >= 0)
+    window = np.ix_(v_in, u_in)  # the source pixels inside the crop
+    ix = np.ix_(rows[v_in], cols[u_in])
+    region = img[window].astype(np.float32)
     for key, colour in (("hand_mask", (255, 0, 0)), ("object_mask", (0, 80, 255))):
-        m = result[key]
-        img[m] = 0.6 * img[m] + 0.4 * np.array(colour)
-    img = img.astype(np.uint8)
+        m = result[key][ix]
+        region[m] = 0.6 * region[m] + 0.4 * np.array(colour)
+    region = region.astype(np.uint8)
     wp = result["weak_perspective"]
     if wp["ok"]:
-        size = img.shape[0]
         proj = project_masks(*(torch.as_tensor(result[k], dtype=torch.float32)[None]
                                for k in ("centres", "radii", "rotations")),
                              torch.tensor([wp["s"]]), torch.as_tensor(wp["t"])[None].float(),
-                             size=size, image_size=size)[0].numpy() > 0.5
-        img[mask_outline(proj)] = (255, 230, 0)
-    uv = result["joints_2d"]
+                             size=_CROP, image_size=_CROP)[0].numpy() > 0.5
+        region[mask_outline(proj[ix])] = (255, 230, 0)
+    img[window] = region
+    t = max(1, round(1.0 / scale))  # source pixels per crop pixel
+    pil = Image.fromarray(img)
+    draw = ImageDraw.Draw(pil)
+    if image is not None:
+        x0, y0 = (o - 0.5 for o in offset)  # the crop's edges [px], pixel edges at -0.5
+        side = _CROP / scale
+        draw.rectangle([round(x0 + 0.5), round(y0 + 0.5), round(x0 + side - 0.5),
+                        round(y0 + side - 0.5)], outline=(255, 0, 255), width=t)
+    uv = (np.asarray(result["joints_2d"], np.float64) + 0.5) / scale - 0.5 + np.asarray(offset)
     for a, b in _BONES:
-        _line(img, uv[a], uv[b], (255, 255, 255))
-    draw_dots(img, uv, (255, 255, 255), r=2)
-    draw_dots(img, result["object_centre_2d"][None], (0, 255, 255), r=3)
+        if np.isfinite(uv[[a, b]]).all():
+            draw.line([tuple(uv[a]), tuple(uv[b])], fill=(255, 255, 255), width=t)
+    img = np.asarray(pil).copy()
+    draw_dots(img, uv, (255, 255, 255), r=2 * t)
+    c = (np.asarray(result["object_centre_2d"], np.float64) + 0.5) / scale - 0.5
+    draw_dots(img, (c + np.asarray(offset))[None], (0, 255, 255), r=3 * t)
     return img
 
 
-def write_png(result: dict, path) -> Path:
-    """Write :func:`overlay` as a PNG, atomically."""
+def write_png(result: dict, path, image: np.ndarray | None = None) -> Path:
+    """Write :func:`overlay` (on ``image``, the full input, where given) as a PNG,
+    atomically."""
     from PIL import Image
 
     buf = io.BytesIO()
-    Image.fromarray(overlay(result)).save(buf, format="PNG")
+    Image.fromarray(overlay(result, image)).save(buf, format="PNG")
     return write_bytes(path, buf.getvalue())
 
 

@@ -5,12 +5,19 @@ optionally refined by the stability-driven sampler (paper Sec. 3.2).
     predictor = load_bundle("bundle/")
     results = predictor.predict(images, K=K, refine=True)
 
-Image rule: every image is centre-cropped to a square of side ``min(H, W)`` (the longer side is
-cut equally on both ends, the lower end getting the odd pixel) and resized to 256 x 256
-(bilinear, antialiased); 256 x 256 images are used as they are. A side below
-:data:`MIN_IMAGE_SIDE` (32 px) is refused; one below 256 px is upsampled (``crop["scale"]``
-> 1; ``hoe-infer`` warns, see :func:`check_image_size`). ``crop`` in each result records
-``offset`` (x0, y0) [px] and ``scale`` (256 / side) so that a crop pixel maps back as
+Image rule: with a hand box (``boxes``: x0, y0, x1, y1 [px] of the input image, around the
+hand and the object it holds), the crop is the square of side ``margin`` x the box's longer
+side centred on the box (the rule the synthetic and converted datasets are cropped by,
+:func:`~hoe_train.render.crop_to_box`, margin ``SynthConfig.margin`` = 1.3), resampled to
+256 x 256 (bilinear, box-filtered first where it shrinks 2x or more); where the square leaves
+the image it is padded with black, as the converters' crops are (the hand stays centred at
+the crop's scale rather than shifted). Without a box the image is centre-cropped to a square of
+side ``min(H, W)`` (the longer side is cut equally on both ends, the lower end getting the odd
+pixel) and resized to 256 x 256 (bilinear, antialiased); 256 x 256 images are used as they are.
+A short side below :data:`MIN_IMAGE_SIDE` (32 px) is refused, and so is a box crop under it;
+one below 256 px is upsampled (``crop["scale"]`` > 1; ``hoe-infer`` warns, see
+:func:`check_image_size`). ``crop`` in each result records ``offset`` (x0, y0) [px],
+``scale`` (256 / side) and ``box`` (or None) so that a crop pixel maps back as
 ``u = (u_crop + 0.5) / scale - 0.5 + x0`` (OpenCV pixel centres); K is mapped the same way.
 
 Frames and units: every 3D output is in metres with camera axes (OpenCV: x right, y down,
@@ -51,45 +58,93 @@ def _to_chw_float(img, where: str) -> torch.Tensor:
     return t.float()
 
 
-def prepare_images(images, K=None) -> tuple[torch.Tensor, list[dict], torch.Tensor | None]:
+def _as_intrinsics(K, n: int) -> torch.Tensor | None:
+    """None, one (3, 3), (n, 3, 3) or a list of n (3, 3)-or-None -> (n, 3, 3) float64 with NaN
+    matrices for the images without K, or None when none has one."""
+    if K is None:
+        return None
+    if isinstance(K, (list, tuple)) and len(K) == n and any(k is None for k in K):
+        if all(k is None for k in K):
+            return None
+        K = [np.full((3, 3), np.nan) if k is None else k for k in K]
+    try:
+        k = torch.as_tensor(np.asarray(K, dtype=np.float64))
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"predict: K must be (3, 3) or ({n}, 3, 3) numbers: {exc}") from exc
+    k = k.expand(n, 3, 3) if k.shape == (3, 3) else k
+    if k.shape != (n, 3, 3):
+        raise ValueError(f"predict: K must be (3, 3) or ({n}, 3, 3), got {tuple(k.shape)}")
+    return k
+
+
+def _centre_affine(x0: int, y0: int, s: float) -> np.ndarray:
+    """(3, 3) full-image to crop pixels of the centre crop whose first pixel is (x0, y0) at
+    scale ``s``: ``u' = s (u - x0 + 1/2) - 1/2`` (OpenCV centres, as ``crop_to_box``)."""
+    return np.array([[s, 0.0, -s * (x0 - 0.5) - 0.5], [0.0, s, -s * (y0 - 0.5) - 0.5],
+                     [0.0, 0.0, 1.0]])
+
+
+def prepare_images(images, K=None, boxes=None, *,
+                   margin: float | None = None) -> tuple[torch.Tensor, list[dict],
+                                                         torch.Tensor | None]:
     """Images -> (B, 3, 256, 256) float in [0, 1], per-image crop records, crop K (B, 3, 3).
 
     ``images``: a (B, 3, H, W) or (B, H, W, 3) tensor or array, or a list of (H, W, 3) /
     (3, H, W) images (sizes may differ); uint8 in [0, 255] or float in [0, 1]. ``K``: None,
-    one (3, 3) for all images or (B, 3, 3) intrinsics of the original images [px]. Raises
-    ValueError naming the image for a short side below :data:`MIN_IMAGE_SIDE`.
+    one (3, 3) for all images, (B, 3, 3) or a list of (3, 3)-or-None: intrinsics of the input
+    images [px]; the crop K of an image without one is NaN (all None: crop K None). ``boxes``:
+    None or per image None (centre crop) or (x0, y0, x1, y1) [px] of the input image, OpenCV
+    pixel centres (pixel columns i0..i1 span x0 = i0 - 0.5 to x1 = i1 + 0.5); ``margin``: the
+    crop's side over the box's longer side (None: ``SynthConfig.margin``). Raises ValueError
+    naming the image for a short side below :data:`MIN_IMAGE_SIDE` or a bad box
+    (:func:`~hoe_train.inference.boxes.check_box`).
     """
+    from .boxes import check_box
+
     if isinstance(images, (torch.Tensor, np.ndarray)) and np.ndim(images) == 4:
         images = list(images)
     if not isinstance(images, (list, tuple)) or not images:
         raise ValueError("predict: images must be a non-empty batch or list of images")
-    batch, crops = [], []
+    if boxes is not None and len(boxes) != len(images):
+        raise ValueError(f"predict: boxes must have one entry (or None) per image: {len(boxes)} "
+                         f"for {len(images)} images")
+    if margin is None and boxes is not None and any(b is not None for b in boxes):
+        from ..data.synthetic import SynthConfig
+
+        margin = SynthConfig.margin
+    batch, crops, affines = [], [], []
     for i, img in enumerate(images):
         x = _to_chw_float(img, f"image {i}")
         h, w = x.shape[-2:]
         check_image_size(h, w, f"image {i}")
-        side = min(h, w)
-        x0, y0 = (w - side) // 2, (h - side) // 2
-        x = x[:, y0:y0 + side, x0:x0 + side]
-        if side != IMAGE_SIZE:
-            x = F.interpolate(x[None], size=(IMAGE_SIZE, IMAGE_SIZE), mode="bilinear",
-                              align_corners=False, antialias=True)[0]
+        box = None if boxes is None else boxes[i]
+        if box is not None:
+            from ..data.convert.crop import crop_planes
+            from ..render import crop_to_box
+
+            box = check_box(box, w, h, margin, f"image {i}")[0]
+            a = crop_to_box(torch.eye(3, dtype=torch.float64),
+                            torch.tensor(box, dtype=torch.float64), IMAGE_SIZE,
+                            margin=margin)[0].numpy()
+            s = float(a[0, 0])
+            x0, y0 = 0.5 - (a[0, 2] + 0.5) / s, 0.5 - (a[1, 2] + 0.5) / s
+            x = crop_planes(x, a[:2], IMAGE_SIZE, antialias=True)
+            crops.append({"source_size": [int(w), int(h)], "offset": [float(x0), float(y0)],
+                          "scale": s, "box": [float(v) for v in box]})
+        else:
+            side = min(h, w)
+            x0, y0 = (w - side) // 2, (h - side) // 2
+            x = x[:, y0:y0 + side, x0:x0 + side]
+            if side != IMAGE_SIZE:
+                x = F.interpolate(x[None], size=(IMAGE_SIZE, IMAGE_SIZE), mode="bilinear",
+                                  align_corners=False, antialias=True)[0]
+            a = _centre_affine(x0, y0, IMAGE_SIZE / side)
+            crops.append({"source_size": [int(w), int(h)], "offset": [int(x0), int(y0)],
+                          "scale": IMAGE_SIZE / side, "box": None})
         batch.append(x)
-        crops.append({"source_size": [int(w), int(h)], "offset": [int(x0), int(y0)],
-                      "scale": IMAGE_SIZE / side})
-    k_crop = None
-    if K is not None:
-        k = torch.as_tensor(np.asarray(K, dtype=np.float64))
-        k = k.expand(len(batch), 3, 3) if k.shape == (3, 3) else k
-        if k.shape != (len(batch), 3, 3):
-            raise ValueError(f"predict: K must be (3, 3) or ({len(batch)}, 3, 3), got "
-                             f"{tuple(k.shape)}")
-        k_crop = k.clone()
-        for i, c in enumerate(crops):
-            s = c["scale"]
-            k_crop[i, :2, :2] *= s
-            k_crop[i, 0, 2] = (k[i, 0, 2] - c["offset"][0] + 0.5) * s - 0.5
-            k_crop[i, 1, 2] = (k[i, 1, 2] - c["offset"][1] + 0.5) * s - 0.5
+        affines.append(a)
+    k = _as_intrinsics(K, len(batch))
+    k_crop = None if k is None else torch.as_tensor(np.stack(affines)) @ k
     return torch.stack(batch), crops, k_crop
 
 
@@ -115,13 +170,14 @@ class Predictor:
         return self.net(normalise(images01.to(self.device)))
 
     @torch.no_grad()
-    def predict(self, images, K=None, *, refine: bool = False, refine_config=None,
+    def predict(self, images, K=None, *, boxes=None, refine: bool = False, refine_config=None,
                 batch_size: int = 16) -> list[dict]:
         """Per image a dict (numpy arrays; see :func:`hoe_train.inference.outputs.write_json`
-        for every key, shape and unit). ``refine``: run the physics sampler on each state
+        for every key, shape and unit). ``K``, ``boxes``: as :func:`prepare_images` takes them
+        (the crop rule: module docstring). ``refine``: run the physics sampler on each state
         (``refine_config``: a :class:`~hoe_train.refine.config.RefineConfig`, default the
         paper's settings; see :func:`refine_results`)."""
-        x, crops, k_crop = prepare_images(images, K)
+        x, crops, k_crop = prepare_images(images, K, boxes)
         results = []
         for lo in range(0, len(x), batch_size):
             results += self._decode(x[lo:lo + batch_size], crops[lo:lo + batch_size],
@@ -162,8 +218,10 @@ class Predictor:
                                        "ok": bool(host["ok"][i])},
                      crop=crops[i], image=host["image"][i], hand_mask=host["hand_mask"][i],
                      object_mask=host["object_mask"][i], palm_translation=None,
-                     K_crop=None if k_crop is None else k_crop[i].numpy())
-            if k_crop is not None and bool(host["ok"][i]):
+                     K_crop=None)
+            if k_crop is not None and bool(torch.isfinite(k_crop[i]).all()):
+                r["K_crop"] = k_crop[i].numpy()
+            if r["K_crop"] is not None and bool(host["ok"][i]):
                 k = k_crop[i].numpy()
                 z = 0.5 * (k[0, 0] + k[1, 1]) / float(host["s"][i])
                 tu, tv = host["t"][i].astype(np.float64)
