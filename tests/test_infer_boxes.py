@@ -1,6 +1,7 @@
 """hoe-infer says what it crops: a hand box (--bbox, --bboxes) gives the training data's crop
 rule with an exact K mapping, no box a warning naming the image, the overlay is the whole input
-image."""
+image; hoe-export-images writes a dataset's images with K and boxes that hoe-infer takes
+back."""
 
 import json
 
@@ -224,7 +225,102 @@ def test_hoe_infer_names_bad_boxes_and_box_files(setup, tmp_path, capsys):
         assert f"hoe-infer: --bboxes {bad}: {why}" in err, err
 
 
+def test_export_images_then_infer_with_their_boxes(setup, tmp_path, capsys):
+    """hoe-export-images writes the dataset's crops losslessly with K and the hand-and-object
+    box; hoe-infer --bboxes on its images.json crops around those boxes with that K."""
+    from PIL import Image
+
+    from hoe_train.data.export_images import main as export_main
+    from hoe_train.data.shards import CanonicalDataset
+    from hoe_train.inference.cli import main as infer_main
+
+    data = setup["root"] / "synth"
+    exported = tmp_path / "images"
+    assert export_main([str(data), "--out", str(exported), "--no-progress"]) == 0
+    assert "wrote 2 images (2 with a hand box)" in capsys.readouterr().out
+    index = json.loads((exported / "images.json").read_text())
+    assert index["format"] == "hoe_train.export_images/1" and index["count"] == 2
+    ds = CanonicalDataset(data)
+    for name, entry in index["images"].items():
+        sample = ds[entry["index"]]
+        assert entry["sample_id"] == sample["sample_id"]
+        assert np.array_equal(np.asarray(Image.open(exported / name)), sample["image"])
+        assert np.array_equal(np.float32(entry["K"]), sample["K"])
+        mask = sample["hand_mask"] | sample["object_mask"]
+        cols, rows = np.flatnonzero(mask.any(0)), np.flatnonzero(mask.any(1))
+        assert entry["bbox"] == [cols[0] - 0.5, rows[0] - 0.5, cols[-1] + 0.5, rows[-1] + 0.5]
+        assert entry["bbox_from"] == "hand_mask+object_mask"
+    out = tmp_path / "pred"
+    assert infer_main([str(exported), "--bboxes", str(exported / "images.json"), "--bundle",
+                       str(setup["bundle"]), "--out", str(out), "--no-glb"]) == 0
+    err = capsys.readouterr().err
+    assert "2 image(s) processed, 0 skipped" in err and "no hand box" not in err
+    for name, entry in index["images"].items():
+        res = json.loads((out / name).with_suffix(".json").read_text())
+        c = res["crop"]
+        assert c["box"] == entry["bbox"]
+        s, (ox, oy) = c["scale"], c["offset"]
+        A = np.array([[s, 0, -s * (ox - 0.5) - 0.5], [0, s, -s * (oy - 0.5) - 0.5], [0, 0, 1]])
+        # float64 products of terms <= 1e4 [px]: 1e-9 px is thousands of ulps.
+        assert np.allclose(res["K_crop"], A @ np.array(entry["K"]), atol=1e-9)
+        # The synthetic crop is 1.3 x the hand-and-object box, and the masks' extent is that
+        # box to the pixel: the new crop is the dataset's within a few pixels.
+        assert 0.95 < s < 1.05, s
+        assert np.asarray(Image.open((out / name).with_suffix(".png"))).shape == (256, 256, 3)
+
+
+def test_export_images_refuses_bad_input_and_leaves_nothing_when_interrupted(setup, tmp_path,
+                                                                            capsys,
+                                                                            monkeypatch):
+    from PIL import Image
+
+    from hoe_train.data.export_images import main
+
+    data = str(setup["root"] / "synth")
+    full = tmp_path / "full"
+    full.mkdir()
+    (full / "x.txt").write_text("keep me")
+    assert main([data, "--out", str(full), "--no-progress"]) == 2
+    assert f"{full}: exists and is not an empty folder" in capsys.readouterr().err
+    assert main([data, "--out", str(tmp_path / "o"), "--limit", "0"]) == 2
+    assert "--limit must be >= 1, got 0" in capsys.readouterr().err
+    assert main([str(tmp_path / "nothing"), "--out", str(tmp_path / "o")]) == 2
+    assert "no dataset index here" in capsys.readouterr().err
+    calls = []
+
+    def failing_save(self, *args, **kwargs):
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return save(self, *args, **kwargs)
+
+    save = Image.Image.save
+    monkeypatch.setattr(Image.Image, "save", failing_save)
+    with pytest.raises(KeyboardInterrupt):
+        main([data, "--out", str(tmp_path / "cut"), "--no-progress"])
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["full"]
+    monkeypatch.undo()
+    assert main([data, "--out", str(tmp_path / "one"), "--limit", "1", "--no-progress"]) == 0
+    assert len(list((tmp_path / "one").glob("*.png"))) == 1
+
+
+def test_sample_box_falls_back_to_the_joints_and_to_none():
+    from hoe_train.data.export_images import sample_box
+    from hoe_train.data.schema import FLAGS, empty_sample
+
+    s = empty_sample()
+    assert sample_box(s) == (None, None)  # no hand
+    s["has"][FLAGS.index("hand_2d")] = True
+    s["joints_2d"][:] = [[40.25, 60.5]] * 21
+    s["joints_2d"][3] = [300.0, 100.0]  # off the crop: clipped to its edge
+    assert sample_box(s) == ([40.25, 60.5, 255.5, 100.0], "joints_2d")
+    s["has"][FLAGS.index("hand_mask")] = True
+    s["hand_mask"][10:20, 30:35] = True
+    assert sample_box(s) == ([29.5, 9.5, 34.5, 19.5], "hand_mask")
+
+
 def test_help_shows_defaults_and_the_crop_margin_without_markup():
+    from hoe_train.data.export_images import build_parser as export_parser
     from hoe_train.data.synthetic import SynthConfig
     from hoe_train.inference.cli import build_parser as infer_parser
 
@@ -233,4 +329,7 @@ def test_help_shows_defaults_and_the_crop_margin_without_markup():
     assert "--bbox X0,Y0,X1,Y1" in infer and "--bboxes BOXES.json" in infer
     # The help states the crop rule's margin: it must be the synthetic data's.
     assert f"the square of {SynthConfig.margin:g} x the box's longer side" in infer
-    assert "``" not in infer and ":func:" not in infer and ":data:" not in infer
+    export = " ".join(export_parser().format_help().split())
+    assert "--limit LIMIT" in export and "(default: None)" in export
+    for text in (infer, export):
+        assert "``" not in text and ":func:" not in text and ":data:" not in text

@@ -159,7 +159,7 @@ def _console_scripts() -> dict[str, str]:
 def test_the_console_scripts_are_the_expected_ones():
     # Guards the parametrisation below against an empty or misread [project.scripts].
     assert set(_console_scripts()) == {"hoe-synth", "hoe-refine", "hoe-export", "hoe-infer",
-                                       "hoe-convert"}
+                                       "hoe-convert", "hoe-export-images"}
 
 
 @pytest.mark.parametrize("script", sorted(_console_scripts()))
