@@ -1,7 +1,7 @@
 """hoe-infer says what it crops: a hand box (--bbox, --bboxes) gives the training data's crop
 rule with an exact K mapping, no box a warning naming the image, the overlay is the whole input
-image; hoe-export-images writes a dataset's images with K and boxes that hoe-infer takes
-back."""
+image; hoe-export-images writes a dataset's images with K and boxes that hoe-infer takes back;
+the validation grid carries its legend."""
 
 import json
 
@@ -333,3 +333,31 @@ def test_help_shows_defaults_and_the_crop_margin_without_markup():
     assert "--limit LIMIT" in export and "(default: None)" in export
     for text in (infer, export):
         assert "``" not in text and ":func:" not in text and ":data:" not in text
+
+
+def test_prediction_grid_draws_its_legend(setup):
+    """The grid's colours were explained nowhere on it; now a strip below the tiles shows each
+    colour of LEGEND with its label, and the tiles use those colours."""
+    from hoe_train.models.network import normalise
+    from hoe_train.training.grid import LEGEND, legend, prediction_grid
+
+    sample = setup["sample"]
+    keys = ("image", "joints_3d", "joints_2d", "palm_centre")
+    batch = {k: torch.as_tensor(sample[k])[None] for k in keys}
+    batch["image"] = batch["image"].permute(0, 3, 1, 2)
+    with torch.no_grad():
+        out = setup["module"].net(normalise(batch["image"]))
+    grid = prediction_grid(batch, out, columns=2)
+    strip, boxes = legend(512)
+    assert grid.shape == (256 + strip.shape[0], 512, 3)
+    assert np.array_equal(grid[256:], strip)
+    assert len(boxes) == len(LEGEND) == 5
+    text = np.array([235, 235, 235])
+    for (colour, label), (x0, y0, x1, y1) in zip(LEGEND, boxes, strict=True):
+        assert label and (strip[y0:y1, x0:x1] == colour).all()
+        # The label: text-coloured pixels right of the swatch, on its line.
+        right = strip[y0 - 4:y1 + 4, x1:x1 + 60]
+        assert (np.abs(right.astype(int) - text).sum(-1) < 30).sum() > 20
+    tile = grid[:256, :256]
+    for colour in (LEGEND[2][0], LEGEND[3][0], LEGEND[4][0]):  # outline, GT and predicted dots
+        assert (tile == colour).all(-1).any(), colour

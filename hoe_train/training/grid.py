@@ -4,7 +4,8 @@ Each tile is the input crop with the predicted hand mask tinted red and the obje
 (pixel heads, threshold 0.5), the outline of the regressed ellipsoid state projected into the
 crop (weak perspective fitted to the ground-truth joints, the paper's Pi) in yellow, the
 predicted 2D joints (soft-argmax of the heatmaps) as white dots and the ground-truth joints as
-green dots. Images are uint8 RGB; coordinates are crop pixels (OpenCV convention).
+green dots. A legend strip below the tiles says so (:data:`LEGEND`, drawn by :func:`legend`).
+Images are uint8 RGB; coordinates are crop pixels (OpenCV convention).
 """
 
 from __future__ import annotations
@@ -13,7 +14,19 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-__all__ = ["draw_dots", "mask_outline", "prediction_grid"]
+__all__ = ["LEGEND", "draw_dots", "legend", "mask_outline", "prediction_grid"]
+
+# What each colour of a tile means: the one home of the grid's colours, drawn as its legend.
+HAND, OBJECT, STATE, GT_JOINTS, PRED_JOINTS = (
+    (255, 0, 0), (0, 80, 255), (255, 230, 0), (0, 255, 0), (255, 255, 255))
+LEGEND: tuple[tuple[tuple[int, int, int], str], ...] = (
+    (HAND, "hand mask (predicted, tint)"),
+    (OBJECT, "object mask (predicted, tint)"),
+    (STATE, "ellipsoid state (predicted; camera fitted to GT joints)"),
+    (GT_JOINTS, "2D joints, ground truth"),
+    (PRED_JOINTS, "2D joints, predicted"),
+)
+_LEGEND_BACKGROUND, _LEGEND_TEXT = (40, 40, 40), (235, 235, 235)
 
 
 def draw_dots(img: np.ndarray, uv: np.ndarray, colour, r: int = 2) -> None:
@@ -33,6 +46,31 @@ def mask_outline(mask: np.ndarray) -> np.ndarray:
     edge = mask.copy()
     edge[1:-1, 1:-1] &= ~inner
     return edge
+
+
+def legend(width: int, entries=LEGEND, *, font_size: int = 14) -> tuple[np.ndarray, list]:
+    """A legend strip (h, width, 3) uint8: per entry of ``entries`` ((colour, label) pairs) a
+    swatch of the colour and its label, laid out left to right and wrapped at ``width``.
+    Returns the strip and per entry its swatch box (x0, y0, x1, y1) [px, exclusive ends]."""
+    from PIL import Image, ImageDraw, ImageFont
+
+    font = ImageFont.load_default(size=font_size)
+    pad, sw, line = 8, font_size, font_size + 10
+    probe = ImageDraw.Draw(Image.new("RGB", (1, 1)))
+    x, y, boxes, places = pad, pad, [], []
+    for _, label in entries:
+        item = sw + 6 + int(np.ceil(probe.textlength(label, font=font))) + 3 * pad
+        if x > pad and x + item > width:
+            x, y = pad, y + line
+        boxes.append((x, y + (line - sw) // 2 - 4, x + sw, y + (line - sw) // 2 - 4 + sw))
+        places.append((x + sw + 6, y))
+        x += item
+    strip = Image.new("RGB", (width, y + line + pad // 2), _LEGEND_BACKGROUND)
+    draw = ImageDraw.Draw(strip)
+    for (colour, label), box, place in zip(entries, boxes, places, strict=True):
+        draw.rectangle([box[0], box[1], box[2] - 1, box[3] - 1], fill=tuple(colour))
+        draw.text(place, label, fill=_LEGEND_TEXT, font=font)
+    return np.asarray(strip).copy(), boxes
 
 
 @torch.no_grad()
@@ -61,17 +99,17 @@ def prediction_grid(batch: dict, out: dict, *, columns: int = 4) -> np.ndarray:
     tiles = []
     for i in range(n):
         img = images[i].permute(1, 2, 0).numpy().astype(np.float32)
-        img[masks["hand"][i]] = 0.6 * img[masks["hand"][i]] + 0.4 * np.array([255, 0, 0])
-        img[masks["object"][i]] = 0.6 * img[masks["object"][i]] + 0.4 * np.array([0, 80, 255])
+        img[masks["hand"][i]] = 0.6 * img[masks["hand"][i]] + 0.4 * np.array(HAND)
+        img[masks["object"][i]] = 0.6 * img[masks["object"][i]] + 0.4 * np.array(OBJECT)
         img = img.astype(np.uint8)
         if bool(valid[i].sum() >= 2):
-            img[mask_outline(proj[i])] = (255, 230, 0)
-        draw_dots(img, batch["joints_2d"][i].cpu().numpy(), (0, 255, 0))
-        draw_dots(img, pred2d[i, :21], (255, 255, 255), r=1)
+            img[mask_outline(proj[i])] = STATE
+        draw_dots(img, batch["joints_2d"][i].cpu().numpy(), GT_JOINTS)
+        draw_dots(img, pred2d[i, :21], PRED_JOINTS, r=1)
         tiles.append(img)
     rows = -(-n // columns)
     grid = np.zeros((rows * h, columns * w, 3), np.uint8)
     for i, tile in enumerate(tiles):
         r, c = divmod(i, columns)
         grid[r * h:(r + 1) * h, c * w:(c + 1) * w] = tile
-    return grid
+    return np.concatenate([grid, legend(grid.shape[1])[0]])
