@@ -4,6 +4,7 @@ the registry itself. mujoco-warp runs on Warp's CPU device here (CUDA: ``-m cuda
 test_physics_warp.py)."""
 
 import dataclasses
+import functools
 import re
 from pathlib import Path
 
@@ -242,3 +243,149 @@ def test_friction_model_settings_reach_every_engine(name, scenes):
         PhysicsConfig(cone="round")
     with pytest.raises(ValueError, match="noslip_iterations must be an integer >= 0"):
         PhysicsConfig(noslip_iterations=-1)
+
+
+# -- per-contact records (rollout(record_contacts=...)) ----------------------------------------
+
+# The engines' arithmetic: MuJoCo C computes in float64, mujoco-warp in float32; a backend not
+# named here is held to float32.
+EPS = dict(mujoco=2.0**-52)
+EPS32 = 2.0**-23
+
+
+def _pre_step_frames(r, scenes, idx):
+    """Each world's object frame at the start of each step: position (W, T, 3), rotation
+    (W, T, 3, 3), centre of mass (W, T, 3), scene frame."""
+    import torch
+
+    from hoe_train.geometry.rotations import quaternion_to_matrix
+    from hoe_train.physics.mjcf import quat_from_matrix
+    from hoe_train.physics.rollout import pre_step_pose
+
+    start_pos = np.array([s.obj.position for s in scenes])[idx]
+    start_quat = np.array([quat_from_matrix(s.obj.rotation) for s in scenes])[idx]
+    pos, quat = pre_step_pose(r.obj_pos, r.obj_quat, start_pos, start_quat, r.reset)
+    rot = quaternion_to_matrix(torch.as_tensor(quat)).numpy()
+    com = pos + np.einsum("wtij,wj->wti", rot, np.array([s.obj.com for s in scenes])[idx])
+    return pos, rot, com
+
+
+@pytest.mark.parametrize("reset_distance", [0.1, 2e-4])
+def test_contact_records_add_up_to_the_wrench(backend, scenes, reset_distance):
+    """Every backend's records of a step number its ``contacts`` and sum to its force and its
+    torque about the centre of mass; each is a hand link touching an object part, at a point
+    inside the object's hull no deeper than half the interpenetration. 2e-4 m: the grasped
+    cube is reset (put back) in the middle of its contacts."""
+    import mujoco
+    from scipy.spatial import ConvexHull
+
+    from hoe_train.hand.topology import N_LINKS
+    from hoe_train.physics.mjcf import scene_mjcf
+    from hoe_train.physics.rollout import ContactRecord
+
+    v, t, idx = _batch(scenes)
+    r = backend.rollout(scenes, v, t, STEPS, scene_index=idx, reset_distance=reset_distance,
+                        record_contacts=True)
+    rec = r.contact_records
+    assert isinstance(rec, ContactRecord) and not r.failed.any()
+    if reset_distance < 0.1:
+        assert r.reset[[0, 1, 3]].any()
+    k = len(rec.world)
+    for key in ("world", "step", "link", "part"):
+        assert getattr(rec, key).shape == (k,) and getattr(rec, key).dtype == np.int64, key
+    for key in ("position", "normal", "force"):
+        assert getattr(rec, key).shape == (k, 3) and getattr(rec, key).dtype == np.float64, key
+    assert rec.distance.shape == (k,) and rec.distance.dtype == np.float64
+    assert (np.diff(rec.world * STEPS + rec.step) >= 0).all()  # sorted by world, then step
+    assert ((rec.link >= 0) & (rec.link < N_LINKS)).all()
+    assert (rec.part < np.array([max(1, len(s.obj.parts)) for s in scenes])[idx][rec.world]
+            ).all() and (rec.part >= 0).all()
+    assert not (rec.world == 2).any()  # the cube out of reach is never touched
+
+    eps = EPS.get(backend.name, EPS32)
+    np.testing.assert_allclose(np.linalg.norm(rec.normal, axis=1), 1.0, atol=16 * eps)
+    # The hand only pushes: the normal component is a sum of non-negative solver forces.
+    fscale = np.linalg.norm(rec.force, axis=1)
+    assert (np.einsum("ki,ki->k", rec.force, rec.normal) >= -16 * eps * fscale).all()
+    pos, rot, com = _pre_step_frames(r, scenes, idx)
+    for w in range(len(v)):
+        for s in range(STEPS):
+            m = (rec.world == w) & (rec.step == s)
+            n = int(m.sum())
+            assert n == r.contacts[w, s], (w, s)
+            if n == 0:
+                assert (r.force[w, s] == 0).all()
+                continue
+            # Each contact's force is a few roundings off the engine's own (the pyramid
+            # decode, the frame rotation: under 8 eps each), and a sum of n of them adds up to
+            # n roundings of the largest: (8 + n) n eps of the largest contact force.
+            big = fscale[m].max()
+            tol = (8 + n) * n * eps * big
+            np.testing.assert_allclose(rec.force[m].sum(0), r.force[w, s], rtol=0, atol=tol)
+            # The torque about the pre-step centre of mass, from the points: the same
+            # roundings, of lever arms whose coordinates are at most the points' and the
+            # centre's size.
+            arm = np.linalg.norm(rec.position[m], axis=1).max() + np.linalg.norm(com[w, s])
+            tau = np.cross(rec.position[m] - com[w, s], rec.force[m]).sum(0)
+            np.testing.assert_allclose(tau, r.torque[w, s], rtol=0, atol=tol * arm)
+
+    # The point lies inside the touched part's hull (a midpoint between the surfaces), no
+    # deeper than half the interpenetration; the convex collider finds witness points to its
+    # ccd_tolerance, and float32 coordinates of 0.2 m carry 16 eps of rounding.
+    cfg = backend.config
+    ccd = mujoco.MjModel.from_xml_string(scene_mjcf(scenes[0], cfg)).opt.ccd_tolerance
+    tol = ccd + 16 * eps * 0.2
+    assert (rec.distance <= tol).all()
+    local = np.einsum("kji,kj->ki", rot[rec.world, rec.step],
+                      rec.position - pos[rec.world, rec.step])
+    for p, part in enumerate(scenes[0].obj.parts):
+        sel = rec.part == p
+        eq = ConvexHull(part).equations
+        inside = (local[sel] @ eq[:, :3].T + eq[:, 3]).max(1)  # -(depth below the surface)
+        assert (inside <= tol).all() and (inside >= rec.distance[sel] / 2 - tol).all(), p
+
+
+@pytest.mark.parametrize("reset_distance", [0.1, 2e-4])
+def test_recording_changes_no_other_field(backend, scenes, reset_distance):
+    """A recorded world's fields are bit-identical to an unrecorded call's, and its records do
+    not depend on which other worlds are recorded (every backend is deterministic on the
+    CPU)."""
+    assert backend.deterministic
+    v, t, idx = _batch(scenes)
+    run = functools.partial(backend.rollout, scenes, v, t, STEPS, scene_index=idx,
+                            reset_distance=reset_distance)
+    plain, some, every = run(), run(record_contacts=[3, 1, 1]), run(record_contacts=True)
+    assert plain.contact_records is None
+    for r in (some, every):
+        for key in plain._fields[:-1]:
+            np.testing.assert_array_equal(getattr(r, key), getattr(plain, key), err_msg=key)
+    assert set(some.contact_records.world) == {1, 3}
+    mine = np.isin(every.contact_records.world, [1, 3])
+    for x, y in zip(some.contact_records, every.contact_records.take(mine), strict=True):
+        np.testing.assert_array_equal(x, y)
+    assert len(run(record_contacts=[]).contact_records.world) == 0
+
+
+def test_result_rows_keep_their_records(backend, scenes):
+    """``result[index]`` keeps the records of the rows it keeps, renumbered."""
+    v, t, idx = _batch(scenes)
+    r = backend.rollout(scenes, v, t, STEPS, scene_index=idx, record_contacts=True)
+    rec = r.contact_records
+    for index, old in (([3, 1], [3, 1]), (np.array([False, True, True, False]), [1, 2]),
+                       (slice(1, 4), [1, 2, 3]), ([0, 0], [0, 0])):
+        sub = r[index].contact_records
+        assert len(r[index].contacts) == len(old)
+        for new, w in enumerate(old):
+            a, b = sub.take(sub.world == new), rec.take(rec.world == w)
+            assert len(a.world) == len(b.world)
+            for key in a._fields[1:]:
+                np.testing.assert_array_equal(getattr(a, key), getattr(b, key), err_msg=key)
+        assert len(sub.world) == sum((rec.world == w).sum() for w in old)
+
+
+@pytest.mark.parametrize("value", [[4], [-1], [[0, 1]], "all", 1.5, [True], [0.0]])
+def test_bad_record_contacts_is_named(backend, scenes, value):
+    v, t, idx = _batch(scenes)
+    with pytest.raises(ValueError, match=r"record_contacts must be True, False or a sequence "
+                                         r"of world indices in \[0, 4\)"):
+        backend.rollout(scenes, v, t, 2, scene_index=idx, record_contacts=value)

@@ -81,7 +81,7 @@ def test_validation_scenes_start_outside_the_object(scenes):
 def test_held_verdicts_carry_the_load(scenes, backend, validation_runs):
     """Each held object falls without its hand (the hand 30 cm away) and is held with it; the
     disk rests on the palm itself."""
-    from hoe_train.physics.backend_mujoco import contact_points
+    from hoe_train.physics.rollout import contact_points
 
     for name, c in scenes.items():
         if not c.held:

@@ -291,7 +291,7 @@ def test_refine_mesh_links(mesh, backend):
 
 
 def test_contact_points_name_the_mesh_links(mesh, backend):
-    from hoe_train.physics.backend_mujoco import contact_points
+    from hoe_train.physics.rollout import contact_points
 
     contacts = contact_points(backend, mesh, mesh.vartheta, np.zeros(3), 20)
     assert contacts and {c["link"] for c in contacts} <= set(LINK_NAMES)

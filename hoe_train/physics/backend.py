@@ -69,15 +69,18 @@ class Backend(abc.ABC):
     @abc.abstractmethod
     def rollout(self, scenes: Sequence[Scene], vartheta: np.ndarray, translation: np.ndarray,
                 steps: int, *, scene_index: np.ndarray | None = None,
-                reset_distance: float = 0.1, reset_angle: float = 0.3 * 3.141592653589793
-                ) -> RolloutResult:
+                reset_distance: float = 0.1, reset_angle: float = 0.3 * 3.141592653589793,
+                record_contacts: Sequence[int] | bool = False) -> RolloutResult:
         """W rollouts of ``steps`` steps of the scene frame (camera axes, palm at the origin).
 
         scenes: one DoF form; vartheta (W, 3 + dof) [rad]; translation (W, 3) [m]; scene_index
         (W,) int into ``scenes`` (default: every world of ``scenes[0]``); reset_distance [m] and
-        reset_angle [rad]: the reset rule of paper Sec. 3.2. Raises ValueError naming a bad
-        argument (``rollout.check_batch``), ValueError naming the scene for a scene the engine
-        cannot compile, and :class:`CapacityError` naming the scenes whose worlds overflowed.
+        reset_angle [rad]: the reset rule of paper Sec. 3.2. record_contacts: the worlds whose
+        every contact of every step the result's ``contact_records`` holds (True: all; False:
+        none, ``contact_records`` None; ``rollout.recorded_worlds`` checks it); recording
+        changes no other field. Raises ValueError naming a bad argument
+        (``rollout.check_batch``), ValueError naming the scene for a scene the engine cannot
+        compile, and :class:`CapacityError` naming the scenes whose worlds overflowed.
         """
 
     def close(self) -> None:  # noqa: B027 - optional: engines with device state override it

@@ -10,6 +10,14 @@ the remaining steps, and so on until no world strays. Only the restarted worlds'
 steps are simulated again. (The restart begins with a cold constraint-solver warm start, which
 changes results within the solver's tolerance only.)
 
+``mujoco.rollout`` returns no per-contact data, so the worlds of ``record_contacts`` are stepped
+here instead, one ``mj_step`` at a time from Python with the calls ``mujoco.rollout`` makes (the
+same state, controls, warm start and warning rule; a reset restarts at once where the batch
+path re-runs), and each step's ``d.contact`` / ``mj_contactForce`` are read after it: they are
+that step's forward pass, on the pre-step pose. Their other fields are bit-identical to an
+unrecorded call's; the cost is one Python-driven world at a time (about 0.1 ms a step) instead
+of the thread pool.
+
 ``mujoco`` is imported lazily: the CLI and the converters must not pay for it at start-up.
 """
 
@@ -22,13 +30,15 @@ import numpy as np
 
 from .backend import Backend
 from .config import PhysicsConfig
-from .mjcf import SENSOR_DIM, compile_error, layout, scene_mjcf, world_states
+from .mjcf import SENSOR_DIM, Layout, compile_error, geom_roles, scene_mjcf, world_states
 from .rollout import (
     EXPLODED_SPEED,
+    ContactRecord,
     RolloutResult,
     check_batch,
     hand_wrench,
     pre_step_pose,
+    recorded_worlds,
     strayed,
 )
 from .scene import Scene
@@ -99,17 +109,19 @@ class MujocoBackend(Backend):
 
     def rollout(self, scenes: Sequence[Scene], vartheta: np.ndarray, translation: np.ndarray,
                 steps: int, *, scene_index: np.ndarray | None = None,
-                reset_distance: float = 0.1, reset_angle: float = 0.3 * np.pi
-                ) -> RolloutResult:
+                reset_distance: float = 0.1, reset_angle: float = 0.3 * np.pi,
+                record_contacts: Sequence[int] | bool = False) -> RolloutResult:
         """W rollouts of ``steps`` steps; see :class:`RolloutResult` for the fields.
 
         vartheta (W, 3 + dof), translation (W, 3); scene_index (W,) int into ``scenes``
         (default: all worlds of ``scenes[0]``). All scenes must share one DoF form.
+        record_contacts: worlds whose contacts to record (see the module docstring).
         """
         mj = _mujoco()
         scenes, vartheta, translation, idx, steps, lay = check_batch(
             scenes, vartheta, translation, steps, scene_index, reset_distance, reset_angle)
         n_world = len(vartheta)
+        recorded = recorded_worlds(record_contacts, n_world)
         models = [self.model(s) for s in scenes]
         spec = int(mj.mjtState.mjSTATE_FULLPHYSICS)
         cspec = int(mj.mjtState.mjSTATE_CTRL | mj.mjtState.mjSTATE_MOCAP_POS
@@ -145,7 +157,9 @@ class MujocoBackend(Backend):
         datas: dict[int, list] = {}
 
         # Pending runs: (worlds, first step, initial states).
-        pending = [(np.arange(n_world), 0, state0)]
+        batch = (np.arange(n_world) if recorded is None
+                 else np.setdiff1d(np.arange(n_world), recorded))
+        pending = [(batch, 0, state0[batch])]
         while pending:
             worlds, first, init = pending.pop()
             n = steps - first
@@ -184,6 +198,20 @@ class MujocoBackend(Backend):
                 restart[:, v0 + lay.obj_qvel:v0 + lay.obj_qvel + 6] = 0.0
                 pending.append((w, first + step + 1, restart))
 
+        records = None
+        if recorded is not None:
+            pieces = []
+            for w in recorded:
+                s_ = idx[w]
+                if s_ not in datas:
+                    datas[s_] = [mj.MjData(models[s_]) for _ in range(self.threads)]
+                states[w], sensors[w], reset[w], rec = _stepped(
+                    mj, models[s_], datas[s_][0], self._roles(scenes[s_]), state0[w],
+                    control[w], steps, lay, start_pos[w], start_quat[w], reset_distance,
+                    reset_angle)
+                pieces.append(rec._replace(world=np.full(len(rec.world), w, np.int64)))
+            records = ContactRecord.concat(pieces)
+
         obj_pos = states[..., q0 + lay.obj_qpos:q0 + lay.obj_qpos + 3]
         obj_quat = states[..., q0 + lay.obj_qpos + 3:q0 + lay.obj_qpos + 7]
         pre_pos, pre_quat = pre_step_pose(obj_pos, obj_quat, start_pos, start_quat, reset)
@@ -198,51 +226,87 @@ class MujocoBackend(Backend):
         failed |= np.nan_to_num(speed, nan=np.inf).max(1) > EXPLODED_SPEED
         hand_qpos = states[:, -1, q0:q0 + lay.n_hinge]
         return RolloutResult(contacts, force, torque, obj_pos, obj_quat, reset, hand_qpos,
-                             failed)
+                             failed, records)
+
+    def _roles(self, scene: Scene) -> tuple[np.ndarray, np.ndarray]:
+        """:func:`~hoe_train.physics.mjcf.geom_roles` of the scene's compiled model."""
+        mj = _mujoco()
+        model = self.model(scene)
+        key = id(scene)
+        entry = self._models[key]
+        if len(entry) == 2:
+            names = [mj.mj_id2name(model, mj.mjtObj.mjOBJ_GEOM, g) for g in range(model.ngeom)]
+            self._models[key] = entry = (*entry, geom_roles(scene, names))
+        return entry[2]
 
 
-def contact_points(backend: MujocoBackend, scene: Scene, vartheta: np.ndarray,
-                   translation: np.ndarray, steps: int, *, reset_distance: float = 0.1,
-                   reset_angle: float = 0.3 * np.pi) -> list[dict]:
-    """The individual hand-object contacts after a rollout of one sample (paper: the result's
-    "contact point and contact force").
+def _stepped(mj, model, data, roles, state0: np.ndarray, control: np.ndarray, steps: int,
+             lay: Layout, start_pos: np.ndarray, start_quat: np.ndarray, reset_distance: float,
+             reset_angle: float):
+    """One world stepped from Python exactly as the batch path steps it (``mujoco.rollout``'s
+    calls: the FULLPHYSICS state set, a zero warm start and cleared warnings at every start;
+    per step the controls set, then ``mj_step``, unless a warning stopped the rollout, which
+    then repeats its state), restarted at once where the reset rule fires. Returns states
+    (T, nstate), sensordata (T, SENSOR_DIM), reset (T,) and the :class:`ContactRecord` of its
+    steps (world 0)."""
+    spec = int(mj.mjtState.mjSTATE_FULLPHYSICS)
+    cspec = int(mj.mjtState.mjSTATE_CTRL | mj.mjtState.mjSTATE_MOCAP_POS
+                | mj.mjtState.mjSTATE_MOCAP_QUAT)
+    q, v = 1 + lay.obj_qpos, 1 + lay.nq + lay.obj_qvel  # state layout: time, qpos, qvel...
+    states = np.zeros((steps, len(state0)))
+    sensors = np.zeros((steps, SENSOR_DIM))
+    reset = np.zeros(steps, dtype=bool)
+    control = np.ascontiguousarray(control)
 
-    Runs the sample for ``steps`` steps on ``backend`` (MuJoCo C), then one forward pass on the
-    final state. Returns one dict per contact: ``link`` (the hand link's name), ``position``
-    (3,) [m], ``normal`` (3,) (unit, pointing from the hand into the object) and ``force`` (3,)
-    [N], the hand's force on the object, all in the scene frame, and ``depth`` [m] (positive
-    when the surfaces interpenetrate).
-    """
-    mj = _mujoco()
-    model = backend.model(scene)
-    r = backend.rollout([scene], np.asarray(vartheta)[None], np.asarray(translation)[None],
-                        steps, reset_distance=reset_distance, reset_angle=reset_angle)
-    lay = layout(scene)
-    ws = world_states(scene, np.asarray(vartheta)[None], np.asarray(translation)[None])
-    data = mj.MjData(model)
-    data.qpos[:] = ws.qpos[0]
-    data.qpos[:lay.n_hinge] = r.hand_qpos[0]
-    data.qpos[lay.obj_qpos:lay.obj_qpos + 3] = r.obj_pos[0, -1]
-    data.qpos[lay.obj_qpos + 3:lay.obj_qpos + 7] = r.obj_quat[0, -1]
-    data.ctrl[:] = ws.ctrl[0]
-    data.mocap_pos[:] = ws.mocap_pos[0]
-    data.mocap_quat[:] = ws.mocap_quat[0]
-    mj.mj_forward(model, data)
-    obj_body = mj.mj_name2id(model, mj.mjtObj.mjOBJ_BODY, "object")
-    out = []
-    wrench = np.zeros(6)
-    for i in range(data.ncon):
-        con = data.contact[i]
-        g1, g2 = int(con.geom[0]), int(con.geom[1])
-        hand_geom = g1 if model.geom_bodyid[g2] == obj_body else g2
-        mj.mj_contactForce(model, data, i, wrench)
-        frame = con.frame.reshape(3, 3)  # rows: normal (geom1 -> geom2), two tangents
-        force = frame.T @ wrench[:3]  # on geom2, from geom1
-        normal = frame[0].copy()
-        if hand_geom == g2:  # the object is geom1: turn both towards the object
-            force, normal = -force, -normal
-        out.append(dict(link=mj.mj_id2name(model, mj.mjtObj.mjOBJ_BODY,
-                                           int(model.geom_bodyid[hand_geom])),
-                        position=con.pos.copy(), normal=normal, force=force,
-                        depth=float(-con.dist)))
-    return out
+    def begin(state):
+        mj.mj_setState(model, data, np.ascontiguousarray(state), spec)
+        data.qacc_warmstart[:] = 0.0
+        data.warning.number[:] = 0
+
+    begin(state0)
+    pieces = []
+    for t in range(steps):
+        if not data.warning.number.any():
+            mj.mj_setState(model, data, control, cspec)
+            mj.mj_step(model, data)
+        mj.mj_getState(model, data, states[t], spec)
+        sensors[t] = data.sensordata
+        pieces.append(_contacts(mj, model, data, roles, t))
+        s = states[t]
+        if np.isfinite(s).all() and strayed(s[q:q + 3], s[q + 3:q + 7], start_pos, start_quat,
+                                            reset_distance, reset_angle):
+            reset[t] = True
+            restart = s.copy()
+            restart[q:q + 3], restart[q + 3:q + 7], restart[v:v + 6] = start_pos, start_quat, 0.0
+            begin(restart)
+    return states, sensors, reset, ContactRecord.concat(pieces)
+
+
+def _contacts(mj, model, data, roles, step: int) -> ContactRecord:
+    """The hand-object contacts in ``data`` after a step (its forward pass's), world 0."""
+    n = data.ncon
+    if n == 0:
+        return ContactRecord.concat([])
+    link_of, part_of = roles
+    con = data.contact
+    geom = np.asarray(con.geom).reshape(n, 2)
+    link, part = link_of[geom], part_of[geom]
+    first = (link[:, 0] >= 0) & (part[:, 1] >= 0)  # the hand is geom1, the object geom2
+    keep = first | ((link[:, 1] >= 0) & (part[:, 0] >= 0))
+    wrench = np.zeros((n, 6))
+    buf = np.zeros(6)
+    for i in range(n):
+        mj.mj_contactForce(model, data, i, buf)
+        wrench[i] = buf
+    frame = np.asarray(con.frame).reshape(n, 3, 3)  # rows: normal (geom1 -> geom2), tangents
+    sign = np.where(first, 1.0, -1.0)[:, None]
+    # mj_contactForce: geom1's force on geom2 in the contact frame; frame^T turns it to world.
+    force = sign * np.einsum("nji,nj->ni", frame, wrench[:, :3])
+    rec = ContactRecord(np.zeros(n, np.int64), np.full(n, step, np.int64),
+                        np.where(first, link[:, 0], link[:, 1]),
+                        np.where(first, part[:, 1], part[:, 0]),
+                        np.array(con.pos, dtype=np.float64).reshape(n, 3),
+                        sign * frame[:, 0], force,
+                        np.array(con.dist, dtype=np.float64).reshape(n))
+    return rec.take(keep)
+

@@ -16,6 +16,13 @@ this module, one thread per world, that
   start pose (its 7 qpos and 6 qvel slots; the world's solver warm start is cleared, as the
   MuJoCo backend's restart does) and ``reset[w, t]`` is set.
 
+With ``record_contacts``, a second kernel after ``mujoco_warp.step``, one thread per contact slot
+of the pool, copies each hand-object contact of a recorded world (point, normal, distance, the
+link and part of its geoms, and its force from that step's constraint forces, mujoco-warp's
+``contact_force_fn`` in the scene frame) into per-step rows (an atomic counter per step) on the
+device; the step loop with it is a second captured graph, so recording costs one small launch a
+step and device memory of T x (the recorded worlds' most contacts) rows, 56 bytes each.
+
 Scenes share one Model and one launch unless their structure differs (DoF form; object and
 hand links ellipsoid or mesh: mujoco-warp can hide only mesh geoms per world). The Model is
 compiled from a union MjModel holding every scene's meshes (object parts, ``link_vertices``);
@@ -58,8 +65,17 @@ import numpy as np
 
 from .backend import Backend, CapacityError
 from .config import PhysicsConfig
-from .mjcf import SENSOR_DIM, Layout, compile_error, layout, mesh_assets, scene_mjcf, world_states
-from .rollout import EXPLODED_SPEED, RolloutResult, check_batch
+from .mjcf import (
+    SENSOR_DIM,
+    Layout,
+    compile_error,
+    geom_roles,
+    layout,
+    mesh_assets,
+    scene_mjcf,
+    world_states,
+)
+from .rollout import EXPLODED_SPEED, ContactRecord, RolloutResult, check_batch, recorded_worlds
 from .scene import Scene
 
 __all__ = ["WarpBackend", "CapacityError"]
@@ -167,7 +183,79 @@ def _record_kernel():
     return record_and_reset
 
 
-@dataclasses.dataclass
+@functools.lru_cache(maxsize=1)
+def _contact_kernel():
+    """The per-step contact-record kernel, one thread per contact slot (built on first use)."""
+    wp = _wp()
+    from mujoco_warp._src.support import contact_force_fn
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def record_contacts(
+        opt_cone: int,
+        contact_frame: wp.array(dtype=wp.mat33),  # (naconmax,): rows normal, tangents
+        contact_friction: wp.array(dtype=wp.types.vector(length=5, dtype=float)),
+        contact_dim: wp.array(dtype=int),
+        contact_efc_address: wp.array2d(dtype=int),
+        contact_adhesion: wp.array(dtype=float),
+        efc_force: wp.array2d(dtype=float),  # (nworld, njmax)
+        njmax: int,
+        nacon: wp.array(dtype=int),  # (1,): the pool's contacts this step
+        contact_worldid: wp.array(dtype=int),
+        contact_geom: wp.array(dtype=wp.vec2i),
+        contact_pos: wp.array(dtype=wp.vec3),
+        contact_dist: wp.array(dtype=float),
+        geom_link: wp.array(dtype=wp.int32),  # (ngeom,): hand link or -1
+        geom_part: wp.array(dtype=wp.int32),  # (ngeom,): object part or -1
+        recorded: wp.array(dtype=wp.int32),  # (nworld,): 1 for a recorded world
+        step: wp.array(dtype=wp.int32),  # (nworld,): this step's index (before the record)
+        count: wp.array(dtype=wp.int32),  # (T,): rows written per step (may exceed capacity)
+        out_world: wp.array2d(dtype=wp.int32),  # (T, capacity)
+        out_slot: wp.array2d(dtype=wp.int32),
+        out_link: wp.array2d(dtype=wp.int32),
+        out_part: wp.array2d(dtype=wp.int32),
+        out_pos: wp.array2d(dtype=wp.vec3),
+        out_normal: wp.array2d(dtype=wp.vec3),  # hand into object
+        out_force: wp.array2d(dtype=wp.vec3),  # the hand's force on the object
+        out_dist: wp.array2d(dtype=wp.float32),
+    ):
+        c = wp.tid()
+        if c >= nacon[0]:
+            return
+        w = contact_worldid[c]
+        if recorded[w] == 0:
+            return
+        t = step[w]
+        if t >= count.shape[0]:
+            return
+        g = contact_geom[c]
+        sign = wp.float32(1.0)
+        link = geom_link[g[0]]
+        part = geom_part[g[1]]
+        if link < 0 or part < 0:  # the object is geom 1: its force is minus geom 2's
+            sign = -1.0
+            link = geom_link[g[1]]
+            part = geom_part[g[0]]
+        if link < 0 or part < 0:
+            return
+        k = wp.atomic_add(count, t, 1)
+        if k >= out_world.shape[1]:
+            return
+        # In the scene frame: geom 1's force on geom 2 (the normal points from 1 to 2).
+        f = contact_force_fn(opt_cone, contact_frame, contact_friction, contact_dim,
+                             contact_efc_address, contact_adhesion, efc_force, njmax, nacon, w,
+                             c, True)
+        out_world[t, k] = w
+        out_slot[t, k] = c
+        out_link[t, k] = link
+        out_part[t, k] = part
+        out_pos[t, k] = contact_pos[c]
+        out_normal[t, k] = sign * contact_frame[c][0]
+        out_force[t, k] = sign * wp.spatial_top(f)
+        out_dist[t, k] = contact_dist[c]
+
+    return record_contacts
+
+
 @dataclasses.dataclass
 class _SceneModel:
     """One scene compiled on the host for a group whose objects have ``pad`` mesh geoms."""
@@ -181,6 +269,7 @@ class _SceneModel:
     nconmax: int
     njmax: int
     fixed: str  # _fixed_digest of its Model
+    most: int  # the most hand-object contacts one world of it can have (_most_contacts)
 
     @property
     def signature(self) -> str:
@@ -200,6 +289,7 @@ class _Group:
     sensor_adr: int
     njmax: int  # per world
     naconmax: int  # the contact pool of all worlds: sum of each world's scene nconmax
+    roles: tuple  # geom_roles of the union model: (link, part) (ngeom,) int
 
 
 # Model arrays that may differ within a batched group although mujoco-warp does not batch them:
@@ -264,6 +354,20 @@ _MESH_CHECK = ("mesh_vertnum", "mesh_pos", "mesh_quat", "mesh_polynum", "mesh_fa
 
 
 @dataclasses.dataclass
+class _Recorder:
+    """Device rows of recorded contacts, ``capacity`` per step, and the graph that fills them."""
+
+    capacity: int
+    recorded: Any  # (n,) int32: 1 for a recorded world
+    count: Any  # (T,) int32
+    rows: tuple  # out_world, out_slot, out_link, out_part (T, capacity) int32; out_pos,
+    # out_normal, out_force (T, capacity) vec3; out_dist (T, capacity) float32
+    roles: tuple  # geom_link, geom_part (ngeom,) int32
+    warm: bool = False
+    graph: Any = None
+
+
+@dataclasses.dataclass
 class _Run:
     """Device state for rollouts of one (group, steps): Data, histories, graph."""
 
@@ -279,6 +383,7 @@ class _Run:
     reset_hist: Any  # (n, T) int32
     warm: bool = False
     graph: Any = None
+    recorder: _Recorder | None = None
 
 
 class WarpBackend(Backend):
@@ -366,11 +471,11 @@ class WarpBackend(Backend):
                   if getattr(model, name, None) is not None}
         meshes = {name: hashlib.sha1(np.ascontiguousarray(v, dtype=np.float64).tobytes())
                   .hexdigest() for name, v in mesh_assets(scene).items()}
-        nconmax, njmax = self._sizes(mjm, pads)
+        nconmax, njmax, most = self._sizes(mjm, pads)
         while len(self._models) >= _SCENE_CACHE:
             self._models.popitem(last=False)
         comp = _SceneModel(scene, mjm, arrays, meshes, pads, int(mjm.sensor_adr[sensor]),
-                           nconmax, njmax, _fixed_digest(model, mjm))
+                           nconmax, njmax, _fixed_digest(model, mjm), most)
         self._models[key] = comp
         return comp
 
@@ -450,9 +555,11 @@ class WarpBackend(Backend):
         model.opt.warn_overflow = 0  # overflows are checked after the rollout and raised
         if self._device.is_cuda and not _wp().is_conditional_graph_supported():
             model.opt.graph_conditional = False
+        names = [mujoco.mj_id2name(mjm, mujoco.mjtObj.mjOBJ_GEOM, g) for g in range(mjm.ngeom)]
         return _Group(tuple(comps), tuple(counts), mjm, model, base.sensor_adr,
                       max(c.njmax for c in comps),
-                      int(sum(c.nconmax * n for c, n in zip(comps, counts, strict=True))))
+                      int(sum(c.nconmax * n for c, n in zip(comps, counts, strict=True))),
+                      geom_roles(base.scene, names))
 
     @staticmethod
     def _check_mesh(comp: _SceneModel, own: int, union, uid: int) -> None:
@@ -468,11 +575,12 @@ class WarpBackend(Backend):
             raise RuntimeError(f"scene {comp.scene.name!r}: mesh {own} compiled differently in "
                                "the batch's union model")
 
-    def _sizes(self, mjm, pads=frozenset()) -> tuple[int, int]:
-        """(nconmax, njmax) per world: every hand-object geom pair in contact with its most
-        contacts (:func:`_pair_contacts`), twice over (the pool is shared by all worlds),
-        capped at 4 contacts per hand geom; rows per contact for the model's cone and largest
-        condim, plus one per limited hinge. Padding geoms (``pads``) don't count."""
+    def _sizes(self, mjm, pads=frozenset()) -> tuple[int, int, int]:
+        """(nconmax, njmax, most) per world: every hand-object geom pair in contact with its
+        most contacts (:func:`_pair_contacts`; their sum is ``most``), twice over (the pool is
+        shared by all worlds), capped at 4 contacts per hand geom; rows per contact for the
+        model's cone and largest condim, plus one per limited hinge. Padding geoms (``pads``)
+        don't count."""
         hand = np.flatnonzero(mjm.geom_conaffinity & ~mjm.geom_contype & 1)
         obj = [g for g in np.flatnonzero(mjm.geom_contype & ~mjm.geom_conaffinity & 1)
                if g not in pads]
@@ -482,7 +590,7 @@ class WarpBackend(Backend):
         rows = condim if int(mjm.opt.cone) == 1 else max(1, 2 * (condim - 1))  # 1: elliptic
         nconmax = self._nconmax or contacts
         njmax = self._njmax or (nconmax * rows + int(mjm.jnt_limited.sum()))
-        return nconmax, njmax
+        return nconmax, njmax, pairs
 
     def _scoped_device(self):
         return _wp().ScopedDevice(self._device)
@@ -528,19 +636,29 @@ class WarpBackend(Backend):
         self._runs[key] = self._new_run(group, steps)
         return self._runs[key]
 
-    def _step(self, group: _Group, run: _Run, lay: Layout) -> None:
-        """One physics step of every world, then the record-and-reset kernel."""
+    def _step(self, group: _Group, run: _Run, lay: Layout, rec: _Recorder | None = None
+              ) -> None:
+        """One physics step of every world, then (recording) the contact-record kernel, then
+        the record-and-reset kernel."""
         wp, mjw = _wp(), _mjw()
         d = run.data
         mjw.step(group.model, d)
+        if rec is not None:
+            c = d.contact
+            wp.launch(_contact_kernel(), dim=d.naconmax,
+                      inputs=[int(group.model.opt.cone), c.frame, c.friction, c.dim,
+                              c.efc_address, c.adhesion, d.efc.force, d.njmax, d.nacon,
+                              c.worldid, c.geom, c.pos, c.dist, *rec.roles, rec.recorded,
+                              run.step, rec.count, *rec.rows])
         wp.launch(_record_kernel(), dim=d.nworld,
                   inputs=[d.qpos, d.qvel, d.qacc_warmstart, d.sensordata, group.sensor_adr,
                           lay.obj_qpos, lay.obj_qvel, run.start, run.com, run.pre, run.limits,
                           run.step, run.obj_hist, run.wrench_hist, run.reset_hist, run.bad])
 
-    def _start(self, group: _Group, run: _Run, init: tuple[np.ndarray, ...]) -> None:
+    def _start(self, group: _Group, run: _Run, init: tuple[np.ndarray, ...],
+               rec: _Recorder | None = None) -> None:
         """Reset the Data (time, warm start, contacts, overflow flags...) and write the initial
-        states and reset limits."""
+        states and reset limits (and zero the recorder's counters)."""
         mjw = _mjw()
         qpos, ctrl, mocap_pos, mocap_quat, start, com, limits = init
         d = run.data
@@ -555,28 +673,34 @@ class WarpBackend(Backend):
         run.limits.assign(limits)
         run.step.zero_()
         run.bad.zero_()
+        if rec is not None:
+            rec.count.zero_()
 
     def _simulate(self, group: _Group, run: _Run, lay: Layout, steps: int,
-                  init: tuple[np.ndarray, ...], graph: bool) -> None:
+                  init: tuple[np.ndarray, ...], graph: bool, rec: _Recorder | None = None
+                  ) -> None:
+        """Run the T steps from ``init``; with ``rec`` (``run.recorder``), recording contacts
+        (its own graph: the plain one stays as it was)."""
         wp = _wp()
+        owner = run if rec is None else rec  # whose warm-up and graph
         with self._scoped_device():
-            if not run.warm:  # build every kernel (and load its module) outside any capture
-                self._start(group, run, init)
-                self._step(group, run, lay)
-                run.warm = True
-            self._start(group, run, init)
+            if not (run.warm and owner.warm):  # build every kernel outside any capture
+                self._start(group, run, init, rec)
+                self._step(group, run, lay, rec)
+                run.warm = owner.warm = True
+            self._start(group, run, init, rec)
             if not graph:
                 for _ in range(steps):
-                    self._step(group, run, lay)
+                    self._step(group, run, lay, rec)
                 return
-            if run.graph is None:
+            if owner.graph is None:
                 # Every module was loaded by the warm-up step: capture without loading all of
                 # Warp's registered modules (mujoco-warp registers many this never uses).
                 with wp.ScopedCapture(device=self._device, force_module_load=False) as capture:
                     for _ in range(steps):
-                        self._step(group, run, lay)
-                run.graph = capture.graph
-            wp.capture_launch(run.graph)
+                        self._step(group, run, lay, rec)
+                owner.graph = capture.graph
+            wp.capture_launch(owner.graph)
 
     # -- the rollout ------------------------------------------------------------------------
 
@@ -596,19 +720,22 @@ class WarpBackend(Backend):
 
     def rollout(self, scenes: Sequence[Scene], vartheta: np.ndarray, translation: np.ndarray,
                 steps: int, *, scene_index: np.ndarray | None = None,
-                reset_distance: float = 0.1, reset_angle: float = 0.3 * np.pi
-                ) -> RolloutResult:
+                reset_distance: float = 0.1, reset_angle: float = 0.3 * np.pi,
+                record_contacts: Sequence[int] | bool = False) -> RolloutResult:
         """W rollouts of ``steps`` steps; see :class:`RolloutResult` for the fields.
 
         vartheta (W, 3 + dof) [rad], translation (W, 3) [m]; scene_index (W,) int into
         ``scenes`` (default: all worlds of ``scenes[0]``). All scenes must share one DoF form.
-        reset_distance [m], reset_angle [rad]: the reset rule. Raises ValueError for bad
-        arguments or a scene MuJoCo cannot compile, and :class:`CapacityError` if contacts or
-        constraints overflowed.
+        reset_distance [m], reset_angle [rad]: the reset rule. record_contacts: the worlds
+        whose contacts ``contact_records`` holds (see the module docstring). Raises ValueError
+        for bad arguments or a scene MuJoCo cannot compile, and :class:`CapacityError` if
+        contacts or constraints overflowed.
         """
         scenes, vartheta, translation, idx, steps, lay = check_batch(
             scenes, vartheta, translation, steps, scene_index, reset_distance, reset_angle)
         n_world = len(vartheta)
+        recorded = recorded_worlds(record_contacts, n_world)
+        pieces = []
 
         obj = np.zeros((n_world, steps, _OBJ_DIM))
         wrench = np.zeros((n_world, steps, _WRENCH_DIM))
@@ -623,10 +750,14 @@ class WarpBackend(Backend):
             init = self._init(lay, [scenes[s] for s in members], vartheta, translation, per,
                               limits)
             run = self._run(group, steps)
-            self._simulate(group, run, lay, steps, init, self.graph)
+            flags = np.zeros(len(rows), np.int32) if recorded is None else np.isin(rows, recorded)
+            rec = self._recorder(group, run, steps, flags) if flags.any() else None
+            self._simulate(group, run, lay, steps, init, self.graph, rec)
             overflow = run.data.overflow.numpy()
             if overflow.any():
                 self._check_overflow(group, overflow, members, lay, steps, init)
+            if rec is not None:
+                pieces.append(self._records(group, rec, rows, members))
             obj[rows] = run.obj_hist.numpy()
             wrench[rows] = run.wrench_hist.numpy()
             reset[rows] = run.reset_hist.numpy() != 0
@@ -639,8 +770,52 @@ class WarpBackend(Backend):
         speed = np.linalg.norm(obj_vel, axis=-1)
         failed = bad | ~np.isfinite(obj).all((1, 2)) | ~np.isfinite(wrench).all((1, 2))
         failed |= np.nan_to_num(speed, nan=np.inf).max(1, initial=0.0) > EXPLODED_SPEED
+        records = None if recorded is None else ContactRecord.concat(pieces)
+        if records is not None and len(records.world):
+            records = records.take(np.lexsort((records.step, records.world)))  # stable
         return RolloutResult(contacts, force, torque, obj_pos.copy(), obj_quat.copy(), reset,
-                             hand_qpos, failed)
+                             hand_qpos, failed, records)
+
+    def _recorder(self, group: _Group, run: _Run, steps: int, flags: np.ndarray) -> _Recorder:
+        """``run``'s recorder, (re)allocated if it has fewer rows a step than the flagged worlds
+        can have contacts (at most the pool), its world flags set to ``flags`` (n,) bool."""
+        wp = _wp()
+        most = np.repeat([c.most for c in group.members], group.counts)
+        need = int(min(group.naconmax, most[flags].sum()))
+        rec = run.recorder
+        if rec is None or rec.capacity < need:
+            with self._scoped_device():
+                shape = (steps, need)
+                rows = (*(wp.zeros(shape, dtype=wp.int32) for _ in range(4)),
+                        *(wp.zeros(shape, dtype=wp.vec3) for _ in range(3)),
+                        wp.zeros(shape, dtype=wp.float32))
+                roles = tuple(wp.array(r.astype(np.int32), dtype=wp.int32)
+                              for r in group.roles)
+                rec = run.recorder = _Recorder(need, wp.zeros(len(flags), dtype=wp.int32),
+                                               wp.zeros(steps, dtype=wp.int32), rows, roles)
+        rec.recorded.assign(flags.astype(np.int32))
+        return rec
+
+    @staticmethod
+    def _records(group: _Group, rec: _Recorder, rows: np.ndarray, members: list[int]
+                 ) -> ContactRecord:
+        """The recorder's rows after a rollout as a :class:`ContactRecord` (worlds renumbered
+        to the batch's, ``rows``), in step then contact-slot order; CapacityError if a step
+        had more rows than the recorder holds."""
+        count = rec.count.numpy()
+        if (count > rec.capacity).any():
+            raise CapacityError(
+                f"mujoco-warp recorded more contacts in a step ({int(count.max())}) than the "
+                f"{rec.capacity} its recorded worlds can have (scenes "
+                f"{[c.scene.name for c in group.members]})",
+                [(m, c.scene.name) for m, c in zip(members, group.members, strict=True)])
+        world, slot, link, part, pos, normal, force, dist = (a.numpy() for a in rec.rows)
+        keep = np.arange(rec.capacity)[None] < count[:, None]  # (T, capacity)
+        step = np.nonzero(keep)[0]
+        order = np.lexsort((slot[keep], step))
+        out = ContactRecord(rows[world[keep]], step, link[keep], part[keep], pos[keep],
+                            normal[keep], force[keep], dist[keep])
+        return ContactRecord.concat([out]).take(order)  # int64 and float64
 
     @staticmethod
     def _init(lay: Layout, members: list[Scene], vartheta: np.ndarray, translation: np.ndarray,

@@ -38,7 +38,7 @@ from .config import PhysicsConfig
 from .scene import Scene
 
 __all__ = ["scene_mjcf", "mesh_assets", "compile_error", "Layout", "layout", "world_states",
-           "SENSOR_DIM", "root_pose", "quat_from_matrix"]
+           "SENSOR_DIM", "root_pose", "quat_from_matrix", "geom_roles"]
 
 SENSOR_DIM = 10  # found, force (3), torque (3), pos (3)
 _HAND_BITS = dict(contype="0", conaffinity="1")
@@ -206,6 +206,17 @@ def scene_mjcf(scene: Scene, cfg: PhysicsConfig | None = None, *, pad_parts: int
                   subtree2=tree.links[0].name, data="found force torque pos", reduce="netforce",
                   num="1")
     return ET.tostring(root, encoding="unicode")
+
+
+def geom_roles(scene: Scene, names) -> tuple[np.ndarray, np.ndarray]:
+    """What each geom of a model compiled from :func:`scene_mjcf` is, from ``names`` (geom g's
+    name, ``names[g]``): (link, part) (ngeom,) int, link k (MANO order) for ``<link k>_geom``,
+    object part i for ``object_geom<i>``, -1 for neither."""
+    links = {f"{li.name}_geom": k for k, li in enumerate(scene.tree.links)}
+    link = np.array([links.get(n, -1) for n in names], dtype=np.int64)
+    part = np.array([int(m.group(1)) if (m := re.fullmatch(r"object_geom(\d+)", n or ""))
+                     else -1 for n in names], dtype=np.int64)
+    return link, part
 
 
 class WorldStates(NamedTuple):

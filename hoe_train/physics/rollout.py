@@ -6,6 +6,15 @@ the pre-step pose, and the recorded object pose of step t is the post-step one, 
 reset rule of paper Sec. 3.2 looks at it: if that pose strays beyond the reset distance or
 angle, the object is put back at rest in its start pose and ``reset[w, t]`` is set; step t + 1
 then starts from the start pose.
+
+Per-contact data (``rollout(..., record_contacts=...)``, :class:`ContactRecord`) follows the
+same rule: step t's contacts are those of its forward pass, on the pre-step pose, so they sum
+to step t's wrench. For a user analysing a grasp:
+
+    r = backend.rollout([scene], scene.vartheta[None], np.zeros((1, 3)), 120,
+                        record_contacts=True)
+    for c in contact_table(r.contact_records, step=119):  # the last step's contacts
+        print(c["link"], c["part"], c["position"], c["force"], c["distance"])
 """
 
 from __future__ import annotations
@@ -18,11 +27,13 @@ import numpy as np
 import torch
 
 from ..geometry.rotations import quaternion_to_matrix
+from ..hand.topology import LINK_NAMES
 from .mjcf import SENSOR_DIM, Layout, layout
 from .scene import Scene
 
-__all__ = ["RolloutResult", "RolloutBatch", "check_batch", "hand_wrench", "pre_step_pose",
-           "quat_angle", "strayed", "held", "EXPLODED_SPEED", "HELD_DISPLACEMENT"]
+__all__ = ["RolloutResult", "ContactRecord", "RolloutBatch", "check_batch", "recorded_worlds",
+           "contact_table", "contact_points", "hand_wrench", "pre_step_pose", "quat_angle",
+           "strayed", "held", "EXPLODED_SPEED", "HELD_DISPLACEMENT"]
 
 # A rollout whose object moves faster than this [m/s], or whose state turns non-finite, failed:
 # nothing in a hand-held scene moves at 30 m/s (a dropped object reaches 5 m/s in 0.5 s).
@@ -30,6 +41,59 @@ EXPLODED_SPEED = 30.0
 # A held object ends within this distance [m] of its start (and was never reset, and is still
 # touched): a grasp that lets the object slide 2 cm in half a second does not hold it.
 HELD_DISPLACEMENT = 0.02
+
+
+class ContactRecord(NamedTuple):
+    """The hand-object contacts of the recorded worlds of a rollout: one row per contact per
+    step (numpy, scene frame, SI units), sorted by world, then step, then the engine's contact
+    order; K rows.
+
+    world (K,) int: the world (its row in the rollout's batch). step (K,) int: the step t whose
+    forward pass found the contact, on the pre-step pose (the module's convention), so the rows
+    of (w, t) number ``contacts[w, t]`` and their forces sum to ``force[w, t]``. link (K,) int:
+    the hand link, 0-15 in MANO order (``hand.topology.LINK_NAMES``). part (K,) int: the
+    object's convex part (``Scene.obj.parts``; 0 for an ellipsoid object). position (K, 3) [m]:
+    the contact point (MuJoCo's: midway between the two surfaces). normal (K, 3): unit, from
+    the hand into the object. force (K, 3) [N]: the hand's force on the object, normal plus
+    friction (force . normal >= 0: the hand only pushes). distance (K,) [m]: the surfaces'
+    signed distance, negative where they interpenetrate.
+    """
+
+    world: np.ndarray
+    step: np.ndarray
+    link: np.ndarray
+    part: np.ndarray
+    position: np.ndarray
+    normal: np.ndarray
+    force: np.ndarray
+    distance: np.ndarray
+
+    @classmethod
+    def concat(cls, records: Sequence[ContactRecord]) -> ContactRecord:
+        """The rows of ``records`` (possibly none) in one record, in the given order."""
+        records = [r for r in records if r is not None]
+        ints = (np.zeros(0, np.int64),) * 4
+        floats = (np.zeros((0, 3)),) * 3 + (np.zeros(0),)
+        if not records:
+            return cls(*ints, *floats)
+        return cls(*(np.concatenate([np.asarray(r[i]) for r in records]).astype(e.dtype)
+                     for i, e in enumerate(ints + floats)))
+
+    def take(self, rows) -> ContactRecord:
+        """The rows ``rows`` (an index array or a (K,) mask)."""
+        return ContactRecord(*(f[rows] for f in self))
+
+    def of_worlds(self, worlds) -> ContactRecord:
+        """The rows of the worlds ``worlds`` (old indices, in their new order, repeats allowed),
+        world renumbered to the position in ``worlds``: what ``RolloutResult[index]`` keeps."""
+        worlds = np.atleast_1d(np.asarray(worlds, dtype=np.int64))
+        order = np.argsort(self.world, kind="stable")
+        w = self.world[order]
+        lo, hi = np.searchsorted(w, worlds, "left"), np.searchsorted(w, worlds, "right")
+        rows = order[np.concatenate([np.arange(a, b) for a, b in zip(lo, hi, strict=True)]
+                                    or [np.zeros(0, np.int64)])]
+        out = self.take(rows)
+        return out._replace(world=np.repeat(np.arange(len(worlds), dtype=np.int64), hi - lo))
 
 
 class RolloutResult(NamedTuple):
@@ -41,6 +105,8 @@ class RolloutResult(NamedTuple):
     object's frame after each step (before any reset). reset (W, T) bool. hand_qpos (W, n)
     [rad]: the hinges after the last step. failed (W,) bool: the state turned non-finite or the
     object exceeded :data:`EXPLODED_SPEED`; such a rollout's other fields are meaningless.
+    contact_records: the :class:`ContactRecord` of the worlds ``rollout(record_contacts=...)``
+    named, or None where none were asked for.
     """
 
     contacts: np.ndarray
@@ -51,11 +117,70 @@ class RolloutResult(NamedTuple):
     reset: np.ndarray
     hand_qpos: np.ndarray
     failed: np.ndarray
+    contact_records: ContactRecord | None = None
 
     def __getitem__(self, index):  # rows of every field: result[mask] or result[a:b]
         if isinstance(index, int) and not isinstance(index, bool):
             return tuple.__getitem__(self, index)
-        return RolloutResult(*(f[index] for f in self))
+        *arrays, records = tuple(self)
+        if records is not None:
+            records = records.of_worlds(np.arange(len(self.failed))[index])
+        return RolloutResult(*(f[index] for f in arrays), records)
+
+
+def recorded_worlds(record_contacts, n_world: int) -> np.ndarray | None:
+    """A backend's ``record_contacts`` argument -> the sorted distinct world indices (m,) int to
+    record (True: all ``n_world``), or None for False; raises ValueError naming it."""
+    if isinstance(record_contacts, (bool, np.bool_)):
+        return np.arange(n_world, dtype=np.int64) if record_contacts else None
+    try:
+        worlds = np.asarray(record_contacts)
+    except (TypeError, ValueError):
+        worlds = np.zeros(0, dtype=object)
+    good = worlds.ndim == 1 and (len(worlds) == 0 or (
+        np.issubdtype(worlds.dtype, np.integer) and worlds.min() >= 0
+        and worlds.max() < n_world))
+    if not good:
+        raise ValueError(f"record_contacts must be True, False or a sequence of world indices "
+                         f"in [0, {n_world}), got {record_contacts!r}")
+    return np.unique(worlds.astype(np.int64))
+
+
+def contact_table(records: ContactRecord, *, world: int | None = None,
+                  step: int | None = None) -> list[dict]:
+    """The rows of ``records`` (of one ``world`` and / or ``step`` where given) as dicts, in
+    order: ``world``, ``step``, ``link`` (the hand link's name, MANO order), ``part``,
+    ``position`` (3,) [m], ``normal`` (3,) (hand into object), ``force`` (3,) [N] (the hand's on
+    the object) and ``distance`` [m] (negative: interpenetrating); see :class:`ContactRecord`.
+    """
+    keep = np.ones(len(records.world), dtype=bool)
+    if world is not None:
+        keep &= records.world == world
+    if step is not None:
+        keep &= records.step == step
+    r = records.take(keep)
+    return [dict(world=int(r.world[i]), step=int(r.step[i]), link=LINK_NAMES[int(r.link[i])],
+                 part=int(r.part[i]), position=r.position[i], normal=r.normal[i],
+                 force=r.force[i], distance=float(r.distance[i]))
+            for i in range(len(r.world))]
+
+
+def contact_points(backend, scene: Scene, vartheta: np.ndarray, translation: np.ndarray,
+                   steps: int, *, reset_distance: float = 0.1, reset_angle: float = 0.3 * np.pi
+                   ) -> list[dict]:
+    """The hand-object contacts of one sample's rollout at its last step (paper: the result's
+    "contact point and contact force"): ``backend`` (a :class:`~hoe_train.physics.backend.
+    Backend`) runs ``scene`` from vartheta (3 + dof,) [rad] and translation (3,) [m] for
+    ``steps`` steps, recording contacts; returns :func:`contact_table`'s dicts of step
+    ``steps - 1`` (as many as the rollout's ``contacts[0, -1]``) without ``world`` and
+    ``step``."""
+    r = backend.rollout([scene], np.asarray(vartheta)[None], np.asarray(translation)[None],
+                        steps, reset_distance=reset_distance, reset_angle=reset_angle,
+                        record_contacts=True)
+    rows = contact_table(r.contact_records, step=steps - 1)
+    for row in rows:
+        del row["world"], row["step"]
+    return rows
 
 
 def quat_angle(q: np.ndarray, q0: np.ndarray) -> np.ndarray:

@@ -104,8 +104,8 @@ class WorkerJob:
 
 class SceneResult(NamedTuple):
     """One refined scene: its input ``index``, the sampler's result and (when asked) the
-    contacts of the refined state from MuJoCo C
-    (:func:`~hoe_train.physics.backend_mujoco.contact_points`)."""
+    contacts of the refined state's rollout at its last step, from MuJoCo C
+    (:func:`~hoe_train.physics.rollout.contact_points`: one dict per contact)."""
 
     index: int
     result: RefineResult
@@ -287,7 +287,8 @@ def refine_job(job: WorkerJob, progress: Callable[[], None] | None = None
     share order; then (``config.contacts``) each refined state's contacts from MuJoCo C, the
     reference engine. ``progress()`` is called after every sampler iteration. Returns one
     :class:`SceneResult` per scene, in share order."""
-    from ..physics.backend_mujoco import MujocoBackend, contact_points
+    from ..physics.backend_mujoco import MujocoBackend
+    from ..physics.rollout import contact_points
     from .sampler import refine
 
     spec, cfg = job.spec, job.config
