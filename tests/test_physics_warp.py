@@ -235,8 +235,9 @@ def test_plain_loop_matches_graph(scenes, cpu_backend):
     finally:
         plain.close()
     b = cpu_backend.rollout([held], v[:3], t[:3], 40)
-    for x, y in zip(a, b, strict=True):
-        np.testing.assert_allclose(x, y, atol=1e-6)
+    assert a.contact_records is None and b.contact_records is None
+    for key in a._fields[:-1]:
+        np.testing.assert_allclose(getattr(a, key), getattr(b, key), atol=1e-6, err_msg=key)
 
 
 def test_capacity_overflow_raises(scenes):
@@ -370,8 +371,8 @@ def test_different_meshes_share_one_launch(scenes, cpu_backend, monkeypatch):
             # same float32 operations as alone (padding geoms are skipped before any
             # arithmetic; a replayed graph launches the same kernels), so the results are
             # bit-identical, not merely within float32 rounding.
-            for x, y in zip(got, alone, strict=True):
-                np.testing.assert_array_equal(x[w], y, err_msg=scene.name)
+            for x, y in zip(got[w], alone, strict=True):
+                np.testing.assert_array_equal(x, y, err_msg=scene.name)
             np.testing.assert_array_equal(got.reset[w], ref.reset[w], err_msg=scene.name)
             for k in np.flatnonzero(~ref.reset[w].any(1)):
                 # as the warp-vs-C comparisons above: trajectories within a millimetre
