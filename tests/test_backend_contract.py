@@ -389,3 +389,28 @@ def test_bad_record_contacts_is_named(backend, scenes, value):
     with pytest.raises(ValueError, match=r"record_contacts must be True, False or a sequence "
                                          r"of world indices in \[0, 4\)"):
         backend.rollout(scenes, v, t, 2, scene_index=idx, record_contacts=value)
+
+
+def test_contact_points_are_the_last_steps_records(backend, scenes):
+    """``rollout.contact_points`` (what hoe-refine reports) and ``contact_table`` read the
+    records: one dict per contact of the last step, as many as its ``contacts``."""
+    from hoe_train.hand.topology import LINK_NAMES
+    from hoe_train.physics.rollout import contact_points, contact_table
+
+    held = scenes[0]
+    r = backend.rollout([held], held.vartheta[None], np.zeros((1, 3)), STEPS,
+                        record_contacts=True)
+    table = contact_table(r.contact_records, world=0, step=STEPS - 1)
+    assert len(table) == r.contacts[0, -1] > 0
+    rec = r.contact_records.take(r.contact_records.step == STEPS - 1)
+    for i, row in enumerate(table):
+        assert (row["world"], row["step"], row["part"]) == (0, STEPS - 1, rec.part[i])
+        assert row["link"] == LINK_NAMES[rec.link[i]] and row["distance"] == rec.distance[i]
+        for key in ("position", "normal", "force"):
+            np.testing.assert_array_equal(row[key], getattr(rec, key)[i])
+    points = contact_points(backend, held, held.vartheta, np.zeros(3), STEPS)
+    assert [set(p) for p in points] == [set(row) - {"world", "step"} for row in table]
+    for p, row in zip(points, table, strict=True):  # a deterministic backend repeats itself
+        for key, value in p.items():
+            np.testing.assert_array_equal(value, row[key])
+    assert contact_table(r.contact_records, step=STEPS) == []

@@ -19,9 +19,10 @@ def states(tmp_path_factory):
 
 
 def test_json_in_results_out(states, tmp_path):
-    out = tmp_path / "res.json"
-    assert main([str(states), "--out", str(out), *FAST]) == 0
+    out, npz = tmp_path / "res.json", tmp_path / "contacts.npz"
+    assert main([str(states), "--out", str(out), *FAST, "--contact-records", str(npz)]) == 0
     res = json.loads(out.read_text())
+    assert res["contact_records"] == str(npz)
     assert res["format"] == "hoe_train.refine/1" and res["backend"] == "mujoco"
     assert [s["name"] for s in res["scenes"]] == ["grasp0", "grasp1", "ellipsoid"]
     for s in res["scenes"]:
@@ -32,11 +33,31 @@ def test_json_in_results_out(states, tmp_path):
         assert set(s["terms"]) == {"object_translation", "object_rotation", "hand_pose",
                                    "hand_translation", "force", "torque", "contacts"}
         assert len(s["history"]["best"]) == 2
+        # The refined state's contacts are its rollout's at the last step (on MuJoCo C, the
+        # sampler's own engine here, the very rollout that scored it).
+        assert len(s["contacts"]) == s["final_contacts"]
         for c in s["contacts"]:
+            assert set(c) == {"link", "part", "position", "normal", "force", "distance"}
             assert np.dot(c["force"], c["normal"]) >= -1e-9  # the hand pushes, never pulls
+            assert c["distance"] <= 0.0  # touching: interpenetrating or just so
     grasp = res["scenes"][0]
     assert len(grasp["contacts"]) >= 2
     assert not list(tmp_path.glob(".*.tmp"))
+    # Every step's contacts of each refined state; its last step's are the JSON's, exactly
+    # (JSON writes float64 in full).
+    with np.load(npz) as f:
+        rec = {k: f[k] for k in f.files}
+    assert list(rec["scene_names"]) == [s["name"] for s in res["scenes"]]
+    assert list(rec["link_names"])[:2] == ["palm", "index1"]
+    steps = int(FAST[FAST.index("--steps") + 1])
+    assert set(np.unique(rec["step"])) <= set(range(steps)) and len(np.unique(rec["step"])) > 1
+    for i, s in enumerate(res["scenes"]):
+        last = np.flatnonzero((rec["scene"] == i) & (rec["step"] == steps - 1))
+        assert len(last) == len(s["contacts"])
+        for j, c in zip(last, s["contacts"], strict=True):
+            assert rec["link_names"][rec["link"][j]] == c["link"] and rec["part"][j] == c["part"]
+            for key in ("position", "normal", "force", "distance"):
+                np.testing.assert_array_equal(rec[key][j], c[key], err_msg=key)
 
 
 def test_ablation_and_displacement_objective(states, tmp_path):

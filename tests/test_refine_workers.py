@@ -340,3 +340,23 @@ def test_ctrl_c_leaves_no_output(states, tmp_path):
     else:
         os.killpg(proc.pid, signal.SIGKILL)
         pytest.fail("a process of hoe-refine's group outlived it")
+
+
+def test_contact_steps_come_with_the_contacts(scenes):
+    """``refine_states(contact_steps=True)`` returns each refined state's records of every
+    step, whose last step is the reported contacts; without ``contacts`` it is refused before
+    anything is simulated."""
+    from hoe_train.physics.rollout import ContactRecord
+    from hoe_train.refine.service import refine_states
+
+    cfg = RefineConfig(iterations=1, samples=4, steps=10, backend="mujoco", threads=1)
+    with pytest.raises(ValueError, match="contact_steps needs refine.contacts=true"):
+        refine_states(scenes[:1], dataclasses.replace(cfg, contacts=False), contact_steps=True)
+    (item,) = refine_states(scenes[:1], cfg, contact_steps=True).results
+    assert isinstance(item.records, ContactRecord) and (item.records.world == 0).all()
+    last = item.records.take(item.records.step == cfg.steps - 1)
+    assert len(last.world) == len(item.contacts) == item.result.contacts
+    for i, c in enumerate(item.contacts):
+        np.testing.assert_array_equal(c["force"], last.force[i])
+    (plain,) = refine_states(scenes[:1], cfg).results
+    assert plain.records is None and len(plain.contacts) == len(item.contacts)

@@ -32,8 +32,8 @@ from .mjcf import SENSOR_DIM, Layout, layout
 from .scene import Scene
 
 __all__ = ["RolloutResult", "ContactRecord", "RolloutBatch", "check_batch", "recorded_worlds",
-           "contact_table", "contact_points", "hand_wrench", "pre_step_pose", "quat_angle",
-           "strayed", "held", "EXPLODED_SPEED", "HELD_DISPLACEMENT"]
+           "contact_table", "sample_contacts", "contact_points", "hand_wrench", "pre_step_pose",
+           "quat_angle", "strayed", "held", "EXPLODED_SPEED", "HELD_DISPLACEMENT"]
 
 # A rollout whose object moves faster than this [m/s], or whose state turns non-finite, failed:
 # nothing in a hand-held scene moves at 30 m/s (a dropped object reaches 5 m/s in 0.5 s).
@@ -165,22 +165,30 @@ def contact_table(records: ContactRecord, *, world: int | None = None,
             for i in range(len(r.world))]
 
 
-def contact_points(backend, scene: Scene, vartheta: np.ndarray, translation: np.ndarray,
-                   steps: int, *, reset_distance: float = 0.1, reset_angle: float = 0.3 * np.pi
-                   ) -> list[dict]:
-    """The hand-object contacts of one sample's rollout at its last step (paper: the result's
-    "contact point and contact force"): ``backend`` (a :class:`~hoe_train.physics.backend.
-    Backend`) runs ``scene`` from vartheta (3 + dof,) [rad] and translation (3,) [m] for
-    ``steps`` steps, recording contacts; returns :func:`contact_table`'s dicts of step
-    ``steps - 1`` (as many as the rollout's ``contacts[0, -1]``) without ``world`` and
-    ``step``."""
+def sample_contacts(backend, scene: Scene, vartheta: np.ndarray, translation: np.ndarray,
+                    steps: int, *, reset_distance: float = 0.1,
+                    reset_angle: float = 0.3 * np.pi) -> tuple[list[dict], ContactRecord]:
+    """One sample's rollout with its contacts recorded: ``backend`` (a
+    :class:`~hoe_train.physics.backend.Backend`) runs ``scene`` from vartheta (3 + dof,) [rad]
+    and translation (3,) [m] for ``steps`` steps. Returns (the last step's contacts, as many as
+    the rollout's ``contacts[0, -1]``: :func:`contact_table`'s dicts without ``world`` and
+    ``step``; the :class:`ContactRecord` of every step, world 0)."""
     r = backend.rollout([scene], np.asarray(vartheta)[None], np.asarray(translation)[None],
                         steps, reset_distance=reset_distance, reset_angle=reset_angle,
                         record_contacts=True)
     rows = contact_table(r.contact_records, step=steps - 1)
     for row in rows:
         del row["world"], row["step"]
-    return rows
+    return rows, r.contact_records
+
+
+def contact_points(backend, scene: Scene, vartheta: np.ndarray, translation: np.ndarray,
+                   steps: int, *, reset_distance: float = 0.1, reset_angle: float = 0.3 * np.pi
+                   ) -> list[dict]:
+    """The hand-object contacts of one sample's rollout at its last step (paper: the result's
+    "contact point and contact force"): the first item of :func:`sample_contacts`."""
+    return sample_contacts(backend, scene, vartheta, translation, steps,
+                           reset_distance=reset_distance, reset_angle=reset_angle)[0]
 
 
 def quat_angle(q: np.ndarray, q0: np.ndarray) -> np.ndarray:

@@ -5,14 +5,17 @@
                [--objective stability|displacement] [--cost held|paper] [--without TERM ...]
                [--object mesh|ellipsoid] [--links ellipsoid|mesh] [--batch-scenes 64]
                [--limit N] [--threads T] [--workers N|auto] [--devices cuda:0,cuda:1|all]
+               [--contact-records RECORDS.npz]
 
 INPUT is a JSON file of states or a canonical-format dataset folder (see ``refine/io.py``).
 The output JSON holds, per scene, the refined pose (vartheta, root translation, theta), the cost
 and each of its terms before and after, the per-iteration history, the contact points and forces
-of the refined state, and the run's settings. Scenes are refined in batches of
-``--batch-scenes`` (all their samples in one backend launch). The file is written atomically at
-the end; an interrupted run (Ctrl-C) or a failed one writes nothing (a file already at --out is
-left as it was).
+of the refined state (those of its rollout's last step: link, object part, position, normal,
+force, distance), and the run's settings; ``--contact-records`` also writes every step's
+contacts of each refined state's rollout (``refine.io.write_contact_records``). Scenes are
+refined in batches of ``--batch-scenes`` (all their samples in one backend launch). The files
+are written atomically at the end; an interrupted run (Ctrl-C) or a failed one writes nothing
+(a file already at --out is left as it was).
 
 Bad input refuses the whole run before anything is simulated: every scene is built and checked
 first (shapes, finite values, and every radius, mass and friction and the object's distance
@@ -120,6 +123,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--batch-scenes", type=int, default=d.batch_scenes,
                     help="scenes whose samples share one backend launch")
     ap.add_argument("--limit", type=int, default=None, help="refine the first N scenes only")
+    ap.add_argument("--contact-records", default=None, metavar="RECORDS.npz",
+                    help="also write the refined states' contacts of every simulated step "
+                         "(link, part, position, normal, force, distance per contact)")
     return ap
 
 
@@ -151,7 +157,7 @@ def _run(args) -> int:
 
     from ..physics.scene import vartheta_to_theta_np
     from .config import RefineConfig
-    from .io import InputError, load_scenes, write_results
+    from .io import InputError, load_scenes, write_contact_records, write_results
     from .service import refine_states
     from .workers import WorkerError, plan_workers
 
@@ -186,7 +192,8 @@ def _run(args) -> int:
             def progress(done: int, total: int) -> None:
                 bar.update(task, completed=done, total=total)
 
-            report = refine_states(scenes, config, physics=physics, progress=progress)
+            report = refine_states(scenes, config, physics=physics, progress=progress,
+                                   contact_steps=args.contact_records is not None)
     except ValueError as exc:  # refused before anything was simulated
         print(f"hoe-refine: {args.input}: {exc}; nothing written", file=sys.stderr)
         return 2
@@ -196,7 +203,8 @@ def _run(args) -> int:
         print(f"hoe-refine: {exc}; nothing written", file=sys.stderr)
         return 1
     out_scenes = []
-    for scene, (_, res, contacts) in zip(scenes, report.results, strict=True):
+    for scene, item in zip(scenes, report.results, strict=True):
+        res = item.result
         out_scenes.append(dict(
             name=scene.name, vartheta=res.vartheta, translation=res.translation,
             theta=vartheta_to_theta_np(res.vartheta, args.dof),
@@ -209,7 +217,7 @@ def _run(args) -> int:
             hand_displacement_mm=res.hand_displacement * 1e3,
             failed_rollouts=res.failed, resets=res.resets, iterations=res.iterations,
             object_position=res.object_pos,
-            object_quaternion_wxyz=res.object_quat, contacts=contacts))
+            object_quaternion_wxyz=res.object_quat, contacts=item.contacts))
     payload = dict(
         format="hoe_train.refine/1", input=str(args.input), backend=report.backend,
         links=args.links,
@@ -219,7 +227,10 @@ def _run(args) -> int:
         refine=dataclasses.asdict(config), sampler=dataclasses.asdict(config.sampler()),
         cost=dataclasses.asdict(config.cost_config()), physics=dataclasses.asdict(physics),
         frame="scene frame: camera axes (+y down), palm centre at the origin, metres, radians",
-        skipped=skipped, scenes=out_scenes)
+        skipped=skipped, contact_records=args.contact_records, scenes=out_scenes)
+    if args.contact_records is not None:  # first: the results file marks a finished run
+        write_contact_records(args.contact_records, [s.name for s in scenes],
+                              [item.records for item in report.results])
     write_results(args.out, payload)
 
     table = Table(title=f"hoe-refine: {len(scenes)} scenes in {report.seconds:.1f} s "
@@ -249,7 +260,9 @@ def _run(args) -> int:
             console.print(f"warning: scene {s['name']!r}: every rollout failed (cost "
                           f"{s['cost']}), its result is the unrefined estimate", markup=False,
                           soft_wrap=True)
-    console.print(f"wrote {args.out}", markup=False, soft_wrap=True)
+    for path in (args.contact_records, args.out):
+        if path is not None:
+            console.print(f"wrote {path}", markup=False, soft_wrap=True)
     return 0
 
 

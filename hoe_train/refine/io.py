@@ -39,7 +39,8 @@ from ..physics.decompose import COLLISION, OBJECT_MODES
 from ..physics.link_meshes import LINK_MODES
 from ..physics.scene import Scene, object_from_mesh, scene_from_state
 
-__all__ = ["load_scenes", "load_object_mesh", "write_results", "InputError"]
+__all__ = ["load_scenes", "load_object_mesh", "write_results", "write_contact_records",
+           "InputError"]
 
 
 class InputError(ValueError):
@@ -261,3 +262,25 @@ def write_results(path, payload: dict) -> None:
     with atomic_open(path, "w") as f:
         json.dump(_jsonable(payload), f, indent=1)
 
+
+
+def write_contact_records(path, names, records) -> None:
+    """Write the per-step contact records of refined scenes as ``.npz``, atomically: for S
+    scenes ``names`` (S,) and ``records`` (S,) :class:`~hoe_train.physics.rollout.ContactRecord`
+    (world 0 each), the arrays ``scene_names`` (S,) str, ``link_names`` (16,) str (MANO order)
+    and, one row per contact per step, ``scene`` (K,) int (into scene_names), ``step``,
+    ``link``, ``part`` (K,) int, ``position`` (K, 3) [m], ``normal`` (K, 3) (hand into object),
+    ``force`` (K, 3) [N] (the hand's on the object), ``distance`` (K,) [m] (negative:
+    interpenetrating); scene frame."""
+    from ..atomic import atomic_open
+    from ..hand.topology import LINK_NAMES
+    from ..physics.rollout import ContactRecord
+
+    records = list(records)
+    rec = ContactRecord.concat([r._replace(world=np.full(len(r.world), i, np.int64))
+                                for i, r in enumerate(records)])
+    arrays = dict(scene_names=np.array([str(n) for n in names]),
+                  link_names=np.array(LINK_NAMES), scene=rec.world,
+                  **{k: getattr(rec, k) for k in rec._fields[1:]})
+    with atomic_open(path, "wb") as f:
+        np.savez(f, **arrays)

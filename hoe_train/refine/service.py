@@ -51,14 +51,17 @@ class RefineReport(NamedTuple):
 
 def refine_states(scenes: Sequence[Scene], config: RefineConfig | None = None, *,
                   physics: PhysicsConfig | None = None, scene_ids: Sequence[int] | None = None,
-                  progress: Callable[[int, int], None] | None = None) -> RefineReport:
+                  progress: Callable[[int, int], None] | None = None,
+                  contact_steps: bool = False) -> RefineReport:
     """Refine every scene (one DoF form, ``config.dof``) as ``config`` says.
 
     scenes: built by the caller (``physics.scene``; ``refine.io.load_scenes`` for files);
     physics: the simulated scene's settings (default ``config.physics()``); scene_ids (S,)
     distinct non-negative ints keying each scene's random stream (default 0..S-1), so a scene
     refines the same whatever else is in the run; progress(done, total) after every sampler
-    iteration of any worker (total = iterations x batches over all workers). Raises
+    iteration of any worker (total = iterations x batches over all workers); contact_steps:
+    each result also carries the refined state's contact records of every step
+    (``SceneResult.records``; needs ``config.contacts``). Raises
     ValueError for bad settings or scenes before anything is simulated, and
     :class:`~hoe_train.refine.workers.WorkerError` when a worker fails.
     """
@@ -81,7 +84,9 @@ def refine_states(scenes: Sequence[Scene], config: RefineConfig | None = None, *
                              "non-negative ints")
     specs = plan_workers(cfg.backend, device=cfg.device, workers=cfg.workers,
                          devices=cfg.devices, threads=cfg.threads, n_scenes=len(scenes))
-    jobs = make_jobs(scenes, specs, cfg, physics, ids=scene_ids)
+    if contact_steps and not cfg.contacts:
+        raise ValueError("refine_states: contact_steps needs refine.contacts=true")
+    jobs = make_jobs(scenes, specs, cfg, physics, ids=scene_ids, contact_steps=contact_steps)
     total = sum(j.n_batches for j in jobs) * cfg.iterations
     done = [0]
 

@@ -82,6 +82,7 @@ class WorkerJob:
     spec: WorkerSpec
     config: RefineConfig
     physics: PhysicsConfig
+    contact_steps: bool = False  # also return each refined state's contacts of every step
 
     def __post_init__(self):
         if not len(self.indices) == len(self.ids) == len(self.scenes):
@@ -103,13 +104,15 @@ class WorkerJob:
 
 
 class SceneResult(NamedTuple):
-    """One refined scene: its input ``index``, the sampler's result and (when asked) the
-    contacts of the refined state's rollout at its last step, from MuJoCo C
-    (:func:`~hoe_train.physics.rollout.contact_points`: one dict per contact)."""
+    """One refined scene: its input ``index``, the sampler's result, (``config.contacts``) the
+    contacts of the refined state's rollout at its last step, from MuJoCo C (one dict per
+    contact, :func:`~hoe_train.physics.rollout.sample_contacts`) and (``contact_steps``) the
+    :class:`~hoe_train.physics.rollout.ContactRecord` of every step of that rollout."""
 
     index: int
     result: RefineResult
     contacts: list | None
+    records: Any = None
 
 
 class WorkerError(RuntimeError):
@@ -269,13 +272,14 @@ def plan_workers(backend: str, *, device: str | None = None, workers: int | str 
 
 def make_jobs(scenes: Sequence[Scene], specs: Sequence[WorkerSpec], config: RefineConfig,
               physics: PhysicsConfig, *, ids: Sequence[int] | None = None,
-              strategy: str = "contiguous") -> list[WorkerJob]:
+              strategy: str = "contiguous", contact_steps: bool = False) -> list[WorkerJob]:
     """One :class:`WorkerJob` per worker spec, the scenes split by :func:`split`; ``ids``
-    (default: the input positions) key the scenes' random streams."""
+    (default: the input positions) key the scenes' random streams; ``contact_steps``: see
+    :class:`SceneResult`."""
     ids = list(range(len(scenes))) if ids is None else [int(i) for i in ids]
     shares = split(len(scenes), len(specs), strategy)
     return [WorkerJob(w, tuple(idx), tuple(ids[i] for i in idx),
-                      tuple(scenes[i] for i in idx), specs[w], config, physics)
+                      tuple(scenes[i] for i in idx), specs[w], config, physics, contact_steps)
             for w, idx in enumerate(shares)]
 
 
@@ -285,10 +289,11 @@ def refine_job(job: WorkerJob, progress: Callable[[], None] | None = None
                ) -> list[SceneResult]:
     """Refine ``job``'s scenes in this process: batches of ``config.batch_scenes`` scenes in
     share order; then (``config.contacts``) each refined state's contacts from MuJoCo C, the
-    reference engine. ``progress()`` is called after every sampler iteration. Returns one
-    :class:`SceneResult` per scene, in share order."""
+    reference engine (and, ``job.contact_steps``, their records of every step).
+    ``progress()`` is called after every sampler iteration. Returns one :class:`SceneResult`
+    per scene, in share order."""
     from ..physics.backend_mujoco import MujocoBackend
-    from ..physics.rollout import contact_points
+    from ..physics.rollout import sample_contacts
     from .sampler import refine
 
     spec, cfg = job.spec, job.config
@@ -304,15 +309,15 @@ def refine_job(job: WorkerJob, progress: Callable[[], None] | None = None
             ids = job.ids[lo:lo + cfg.batch_scenes]
             results = refine(batch, backend, sampler, cost, progress=step, scene_ids=ids)
             for i, scene, res in zip(rows, batch, results, strict=True):
-                contacts = None
+                contacts = records = None
                 if cfg.contacts:
                     if reference is None:  # one thread: the workers' cores are the GPU's
                         reference = MujocoBackend(job.physics, threads=1)
-                    contacts = contact_points(reference, scene, res.vartheta, res.translation,
-                                              sampler.steps,
-                                              reset_distance=cost.reset_distance,
-                                              reset_angle=cost.reset_angle)
-                out.append(SceneResult(i, res, contacts))
+                    contacts, records = sample_contacts(
+                        reference, scene, res.vartheta, res.translation, sampler.steps,
+                        reset_distance=cost.reset_distance, reset_angle=cost.reset_angle)
+                out.append(SceneResult(i, res, contacts,
+                                       records if job.contact_steps else None))
     finally:
         backend.close()
         if reference is not None and reference is not backend:
