@@ -251,6 +251,8 @@ def test_friction_model_settings_reach_every_engine(name, scenes):
 # named here is held to float32.
 EPS = dict(mujoco=2.0**-52)
 EPS32 = 2.0**-23
+# [m] What grasp analysis needs of a contact point: on the touched surface to a millimetre.
+NEAR = 1e-3
 
 
 def _pre_step_frames(r, scenes, idx):
@@ -272,10 +274,22 @@ def _pre_step_frames(r, scenes, idx):
 
 @pytest.mark.parametrize("reset_distance", [0.1, 2e-4])
 def test_contact_records_add_up_to_the_wrench(backend, scenes, reset_distance):
-    """Every backend's records of a step number its ``contacts`` and sum to its force and its
-    torque about the centre of mass; each is a hand link touching an object part, at a point
-    inside the object's hull no deeper than half the interpenetration. 2e-4 m: the grasped
-    cube is reset (put back) in the middle of its contacts."""
+    """Every backend's records add up to its wrench (:func:`check_contact_records`). 2e-4 m:
+    the grasped cube is reset (put back) in the middle of its contacts."""
+    v, t, idx = _batch(scenes)
+    r = backend.rollout(scenes, v, t, STEPS, scene_index=idx, reset_distance=reset_distance,
+                        record_contacts=True)
+    if reset_distance < 0.1:
+        assert r.reset[[0, 1, 3]].any()
+    check_contact_records(r, scenes, idx, EPS.get(backend.name, EPS32), backend.config)
+    assert not (r.contact_records.world == 2).any()  # the cube out of reach is never touched
+
+
+def check_contact_records(r, scenes, idx, eps, cfg):
+    """The records of all worlds of ``r`` (scenes[idx[w]], simulated under ``cfg`` in
+    arithmetic of precision ``eps``): a step's records number its ``contacts`` and sum to its
+    force and its torque about the centre of mass; each is a hand link touching an object
+    part, at a point inside the part's hull no deeper than half the interpenetration."""
     import mujoco
     from scipy.spatial import ConvexHull
 
@@ -283,33 +297,27 @@ def test_contact_records_add_up_to_the_wrench(backend, scenes, reset_distance):
     from hoe_train.physics.mjcf import scene_mjcf
     from hoe_train.physics.rollout import ContactRecord
 
-    v, t, idx = _batch(scenes)
-    r = backend.rollout(scenes, v, t, STEPS, scene_index=idx, reset_distance=reset_distance,
-                        record_contacts=True)
     rec = r.contact_records
+    w_, t_ = r.contacts.shape
     assert isinstance(rec, ContactRecord) and not r.failed.any()
-    if reset_distance < 0.1:
-        assert r.reset[[0, 1, 3]].any()
     k = len(rec.world)
     for key in ("world", "step", "link", "part"):
         assert getattr(rec, key).shape == (k,) and getattr(rec, key).dtype == np.int64, key
     for key in ("position", "normal", "force"):
         assert getattr(rec, key).shape == (k, 3) and getattr(rec, key).dtype == np.float64, key
     assert rec.distance.shape == (k,) and rec.distance.dtype == np.float64
-    assert (np.diff(rec.world * STEPS + rec.step) >= 0).all()  # sorted by world, then step
+    assert (np.diff(rec.world * t_ + rec.step) >= 0).all()  # sorted by world, then step
     assert ((rec.link >= 0) & (rec.link < N_LINKS)).all()
     assert (rec.part < np.array([max(1, len(s.obj.parts)) for s in scenes])[idx][rec.world]
             ).all() and (rec.part >= 0).all()
-    assert not (rec.world == 2).any()  # the cube out of reach is never touched
 
-    eps = EPS.get(backend.name, EPS32)
     np.testing.assert_allclose(np.linalg.norm(rec.normal, axis=1), 1.0, atol=16 * eps)
     # The hand only pushes: the normal component is a sum of non-negative solver forces.
     fscale = np.linalg.norm(rec.force, axis=1)
     assert (np.einsum("ki,ki->k", rec.force, rec.normal) >= -16 * eps * fscale).all()
     pos, rot, com = _pre_step_frames(r, scenes, idx)
-    for w in range(len(v)):
-        for s in range(STEPS):
+    for w in range(w_):
+        for s in range(t_):
             m = (rec.world == w) & (rec.step == s)
             n = int(m.sum())
             assert n == r.contacts[w, s], (w, s)
@@ -329,20 +337,23 @@ def test_contact_records_add_up_to_the_wrench(backend, scenes, reset_distance):
             tau = np.cross(rec.position[m] - com[w, s], rec.force[m]).sum(0)
             np.testing.assert_allclose(tau, r.torque[w, s], rtol=0, atol=tol * arm)
 
-    # The point lies inside the touched part's hull (a midpoint between the surfaces), no
-    # deeper than half the interpenetration; the convex collider finds witness points to its
-    # ccd_tolerance, and float32 coordinates of 0.2 m carry 16 eps of rounding.
-    cfg = backend.config
+    # The point is a midpoint between the two surfaces: no deeper inside the touched part's
+    # hull than half the interpenetration, to the convex collider's ccd_tolerance (float32
+    # coordinates of 0.2 m carry 16 eps of rounding besides). Outwards the colliders' witness
+    # points can slide past an edge of the part (EPA is ill-conditioned along a flat face:
+    # MuJoCo C by 0.01 mm, float32 mujoco-warp by 0.4 mm in test_physics_warp's worlds), so
+    # there the requirement holds: within NEAR of the surface.
     ccd = mujoco.MjModel.from_xml_string(scene_mjcf(scenes[0], cfg)).opt.ccd_tolerance
     tol = ccd + 16 * eps * 0.2
     assert (rec.distance <= tol).all()
     local = np.einsum("kji,kj->ki", rot[rec.world, rec.step],
                       rec.position - pos[rec.world, rec.step])
-    for p, part in enumerate(scenes[0].obj.parts):
-        sel = rec.part == p
-        eq = ConvexHull(part).equations
-        inside = (local[sel] @ eq[:, :3].T + eq[:, 3]).max(1)  # -(depth below the surface)
-        assert (inside <= tol).all() and (inside >= rec.distance[sel] / 2 - tol).all(), p
+    for sc in {id(s): s for s in scenes}.values():
+        for p, part in enumerate(sc.obj.parts):
+            sel = (rec.part == p) & np.array([scenes[i] is sc for i in idx])[rec.world]
+            eq = ConvexHull(part).equations
+            inside = (local[sel] @ eq[:, :3].T + eq[:, 3]).max(1)  # -(depth below the surface)
+            assert (inside <= NEAR).all() and (inside >= rec.distance[sel] / 2 - tol).all(), p
 
 
 @pytest.mark.parametrize("reset_distance", [0.1, 2e-4])

@@ -417,3 +417,29 @@ def test_matches_mujoco_cuda(scenes, reference):
                                    atol=AGREE * mg)
     finally:
         b.close()
+
+
+@pytest.mark.cuda
+def test_contact_records_cuda(scenes):
+    """On CUDA the contact rows are gathered with atomics (any order, sorted on the host) and
+    still add up to the rollout's own wrench as on the CPU (test_backend_contract's check);
+    the recording graph is a second one beside the plain loop's, whose results it leaves as
+    they were, up to the GPU's float32 summation order (as test_matches_mujoco_cuda's
+    repeat)."""
+    from test_backend_contract import EPS32, check_contact_records
+
+    v, t, idx = _worlds(scenes[0])
+    b = WarpBackend(device="cuda")
+    try:
+        plain = b.rollout(list(scenes), v, t, STEPS, scene_index=idx)
+        r = b.rollout(list(scenes), v, t, STEPS, scene_index=idx, record_contacts=True)
+        check_contact_records(r, list(scenes), idx, EPS32, b.config)
+        run = _group_run(b, scenes, idx, STEPS)
+        assert run.graph is not None and run.recorder.graph is not None
+        some = b.rollout(list(scenes), v, t, STEPS, scene_index=idx, record_contacts=[1])
+        assert set(some.contact_records.world) == {1} and run.recorder.graph is not None
+        for other in (r, some):
+            np.testing.assert_array_equal(other.reset, plain.reset)
+            np.testing.assert_allclose(other.obj_pos, plain.obj_pos, atol=1e-4)
+    finally:
+        b.close()
