@@ -15,8 +15,8 @@ here instead, one ``mj_step`` at a time from Python with the calls ``mujoco.roll
 same state, controls, warm start and warning rule; a reset restarts at once where the batch
 path re-runs), and each step's ``d.contact`` / ``mj_contactForce`` are read after it: they are
 that step's forward pass, on the pre-step pose. Their other fields are bit-identical to an
-unrecorded call's; the cost is one Python-driven world at a time (about 0.1 ms a step) instead
-of the thread pool.
+unrecorded call's; the cost is one Python-driven world at a time instead of the thread pool
+(0.3 ms a world-step against 0.09 ms on one thread, palm_up's cube, about 6 contacts).
 
 ``mujoco`` is imported lazily: the CLI and the converters must not pay for it at start-up.
 """
