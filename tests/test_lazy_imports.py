@@ -86,7 +86,7 @@ PUBLIC = {
                     "register_backend"],
         "config": ["PhysicsConfig", "PhysicalBounds", "BOUNDS"],
         "link_meshes": ["with_link_meshes"],
-        "rollout": ["RolloutResult"],
+        "rollout": ["RolloutResult", "ContactRecord", "contact_table", "contact_points"],
         "scene": ["ObjectBody", "Scene", "object_from_ellipsoid", "object_from_mesh",
                   "scene_from_state"],
         "backend_mujoco": ["MujocoBackend"],

@@ -269,7 +269,7 @@ class _SceneModel:
     nconmax: int
     njmax: int
     fixed: str  # _fixed_digest of its Model
-    most: int  # the most hand-object contacts one world of it can have (_most_contacts)
+    most: int  # the most hand-object contacts one world of it can have (_sizes)
 
     @property
     def signature(self) -> str:
@@ -750,8 +750,9 @@ class WarpBackend(Backend):
             init = self._init(lay, [scenes[s] for s in members], vartheta, translation, per,
                               limits)
             run = self._run(group, steps)
-            flags = np.zeros(len(rows), np.int32) if recorded is None else np.isin(rows, recorded)
-            rec = self._recorder(group, run, steps, flags) if flags.any() else None
+            flags = None if recorded is None else np.isin(rows, recorded)
+            rec = None if flags is None or not flags.any() else self._recorder(group, run,
+                                                                               steps, flags)
             self._simulate(group, run, lay, steps, init, self.graph, rec)
             overflow = run.data.overflow.numpy()
             if overflow.any():
