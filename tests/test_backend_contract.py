@@ -4,6 +4,7 @@ the registry itself. mujoco-warp runs on Warp's CPU device here (CUDA: ``-m cuda
 test_physics_warp.py)."""
 
 import dataclasses
+import functools
 import re
 from pathlib import Path
 
@@ -242,3 +243,185 @@ def test_friction_model_settings_reach_every_engine(name, scenes):
         PhysicsConfig(cone="round")
     with pytest.raises(ValueError, match="noslip_iterations must be an integer >= 0"):
         PhysicsConfig(noslip_iterations=-1)
+
+
+# -- per-contact records (rollout(record_contacts=...)) ----------------------------------------
+
+# The engines' arithmetic: MuJoCo C computes in float64, mujoco-warp in float32; a backend not
+# named here is held to float32.
+EPS = dict(mujoco=2.0**-52)
+EPS32 = 2.0**-23
+# [m] What grasp analysis needs of a contact point: on the touched surface to a millimetre.
+NEAR = 1e-3
+
+
+def _pre_step_frames(r, scenes, idx):
+    """Each world's object frame at the start of each step: position (W, T, 3), rotation
+    (W, T, 3, 3), centre of mass (W, T, 3), scene frame."""
+    import torch
+
+    from hoe_train.geometry.rotations import quaternion_to_matrix
+    from hoe_train.physics.mjcf import quat_from_matrix
+    from hoe_train.physics.rollout import pre_step_pose
+
+    start_pos = np.array([s.obj.position for s in scenes])[idx]
+    start_quat = np.array([quat_from_matrix(s.obj.rotation) for s in scenes])[idx]
+    pos, quat = pre_step_pose(r.obj_pos, r.obj_quat, start_pos, start_quat, r.reset)
+    rot = quaternion_to_matrix(torch.as_tensor(quat)).numpy()
+    com = pos + np.einsum("wtij,wj->wti", rot, np.array([s.obj.com for s in scenes])[idx])
+    return pos, rot, com
+
+
+@pytest.mark.parametrize("reset_distance", [0.1, 2e-4])
+def test_contact_records_add_up_to_the_wrench(backend, scenes, reset_distance):
+    """Every backend's records add up to its wrench (:func:`check_contact_records`). 2e-4 m:
+    the grasped cube is reset (put back) in the middle of its contacts."""
+    v, t, idx = _batch(scenes)
+    r = backend.rollout(scenes, v, t, STEPS, scene_index=idx, reset_distance=reset_distance,
+                        record_contacts=True)
+    if reset_distance < 0.1:
+        assert r.reset[[0, 1, 3]].any()
+    check_contact_records(r, scenes, idx, EPS.get(backend.name, EPS32), backend.config)
+    assert not (r.contact_records.world == 2).any()  # the cube out of reach is never touched
+
+
+def check_contact_records(r, scenes, idx, eps, cfg):
+    """The records of all worlds of ``r`` (scenes[idx[w]], simulated under ``cfg`` in
+    arithmetic of precision ``eps``): a step's records number its ``contacts`` and sum to its
+    force and its torque about the centre of mass; each is a hand link touching an object
+    part, at a point inside the part's hull no deeper than half the interpenetration."""
+    import mujoco
+    from scipy.spatial import ConvexHull
+
+    from hoe_train.hand.topology import N_LINKS
+    from hoe_train.physics.mjcf import scene_mjcf
+    from hoe_train.physics.rollout import ContactRecord
+
+    rec = r.contact_records
+    w_, t_ = r.contacts.shape
+    assert isinstance(rec, ContactRecord) and not r.failed.any()
+    k = len(rec.world)
+    for key in ("world", "step", "link", "part"):
+        assert getattr(rec, key).shape == (k,) and getattr(rec, key).dtype == np.int64, key
+    for key in ("position", "normal", "force"):
+        assert getattr(rec, key).shape == (k, 3) and getattr(rec, key).dtype == np.float64, key
+    assert rec.distance.shape == (k,) and rec.distance.dtype == np.float64
+    assert (np.diff(rec.world * t_ + rec.step) >= 0).all()  # sorted by world, then step
+    assert ((rec.link >= 0) & (rec.link < N_LINKS)).all()
+    assert (rec.part < np.array([max(1, len(s.obj.parts)) for s in scenes])[idx][rec.world]
+            ).all() and (rec.part >= 0).all()
+
+    np.testing.assert_allclose(np.linalg.norm(rec.normal, axis=1), 1.0, atol=16 * eps)
+    # The hand only pushes: the normal component is a sum of non-negative solver forces.
+    fscale = np.linalg.norm(rec.force, axis=1)
+    assert (np.einsum("ki,ki->k", rec.force, rec.normal) >= -16 * eps * fscale).all()
+    pos, rot, com = _pre_step_frames(r, scenes, idx)
+    for w in range(w_):
+        for s in range(t_):
+            m = (rec.world == w) & (rec.step == s)
+            n = int(m.sum())
+            assert n == r.contacts[w, s], (w, s)
+            if n == 0:
+                assert (r.force[w, s] == 0).all()
+                continue
+            # Each contact's force is a few roundings off the engine's own (the pyramid
+            # decode, the frame rotation: under 8 eps each), and a sum of n of them adds up to
+            # n roundings of the largest: (8 + n) n eps of the largest contact force.
+            big = fscale[m].max()
+            tol = (8 + n) * n * eps * big
+            np.testing.assert_allclose(rec.force[m].sum(0), r.force[w, s], rtol=0, atol=tol)
+            # The torque about the pre-step centre of mass, from the points: the same
+            # roundings, of lever arms whose coordinates are at most the points' and the
+            # centre's size.
+            arm = np.linalg.norm(rec.position[m], axis=1).max() + np.linalg.norm(com[w, s])
+            tau = np.cross(rec.position[m] - com[w, s], rec.force[m]).sum(0)
+            np.testing.assert_allclose(tau, r.torque[w, s], rtol=0, atol=tol * arm)
+
+    # The point is a midpoint between the two surfaces: no deeper inside the touched part's
+    # hull than half the interpenetration, to the convex collider's ccd_tolerance (float32
+    # coordinates of 0.2 m carry 16 eps of rounding besides). Outwards the colliders' witness
+    # points can slide past an edge of the part (EPA is ill-conditioned along a flat face:
+    # MuJoCo C by 0.01 mm, float32 mujoco-warp by 0.4 mm in test_physics_warp's worlds), so
+    # there the requirement holds: within NEAR of the surface.
+    ccd = mujoco.MjModel.from_xml_string(scene_mjcf(scenes[0], cfg)).opt.ccd_tolerance
+    tol = ccd + 16 * eps * 0.2
+    assert (rec.distance <= tol).all()
+    local = np.einsum("kji,kj->ki", rot[rec.world, rec.step],
+                      rec.position - pos[rec.world, rec.step])
+    for sc in {id(s): s for s in scenes}.values():
+        for p, part in enumerate(sc.obj.parts):
+            sel = (rec.part == p) & np.array([scenes[i] is sc for i in idx])[rec.world]
+            eq = ConvexHull(part).equations
+            inside = (local[sel] @ eq[:, :3].T + eq[:, 3]).max(1)  # -(depth below the surface)
+            assert (inside <= NEAR).all() and (inside >= rec.distance[sel] / 2 - tol).all(), p
+
+
+@pytest.mark.parametrize("reset_distance", [0.1, 2e-4])
+def test_recording_changes_no_other_field(backend, scenes, reset_distance):
+    """A recorded world's fields are bit-identical to an unrecorded call's, and its records do
+    not depend on which other worlds are recorded (every backend is deterministic on the
+    CPU)."""
+    assert backend.deterministic
+    v, t, idx = _batch(scenes)
+    run = functools.partial(backend.rollout, scenes, v, t, STEPS, scene_index=idx,
+                            reset_distance=reset_distance)
+    plain, some, every = run(), run(record_contacts=[3, 1, 1]), run(record_contacts=True)
+    assert plain.contact_records is None
+    for r in (some, every):
+        for key in plain._fields[:-1]:
+            np.testing.assert_array_equal(getattr(r, key), getattr(plain, key), err_msg=key)
+    assert set(some.contact_records.world) == {1, 3}
+    mine = np.isin(every.contact_records.world, [1, 3])
+    for x, y in zip(some.contact_records, every.contact_records.take(mine), strict=True):
+        np.testing.assert_array_equal(x, y)
+    assert len(run(record_contacts=[]).contact_records.world) == 0
+
+
+def test_result_rows_keep_their_records(backend, scenes):
+    """``result[index]`` keeps the records of the rows it keeps, renumbered."""
+    v, t, idx = _batch(scenes)
+    r = backend.rollout(scenes, v, t, STEPS, scene_index=idx, record_contacts=True)
+    rec = r.contact_records
+    for index, old in (([3, 1], [3, 1]), (np.array([False, True, True, False]), [1, 2]),
+                       (slice(1, 4), [1, 2, 3]), ([0, 0], [0, 0])):
+        sub = r[index].contact_records
+        assert len(r[index].contacts) == len(old)
+        for new, w in enumerate(old):
+            a, b = sub.take(sub.world == new), rec.take(rec.world == w)
+            assert len(a.world) == len(b.world)
+            for key in a._fields[1:]:
+                np.testing.assert_array_equal(getattr(a, key), getattr(b, key), err_msg=key)
+        assert len(sub.world) == sum((rec.world == w).sum() for w in old)
+
+
+@pytest.mark.parametrize("value", [[4], [-1], [[0, 1]], "all", 1.5, [True], [0.0]])
+def test_bad_record_contacts_is_named(backend, scenes, value):
+    v, t, idx = _batch(scenes)
+    with pytest.raises(ValueError, match=r"record_contacts must be True, False or a sequence "
+                                         r"of world indices in \[0, 4\)"):
+        backend.rollout(scenes, v, t, 2, scene_index=idx, record_contacts=value)
+
+
+def test_contact_points_are_the_last_steps_records(backend, scenes):
+    """``rollout.contact_points`` (what hoe-refine reports) and ``contact_table`` read the
+    records: one dict per contact of the last step, as many as its ``contacts``."""
+    from hoe_train.hand.topology import LINK_NAMES
+    from hoe_train.physics.rollout import contact_points, contact_table
+
+    held = scenes[0]
+    r = backend.rollout([held], held.vartheta[None], np.zeros((1, 3)), STEPS,
+                        record_contacts=True)
+    table = contact_table(r.contact_records, world=0, step=STEPS - 1)
+    assert len(table) == r.contacts[0, -1] > 0
+    rec = r.contact_records.take(r.contact_records.step == STEPS - 1)
+    for i, row in enumerate(table):
+        assert (row["world"], row["step"], row["part"]) == (0, STEPS - 1, rec.part[i])
+        assert row["link"] == LINK_NAMES[rec.link[i]] and row["distance"] == rec.distance[i]
+        for key in ("position", "normal", "force"):
+            np.testing.assert_array_equal(row[key], getattr(rec, key)[i])
+    points = contact_points(backend, held, held.vartheta, np.zeros(3), STEPS)
+    assert [set(p) for p in points] == [set(row) - {"world", "step"} for row in table]
+    for p, row in zip(points, table, strict=True):  # a deterministic backend repeats itself
+        for key, value in p.items():
+            np.testing.assert_array_equal(value, row[key])
+    assert contact_table(r.contact_records, step=STEPS) == []

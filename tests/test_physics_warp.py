@@ -235,8 +235,9 @@ def test_plain_loop_matches_graph(scenes, cpu_backend):
     finally:
         plain.close()
     b = cpu_backend.rollout([held], v[:3], t[:3], 40)
-    for x, y in zip(a, b, strict=True):
-        np.testing.assert_allclose(x, y, atol=1e-6)
+    assert a.contact_records is None and b.contact_records is None
+    for key in a._fields[:-1]:
+        np.testing.assert_allclose(getattr(a, key), getattr(b, key), atol=1e-6, err_msg=key)
 
 
 def test_capacity_overflow_raises(scenes):
@@ -370,8 +371,8 @@ def test_different_meshes_share_one_launch(scenes, cpu_backend, monkeypatch):
             # same float32 operations as alone (padding geoms are skipped before any
             # arithmetic; a replayed graph launches the same kernels), so the results are
             # bit-identical, not merely within float32 rounding.
-            for x, y in zip(got, alone, strict=True):
-                np.testing.assert_array_equal(x[w], y, err_msg=scene.name)
+            for x, y in zip(got[w], alone, strict=True):
+                np.testing.assert_array_equal(x, y, err_msg=scene.name)
             np.testing.assert_array_equal(got.reset[w], ref.reset[w], err_msg=scene.name)
             for k in np.flatnonzero(~ref.reset[w].any(1)):
                 # as the warp-vs-C comparisons above: trajectories within a millimetre
@@ -414,5 +415,31 @@ def test_matches_mujoco_cuda(scenes, reference):
         mg = scenes[0].obj.mass * G
         np.testing.assert_allclose(again.force[:, -10:].mean(1), r.force[:, -10:].mean(1),
                                    atol=AGREE * mg)
+    finally:
+        b.close()
+
+
+@pytest.mark.cuda
+def test_contact_records_cuda(scenes):
+    """On CUDA the contact rows are gathered with atomics (any order, sorted on the host) and
+    still add up to the rollout's own wrench as on the CPU (test_backend_contract's check);
+    the recording graph is a second one beside the plain loop's, whose results it leaves as
+    they were, up to the GPU's float32 summation order (as test_matches_mujoco_cuda's
+    repeat)."""
+    from test_backend_contract import EPS32, check_contact_records
+
+    v, t, idx = _worlds(scenes[0])
+    b = WarpBackend(device="cuda")
+    try:
+        plain = b.rollout(list(scenes), v, t, STEPS, scene_index=idx)
+        r = b.rollout(list(scenes), v, t, STEPS, scene_index=idx, record_contacts=True)
+        check_contact_records(r, list(scenes), idx, EPS32, b.config)
+        run = _group_run(b, scenes, idx, STEPS)
+        assert run.graph is not None and run.recorder.graph is not None
+        some = b.rollout(list(scenes), v, t, STEPS, scene_index=idx, record_contacts=[1])
+        assert set(some.contact_records.world) == {1} and run.recorder.graph is not None
+        for other in (r, some):
+            np.testing.assert_array_equal(other.reset, plain.reset)
+            np.testing.assert_allclose(other.obj_pos, plain.obj_pos, atol=1e-4)
     finally:
         b.close()
