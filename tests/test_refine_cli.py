@@ -7,6 +7,7 @@ import pytest
 from fixture_scenes import grasp_states
 
 from hoe_train.refine.cli import main
+from hoe_train.refine.config import CostConfig
 from hoe_train.refine.io import InputError, load_scenes
 
 FAST = ["--iterations", "2", "--samples", "12", "--steps", "40", "--threads", "1"]
@@ -69,11 +70,20 @@ def test_ablation_and_displacement_objective(states, tmp_path):
     assert res["cost"]["force"] is False and res["cost"]["torque"] is False
     assert s["initial_cost"] == pytest.approx(sum(v for k, v in s["initial_terms"].items()
                                                   if k not in ("force", "torque")))
+    # "Opt. with Disp.": the object's final distance [m]; Eq. 6 as published measures the
+    # object term so too, the held form as the largest excursion in units of 2 cm.
     out2 = tmp_path / "disp.json"
     assert main([str(states), "--out", str(out2), *FAST, "--limit", "1",
-                 "--objective", "displacement"]) == 0
+                 "--objective", "displacement", "--cost", "paper"]) == 0
     s = json.loads(out2.read_text())["scenes"][0]
     assert s["initial_cost"] == pytest.approx(s["initial_terms"]["object_translation"])
+    out3 = tmp_path / "disp_held.json"
+    assert main([str(states), "--out", str(out3), *FAST, "--limit", "1",
+                 "--objective", "displacement"]) == 0
+    s3 = json.loads(out3.read_text())["scenes"][0]
+    assert s3["initial_cost"] == s["initial_cost"]  # the same rollout, the same final distance
+    largest = s3["initial_terms"]["object_translation"] * CostConfig().displacement_scale
+    assert s3["initial_cost"] <= largest * (1 + 1e-12)
 
 
 @pytest.fixture(scope="module")
