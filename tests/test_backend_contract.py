@@ -68,13 +68,15 @@ def reference(scenes):
 
 
 def test_registry_names_every_backend_without_importing_it():
-    assert {"mujoco", "warp"} <= set(NAMES)
+    assert {"mujoco", "warp", "pybullet"} <= set(NAMES)
+    fields = {f.name for f in dataclasses.fields(PhysicsConfig)}
     for name in NAMES:
         cls = backend_class(name)
         assert issubclass(cls, Backend) and cls.name == name
-        assert cls.threaded != cls.uses_devices  # each takes exactly one kind of placement
+        assert not (cls.threaded and cls.uses_devices)  # at most one kind of placement
+        assert set(cls.ignored_settings) <= fields, name
     with pytest.raises(ValueError, match=r"unknown physics backend 'bullet'; registered: "
-                                         r"mujoco, warp"):
+                                         r"mujoco, warp, pybullet"):
         backend_class("bullet")
     with pytest.raises(ValueError, match="already registered"):
         register_backend("mujoco", backend_class("mujoco"))
@@ -92,6 +94,16 @@ def test_auto_and_placement_options():
         make_backend("warp", threads=2)
     with pytest.raises(ValueError, match="device='cuda': the 'mujoco' backend runs on CPU"):
         make_backend("mujoco", device="cuda")
+    # A backend on one CPU thread takes neither threads nor a device other than the CPU.
+    with pytest.raises(ValueError, match="threads=2: the 'pybullet' backend runs on one CPU "
+                                         "thread"):
+        make_backend("pybullet", threads=2)
+    with pytest.raises(ValueError, match="device='cuda': the 'pybullet' backend runs on one "
+                                         "CPU thread"):
+        make_backend("pybullet", device="cuda")
+    b = make_backend("pybullet", device="cpu")
+    assert b.device == "cpu"
+    b.close()
 
 
 def test_attributes(backend):
@@ -163,11 +175,16 @@ def test_determinism_and_independent_worlds(backend, scenes):
     a = backend.rollout(scenes, v, t, STEPS, scene_index=idx)
     b = backend.rollout(scenes, v, t, STEPS, scene_index=idx)
     alone = backend.rollout(scenes[1:], v[2:3], t[2:3], STEPS)
+    # A grasped world run after another one and alone: nothing of the world before it (its
+    # contacts, their warm start) carries over.
+    held_alone = backend.rollout(scenes[:1], v[1:2], t[1:2], STEPS)
     if not backend.deterministic:
         pytest.fail("every backend is deterministic on the CPU")
     for x, y in zip(a, b, strict=True):
         np.testing.assert_array_equal(x, y)
     for x, y in zip(a[[2]], alone, strict=True):
+        np.testing.assert_array_equal(x, y)
+    for x, y in zip(a[[1]], held_alone, strict=True):
         np.testing.assert_array_equal(x, y)
 
 
@@ -216,15 +233,20 @@ def test_no_backend_switch_outside_the_registry():
     assert not found, "\n".join(found)
 
 
+FRICTION_MODEL = dict(cone="elliptic", impratio=10.0, noslip_iterations=3)
+
+
 @pytest.mark.parametrize("name", NAMES)
 def test_friction_model_settings_reach_every_engine(name, scenes):
     """cone, impratio and noslip_iterations of PhysicsConfig are the compiled model's, and
-    every backend runs them, agreeing with MuJoCo C as at the defaults."""
+    every backend runs them, agreeing with MuJoCo C as at the defaults. A backend without a
+    counterpart for one (its ``ignored_settings``: PyBullet's impratio and noslip_iterations)
+    gives bit for bit the results it gives without it."""
     import mujoco
 
     from hoe_train.physics.mjcf import scene_mjcf
 
-    cfg = PhysicsConfig(cone="elliptic", impratio=10.0, noslip_iterations=3)
+    cfg = PhysicsConfig(**FRICTION_MODEL)
     m = mujoco.MjModel.from_xml_string(scene_mjcf(scenes[0], cfg))
     assert (m.opt.cone, m.opt.impratio, m.opt.noslip_iterations) == (
         mujoco.mjtCone.mjCONE_ELLIPTIC, 10.0, 3)
@@ -238,6 +260,16 @@ def test_friction_model_settings_reach_every_engine(name, scenes):
     np.testing.assert_array_equal(r.reset, want.reset)
     for w in (0, 1, 3):  # as test_rollout_agrees_with_mujoco_c: the verdicts' scale
         assert np.linalg.norm(r.obj_pos[w, -1] - want.obj_pos[w, -1]) < 5e-4
+    ignored = [k for k in FRICTION_MODEL if k in cls.ignored_settings]
+    if ignored:
+        default = PhysicsConfig()
+        plain = dataclasses.replace(cfg, **{k: getattr(default, k) for k in ignored})
+        alt = make_backend(name, plain, device="cpu" if cls.uses_devices else None,
+                           threads=1 if cls.threaded else None)
+        for x, y in zip(r, alt.rollout(scenes, v, t, STEPS, scene_index=idx), strict=True):
+            np.testing.assert_array_equal(x, y)
+        alt.close()
+    b.close()
     with pytest.raises(ValueError, match="cone must be 'pyramidal' or 'elliptic'"):
         PhysicsConfig(cone="round")
     with pytest.raises(ValueError, match="noslip_iterations must be an integer >= 0"):

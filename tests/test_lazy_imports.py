@@ -89,6 +89,7 @@ PUBLIC = {
                   "scene_from_state"],
         "backend_mujoco": ["MujocoBackend"],
         "backend_warp": ["WarpBackend"],
+        "backend_pybullet": ["PybulletBackend"],
     },
     "hoe_train.refine": {
         "config": ["CostConfig", "RefineConfig", "SamplerConfig", "TERMS"],
@@ -104,7 +105,7 @@ PUBLIC = {
 }
 
 # Top-level packages that neither a package import nor a CLI's --help may load.
-HEAVY = ("torch", "torchvision", "warp", "mujoco", "mujoco_warp", "lightning",
+HEAVY = ("torch", "torchvision", "warp", "mujoco", "mujoco_warp", "pybullet", "lightning",
          "pytorch_lightning", "pytorch_kinematics", "hydra", "scipy", "trimesh", "matplotlib",
          "skimage", "onnx", "onnxruntime")
 

@@ -28,5 +28,6 @@ __getattr__, __dir__, __all__ = _lazy.attach(
         ],
         "backend_mujoco": ["MujocoBackend"],
         "backend_warp": ["WarpBackend"],
+        "backend_pybullet": ["PybulletBackend"],
     },
 )

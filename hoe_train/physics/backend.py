@@ -8,9 +8,10 @@ one class and one :func:`register_backend` call (the pattern of Newton's ``Solve
     backend = make_backend("mujoco", PhysicsConfig(), threads=2)
     result = backend.rollout(scenes, vartheta, translation, steps=120, scene_index=idx)
 
-Registered here: "mujoco" (MuJoCo C, CPU threads) and "warp" (mujoco-warp, a Warp device, CUDA
-or CPU). Entries are import paths, so naming them imports no engine; ``tests/
-test_backend_contract.py`` runs one suite over every registered backend.
+Registered here: "mujoco" (MuJoCo C, CPU threads), "warp" (mujoco-warp, a Warp device, CUDA
+or CPU) and "pybullet" (PyBullet, the seed paper's engine, one CPU thread). Entries are import
+paths, so naming them imports no engine; ``tests/test_backend_contract.py`` runs one suite over
+every registered backend.
 """
 
 from __future__ import annotations
@@ -48,7 +49,10 @@ class Backend(abc.ABC):
 
     Class attributes: ``name`` (its registry name); ``threaded`` (it runs on CPU threads and
     takes ``threads``); ``uses_devices`` (it runs on a Warp/CUDA device and takes ``device``,
-    so worker processes can be spread over GPUs). Instance attributes: ``config`` (the
+    so worker processes can be spread over GPUs); neither: it runs on one CPU thread and takes
+    no placement; ``ignored_settings`` (the :class:`~hoe_train.physics.config.PhysicsConfig`
+    fields the engine has no counterpart for: they do not change its results; the class
+    docstring says what it does instead). Instance attributes: ``config`` (the
     :class:`~hoe_train.physics.config.PhysicsConfig` it simulates); ``device`` (where it runs,
     e.g. "cpu", "cuda:0"); ``deterministic`` (True: a repeated call with the same arguments
     returns bit-identical results, and a world's result does not depend on the other worlds of
@@ -58,6 +62,7 @@ class Backend(abc.ABC):
     name: ClassVar[str]
     threaded: ClassVar[bool] = False
     uses_devices: ClassVar[bool] = False
+    ignored_settings: ClassVar[tuple[str, ...]] = ()
     config: PhysicsConfig
     device: str
 
@@ -87,6 +92,7 @@ class Backend(abc.ABC):
 _REGISTRY: dict[str, str | type[Backend]] = {
     "mujoco": "hoe_train.physics.backend_mujoco:MujocoBackend",
     "warp": "hoe_train.physics.backend_warp:WarpBackend",
+    "pybullet": "hoe_train.physics.backend_pybullet:PybulletBackend",
 }
 
 
@@ -147,19 +153,21 @@ def resolve_backend(name: str, device: str | None = None) -> tuple[str, str | No
 def make_backend(name: str, config: PhysicsConfig | None = None, *, device: str | None = None,
                  threads: int | None = None) -> Backend:
     """An instance of the backend ``name`` ("auto": :func:`resolve_backend`) simulating
-    ``config``. ``threads`` goes to a threaded backend and ``device`` to a device backend; either
-    given to a backend that takes none is a ValueError naming the option."""
+    ``config``. ``threads`` goes to a threaded backend and ``device`` to a device backend;
+    ``device="cpu"`` is accepted by every CPU backend; anything else given to a backend that
+    does not take it is a ValueError naming the option."""
     name, device = resolve_backend(name, device)
     cls = backend_class(name)
     kwargs: dict = {}
     if threads is not None:
         if not cls.threaded:
-            raise ValueError(f"threads={threads!r}: the {name!r} backend runs on a device, not "
+            where = "a device" if cls.uses_devices else "one CPU thread"
+            raise ValueError(f"threads={threads!r}: the {name!r} backend runs on {where}, not "
                              "CPU threads")
         kwargs["threads"] = threads
-    if device is not None and not (cls.threaded and device.strip().lower() == "cpu"):
+    if device is not None and not (not cls.uses_devices and device.strip().lower() == "cpu"):
         if not cls.uses_devices:
-            raise ValueError(f"device={device!r}: the {name!r} backend runs on CPU threads "
-                             "(give threads)")
+            where = "CPU threads (give threads)" if cls.threaded else "one CPU thread"
+            raise ValueError(f"device={device!r}: the {name!r} backend runs on {where}")
         kwargs["device"] = device
     return cls(config, **kwargs)
