@@ -59,7 +59,8 @@ def test_the_paper_settings_are_written_once():
 @pytest.mark.parametrize("change, message", [
     (dict(iterations=0), r"refine.iterations=0: expected an integer >= 1"),
     (dict(batch_scenes=True), r"refine.batch_scenes=True: expected an integer >= 1"),
-    (dict(backend="bullet"), r"refine.backend='bullet': expected 'mujoco' or 'warp' or 'auto'"),
+    (dict(backend="bullet"), r"refine.backend='bullet': expected 'mujoco' or 'warp' or "
+                                    r"'pybullet' or 'auto'"),
     (dict(links="capsule"), r"refine.links='capsule': expected 'ellipsoid' or 'mesh'"),
     (dict(workers=0), r"refine.workers must be a positive integer or 'auto', got 0"),
     (dict(devices="gpu"), r"refine.devices must be 'all' or a comma-separated list"),

@@ -121,6 +121,22 @@ def test_parse_and_plan_flags(monkeypatch):
     with pytest.raises(ValueError, match="devices: the 'mujoco' backend runs on CPU threads"):
         plan_workers("mujoco", devices=[0])
 
+    # PyBullet, one CPU thread per process: auto is one process per core.
+    assert plan_workers("pybullet", cores=4) == [WorkerSpec("pybullet", None, None, None, "cpu")]
+    assert plan_workers("pybullet", workers="auto", cores=3) == [
+        WorkerSpec("pybullet", None, None, None, "cpu")] * 3
+    assert len(plan_workers("pybullet", workers="auto", cores=4, n_scenes=2)) == 2
+    assert len(plan_workers("pybullet", workers=5, cores=2, device="cpu")) == 5
+    with pytest.raises(ValueError, match="threads: the 'pybullet' backend runs on one CPU thread "
+                                         "per process"):
+        plan_workers("pybullet", threads=2)
+    with pytest.raises(ValueError, match="devices: the 'pybullet' backend runs on one CPU "
+                                         "thread"):
+        plan_workers("pybullet", devices=[0])
+    with pytest.raises(ValueError, match="device='cuda': the 'pybullet' backend runs on the "
+                                         "CPU"):
+        plan_workers("pybullet", device="cuda")
+
     # mujoco-warp on (pretend) GPUs: one pinned process per card.
     monkeypatch.delenv("CUDA_VISIBLE_DEVICES", raising=False)
     specs = plan_workers("warp", workers="auto", cuda_count=4)

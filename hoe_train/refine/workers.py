@@ -191,7 +191,8 @@ def plan_workers(backend: str, *, device: str | None = None, workers: int | str 
 
     backend: a registered name or "auto" (``physics.backend.resolve_backend``). A threaded
     backend (MuJoCo C): ``workers`` processes (None or "auto": 1, its threads already use every
-    core), each with ``threads`` threads (default: the cores divided among them). A device
+    core), each with ``threads`` threads (default: the cores divided among them). A backend on
+    one CPU thread (PyBullet): ``workers`` processes (None: 1, "auto": one per core). A device
     backend (mujoco-warp) on CUDA (``devices`` given, or ``device`` None/"cuda..." with a GPU
     visible): the GPUs are ``devices`` ("all": every visible one), else all visible GPUs for
     ``device`` None/"cuda", else the one ``device`` names; ``workers`` None: one per listed
@@ -206,7 +207,8 @@ def plan_workers(backend: str, *, device: str | None = None, workers: int | str 
     if threads is not None and not (isinstance(threads, int) and threads >= 1):
         raise ValueError(f"threads must be a positive integer, got {threads!r}")
     if devices is not None and backend != "auto" and not backend_class(backend).uses_devices:
-        raise ValueError(f"devices: the {backend!r} backend runs on CPU threads (use workers "
+        where = "CPU threads" if backend_class(backend).threaded else "one CPU thread"
+        raise ValueError(f"devices: the {backend!r} backend runs on {where} (use workers "
                          "N); devices need one of "
                          + ", ".join(n for n in backend_names() if backend_class(n).uses_devices))
     if devices is not None and backend == "auto":
@@ -224,6 +226,15 @@ def plan_workers(backend: str, *, device: str | None = None, workers: int | str 
             return [WorkerSpec(name, None, threads, None, "cpu")]
         per = threads or max(1, cores // n)
         return [WorkerSpec(name, None, per, None, f"cpu {per} threads") for _ in range(n)]
+    if not cls.uses_devices:  # one CPU thread per process
+        if threads is not None:
+            raise ValueError(f"threads: the {name!r} backend runs on one CPU thread per process "
+                             "(use workers N)")
+        if device is not None and device.strip().lower() != "cpu":
+            raise ValueError(f"device={device!r}: the {name!r} backend runs on the CPU")
+        n = 1 if workers is None else cores if workers == "auto" else workers
+        n = min(n, n_scenes) if n_scenes else n
+        return [WorkerSpec(name, None, None, None, "cpu") for _ in range(n)]
     if threads is not None:
         raise ValueError(f"threads: the {name!r} backend runs on a device, not CPU threads")
 
