@@ -6,13 +6,16 @@ Rollouts: the validation scenes (``physics.validation_scenes``) and ground-truth
 built-in synthetic data (``data.synthetic.generate_batch``, scenes built as evaluation builds
 them: ``evaluation.simulate.scenes_of`` on ``gt_estimates``), each at its own pose and at
 ``--perturbations`` perturbed ones (every hinge + N(0, ``--hinge-sigma``) rad, the root moved
-``--shift`` mm in a random direction; fixed ``--seed``). PyBullet (``--reference``, its
+``--shift`` mm in a random direction; fixed ``--seed``). PyBullet (the "pybullet" backend: its
 implicit cone friction, as the paper ran it) gives one verdict per rollout
-(``physics.rollout.held`` after T steps); each MuJoCo C friction model of ``--candidates``
-gives its own on the same rollouts. Printed: per candidate the share of verdicts agreeing with
-PyBullet (all, validation scenes, synthetic grasps, unperturbed starts), the disagreements by
-direction, and the validation scenes whose expected verdict (``ValidationScene.held``) it
-misses; then the rollouts on which the best candidate and PyBullet disagree.
+(``physics.rollout.held`` after T steps), and again from starts nudged by ``--nudge`` (the
+verdicts that flips are on its edge); each MuJoCo C friction model of ``--candidates`` gives its
+own on the same rollouts. Printed per candidate: the share of verdicts agreeing with PyBullet
+(all; validation scenes; synthetic grasps; unperturbed; off the edge; starts at most
+``--shallow`` mm inside the object), the disagreements by direction, the validation scenes
+whose expected verdict (``ValidationScene.held``) it misses, how far the held validation scenes
+moved, and how far from PyBullet's the object ends where both hold; then, for the most
+agreeing candidate, agreement by start depth and the scenes where it disagrees most.
 """
 
 from __future__ import annotations

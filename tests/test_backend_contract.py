@@ -233,15 +233,16 @@ def test_no_backend_switch_outside_the_registry():
     assert not found, "\n".join(found)
 
 
-FRICTION_MODEL = dict(cone="elliptic", impratio=10.0, noslip_iterations=3)
+# Every one unlike PhysicsConfig's default (elliptic, 10, 0), so that each must reach the engine.
+FRICTION_MODEL = dict(cone="pyramidal", impratio=3.0, noslip_iterations=3)
 
 
 @pytest.mark.parametrize("name", NAMES)
 def test_friction_model_settings_reach_every_engine(name, scenes):
     """cone, impratio and noslip_iterations of PhysicsConfig are the compiled model's, and
     every backend runs them, agreeing with MuJoCo C as at the defaults. A backend without a
-    counterpart for one (its ``ignored_settings``: PyBullet's impratio and noslip_iterations)
-    gives bit for bit the results it gives without it."""
+    counterpart for one (its ``ignored_settings``: PyBullet's cone, impratio and
+    noslip_iterations) gives bit for bit the results it gives without it."""
     import mujoco
 
     from hoe_train.physics.mjcf import scene_mjcf
@@ -249,7 +250,8 @@ def test_friction_model_settings_reach_every_engine(name, scenes):
     cfg = PhysicsConfig(**FRICTION_MODEL)
     m = mujoco.MjModel.from_xml_string(scene_mjcf(scenes[0], cfg))
     assert (m.opt.cone, m.opt.impratio, m.opt.noslip_iterations) == (
-        mujoco.mjtCone.mjCONE_ELLIPTIC, 10.0, 3)
+        mujoco.mjtCone.mjCONE_PYRAMIDAL, 3.0, 3)
+    assert all(getattr(PhysicsConfig(), k) != v for k, v in FRICTION_MODEL.items())
     cls = backend_class(name)
     b = make_backend(name, cfg, device="cpu" if cls.uses_devices else None,
                      threads=1 if cls.threaded else None)

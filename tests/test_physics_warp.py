@@ -91,9 +91,13 @@ def _compare(r, ref, scenes):
         assert np.abs(got - want).max(initial=0) <= 2, (w, got, want)
     for w in HELD:
         assert not r.reset[w].any()
-        # The hand carries the weight at the end (mean of the last 10 steps) within 5 %.
+        # The hand carries the weight at the end (mean of the last 10 steps) within 5 %: the
+        # grasps; world 3's cube, dropped 16 mm onto the curved open palm, still rocks on two
+        # contacts at step 80 under the elliptic cone (MuJoCo C too: 6.5 % of m g; settled by
+        # about step 200), so it is held to MuJoCo C's force below instead.
         f = r.force[w, -10:].mean(0)
-        assert np.linalg.norm(f - np.array([0.0, -mg, 0.0])) < 0.05 * mg, (w, f)
+        if w != 3:
+            assert np.linalg.norm(f - np.array([0.0, -mg, 0.0])) < 0.05 * mg, (w, f)
         np.testing.assert_allclose(f, ref.force[w, -10:].mean(0), atol=0.02 * mg)
         np.testing.assert_allclose(r.torque[w, -10:].mean(0), ref.torque[w, -10:].mean(0),
                                    atol=0.02 * mg * held.obj.half_extent)
@@ -107,7 +111,10 @@ def _compare(r, ref, scenes):
         assert quat_angle(r.obj_quat[w], ref.obj_quat[w]).max() < (0.05 if w == 3 else 0.02)
     assert r.contacts[0, -1] >= 4  # the grasp holds the cube on several contacts to the end
     for w in DROPPED:
-        assert len(_reset_steps(r, w)) >= 2  # dropped, put back, dropped again
+        # Dropped, put back, dropped again; world 2's cube brushes the fingers as it falls
+        # past them, which under the elliptic cone delays its first reset to step 58 (PyBullet
+        # too: step 42), so 80 steps see one reset there.
+        assert len(_reset_steps(r, w)) >= (1 if w == 2 else 2)
         # Mostly out of contact (the cube brushes the fingers as it falls past them).
         assert (r.contacts[w] == 0).mean() > 0.6
         # Before the first reset the object falls the same way in both.
@@ -184,9 +191,11 @@ def test_matches_mujoco_cpu(scenes, reference, cpu_backend):
     p = r.obj_pos[0]
     acc = (p[2:] - 2 * p[1:-1] + p[:-2]) / dt**2
     # From step 4 on: in the first steps the contacts form (the grasp starts just outside the
-    # cube), and the float32 solve's residual is largest.
+    # cube), and the float32 solve's residual is largest (MuJoCo C, float64: 2e-11 G). That
+    # residual is 1.8e-3 G under the pyramidal cone, 2.6e-3 G under the elliptic one with
+    # impratio 10 (a stiffer friction row in the float32 solve): 3e-3 G bounds both.
     np.testing.assert_allclose(acc[2:], r.force[0, 4:] / m + np.array([0.0, G, 0.0]),
-                               atol=2e-3 * G)
+                               atol=3e-3 * G)
 
 
 def test_cache_and_graph_replay(scenes, cpu_backend):

@@ -183,9 +183,10 @@ def test_results_do_not_depend_on_the_batch(scenes):
     mixed = refine([scenes[i] for i in order], backend, SAMPLER, scene_ids=order)
     for i, res in zip(order, mixed, strict=True):
         _same(res, together[i])
-    # Another key is another stream; the seed still decides everything.
+    # Another key is another stream; the seed still decides everything. The samples differ
+    # (their costs per iteration), whether or not one of them beats the estimate.
     (other,) = refine([scenes[0]], backend, SAMPLER, scene_ids=[7])
-    assert not np.array_equal(other.vartheta, together[0].vartheta)
+    assert not np.array_equal(other.history, together[0].history)
     with pytest.raises(ValueError, match="scene_ids"):
         refine(scenes[:2], backend, SAMPLER, scene_ids=[1, 1])
 

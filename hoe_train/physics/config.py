@@ -83,9 +83,13 @@ class PhysicsConfig:
     coefficient (the paper sets 1.0 in Bullet): contacts here are inelastic. The friction model:
     cone "pyramidal" or "elliptic", impratio (frictional-to-normal impedance ratio; above 1
     makes friction stiffer, so held objects creep less) and noslip_iterations (a post-solve
-    that removes slip; 0: off). The defaults are MuJoCo's (pyramidal, 1, 0); issue 20 measured
-    an elliptic cone with impratio 10 agreeing better with PyBullet (81 % of verdicts against
-    72 %), to be settled by bench measurement before the defaults change.
+    that removes slip; 0: off). Defaults elliptic, 10, 0, chosen by agreement of the held
+    verdicts with PyBullet, the paper's engine (``bench/friction_agreement.py``, RESULTS.md
+    2026-12-21; 684 rollouts of validation scenes and synthetic grasps, mostly perturbed): 87.6 %
+    against 81.1 % for MuJoCo's own pyramidal, 1, 0, whose disagreements were almost all "MuJoCo
+    drops, PyBullet holds". impratio 1 agreed as often, but objects both engines held ended
+    farther from PyBullet's; impratio 100 agreed less; 10 noslip iterations gained no more than
+    noise. Every validation scene keeps its expected verdict.
     """
 
     timestep: float = 1.0 / 240.0
@@ -99,8 +103,8 @@ class PhysicsConfig:
     iterations: int = 50
     ls_iterations: int = 20
     integrator: str = "implicitfast"
-    cone: str = "pyramidal"
-    impratio: float = 1.0
+    cone: str = "elliptic"
+    impratio: float = 10.0
     noslip_iterations: int = 0
 
     def __post_init__(self):
