@@ -187,6 +187,64 @@ def test_momentum_balance(scenes, validation_runs):
                                    atol=1e-9 * mg * obj.half_extent)
 
 
+@pytest.mark.parametrize("box_first", [True, False])
+def test_contact_wrench_whichever_body_bullet_puts_first(box_first):
+    """A 50 g cube held by friction on a 20 degree incline, built before or after the incline
+    (so the manifold holds it as its first or second body): contact_wrench's force and torque
+    on it are its momentum change, friction included (getContactPoints leaves d1, d2 unswapped
+    when it swaps the bodies)."""
+    import pybullet as pb
+
+    from hoe_train.physics.backend_pybullet import contact_wrench
+
+    c = pb.connect(pb.DIRECT)
+    try:
+        half = 0.015
+        cube = np.array([[x, y, z] for x in (-half, half) for y in (-half, half)
+                         for z in (-half, half)])
+        tilt = pb.getQuaternionFromEuler([np.radians(20.0), 0.0, 0.0])
+        rot = np.reshape(pb.getMatrixFromQuaternion(tilt), (3, 3))
+
+        def make(which):
+            if which == "box":
+                shape = pb.createCollisionShape(pb.GEOM_MESH, vertices=cube.tolist(),
+                                                physicsClientId=c)
+                body = pb.createMultiBody(0.05, shape, basePosition=(rot @ [0, 0, half]).tolist(),
+                                          baseOrientation=tilt, physicsClientId=c)
+            else:
+                shape = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=[0.2, 0.2, 0.01],
+                                                physicsClientId=c)
+                body = pb.createMultiBody(0.0, shape, basePosition=(rot @ [0, 0, -0.01]).tolist(),
+                                          baseOrientation=tilt, physicsClientId=c)
+            pb.changeDynamics(body, -1, collisionMargin=0.0, linearDamping=0.0,
+                              angularDamping=0.0, physicsClientId=c)
+            pb.changeDynamics(body, -1, lateralFriction=0.8, physicsClientId=c)
+            return body
+
+        bodies = {k: make(k) for k in (("box", "incline") if box_first else ("incline", "box"))}
+        box, incline = bodies["box"], bodies["incline"]
+        g, dt, m = np.array([0.0, 0.0, -9.81]), 1.0 / 240.0, 0.05
+        inertia = pb.getDynamicsInfo(box, -1, physicsClientId=c)[2][0]  # Bullet's, isotropic
+        pb.setGravity(*g, physicsClientId=c)
+        for _ in range(30):
+            pb.stepSimulation(physicsClientId=c)
+        for _ in range(5):
+            pos = np.array(pb.getBasePositionAndOrientation(box, physicsClientId=c)[0])
+            v0, w0 = map(np.array, pb.getBaseVelocity(box, physicsClientId=c))
+            pb.stepSimulation(physicsClientId=c)
+            v1, w1 = map(np.array, pb.getBaseVelocity(box, physicsClientId=c))
+            n, f, tau = contact_wrench(pb.getContactPoints(box, incline, physicsClientId=c), pos)
+            assert n >= 1
+            # Friction carries m g sin 20 degrees along the slope: the check sees its sign.
+            assert np.linalg.norm(f - f @ rot[:, 2] * rot[:, 2]) > 0.3 * m * 9.81
+            # float64 velocities of O(1e-3) m/s over dt: impulses round at 1e-16 m g dt.
+            np.testing.assert_allclose(m * (v1 - v0) / dt, f + m * g, atol=1e-9 * m * 9.81)
+            np.testing.assert_allclose(inertia * (w1 - w0) / dt, tau,
+                                       atol=1e-9 * m * 9.81 * half)
+    finally:
+        pb.disconnect(physicsClientId=c)
+
+
 def test_friction_is_bullets_cone_whatever_the_config():
     """Bullet's friction model is fixed (its implicit cone, as the paper ran PyBullet): cone,
     impratio and noslip_iterations are listed as ignored (the contract suite checks that they

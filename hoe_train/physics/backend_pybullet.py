@@ -64,7 +64,7 @@ from .mjcf import compile_error, quat_from_matrix, root_pose, scene_mjcf
 from .rollout import EXPLODED_SPEED, RolloutResult, check_batch, strayed
 from .scene import Scene
 
-__all__ = ["PybulletBackend", "ELLIPSOID_POINTS", "ellipsoid_hull_points"]
+__all__ = ["PybulletBackend", "ELLIPSOID_POINTS", "ellipsoid_hull_points", "contact_wrench"]
 
 _FAR = 1e3  # [m]: out of reach of every hand (a scene spans at most 2 m)
 ELLIPSOID_POINTS = 1000  # points whose hull stands in for an ellipsoid (within 0.19 % of it)
@@ -387,22 +387,8 @@ class PybulletBackend(Backend):
             call(pb.setJointMotorControlArray, hand, joints, pb.TORQUE_CONTROL,
                  forces=(kp * (tgt - q) - kv * dq).tolist())
             call(pb.stepSimulation)
-            cps = call(pb.getContactPoints, bodyA=obj, bodyB=hand)
-            if cps:
-                a = np.array([(*cp[5], *cp[6], *cp[7], cp[8], cp[9], cp[10], *cp[11], cp[12],
-                               *cp[13]) for cp in cps])
-                point = a[:, 0:3]  # on the object: where Bullet applies its impulses
-                normal, d1, d2 = a[:, 6:9], a[:, 12:15], a[:, 16:19]
-                # On the object (body A of the query): the normal force along the normal on B.
-                # The friction impulses act along d1, d2 on the manifold's first body, and
-                # getContactPoints swaps bodies and normal, not d1 and d2, when that is the
-                # hand; Bullet makes d2 = n x d1 with the manifold's normal n, so the sign of
-                # (normal x d1) . d2 tells which body the reported friction pushes.
-                side = np.sign(np.einsum("ij,ij->i", np.cross(normal, d1), d2))[:, None]
-                f = a[:, 10:11] * normal + side * (a[:, 11:12] * d1 + a[:, 15:16] * d2)
-                force[t] = f.sum(0)
-                torque[t] = np.cross(point - pre, f).sum(0)
-                contacts[t] = int(((a[:, 9] <= 0.0) | (a[:, 10] > 0.0)).sum())
+            contacts[t], force[t], torque[t] = contact_wrench(
+                call(pb.getContactPoints, bodyA=obj, bodyB=hand), pre)
             p_b, q_b = call(pb.getBasePositionAndOrientation, obj)
             lin, _ = call(pb.getBaseVelocity, obj)
             p_b = np.asarray(p_b)
@@ -424,6 +410,28 @@ class PybulletBackend(Backend):
         js = call(pb.getJointStates, hand, joints)
         hand_qpos = np.array([x[0] for x in js])
         return contacts, force, torque, pos, quat, reset, hand_qpos, failed
+
+
+def contact_wrench(points: Sequence[tuple], centre: np.ndarray
+                   ) -> tuple[int, np.ndarray, np.ndarray]:
+    """(m, f (3,) [N], tau (3,) [N m]) on body A of ``points`` (``getContactPoints(bodyA, ...)``
+    rows, after a step): the contacts that touch (distance <= 0) or carry force, and the
+    resultant force and torque about ``centre`` (3,) [m].
+
+    The normal force acts along the normal on B (from B to A). The friction impulses act along
+    d1, d2 on the manifold's first body, and getContactPoints swaps bodies and normal, not d1
+    and d2, when A is the second; Bullet makes d2 = n x d1 with the manifold's normal n, so the
+    sign of (normal x d1) . d2 says which body the reported friction pushes. Forces act at the
+    points on A, where Bullet applies the impulses."""
+    if not points:
+        return 0, np.zeros(3), np.zeros(3)
+    a = np.array([(*p[5], *p[7], p[8], p[9], p[10], *p[11], p[12], *p[13]) for p in points])
+    point, normal, dist, fn = a[:, 0:3], a[:, 3:6], a[:, 6], a[:, 7:8]
+    f1, d1, f2, d2 = a[:, 8:9], a[:, 9:12], a[:, 12:13], a[:, 13:16]
+    side = np.sign(np.einsum("ij,ij->i", np.cross(normal, d1), d2))[:, None]
+    f = fn * normal + side * (f1 * d1 + f2 * d2)
+    touching = int(((dist <= 0.0) | (fn[:, 0] > 0.0)).sum())
+    return touching, f.sum(0), np.cross(point - centre, f).sum(0)
 
 
 @functools.lru_cache(maxsize=1)
