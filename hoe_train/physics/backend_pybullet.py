@@ -61,7 +61,14 @@ from ..geometry.rotations import quaternion_to_matrix
 from .backend import Backend
 from .config import PhysicsConfig
 from .mjcf import compile_error, quat_from_matrix, root_pose, scene_mjcf
-from .rollout import EXPLODED_SPEED, RolloutResult, check_batch, strayed
+from .rollout import (
+    EXPLODED_SPEED,
+    ContactRecord,
+    RolloutResult,
+    check_batch,
+    recorded_worlds,
+    strayed,
+)
 from .scene import Scene
 
 __all__ = ["PybulletBackend", "ELLIPSOID_POINTS", "ellipsoid_hull_points", "contact_wrench"]
@@ -109,8 +116,9 @@ def _xyzw(q_wxyz) -> list[float]:
 class _Built:
     """One scene's bodies in the client: ids, joint indices per hinge, the object's frame."""
 
-    def __init__(self, scene, hand, obj, joints, state, rot_p, com):
+    def __init__(self, scene, hand, obj, joints, state, rot_p, com, links=None):
         self.scene = scene
+        self.links = links or {}  # pybullet link index of the hand (-1: base) -> tree link
         self.hand = hand
         self.obj = obj
         self.joints = joints  # (n,) pybullet joint index of each hinge, hinges() order
@@ -187,7 +195,7 @@ class PybulletBackend(Backend):
         call(pb.setGravity, *map(float, cfg.gravity))
         friction = scene.obj.friction if scene.obj.friction is not None else cfg.friction
 
-        hand, joints = self._hand(scene)
+        hand, joints, links = self._hand(scene)
         obj, rot_p = self._object(scene)
         # Bullet combines sliding friction as mu_a mu_b and spinning (rolling) friction as
         # s_a mu_b + s_b mu_a: the hand's 1 and 0 leave the object's mu and no torsion.
@@ -205,7 +213,7 @@ class PybulletBackend(Backend):
         call(pb.setJointMotorControlArray, hand, joints, pb.VELOCITY_CONTROL,
              forces=[0.0] * len(joints))
         state = call(pb.saveState)
-        self._built = _Built(scene, hand, obj, joints, state, rot_p, scene.obj.com.copy())
+        self._built = _Built(scene, hand, obj, joints, state, rot_p, scene.obj.com.copy(), links)
         return self._built
 
     def _hull(self, *parts: np.ndarray) -> int:
@@ -227,7 +235,7 @@ class PybulletBackend(Backend):
         call(pb.changeDynamics, holder, -1, collisionMargin=0.0)
         return shape
 
-    def _hand(self, scene: Scene) -> tuple[int, list[int]]:
+    def _hand(self, scene: Scene) -> tuple[int, list[int], dict[int, int]]:
         pb, cfg, call = self._pb, self.config, self._call
         tree = scene.tree
         shapes = [self._hull(scene.link_vertices[k] if scene.link_vertices is not None
@@ -276,7 +284,7 @@ class PybulletBackend(Backend):
             call(pb.changeDynamics, hand, i, localInertiaDiagonal=diag.tolist())
         for i, h in hinge_link:
             call(pb.changeDynamics, hand, i, jointLowerLimit=h.lower, jointUpperLimit=h.upper)
-        return hand, [i for i, _ in hinge_link]
+        return hand, [i for i, _ in hinge_link], {i: k for k, i in index.items()}
 
     def _object(self, scene: Scene) -> tuple[int, np.ndarray]:
         pb, call, obj = self._pb, self._call, scene.obj
@@ -294,15 +302,22 @@ class PybulletBackend(Backend):
 
     def rollout(self, scenes: Sequence[Scene], vartheta: np.ndarray, translation: np.ndarray,
                 steps: int, *, scene_index: np.ndarray | None = None,
-                reset_distance: float = 0.1, reset_angle: float = 0.3 * np.pi
-                ) -> RolloutResult:
+                reset_distance: float = 0.1, reset_angle: float = 0.3 * np.pi,
+                record_contacts: Sequence[int] | bool = False) -> RolloutResult:
         """W rollouts of ``steps`` steps; see :class:`RolloutResult` for the fields.
 
         vartheta (W, 3 + dof), translation (W, 3); scene_index (W,) int into ``scenes``
         (default: all worlds of ``scenes[0]``). All scenes must share one DoF form.
+        record_contacts: the worlds whose every contact to record (True: all), as
+        :class:`~hoe_train.physics.rollout.ContactRecord` rows; Bullet's contact point is the
+        one on the object's surface (where it applies the impulses, and the torque is taken),
+        and its part the object part whose hull surface is nearest that point (Bullet names
+        no child shape of a compound).
         """
         scenes, vartheta, translation, idx, steps, lay = check_batch(
             scenes, vartheta, translation, steps, scene_index, reset_distance, reset_angle)
+        recorded = recorded_worlds(record_contacts, len(vartheta))
+        pieces = []
         w_, n = len(vartheta), lay.n_hinge
         contacts = np.zeros((w_, steps), dtype=np.int64)
         force = np.zeros((w_, steps, 3))
@@ -322,18 +337,25 @@ class PybulletBackend(Backend):
             rot_p[rows], com[rows] = built.rot_p, built.com
             pal, paq = root_pose(scene, vartheta[rows], translation[rows])
             for r, w in enumerate(rows):
+                keep = [] if recorded is not None and w in recorded else None
                 out = self._world(built, pal[r], paq[r], vartheta[w, 3:], steps,
-                                  reset_distance, reset_angle)
+                                  reset_distance, reset_angle, keep)
                 (contacts[w], force[w], torque[w], com_pos[w], com_quat[w], reset[w],
                  hand_qpos[w], failed[w]) = out
+                if keep is not None:
+                    pieces.append(_records(built, keep, w))
         # Back to the object's own frame: R_o = R_b R_p^T, p_o = p_b - R_o com.
         rot_b = quaternion_to_matrix(torch.as_tensor(com_quat[..., [3, 0, 1, 2]])).numpy()
         rot_o = rot_b @ np.swapaxes(rot_p, -1, -2)[:, None]
         obj_pos = com_pos - np.einsum("wtij,wj->wti", rot_o, com)
         obj_quat = quat_from_matrix(rot_o)
         failed |= ~(np.isfinite(obj_pos).all((1, 2)) & np.isfinite(obj_quat).all((1, 2)))
+        records = None
+        if recorded is not None:
+            records = ContactRecord.concat(pieces)
+            records = records.take(np.argsort(records.world, kind="stable"))
         return RolloutResult(contacts, force, torque, obj_pos, obj_quat, reset, hand_qpos,
-                             failed)
+                             failed, records)
 
     def _start(self, built: _Built, palm_pos, palm_quat, target) -> tuple[np.ndarray, list]:
         """Put the client in one world's start state: the saved state, the palm at palm_pos
@@ -358,10 +380,11 @@ class PybulletBackend(Backend):
         return start_c, start_q
 
     def _world(self, built: _Built, palm_pos, palm_quat, target, steps, reset_distance,
-               reset_angle):
+               reset_angle, keep: list | None = None):
         """One rollout of ``steps`` steps: per-step contacts (T,), force and torque (T, 3),
         the object's Bullet frame (T, 3) and (T, 4) x y z w, reset (T,), the final hinges
-        (n,) and failed."""
+        (n,) and failed. ``keep``: a list that gets (step, contact points, the object's Bullet
+        pose after the step) of every step."""
         pb, cfg, call = self._pb, self.config, self._call
         hand, obj, joints = built.hand, built.obj, built.joints
         start_c, start_q = self._start(built, palm_pos, palm_quat, target)
@@ -386,10 +409,14 @@ class PybulletBackend(Backend):
             dq = np.array([x[1] for x in js])
             call(pb.setJointMotorControlArray, hand, joints, pb.TORQUE_CONTROL,
                  forces=(kp * (tgt - q) - kv * dq).tolist())
+            if keep is not None:  # the pre-step pose, that the step's contacts were found at
+                before = call(pb.getBasePositionAndOrientation, obj)
             call(pb.stepSimulation)
-            contacts[t], force[t], torque[t] = contact_wrench(
-                call(pb.getContactPoints, bodyA=obj, bodyB=hand), pre)
+            points = call(pb.getContactPoints, bodyA=obj, bodyB=hand)
+            contacts[t], force[t], torque[t] = contact_wrench(points, pre)
             p_b, q_b = call(pb.getBasePositionAndOrientation, obj)
+            if keep is not None:
+                keep.append((t, points, np.asarray(before[0]), np.asarray(before[1])))
             lin, _ = call(pb.getBaseVelocity, obj)
             p_b = np.asarray(p_b)
             pos[t], quat[t] = p_b, q_b
@@ -416,7 +443,18 @@ def contact_wrench(points: Sequence[tuple], centre: np.ndarray
                    ) -> tuple[int, np.ndarray, np.ndarray]:
     """(m, f (3,) [N], tau (3,) [N m]) on body A of ``points`` (``getContactPoints(bodyA, ...)``
     rows, after a step): the contacts that touch (distance <= 0) or carry force, and the
-    resultant force and torque about ``centre`` (3,) [m].
+    resultant force and torque about ``centre`` (3,) [m] (:func:`contact_forces`)."""
+    touching, point, f, _, _ = contact_forces(points)
+    if not touching.any():
+        return 0, np.zeros(3), np.zeros(3)
+    return int(touching.sum()), f[touching].sum(0), np.cross(point[touching] - centre,
+                                                            f[touching]).sum(0)
+
+
+def contact_forces(points: Sequence[tuple]):
+    """Per row of ``points`` (``getContactPoints(bodyA, ...)``, after a step): touching (K,)
+    bool (distance <= 0 or carrying force), the point on A (K, 3) [m], the force on A (K, 3)
+    [N], the normal on B (K, 3) (from B into A) and the distance (K,) [m].
 
     The normal force acts along the normal on B (from B to A). The friction impulses act along
     d1, d2 on the manifold's first body, and getContactPoints swaps bodies and normal, not d1
@@ -424,14 +462,43 @@ def contact_wrench(points: Sequence[tuple], centre: np.ndarray
     sign of (normal x d1) . d2 says which body the reported friction pushes. Forces act at the
     points on A, where Bullet applies the impulses."""
     if not points:
-        return 0, np.zeros(3), np.zeros(3)
+        z = np.zeros((0, 3))
+        return np.zeros(0, bool), z, z, z, np.zeros(0)
     a = np.array([(*p[5], *p[7], p[8], p[9], p[10], *p[11], p[12], *p[13]) for p in points])
     point, normal, dist, fn = a[:, 0:3], a[:, 3:6], a[:, 6], a[:, 7:8]
     f1, d1, f2, d2 = a[:, 8:9], a[:, 9:12], a[:, 12:13], a[:, 13:16]
     side = np.sign(np.einsum("ij,ij->i", np.cross(normal, d1), d2))[:, None]
     f = fn * normal + side * (f1 * d1 + f2 * d2)
-    touching = int(((dist <= 0.0) | (fn[:, 0] > 0.0)).sum())
-    return touching, f.sum(0), np.cross(point - centre, f).sum(0)
+    return (dist <= 0.0) | (fn[:, 0] > 0.0), point, f, normal, dist
+
+
+def _records(built: _Built, keep: list, world: int) -> ContactRecord:
+    """The :class:`ContactRecord` rows of one world from ``_world``'s ``keep`` list."""
+    scene = built.scene
+    parts = scene.obj.parts or ()
+    from scipy.spatial import ConvexHull
+
+    hulls = [ConvexHull(np.asarray(p, dtype=np.float64)).equations for p in parts]
+    out = []
+    for t, points, p_b, q_b in keep:
+        touching, point, f, normal, dist = contact_forces(points)
+        if not touching.any():
+            continue
+        rows = [p for p, k in zip(points, touching, strict=True) if k]
+        link = np.array([built.links[int(p[4])] for p in rows], dtype=np.int64)
+        part = np.zeros(len(rows), np.int64)
+        if len(hulls) > 1:  # the part whose hull surface is nearest the point, object frame
+            rot = quaternion_to_matrix(torch.as_tensor(q_b[[3, 0, 1, 2]])).numpy()
+            rot_o = rot @ built.rot_p.T
+            p_o = p_b - rot_o @ built.com
+            local = (point[touching] - p_o) @ rot_o
+            gap = np.stack([np.abs((local @ e[:, :3].T + e[:, 3]).max(1)) for e in hulls], 1)
+            part = gap.argmin(1).astype(np.int64)
+        n = len(rows)
+        out.append(ContactRecord(np.full(n, world, np.int64), np.full(n, t, np.int64), link,
+                                 part, point[touching], normal[touching], f[touching],
+                                 dist[touching]))
+    return ContactRecord.concat(out)
 
 
 @functools.lru_cache(maxsize=1)
