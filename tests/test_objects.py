@@ -7,11 +7,14 @@ import pytest
 
 from hoe_train.data.objects import (
     CBF_SHAPES,
+    HAND_HELD_FRICTION,
+    HAND_HELD_MASS,
     PROCEDURAL_SHAPES,
     ObjectSpec,
     catalogue,
     cbf_objects,
     density_mass,
+    hand_held,
     inertia,
     object_mesh,
     random_objects,
@@ -134,19 +137,62 @@ def test_random_objects_deterministic_and_in_range():
     assert random_objects(16, seed=7)[:8] == a  # object i depends on (seed, i) only
     sizes = np.array([s.size for s in cbf_objects()])
     lo, hi = sizes.min(0), sizes.max(0)
-    frictions = [s.friction for s in cbf_objects()]
     for i, s in enumerate(random_objects(64, seed=1)):
         assert s.id == f"proc_{s.shape}_{i:04d}" and s.source == "procedural"
         assert s.shape in PROCEDURAL_SHAPES
         assert np.all(np.asarray(s.size) >= lo) and np.all(np.asarray(s.size) <= hi), s
-        assert min(frictions) <= s.friction <= max(frictions)
+        assert HAND_HELD_FRICTION[0] <= s.friction <= HAND_HELD_FRICTION[1]
+        assert HAND_HELD_MASS[0] <= s.mass <= HAND_HELD_MASS[1]
         if s.shape == "capsule":
             assert s.size[2] >= min(s.size[:2])
 
 
-def test_random_objects_mass_is_500_kg_per_m3():
-    for s in random_objects(8, seed=2):
-        assert s.mass == pytest.approx(500.0 * object_mesh(s).volume, rel=1e-9)
+def test_random_objects_mass_is_500_kg_per_m3_within_the_hand_held_range():
+    clipped = 0
+    for s in random_objects(40, seed=2):
+        want = 500.0 * object_mesh(s).volume
+        assert s.mass == pytest.approx(np.clip(want, *HAND_HELD_MASS), rel=1e-9)
+        clipped += not HAND_HELD_MASS[0] <= want <= HAND_HELD_MASS[1]
+    assert 0 < clipped < 40  # both cases occur
+
+
+def test_hand_held_ranges_come_from_the_cbf_table():
+    """The mass range is the table's; the friction range that of its 20 objects above 0.1
+    (A0's 0.010 and D0's 0.086 are raised into it), and every synthetic catalogue object
+    lies within both (the procedural capsules of 0.93 and 1.46 kg did not)."""
+    cbf = cbf_objects()
+    masses, frictions = [s.mass for s in cbf], [s.friction for s in cbf]
+    assert HAND_HELD_MASS == pytest.approx((min(masses), max(masses)), rel=1e-12)  # g -> kg
+    assert HAND_HELD_FRICTION == (min(f for f in frictions if f > 0.1), max(frictions))
+    a0 = hand_held(cbf[0])
+    assert a0.id == "A0" and a0.friction == HAND_HELD_FRICTION[0] and a0.mass == cbf[0].mass
+    assert hand_held(cbf[6]) is cbf[6]  # C0 is in range: unchanged
+    for s in [hand_held(s) for s in catalogue(200, seed=0)]:
+        assert HAND_HELD_MASS[0] <= s.mass <= HAND_HELD_MASS[1], s
+        assert HAND_HELD_FRICTION[0] <= s.friction <= HAND_HELD_FRICTION[1], s
+
+
+@pytest.mark.parametrize("seed", [0, 1, 5])
+def test_every_procedural_object_is_a_closed_solid(seed):
+    """random_objects(n > 62, seed=0) raised "not a closed solid" at object 62, a thin capsule
+    (12 x 80 x 289 mm), whose hull of two sphere meshes had a degenerate face."""
+    for s in random_objects(120, seed=seed):
+        mesh = object_mesh(s)
+        assert mesh.is_watertight and mesh.is_winding_consistent and mesh.volume > 0, s
+        np.testing.assert_allclose(mesh.extents, s.size, rtol=1e-6)
+
+
+@pytest.mark.parametrize("size", [(0.011636889716861772, 0.08049828707114548, 0.2886021721972783),
+                                  (0.01, 0.152, 0.3), (0.01, 0.01, 0.3),
+                                  (0.152, 0.152, 0.152), (0.02, 0.03, 0.0201)])
+def test_extreme_capsules_are_closed_solids(size):
+    mesh = object_mesh(_spec("capsule", size))
+    assert mesh.is_watertight and mesh.is_winding_consistent
+    np.testing.assert_allclose(mesh.extents, size, rtol=1e-6)
+    r = min(size[:2]) / 2  # a cylinder of length h - 2r, and its caps make one ellipsoid
+    sx, sy, sz = size
+    want = math.pi * sx * sy / 4 * (sz - 2 * r) + math.pi / 3 * sx * sy * r
+    assert mesh.volume == pytest.approx(want, rel=0.01)  # 64 segments: -0.6 % at most
 
 
 def test_random_objects_custom_range():

@@ -7,7 +7,10 @@ units (m, kg). :func:`object_mesh` builds a procedural, watertight stand-in for 
 whose axis-aligned bounding box is exactly that size (the paper's CAD meshes of the regular
 geometries were also "created based on the measured sizes"; its scanned and downloaded meshes
 of the everyday objects are not public). :func:`random_objects` draws further shapes with
-sizes in the table's ranges and the paper's default density of 500 kg/m3 (Sec. 3.2).
+sizes in the table's ranges and the paper's default density of 500 kg/m3 (Sec. 3.2), their
+masses and frictions kept within what a hand holds (:data:`HAND_HELD_MASS`,
+:data:`HAND_HELD_FRICTION`; :func:`hand_held` brings a CBF row into those ranges for the
+synthetic data).
 
 Object frame: origin at the centre of the bounding box, axes along its edges, extents
 ``size = (x, y, z)``; rotationally symmetric shapes (cone, disk, column, cylinder, capsule) have
@@ -30,12 +33,15 @@ import trimesh
 
 __all__ = [
     "CBF_SHAPES",
+    "HAND_HELD_FRICTION",
+    "HAND_HELD_MASS",
     "PROCEDURAL_SHAPES",
     "ObjectSpec",
     "catalogue",
     "spec_by_id",
     "cbf_objects",
     "density_mass",
+    "hand_held",
     "inertia",
     "object_mesh",
     "random_objects",
@@ -50,6 +56,19 @@ _DEFAULT_DENSITY = 500.0  # [kg/m3] paper Sec. 3.2, for objects without a measur
 _COLUMNS = ("id", "category", "shape", "size_x_mm", "size_y_mm", "size_z_mm", "mass_g", "friction")
 _CSV_NAME = "cbf_objects.csv"
 _MAX_TRIES = 1000  # rejection sampling of capsule sizes (half accepted at the default ranges)
+
+# What a synthetic object may weigh [kg] and its friction against skin, as the CBF table measured
+# for the objects the paper's hands held. Mass: the table's range, 0.64 g (A2) to 414 g (F3).
+# A procedural object is 500 kg/m3 x its volume (paper Sec. 3.2) clipped into it: the largest
+# (a 152 x 152 x 300 mm box, 6.9 l) weighs 414 g, 60 kg/m3 (a rigid foam), the smallest
+# (a 10 x 10 x 2 mm ellipsoid) 0.64 g, 6,100 kg/m3 (a metal); 500 kg/m3 alone made capsules of
+# 1-3 kg, beyond any object of the table. Friction: 20 of the table's 22 objects measure 0.336
+# (E2) to 0.854 (D1). The other two are no skin contact a grasp can rely on: A0's 0.010 is
+# below PTFE on steel (about 0.04, the slipperiest dry pair), a typing or measurement error,
+# and D0's 0.086 is a quarter of the next lowest; both are raised to 0.336 in the synthetic
+# data, where no grasp short of a full cage holds an object at 0.01.
+HAND_HELD_MASS = (0.000636, 0.4142)
+HAND_HELD_FRICTION = (0.336, 0.854)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -237,11 +256,23 @@ def _solid(shape: str, size: np.ndarray, n: int) -> manifold3d.Manifold:
             raise ValueError(
                 f"a capsule needs size_z >= min(size_x, size_y), got size {tuple(size)} m"
             )
-        # Hull of the two cap spheres = cylinder of length sz - 2r with hemispherical caps.
-        cap = manifold3d.Manifold.sphere(r, n)
-        ends = [cap.translate((0.0, 0.0, s * (sz / 2 - r))) for s in (-1.0, 1.0)]
-        return _round(manifold3d.Manifold.batch_hull(ends), size, r)
+        return _round(manifold3d.Manifold.revolve(_capsule_profile(r, sz, n), n), size, r)
     raise ValueError(f"shape must be one of {_SHAPES}, got {shape!r}")
+
+
+def _capsule_profile(r: float, sz: float, n: int) -> manifold3d.CrossSection:
+    """The half outline (radius x >= 0, height z) of a capsule of radius r and length sz, from
+    pole to pole: two quarter circles of n / 4 segments joined by the straight side. Revolved,
+    it is exact to float rounding; the hull of two sphere meshes it replaces made degenerate
+    faces for thin, long capsules (an edge of four faces: not a closed solid)."""
+    half = sz / 2 - r  # the straight part's half-length, >= 0
+    ang = np.linspace(-np.pi / 2, 0.0, n // 4 + 1)
+    arc = np.stack((r * np.cos(ang), r * np.sin(ang)), -1)
+    arc[0] = (0.0, -r)  # exactly on the axis (cos(-pi/2) is 6e-17)
+    bottom = arc + (0.0, -half)
+    top = arc[::-1] * (1.0, -1.0) + (0.0, half)
+    pts = np.concatenate((bottom, top[1:] if half == 0 else top))
+    return manifold3d.CrossSection([pts.tolist()])
 
 
 def _shape_mesh(shape: str, size, segments: int) -> trimesh.Trimesh:
@@ -273,8 +304,9 @@ def object_mesh(spec: ObjectSpec, *, segments: int = 64) -> trimesh.Trimesh:
       D2-D3) the measured masses fit the triangle, not the box: B2 (30 x 30 x 48 mm, 18.3 g)
       is 847 kg/m3 as a triangle but 424 as a box.
     - capsule: a cylinder along z with hemispherical caps of radius r = min(size_x,
-      size_y) / 2 (stretched to half-ellipsoids in x-y where size_x != size_y); needs
-      size_z >= 2 r, else ValueError.
+      size_y) / 2 (stretched to half-ellipsoids in x-y where size_x != size_y), a revolved
+      outline with ``segments / 4`` segments per quarter circle; needs size_z >= 2 r, else
+      ValueError.
     """
     if not isinstance(spec, ObjectSpec):
         raise ValueError(f"spec must be an ObjectSpec, got {type(spec).__name__}")
@@ -319,16 +351,15 @@ def inertia(mesh: trimesh.Trimesh, mass: float) -> np.ndarray:
 # Procedural objects
 
 
-def _table_ranges() -> tuple[np.ndarray, tuple[float, float]]:
-    cbf = _packaged()
-    sizes = np.array([s.size for s in cbf])
-    friction = [s.friction for s in cbf]
-    return np.stack([sizes.min(0), sizes.max(0)]), (min(friction), max(friction))
+def _table_sizes() -> np.ndarray:
+    """(2, 3) [m]: the per-axis min and max of the CBF table's sizes."""
+    sizes = np.array([s.size for s in _packaged()])
+    return np.stack([sizes.min(0), sizes.max(0)])
 
 
 def _check_range(size_range) -> np.ndarray:
     if size_range is None:
-        return _table_ranges()[0]
+        return _table_sizes()
     r = np.asarray(size_range, dtype=np.float64)
     if r.shape != (2, 3) or not np.all(np.isfinite(r)) or np.any(r[0] <= 0) or np.any(r[0] > r[1]):
         raise ValueError(
@@ -343,6 +374,17 @@ def _check_range(size_range) -> np.ndarray:
     return r
 
 
+def hand_held(spec: ObjectSpec) -> ObjectSpec:
+    """``spec`` with its mass and friction clipped into :data:`HAND_HELD_MASS` and
+    :data:`HAND_HELD_FRICTION` (the same spec where they are in range): the physics the
+    synthetic data give a catalogue object (see the ranges for why; CBF's A0 and D0 change)."""
+    mass = float(np.clip(spec.mass, *HAND_HELD_MASS))
+    friction = float(np.clip(spec.friction, *HAND_HELD_FRICTION))
+    if (mass, friction) == (spec.mass, spec.friction):
+        return spec
+    return dataclasses.replace(spec, mass=mass, friction=friction)
+
+
 def random_objects(n: int, *, seed: int, size_range=None) -> list[ObjectSpec]:
     """``n`` procedural objects, deterministic for ``seed`` (a non-negative int).
 
@@ -351,8 +393,9 @@ def random_objects(n: int, *, seed: int, size_range=None) -> list[ObjectSpec]:
     (x, y 10-152 mm, z 2-300 mm); log-uniform because the range spans two decades, where a
     uniform draw would make nearly every object larger than the table's median. Capsules are
     redrawn until size_z >= min(size_x, size_y). mass [kg]: 500 kg/m3 times the volume of
-    :func:`object_mesh` (paper Sec. 3.2). friction: uniform in the table's range. ids are
-    ``proc_<shape>_<index:04d>``; category "procedural".
+    :func:`object_mesh` (paper Sec. 3.2), clipped into :data:`HAND_HELD_MASS`. friction:
+    uniform in :data:`HAND_HELD_FRICTION`. ids are ``proc_<shape>_<index:04d>``; category
+    "procedural".
 
     Object i depends only on (seed, i), so ``random_objects(8, seed=s)`` is the prefix of
     ``random_objects(16, seed=s)``.
@@ -361,32 +404,34 @@ def random_objects(n: int, *, seed: int, size_range=None) -> list[ObjectSpec]:
         raise ValueError(f"n must be a non-negative int, got {n!r}")
     if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
         raise ValueError(f"seed must be a non-negative int, got {seed!r}")
-    lo, hi = np.log(_check_range(size_range))
-    f_lo, f_hi = _table_ranges()[1]
-    out = []
-    for i in range(int(n)):
-        rng = np.random.default_rng((int(seed), i))
-        shape = PROCEDURAL_SHAPES[int(rng.integers(len(PROCEDURAL_SHAPES)))]
-        for _ in range(_MAX_TRIES):
-            size = np.exp(rng.uniform(lo, hi))
-            if shape != "capsule" or size[2] >= min(size[0], size[1]):
-                break
-        else:  # only for ranges where capsules are possible but vanishingly rare
-            raise ValueError(f"no capsule size found in {_MAX_TRIES} draws from size_range")
-        friction = rng.uniform(f_lo, f_hi)
-        mass = density_mass(_shape_mesh(shape, size, 64), _DEFAULT_DENSITY)
-        out.append(
-            ObjectSpec(
-                id=f"proc_{shape}_{i:04d}",
-                category="procedural",
-                shape=shape,
-                size=tuple(size),
-                mass=mass,
-                friction=friction,
-                source="procedural",
-            )
-        )
-    return out
+    log_range = tuple(map(tuple, np.log(_check_range(size_range))))
+    return [_random_object(int(seed), i, log_range) for i in range(int(n))]
+
+
+@lru_cache(maxsize=4096)
+def _random_object(seed: int, i: int, log_range: tuple) -> ObjectSpec:
+    """Procedural object i of ``seed`` (sizes log-uniform in ``log_range``, (2, 3) as tuples);
+    cached, as its mesh is built for the mass (spec_by_id asks for one object at a time)."""
+    lo, hi = np.asarray(log_range)
+    rng = np.random.default_rng((seed, i))
+    shape = PROCEDURAL_SHAPES[int(rng.integers(len(PROCEDURAL_SHAPES)))]
+    for _ in range(_MAX_TRIES):
+        size = np.exp(rng.uniform(lo, hi))
+        if shape != "capsule" or size[2] >= min(size[0], size[1]):
+            break
+    else:  # only for ranges where capsules are possible but vanishingly rare
+        raise ValueError(f"no capsule size found in {_MAX_TRIES} draws from size_range")
+    friction = rng.uniform(*HAND_HELD_FRICTION)
+    mass = density_mass(_shape_mesh(shape, size, 64), _DEFAULT_DENSITY)
+    return ObjectSpec(
+        id=f"proc_{shape}_{i:04d}",
+        category="procedural",
+        shape=shape,
+        size=tuple(size),
+        mass=float(np.clip(mass, *HAND_HELD_MASS)),
+        friction=friction,
+        source="procedural",
+    )
 
 
 def catalogue(n_random: int = 0, *, seed: int = 0) -> tuple[ObjectSpec, ...]:
@@ -406,7 +451,9 @@ def spec_by_id(object_id: str, *, seed: int = 0) -> ObjectSpec:
     if len(parts) == 3 and parts[0] == "proc" and parts[1] in PROCEDURAL_SHAPES \
             and parts[2].isdigit():
         index = int(parts[2])
-        spec = random_objects(index + 1, seed=seed)[index]
+        if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
+            raise ValueError(f"seed must be a non-negative int, got {seed!r}")
+        spec = _random_object(int(seed), index, tuple(map(tuple, np.log(_table_sizes()))))
         if spec.id == object_id:
             return spec
         raise ValueError(f"catalogue object {object_id!r}: procedural object {index} of seed "
