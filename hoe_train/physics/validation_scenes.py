@@ -2,11 +2,13 @@
 
 Each scene has a known outcome: grasps of the built-in generator held palm up, sideways and
 palm down; the same hand opened, palm down, which must drop the object; a thumb-index pinch of a
-sphere; a thin disk resting on the open palm. They are built from the synthetic grasp sampler
-with fixed seeds, in the scene frame (camera axes, +Y down, palm centre at the origin).
+sphere; a thin disk resting on the open palm. They are built from grasps the synthetic grasp
+sampler made with fixed seeds (its version 2, stored in ``validation_grasps.json`` so that the
+scenes do not move with the generator), in the scene frame (camera axes, +Y down, palm centre
+at the origin).
 
 Every scene starts with the hand at most :data:`MAX_START_DEPTH` inside the object (MuJoCo's
-contact distances at the start pose): the sampler's fingers close on the object's ellipsoid,
+contact distances at the start pose): that sampler's fingers closed on the object's ellipsoid,
 not its mesh, so the hinges of each link deeper than that are backed off (:func:`backed_off`).
 A held verdict is then the hand carrying the load, not the contact solver pushing the solids
 apart (tests/test_physics.py drops each held object without its hand).
@@ -15,6 +17,7 @@ apart (tests/test_physics.py drops each held object without its hand).
 from __future__ import annotations
 
 import functools
+import json
 from typing import NamedTuple
 
 import numpy as np
@@ -30,6 +33,7 @@ __all__ = ["ValidationScene", "validation_scenes", "verdict", "backed_off", "sta
            "MAX_START_DEPTH", "PALM_UP", "PALM_DOWN", "SIDEWAYS"]
 
 MAX_START_DEPTH = 5e-4  # [m]: the deepest a hand link may start inside the object
+_GRASPS = "validation_grasps.json"  # the grasps, as the synthetic generator's version 2 made them
 
 # Root rotations (intrinsic XYZ Euler [rad]): the palm's volar side (-z of the palm frame) up
 # (-Y), down (+Y), or facing the camera's -z (sideways: gravity along the palm plane).
@@ -44,24 +48,30 @@ class ValidationScene(NamedTuple):
     held: bool  # the expected verdict
 
 
+@functools.lru_cache(maxsize=1)
+def _stored_grasps() -> dict:
+    from importlib import resources
+
+    text = resources.files(__package__).joinpath(_GRASPS).read_text(encoding="utf-8")
+    return json.loads(text)["grasps"]
+
+
 def _grasp_scene(object_id: str, seed: int, root, open_hinges=None, name: str = "") -> Scene:
-    from ..data.grasps import sample_grasps
     from ..data.objects import object_mesh, spec_by_id
 
     spec = spec_by_id(object_id)
     mesh = object_mesh(spec)
-    g = sample_grasps(torch.tensor([spec.size], dtype=torch.float64),
-                      generator=torch.Generator().manual_seed(seed))
-    v = g.vartheta[0].numpy().copy()
+    g = {k: np.asarray(v, dtype=np.float64)
+         for k, v in _stored_grasps()[f"{object_id}_seed{seed}"].items()}
+    v = g["vartheta"].copy()
     v[:3] = root
     if open_hinges is not None:
         v[3:][open_hinges] = 0.0
-    tree = hand_tree(g.beta[0], dof=20)
+    tree = hand_tree(torch.as_tensor(g["beta"]), dof=20)
     _, quat = root_pose_of(tree, v)
     palm = quaternion_to_matrix(torch.as_tensor(quat)).numpy()
-    obj = object_from_mesh(mesh, palm @ g.object_rotation[0].numpy(),
-                           palm @ g.object_centre[0].numpy(), mass=spec.mass,
-                           friction=spec.friction, name=object_id)
+    obj = object_from_mesh(mesh, palm @ g["object_rotation"], palm @ g["object_centre"],
+                           mass=spec.mass, friction=spec.friction, name=object_id)
     return backed_off(Scene(tree, v, np.zeros(3), obj, name or f"{object_id}_seed{seed}"))
 
 
