@@ -117,7 +117,46 @@ BAD = [
      r"joints_2d must be the projection of joints_3d with K .*off by 50 px at joint 3"),
     (lambda s: s["object_centre_2d"].__setitem__(1, s["object_centre_2d"][1] - 0.01),
      r"object_centre_2d must be the projection of object_centre_3d with K .*off by 0.01 px"),
+    # the simulation verdict (schema 4): present values >= 0 (+inf: the rollout failed)
+    (lambda s: _simulated(s, disp=np.nan), "sim_displacement must be >= 0 .*got nan"),
+    (lambda s: _simulated(s, cost=-0.5), "stability_cost must be >= 0 .*got -0.5"),
+    (lambda s: _simulated(s, held=True, disp=np.inf), "sim_displacement is inf .* held"),
+    (lambda s: _simulated(s, held=True).update(held=True, has=_without(s, "simulation")),
+     "held is True although 'simulation' is absent"),
+    (lambda s: _simulated(s).update(has=_without(s, "hand_ellipsoids")),
+     "'simulation' needs 'hand_ellipsoids' and 'object_pose'"),
 ]
+
+
+def _without(s: dict, flag: str) -> np.ndarray:
+    has = s["has"].copy()
+    has[FLAGS.index(flag)] = False
+    return has
+
+
+def _simulated(s: dict, *, held: bool = True, disp: float = 0.003, cost: float = 0.02) -> dict:
+    """``s`` with a simulation verdict (Disp. [m], SC)."""
+    s.update(held=held, sim_displacement=disp, stability_cost=cost)
+    s["has"][FLAGS.index("simulation")] = True
+    return s
+
+
+def test_simulation_verdicts_are_stored_with_their_flag(tmp_path):
+    """A held sample, a failed rollout (inf, not held) and samples without a verdict (NaN, no
+    flag; a hand-only one too) are valid and read back as written."""
+    samples = [_simulated(_sample(0)), _simulated(_sample(1), held=False, disp=np.inf,
+                                                  cost=np.inf),
+               _sample(2), _sample(3, obj=False)]
+    for s in samples:
+        check_sample(s)
+    with ShardWriter(tmp_path / "ds") as w:
+        w.add_many(samples)
+    ds = CanonicalDataset(tmp_path / "ds")
+    sim = FLAGS.index("simulation")
+    assert [bool(ds[i]["has"][sim]) for i in range(4)] == [True, True, False, False]
+    assert [bool(ds[i]["held"]) for i in range(4)] == [True, False, False, False]
+    assert ds[0]["sim_displacement"] == np.float32(0.003) and np.isinf(ds[1]["stability_cost"])
+    assert np.isnan(ds[2]["sim_displacement"]) and np.isnan(ds[3]["stability_cost"])
 
 
 @pytest.mark.parametrize("change, message", BAD)
@@ -463,8 +502,14 @@ def test_index_entries_and_versions_are_checked(tmp_path):
         CanonicalDataset(tmp_path / "ds")
     path.write_text(json.dumps(dict(index, schema_version=SCHEMA_VERSION - 1)))
     with pytest.raises(DatasetError, match=rf"schema_version {SCHEMA_VERSION - 1}, an older "
-                       r"format .*checksums.json.*regenerate it.*hoe-convert.*hoe-synth"):
+                       r"format .*held, sim_displacement, stability_cost.*regenerate it"
+                       r".*hoe-convert.*hoe-synth"):
         CanonicalDataset(tmp_path / "ds")
+    # a dataset of version 2 is told every change since, in order
+    path.write_text(json.dumps(dict(index, schema_version=2)))
+    with pytest.raises(DatasetError, match=r"schema_version 2, an older format .*added: "
+                       r"per-file sizes and checksums.*; the simulation verdict: held"):
+        validate_dataset(tmp_path / "ds")
     path.write_text(json.dumps(dict(index, schema_version=SCHEMA_VERSION + 1)))
     with pytest.raises(DatasetError, match=rf"schema_version {SCHEMA_VERSION + 1}.*newer"):
         validate_dataset(tmp_path / "ds")

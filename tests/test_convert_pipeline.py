@@ -258,7 +258,8 @@ def test_has_flags_follow_the_frame(basic):
     s = samples(basic[2])
     hand = {"hand_3d", "hand_2d", "hand_mask", "hand_ellipsoids"}
     obj = {"object_mask", "object_physics", "object_pose"}
-    assert flags(s["both"]) == flags(s["render"]) == set(FLAGS)
+    # every flag but the simulation verdict, which only the synthetic generator simulates
+    assert flags(s["both"]) == flags(s["render"]) == set(FLAGS) - {"simulation"}
     assert flags(s["hand"]) == hand
     assert flags(s["object"]) == obj
     assert np.isnan(s["hand"]["object_centre_3d"]).all() and np.isnan(s["hand"]["phi"]).all()

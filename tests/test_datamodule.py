@@ -151,3 +151,24 @@ def test_device_augmentation_on_cuda_matches_cpu(synth):
         else:
             torch.testing.assert_close(gpu[k].cpu(), cpu[k], atol=1e-4, rtol=1e-5,
                                        equal_nan=True)
+
+
+def test_a_roll_drops_the_simulation_verdict(synth):
+    """Gravity stays +Y of the rolled camera: a rolled sample is another physical scene, whose
+    verdict was not simulated (flag cleared, held False, NaN); colour-only and unrolled samples
+    keep theirs."""
+    ds = TrainingSamples(synth)
+    sim = FLAGS.index("simulation")
+    rows = [i for i in range(len(ds)) if ds[i]["has"][sim] and ds[i]["held"]]
+    assert rows
+    s = ds[rows[0]]
+    rest = HandModel().rest_rotations[0].float()
+    rolled = augment_sample({k: v.clone() for k, v in s.items()},
+                            AugmentConfig(rotation=0.5, p_geometric=1.0),
+                            np.random.default_rng(0), rest)
+    assert not rolled["has"][sim] and not rolled["held"]
+    assert torch.isnan(rolled["sim_displacement"]) and torch.isnan(rolled["stability_cost"])
+    same = augment_sample({k: v.clone() for k, v in s.items()}, AugmentConfig(p_geometric=0.0),
+                          np.random.default_rng(0), rest)
+    assert same["has"][sim] and same["held"]
+    assert torch.equal(same["sim_displacement"], s["sim_displacement"])

@@ -226,3 +226,87 @@ def test_an_interrupted_generation_leaves_only_complete_shards(tmp_path, monkeyp
     n = validate_dataset(tmp_path / "ds")
     names = sorted(p.name for p in (tmp_path / "ds").iterdir())
     assert (n, names) in ((4, ["index.json", "shard-00000"]), (0, ["index.json"]))
+
+
+SIM = FLAGS.index("simulation")
+
+
+@pytest.fixture(scope="module")
+def simulated():
+    """A batch with every kind: the default (held grasps kept) and with keep_unstable."""
+    cfg = SynthConfig(hand_only=0.2, object_only=0.2)
+    return (generate_batch(12, 0, 10, cfg),
+            generate_batch(12, 0, 10, SynthConfig(hand_only=0.2, object_only=0.2,
+                                                  keep_unstable=True)))
+
+
+def test_every_hand_object_sample_carries_a_verdict_and_holds(simulated):
+    """Issue 20: the synthetic ground truth often did not hold (MuJoCo 6 of 14). Each
+    hand-and-object sample is simulated at generation; by default only held grasps are kept.
+    Samples without a hand or without an object have no verdict (flag absent, NaN)."""
+    from hoe_train.data.objects import HAND_HELD_FRICTION, HAND_HELD_MASS
+
+    kept, _ = simulated
+    both = [s for s in kept if s["has"][HAND] and s["has"][OBJ]]
+    assert len(both) >= 3 and all(s["has"][SIM] for s in both)
+    assert all(s["held"] and 0 <= s["sim_displacement"] < 0.02 for s in both)
+    assert all(np.isfinite(s["stability_cost"]) for s in both)
+    for s in kept:
+        check_sample(s)
+        if not (s["has"][HAND] and s["has"][OBJ]):
+            assert not s["has"][SIM] and not s["held"]
+            assert np.isnan(s["sim_displacement"]) and np.isnan(s["stability_cost"])
+        if s["has"][OBJ]:  # hand-held physics (CBF's A0 at 0.010 is raised); rounding to
+            # float32 is monotonic, so the stored values lie within the rounded bounds
+            lo, hi = np.float32(HAND_HELD_MASS)
+            assert lo <= s["object_mass"] <= hi
+            lo, hi = np.float32(HAND_HELD_FRICTION)
+            assert lo <= s["object_friction"] <= hi
+
+
+def test_stored_verdicts_are_what_evaluation_simulates(simulated):
+    """Re-simulating the stored samples (the scenes evaluation builds from them, MuJoCo C:
+    deterministic) gives the stored verdicts, to float32 storage."""
+    from hoe_train.data.verdict import (
+        displacement,
+        ground_truth_scenes,
+        held_and_cost,
+        verdict_backend,
+    )
+
+    for batch in simulated:
+        rows = [s for s in batch if s["has"][SIM]]
+        scenes, skipped = ground_truth_scenes(rows)
+        assert not skipped
+        backend = verdict_backend("mujoco", threads=1)
+        held, cost = held_and_cost(scenes, backend)
+        disp = displacement(scenes, backend)
+        assert [bool(s["held"]) for s in rows] == held.tolist()
+        np.testing.assert_array_equal([s["stability_cost"] for s in rows], cost.astype(np.float32))
+        np.testing.assert_array_equal([s["sim_displacement"] for s in rows],
+                                      disp.astype(np.float32))
+
+
+def test_keep_unstable_keeps_the_first_grasps_flagged(simulated):
+    """With keep_unstable nothing is redrawn: the first grasps, some dropping the object
+    (about 70 % of first grasps do), stored with their verdict; where the first grasp held,
+    both runs store the same sample."""
+    kept, unstable = simulated
+    rows = [i for i, s in enumerate(unstable) if s["has"][SIM]]
+    held = [bool(unstable[i]["held"]) for i in rows]
+    assert any(held) and not all(held)  # seed 12: 3 of 7 first grasps hold
+    for i in rows:
+        if unstable[i]["held"]:
+            np.testing.assert_array_equal(unstable[i]["image"], kept[i]["image"])
+            assert unstable[i]["sim_displacement"] == kept[i]["sim_displacement"]
+        else:
+            assert not np.array_equal(unstable[i]["theta"], kept[i]["theta"])
+    for a, b in zip(kept, unstable, strict=True):  # the other kinds are not simulated
+        if not a["has"][SIM]:
+            np.testing.assert_array_equal(a["image"], b["image"])
+
+
+def test_an_unknown_backend_is_named_before_anything_is_written(tmp_path, capsys):
+    assert main(["--out", str(tmp_path / "ds"), "--n", "2", "--backend", "nope"]) == 2
+    assert "unknown physics backend 'nope'" in capsys.readouterr().err
+    assert not (tmp_path / "ds").exists()

@@ -15,7 +15,9 @@ every label follows in closed form:
 
 Colour: brightness, contrast and saturation jitter on the image only. Gravity stays +Y of the
 *new* camera frame, so a rolled sample is a different physical scene: augmentation is for the
-network, not for the physics sampler.
+network, not for the physics sampler, and a rolled sample loses its simulation verdict (flag
+``simulation`` cleared, ``held`` False, ``sim_displacement`` and ``stability_cost`` NaN), which
+was of the unrolled scene.
 
 Drawing and applying are separate: :func:`draw_augmentation` draws one sample's parameters
 (cheap, in a loader worker, from the draw's own generator), :func:`apply_augmentation` applies
@@ -36,6 +38,7 @@ import torch
 import torch.nn.functional as F
 
 from ..geometry.rotations import axis_angle_to_matrix, matrix_to_axis_angle
+from .schema import FLAGS
 
 __all__ = ["AUG_KEYS", "AugmentConfig", "apply_augmentation", "augment_sample",
            "draw_augmentation", "has_pending_augmentation"]
@@ -102,6 +105,9 @@ def _warp(img: torch.Tensor, inv: torch.Tensor, mode: str) -> torch.Tensor:
     src = (pix @ inv.transpose(1, 2)).reshape(-1, h, w, 3)
     grid = torch.stack((2 * src[..., 0] / (w - 1) - 1, 2 * src[..., 1] / (h - 1) - 1), -1)
     return F.grid_sample(img, grid, mode=mode, padding_mode="zeros", align_corners=True)
+
+
+_SIMULATION = FLAGS.index("simulation")
 
 
 def _rz(alpha: torch.Tensor) -> torch.Tensor:
@@ -183,6 +189,17 @@ def _apply(batch: dict, rest_palm: torch.Tensor) -> dict:
     theta[:, 0] = torch.where(turn[:, None], matrix_to_axis_angle(new).to(theta.dtype),
                               theta[:, 0])
     out["theta"] = theta
+    if "has" in batch:  # a roll turns gravity in the scene: the verdict was of the unrolled one
+        rolled = geo & (alpha != 0)
+        has = batch["has"].clone()
+        has[:, _SIMULATION] &= ~rolled
+        out["has"] = has
+        if "held" in batch:
+            out["held"] = batch["held"] & ~rolled
+        for key in ("sim_displacement", "stability_cost"):
+            if key in batch:
+                out[key] = torch.where(rolled, torch.full_like(batch[key], float("nan")),
+                                       batch[key])
     # colour, on every sample (from the warped uint8 image, as a loader would store it)
     b, con, sat = (colour[:, i].view(n, 1, 1, 1) for i in range(3))
     img = out["image"].float() / 255.0 * b

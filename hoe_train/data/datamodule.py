@@ -1,7 +1,7 @@
 """Training data: canonical-format sources mixed with weights, augmented, batched (Lightning).
 
 ``TrainingSamples`` turns one canonical dataset into tensors (image uint8 (3, 256, 256), masks
-bool (256, 256), the float32 fields of ``schema.FIELDS``, ``has`` bool (7,)); absent
+bool (256, 256), the float32 fields of ``schema.FIELDS``, ``has`` bool (8,)); absent
 annotations stay NaN, and the loss masks them per sample. ``HOEDataModule`` mixes sources: each
 epoch draws ``epoch_size`` samples, a source with probability proportional to its weight, then a
 sample of it uniformly (with replacement, seeded), so small datasets are not drowned by large

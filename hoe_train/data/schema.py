@@ -16,7 +16,10 @@ One sample is a 256x256 RGB crop with its annotations. Arrays (numpy, fixed dtyp
 | palm_centre | float32 | (3,) | camera-frame position of the state's origin [m] |
 | centres, radii, rotations | float32 | (17, 3), (17, 3), (17, 3, 3) | posed ellipsoids [m] |
 | object_mass, object_friction | float32 | () | [kg], Coulomb coefficient |
-| has | bool | (7,) | which annotation groups are present, see ``FLAGS`` |
+| held | bool | () | the hand holds the object in simulation (``simulation`` flag) |
+| sim_displacement | float32 | () | the object's displacement after T = 120 steps, hand fixed [m] |
+| stability_cost | float32 | () | the stability cost C of the state (paper Eqs. 5-6, T = 120) |
+| has | bool | (8,) | which annotation groups are present, see ``FLAGS`` |
 
 Strings: ``sample_id`` (unique within a dataset), ``source`` (dataset name), ``object_id`` and
 ``object_mesh`` (a reference the object catalogue or a converter resolves; empty if none).
@@ -27,6 +30,15 @@ that a loader can mask each loss term per sample (stage 1 mixes hand-only and ob
 ``hand_ellipsoids`` are present; it may be NaN in an object-only sample. ``joints_2d`` is the
 projection of ``joints_3d`` (when ``hand_2d`` and ``hand_3d`` are both present), and
 ``object_centre_2d`` that of ``object_centre_3d``, up to float32 rounding.
+
+``simulation`` (the synthetic ground truth's physics verdict, needing both ``hand_ellipsoids``
+and ``object_pose``): ``held`` is :func:`hoe_train.physics.rollout.held` of the state's rollout
+with the stability cost's reset rule, ``sim_displacement``
+:func:`hoe_train.metrics.simulation.simulation_displacement` (Disp.) and ``stability_cost``
+:func:`hoe_train.metrics.simulation.state_stability_cost` (SC), both on the scene evaluation
+builds from the sample (``evaluation.simulate.scenes_of``); they are >= 0 and +inf where the
+rollout failed (non-finite or exploded; such a sample is not held). Without the flag ``held``
+is False and the two are NaN.
 """
 
 from __future__ import annotations
@@ -39,7 +51,9 @@ __all__ = ["SCHEMA_VERSION", "SCHEMA_CHANGES", "IMAGE_SIZE", "FIELDS", "STRINGS"
 
 # What each version of the format added (the reader names them for a dataset of an older one).
 SCHEMA_CHANGES = {2: "object_rotation (the mesh frame's pose)",
-                  3: "per-file sizes and checksums (checksums.json in each shard)"}
+                  3: "per-file sizes and checksums (checksums.json in each shard)",
+                  4: "the simulation verdict: held, sim_displacement, stability_cost (flag "
+                     "'simulation')"}
 SCHEMA_VERSION = max(SCHEMA_CHANGES)
 IMAGE_SIZE = 256
 
@@ -62,12 +76,16 @@ FIELDS: dict[str, tuple[np.dtype, tuple[int, ...]]] = {
     "rotations": (np.dtype(np.float32), (17, 3, 3)),
     "object_mass": (np.dtype(np.float32), ()),
     "object_friction": (np.dtype(np.float32), ()),
-    "has": (np.dtype(bool), (7,)),
+    "held": (np.dtype(bool), ()),
+    "sim_displacement": (np.dtype(np.float32), ()),
+    "stability_cost": (np.dtype(np.float32), ()),
+    "has": (np.dtype(bool), (8,)),
 }
 STRINGS: tuple[str, ...] = ("sample_id", "source", "object_id", "object_mesh")
 FLAGS: tuple[str, ...] = ("hand_3d", "hand_2d", "hand_mask", "hand_ellipsoids", "object_pose",
-                          "object_mask", "object_physics")
-# The fields each flag vouches for (masks are checked as masks, the rest must be finite).
+                          "object_mask", "object_physics", "simulation")
+# The fields each flag vouches for (masks and held are booleans, the rest must be finite, but
+# for those of _MAY_FAIL).
 FLAG_FIELDS: dict[str, tuple[str, ...]] = {
     "hand_3d": ("joints_3d",),
     "hand_2d": ("joints_2d",),
@@ -76,7 +94,10 @@ FLAG_FIELDS: dict[str, tuple[str, ...]] = {
     "object_pose": ("object_centre_3d", "object_centre_2d", "object_rotation"),
     "object_mask": ("object_mask",),
     "object_physics": ("object_mass", "object_friction"),
+    "simulation": ("held", "sim_displacement", "stability_cost"),
 }
+# Present fields that are +inf where their rollout failed (never NaN, never negative).
+_MAY_FAIL = ("sim_displacement", "stability_cost")
 
 # Plausibility bounds, in SI units: values outside them are almost always a unit mistake.
 _MAX_DISTANCE = 10.0  # [m] from the camera
@@ -182,10 +203,23 @@ def _check_values(columns: dict, where) -> None:
                    f"(0, 0, 1), got {k[i].tolist()}")
     for flag, fields in FLAG_FIELDS.items():
         for name in fields:
-            if FIELDS[name][0].kind == "f":
+            if FIELDS[name][0].kind == "f" and name not in _MAY_FAIL:
                 rule(present[flag] & ~np.isfinite(columns[name].reshape(n, -1)).all(1),
                      lambda i, name=name, flag=flag:
                          f"{name} has NaN or inf although '{flag}' is present")
+    sim = present["simulation"]
+    rule(~sim & columns["held"], lambda i: "held is True although 'simulation' is absent")
+    rule(sim & ~(present["hand_ellipsoids"] & present["object_pose"]),
+         lambda i: "'simulation' needs 'hand_ellipsoids' and 'object_pose' (a verdict of the "
+                   "hand-object state)")
+    for name in _MAY_FAIL:
+        v = columns[name].astype(np.float64)
+        with np.errstate(invalid="ignore"):
+            rule(sim & ~(v >= 0), lambda i, name=name, v=v:
+                 f"{name} must be >= 0 (+inf: the rollout failed) although 'simulation' is "
+                 f"present, got {v[i]:.4g}")
+        rule(sim & columns["held"] & ~np.isfinite(v), lambda i, name=name:
+             f"{name} is inf (a failed rollout) but the sample is held")
     # phi is the object relative to the palm (Eq. 2): defined only when both are annotated, so an
     # object-only frame of a real dataset (DexYCB's no-hand frames) keeps its pose without it.
     rule(present["object_pose"] & present["hand_ellipsoids"]

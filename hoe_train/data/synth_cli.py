@@ -1,11 +1,16 @@
 """``hoe-synth``: write the built-in synthetic dataset in the canonical format.
 
     hoe-synth --out DIR --n N --seed S [--workers W] [--batch-size 32] [--shard-size 1024]
-              [--hand-only 0.1] [--object-only 0.1] [--device cpu|cuda] [--contact-sheet PNG]
+              [--hand-only 0.1] [--object-only 0.1] [--device auto|cpu|cuda[:k]]
+              [--backend auto|mujoco|warp] [--keep-unstable] [--contact-sheet PNG]
 
-Batches are generated in parallel worker processes and written in batch order, so the dataset
-is the same for a seed whatever the number of workers. With one worker the batches are made in
-this process; either way a writer thread checks and writes them while the next ones are made.
+Every hand-and-object sample is simulated on the physics backend (``--backend``, on
+``--device``; "auto": mujoco-warp on a GPU, else MuJoCo C) and stored with its verdict (held),
+Disp. and SC; grasps that drop the object are redrawn, or with ``--keep-unstable`` kept,
+flagged by their verdict. Batches are generated in parallel worker processes and written in
+batch order, so the dataset is the same for a seed whatever the number of workers. With one
+worker the batches are made in this process; either way a writer thread checks and writes them
+while the next ones are made.
 An interrupted run leaves only complete shards (see ``shards.py``); the output folder must not
 already hold a dataset.
 """
@@ -14,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import multiprocessing as mp
+import os
 import queue
 import sys
 import threading
@@ -38,12 +44,19 @@ def _warm() -> None:
 
 
 def _batch(args):
-    from .synthetic import SynthConfig, generate_columns
+    from .synthetic import generate_columns
 
-    seed, index, size, hand_only, object_only, device = args
-    return generate_columns(seed, index, size, SynthConfig(hand_only=hand_only,
-                                                           object_only=object_only),
-                            device=device)
+    seed, index, size, config, device, threads = args
+    return generate_columns(seed, index, size, config, device=device, threads=threads)
+
+
+def resolve_device(device: str) -> str:
+    """"auto": "cuda" where torch sees a GPU, else "cpu"; any other device as given."""
+    if device != "auto":
+        return device
+    import torch
+
+    return "cuda" if torch.cuda.is_available() else "cpu"
 
 
 class _Background:
@@ -111,9 +124,11 @@ class _Background:
 
 def write_synthetic(out, n: int, *, seed: int = 0, workers: int = 1, batch_size: int = 32,
                     shard_size: int = 1024, hand_only: float = 0.1, object_only: float = 0.1,
-                    contact_sheet_path=None, progress: bool = True, device: str = "cpu") -> dict:
-    """Generate ``n`` samples into ``out`` (grasps and rendering on ``device``); returns a
-    summary (counts per kind, seconds)."""
+                    contact_sheet_path=None, progress: bool = True, device: str = "cpu",
+                    backend: str = "auto", keep_unstable: bool = False) -> dict:
+    """Generate ``n`` samples into ``out`` (grasps, rendering and the physics ``backend`` on
+    ``device``; "auto" as :func:`resolve_device`); returns a summary (counts per kind, held
+    hand-and-object samples, seconds)."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
 
     from .contact_sheet import contact_sheet
@@ -124,10 +139,16 @@ def write_synthetic(out, n: int, *, seed: int = 0, workers: int = 1, batch_size:
     if n < 1 or workers < 1 or batch_size < 1:
         raise ValueError(f"n ({n}), workers ({workers}) and batch_size ({batch_size}) must be "
                          ">= 1")
-    SynthConfig(hand_only=hand_only, object_only=object_only)  # validates the shares
-    jobs = [(seed, i, min(batch_size, n - i * batch_size), hand_only, object_only, device)
+    from ..physics.backend import resolve_backend
+
+    config = SynthConfig(hand_only=hand_only, object_only=object_only, backend=backend,
+                         keep_unstable=keep_unstable)  # validates the shares
+    device = resolve_device(device)
+    resolve_backend(backend, device)  # an unknown name fails here, listing the registered ones
+    threads = max(1, (os.cpu_count() or 1) // workers)  # a CPU backend's, per worker
+    jobs = [(seed, i, min(batch_size, n - i * batch_size), config, device, threads)
             for i in range((n + batch_size - 1) // batch_size)]
-    counts = {"hand_and_object": 0, "hand_only": 0, "object_only": 0}
+    counts = {"hand_and_object": 0, "hand_only": 0, "object_only": 0, "held": 0}
     first: list[dict] = []
     start = time.perf_counter()
     hand, obj = FLAGS.index("hand_3d"), FLAGS.index("object_pose")
@@ -151,6 +172,7 @@ def write_synthetic(out, n: int, *, seed: int = 0, workers: int = 1, batch_size:
                 counts["hand_and_object"] += int((has[:, hand] & has[:, obj]).sum())
                 counts["hand_only"] += int((has[:, hand] & ~has[:, obj]).sum())
                 counts["object_only"] += int((~has[:, hand]).sum())
+                counts["held"] += int(columns["held"].sum())
                 for b in range(min(16 - len(first), len(has))):
                     first.append({name: v[b] for name, v in columns.items()})
                 bar.advance(task, len(has))
@@ -178,7 +200,15 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--shard-size", type=int, default=1024)
     ap.add_argument("--hand-only", type=float, default=0.1)
     ap.add_argument("--object-only", type=float, default=0.1)
-    ap.add_argument("--device", default="cpu", help="cpu or cuda[:k]: grasps and rendering")
+    ap.add_argument("--device", default="auto",
+                    help="auto, cpu or cuda[:k]: grasps, rendering and physics (auto: cuda "
+                         "where a GPU is visible)")
+    ap.add_argument("--backend", default="auto",
+                    help="physics backend of the verdicts: a registered name (mujoco, warp) or "
+                         "auto (mujoco-warp on CUDA, else MuJoCo C)")
+    ap.add_argument("--keep-unstable", action="store_true",
+                    help="keep grasps that drop the object (flagged by the stored verdict) "
+                         "instead of redrawing them")
     ap.add_argument("--contact-sheet", type=Path, default=None,
                     help="also write a PNG of the first 16 samples")
     return ap
@@ -190,13 +220,15 @@ def main(argv=None) -> int:
         summary = write_synthetic(args.out, args.n, seed=args.seed, workers=args.workers,
                                   batch_size=args.batch_size, shard_size=args.shard_size,
                                   hand_only=args.hand_only, object_only=args.object_only,
-                                  contact_sheet_path=args.contact_sheet, device=args.device)
+                                  contact_sheet_path=args.contact_sheet, device=args.device,
+                                  backend=args.backend, keep_unstable=args.keep_unstable)
     except ValueError as e:
         print(f"hoe-synth: {e}", file=sys.stderr)
         return 2
     print(f"hoe-synth: wrote {summary['samples']} samples to {summary['out']} "
-          f"({summary['hand_and_object']} hand+object, {summary['hand_only']} hand only, "
-          f"{summary['object_only']} object only) in {summary['seconds']:.1f} s, "
+          f"({summary['hand_and_object']} hand+object, {summary['held']} of them held, "
+          f"{summary['hand_only']} hand only, {summary['object_only']} object only) in "
+          f"{summary['seconds']:.1f} s, "
           f"{summary['samples_per_s']:.1f} samples/s")
     return 0
 

@@ -190,7 +190,7 @@ class StageLoss(nn.Module):
         ``hand_mask`` / ``object_mask`` (B, 1, H, W) logits, ``beta`` (B, 16, 3), ``theta``
         (B, 16, 3) [rad], ``phi`` (B, 9). joints (B, 21, 3) [m]: the palm-relative joints
         X = J(beta, theta) of the joint regressor. batch: canonical-format tensors (camera
-        frame, metres, crop pixels; ``has`` (B, 7) in the order of ``FLAGS``).
+        frame, metres, crop pixels; ``has`` (B, 8) in the order of ``FLAGS``).
 
         Returns ``(total, terms)``: ``total`` a scalar, ``terms`` every term of the stage
         (zeros included; see the module docstring for units) and ``"total"``. Computed in
