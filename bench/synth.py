@@ -2,6 +2,7 @@
 
     python bench/synth.py [--n 256] [--workers 2] [--batch-size 32] [--device cpu|cuda]
                           [--sweep 32 128 256] [--profile]
+    python bench/synth.py --quality 48 [--baseline DIR] [--seed 0]
 
 With ``--device cuda`` grasps, kinematics, rendering, backgrounds and shading run on the GPU
 (``generate_batch``'s device); the objects' crop boxes, the sample assembly and the shard
@@ -15,17 +16,30 @@ in-process batch generation at each batch size (on a GPU the grasp sweeps and th
 bound by kernel launches, so the time per sample falls with the batch); ``--profile`` prints
 where one batch's time goes, by the generator's named stages (``synth.*``) and by operation,
 host and device.
+
+``--quality N`` measures the ground truth instead: N hand-and-object samples (batches of
+``--batch-size``, ``--seed``) generated in this process, each re-simulated from its stored values
+as evaluation simulates a ground truth (``hoe_train.data.verdict``: the scene of
+``evaluation.simulate.scenes_of``, MuJoCo C, T = 120) for its held verdict and Disp., and its
+max penetration (``metrics.contact.max_penetration``: the smoothed ellipsoid-hand mesh, 32
+segments, in the posed object mesh); with ``--baseline DIR`` the same for the samples of the
+generator in DIR (e.g. ``git archive <commit> | tar -x -C DIR``), generated there in a
+subprocess and measured here, in the same run. Targets (issue 20): held >= 95 %, median Disp.
+<= 5 mm, median max penetration <= 5 mm.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
+import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -56,7 +70,15 @@ def main() -> None:
     ap.add_argument("--sweep", type=int, nargs="*", default=[],
                     help="batch sizes to time generate_batch at")
     ap.add_argument("--profile", action="store_true")
+    ap.add_argument("--quality", type=int, default=0, metavar="N",
+                    help="measure N hand-and-object samples of the ground truth instead")
+    ap.add_argument("--baseline", type=Path, default=None,
+                    help="with --quality: also measure the generator of this source folder")
+    ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
+    if args.quality:
+        _quality_report(args)
+        return
     if args.workers is None:
         args.workers = 1 if args.device.startswith("cuda") else os.cpu_count() or 1
     print(f"# synth bench: cpus={os.cpu_count()}, workers={args.workers}, device={args.device}")
@@ -125,6 +147,129 @@ def _profile(batch_size: int, device: str) -> None:
     print(table.table(sort_by="self_cpu_time_total", row_limit=15))
     if device == "cuda":
         print(table.table(sort_by="self_device_time_total", row_limit=10))
+
+
+# Run in a subprocess with PYTHONPATH=<baseline>: its generator's hand-and-object samples,
+# the fields a ground-truth scene needs, to an npz (an older format has fewer flags).
+_BASELINE = """
+import sys, time, numpy as np, torch
+torch.set_num_threads(1)
+from hoe_train.data.synthetic import SynthConfig, generate_batch
+n, bs, seed, out = int(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3]), sys.argv[4]
+generate_batch(seed, 10**5, 2, SynthConfig(hand_only=0.0, object_only=0.0))  # warm-up
+t = time.perf_counter()
+rows = [s for i in range(-(-n // bs))
+        for s in generate_batch(seed, i, min(bs, n - i * bs),
+                                SynthConfig(hand_only=0.0, object_only=0.0))]
+sec = time.perf_counter() - t
+keys = [k for k in rows[0] if not isinstance(rows[0][k], str) and k not in
+        ("image", "hand_mask", "object_mask")]
+np.savez(out, seconds=sec, **{k: np.stack([r[k] for r in rows]) for k in keys},
+         **{k: np.array([r[k] for r in rows]) for k in
+            ("sample_id", "object_id", "object_mesh", "source")})
+"""
+
+
+def _generate(n: int, bs: int, seed: int) -> tuple[list[dict], float]:
+    """n hand-and-object samples of this checkout's generator, and the seconds they took."""
+    from hoe_train.data.synthetic import SynthConfig, generate_batch
+
+    cfg = SynthConfig(hand_only=0.0, object_only=0.0)
+    generate_batch(seed, 10**5, 2, cfg)  # warm-up: the catalogue, its geometry, MuJoCo
+    t = time.perf_counter()
+    rows = [s for i in range(-(-n // bs)) for s in generate_batch(seed, i, min(bs, n - i * bs),
+                                                                   cfg)]
+    return rows, time.perf_counter() - t
+
+
+def _baseline(folder: Path, n: int, bs: int, seed: int) -> tuple[list[dict], float]:
+    """The same from the generator in ``folder``, as sample dicts of this checkout's format
+    (the flags it lacks absent)."""
+    from hoe_train.data.schema import FLAGS
+
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "baseline.npz"
+        env = {**os.environ, "PYTHONPATH": str(folder.resolve())}
+        subprocess.run([sys.executable, "-c", _BASELINE, str(n), str(bs), str(seed), str(out)],
+                       env=env, check=True, cwd=tmp)
+        data = dict(np.load(out))
+    seconds = float(data.pop("seconds"))
+    old = data.pop("has")
+    has = np.zeros((n, len(FLAGS)), bool)
+    has[:, :old.shape[1]] = old
+    rows = [{k: (str(v[i]) if v.dtype.kind == "U" else v[i]) for k, v in data.items()}
+            for i in range(n)]
+    for i, r in enumerate(rows):
+        r["has"] = has[i]
+    return rows, seconds
+
+
+def _measure(rows: list[dict]) -> dict:
+    """Held share, median Disp. [mm] and median max penetration [mm] of the samples, each
+    re-simulated from its stored values; and how many stored verdicts the re-simulation
+    reproduces (where the samples carry them)."""
+    import trimesh
+
+    from hoe_train.data.schema import FLAGS
+    from hoe_train.data.verdict import (
+        displacement,
+        ground_truth_scenes,
+        held_and_cost,
+        verdict_backend,
+    )
+    from hoe_train.evaluation.estimates import gt_estimates, state_of
+    from hoe_train.evaluation.simulate import posed_object_mesh
+    from hoe_train.hand.mesh import hand_mesh
+    from hoe_train.metrics.contact import max_penetration
+
+    scenes, skipped = ground_truth_scenes(rows)
+    backend = verdict_backend("mujoco", threads=os.cpu_count())
+    held, _ = held_and_cost(scenes, backend)
+    disp = displacement(scenes, backend) * 1e3
+    est = gt_estimates(rows)
+    state = state_of(est)
+    pen = []
+    for i, r in enumerate(rows):
+        obj = posed_object_mesh(r, est, i, is_gt=True)
+        assert isinstance(obj, trimesh.Trimesh), r["sample_id"]
+        pen.append(max_penetration(hand_mesh(state, i, smooth=True, segments=32), obj) * 1e3)
+    sim = FLAGS.index("simulation")
+    stored = [i for i, r in enumerate(rows) if r["has"][sim]]
+    return {"n": len(rows), "skipped": len(skipped), "held": float(held.mean()),
+            "disp_median_mm": float(np.median(disp)),
+            "disp_p90_mm": float(np.percentile(disp, 90)),
+            "pen_median_mm": float(np.median(pen)), "pen_p90_mm": float(np.percentile(pen, 90)),
+            "stored_verdicts": len(stored),
+            "stored_agree": int(sum(bool(rows[i]["held"]) == held[i] for i in stored))}
+
+
+def _quality_report(args) -> None:
+    import torch
+
+    torch.set_num_threads(1)
+    n, bs = args.quality, args.batch_size
+    print(f"# synth ground-truth quality: {n} hand-and-object samples, batch {bs}, seed "
+          f"{args.seed}, cpus={os.cpu_count()}")
+    runs = []
+    if args.baseline is not None:
+        rows, sec = _baseline(args.baseline, n, bs, args.seed)
+        runs.append((f"baseline ({args.baseline})", rows, sec))
+    rows, sec = _generate(n, bs, args.seed)
+    runs.append(("this checkout", rows, sec))
+    print("| generator | held | median Disp. (T=120) | p90 Disp. | median max pen. | p90 max "
+          "pen. | generation | stored verdicts reproduced |")
+    print("|---|---|---|---|---|---|---|---|")
+    for label, rows, sec in runs:
+        t = time.perf_counter()
+        m = _measure(rows)
+        agree = (f"{m['stored_agree']} of {m['stored_verdicts']}" if m["stored_verdicts"]
+                 else "none stored")
+        print(f"| {label} | {m['held']:.1%} | {m['disp_median_mm']:.1f} mm | "
+              f"{m['disp_p90_mm']:.1f} mm | {m['pen_median_mm']:.2f} mm | "
+              f"{m['pen_p90_mm']:.2f} mm | {sec / n * 1e3:.0f} ms per sample | {agree} |",
+              flush=True)
+        print(f"#   {label}: {json.dumps(m)}; measured in {time.perf_counter() - t:.0f} s",
+              file=sys.stderr)
 
 
 if __name__ == "__main__":

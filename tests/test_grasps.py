@@ -156,7 +156,7 @@ def test_retries_keep_each_samples_object_and_pass(monkeypatch):
 
     sizes = torch.linspace(0.03, 0.09, 48, dtype=torch.float64)[:, None].repeat(1, 3)
     sizes[:, 2] *= 1.5  # distinct objects per row
-    cfg = GraspConfig(max_penetration=0.0035)  # strict: 15 of 48 rejected in round one
+    cfg = GraspConfig(max_penetration=0.0035)  # strict: 4 of 48 rejected in round one
     rounds = {}
 
     def run(config, key):

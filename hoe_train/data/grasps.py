@@ -64,7 +64,7 @@ class GraspConfig:
     pose_noise: float = 0.02  # std of the flexion noise after closing [rad]
     # How deep [m] a closing segment presses into the object: a finger that only touches it
     # holds with no force, so a load slides out; the PD-held hinges turn this into grip.
-    squeeze: float = 0.002
+    squeeze: float = 0.001
     max_penetration: float = 0.005  # [m], deeper samples are rejected
     coarse_steps: int = 12
     fine_steps: int = 6

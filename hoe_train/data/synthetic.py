@@ -317,7 +317,8 @@ def _held_grasps(cfg, geom, specs, choice, kind, grasp, rot, palm, ids, regen, d
     """The hand-and-object rows' grasps simulated (their scenes as evaluation builds them from
     the stored values), and unless ``cfg.keep_unstable`` those that drop the object redrawn
     (grasp and camera rotation; same palm) for up to ``cfg.hold_rounds`` rounds, each failed
-    row with up to ``cfg.hold_candidates`` candidates (the first held one is kept). A row that
+    row with up to ``cfg.hold_candidates`` candidates (the held one of least stability cost is
+    kept). A row that
     dropped every grasp of the first half of the rounds draws another object each round after
     (some objects are all but unholdable for this hand: a 300 mm column 10 mm thick); one that
     never held keeps its last grasp, its verdict saying so. Returns the grasps, rotations and
@@ -353,9 +354,10 @@ def _held_grasps(cfg, geom, specs, choice, kind, grasp, rot, palm, ids, regen, d
                               device=device)
             r = random_rotations(len(rows), regen, device)
             scenes, (held, cost) = simulate(rows, g, r)
-            first = held.reshape(-1, k).argmax(1)  # the first held candidate (or the first)
+            # the held candidate of least stability cost (or the first, if none held)
+            best = np.where(held, cost, np.inf).reshape(-1, k).argmin(1)
             for j, b in enumerate(todo.tolist()):
-                c = j * k + int(first[j])
+                c = j * k + int(best[j])
                 _put(grasp, b, g, c)
                 rot[b] = r[c]
                 final[b], held_b[b], cost_b[b] = scenes[c], bool(held[c]), float(cost[c])
