@@ -8,10 +8,12 @@ With ``--device cuda`` grasps, kinematics, rendering, backgrounds and shading ru
 (``generate_batch``'s device); the objects' crop boxes, the sample assembly and the shard
 writes (in a thread beside generation) stay on the host.
 
-End to end is ``hoe-synth``'s writer (grasps, rendering, shading, checks, shard writes) into a
-temporary folder with the given number of worker processes. The stage rows time one batch in
-this process: grasp synthesis, the whole batch generation, and the ray-cast render alone (batch
-16, 256x256, 16 ellipsoids + a 2k-triangle mesh) on the chosen device. ``--sweep`` times the
+End to end is ``hoe-synth``'s writer (grasps, physics verdicts, rendering, shading, checks,
+shard writes) into a temporary folder with the given number of worker processes. The stage rows
+time one batch in this process: grasp synthesis, the whole batch generation, and the ray-cast
+render alone (batch 16, 256x256, 16 ellipsoids + a 2k-triangle mesh) on the chosen device; the
+batch generation is also timed without the physics verdicts and with those of the first grasps only
+(``keep_unstable``: one rollout of each hand-and-object sample, no redraws). ``--sweep`` times the
 in-process batch generation at each batch size (on a GPU the grasp sweeps and the hand model are
 bound by kernel launches, so the time per sample falls with the batch); ``--profile`` prints
 where one batch's time goes, by the generator's named stages (``synth.*``) and by operation,
@@ -46,7 +48,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from hoe_train.data.grasps import sample_grasps  # noqa: E402
 from hoe_train.data.synth_cli import write_synthetic  # noqa: E402
-from hoe_train.data.synthetic import generate_batch  # noqa: E402
+from hoe_train.data.synthetic import SynthConfig, generate_batch  # noqa: E402
 
 
 def _best(fn, repeats: int) -> float:
@@ -90,6 +92,11 @@ def main() -> None:
     print(f"grasps ({dev})      : {t / bs * 1e3:8.2f} ms per sample (batch {bs})")
     t = _best(lambda: generate_batch(0, 1, bs, device=dev), 2)
     print(f"generate_batch ({dev}): {t / bs * 1e3:8.2f} ms per sample (batch {bs}, one process)")
+    for label, cfg in (("no verdicts", SynthConfig(simulate=False)),
+                       ("first grasps", SynthConfig(keep_unstable=True))):
+        t = _best(lambda c=cfg: generate_batch(0, 1, bs, c, device=dev), 2)
+        print(f"  {label + ' (' + dev + ')':24s}: {t / bs * 1e3:8.2f} ms per sample (batch {bs}; "
+              "the physics verdicts left out, or of the first grasps only)")
     for size in args.sweep:
         t = _best(lambda s=size: generate_batch(0, 1, s, device=dev), 2)
         print(f"generate_batch ({dev}): {t / size * 1e3:8.2f} ms per sample (batch {size}, "
