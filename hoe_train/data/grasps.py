@@ -119,8 +119,9 @@ class GraspObjects:
     part's face normals, then a uniform set; padded by repeating the first) and support
     (M, K, D), the part's support function along them, ``h(n) = max_v v . n``; edges
     (M, K, E, 4, 3), its sharp edges (exterior angle above :data:`_SHARP_EDGE`) as a point, the
-    unit direction t and the normals n1, n2 of the two faces ((n1 x n2) . t > 0; padding:
-    zeros, never tested). count (M, 2) int64 (CPU): the directions and edges each
+    unit direction t and, for the normals n1, n2 of its two faces ((n1 x n2) . t > 0), t x n1
+    and n2 x t (the directions n . t = 0 between n1 and n2 have n . both >= 0; padding: zeros,
+    never tested). count (M, 2) int64 (CPU): the directions and edges each
     object uses. Build it with :func:`grasp_objects`."""
 
     size: torch.Tensor
@@ -177,7 +178,9 @@ def _part_tests(v: np.ndarray, uniform: np.ndarray, where: str):
             n1, n2 = faces[i], faces[j]
             if np.cross(n1, n2) @ t < 0:
                 t = -t
-            edges.append((p, t, n1, n2))
+            # n is in the arc from n1 to n2 iff (n1 x n).t >= 0 and (n x n2).t >= 0, that is
+            # n.(t x n1) >= 0 and n.(n2 x t) >= 0
+            edges.append((p, t, np.cross(t, n1), np.cross(n2, t)))
     return n, (v @ n.T).max(0), np.array(edges).reshape(-1, 4, 3)
 
 
@@ -366,22 +369,36 @@ def _edge_gaps(b: torch.Tensor, cp: torch.Tensor, edges: torch.Tensor) -> torch.
     line that touches the segment (-inf where that normal is outside the edge's arc, where a
     face normal is the better direction). In the segment's unit-sphere coordinates
     u = M (x - c'), M = diag(r)^-2 B, that plane is the one perpendicular to the line's point
-    u* nearest the origin; its normal is M^T u* (perpendicular to the edge)."""
-    a, t, n1, n2 = (edges[:, None, :, :, i] for i in range(4))  # (m, 1, K, E, 3)
-    m_ = b / b.square().sum(-1, keepdim=True)  # rows of B have norms r
-    w = a - cp[:, :, None, None]  # (m, seg, K, E, 3)
-    u0 = torch.einsum("msij,mskej->mskei", m_, w)
-    v = torch.einsum("msij,mskej->mskei", m_, t.expand_as(w))
-    u = u0 - ((u0 * v).sum(-1) / v.square().sum(-1).clamp_min(1e-30))[..., None] * v
-    g = torch.einsum("msji,mskej->mskei", m_, u)  # towards the edge from the centre
-    length = g.norm(dim=-1)
-    nrm = -g / length.clamp_min(1e-30)[..., None]  # the object's outward normal
-    inside = ((torch.linalg.cross(n1.expand_as(nrm), nrm) * t).sum(-1) >= 0) & (
-        (torch.linalg.cross(nrm, n2.expand_as(nrm)) * t).sum(-1) >= 0) & (length > 0) & (
-        t.square().sum(-1) > 0)  # padding (t = 0) is never inside
-    bn = torch.einsum("msij,mskej->mskei", b, nrm)
-    gap = -(nrm * w).sum(-1) - bn.square().sum(-1).sqrt()  # n . (c' - a) - |B n|
-    return torch.where(inside, gap, torch.full_like(gap, -torch.inf)).amax(-1)
+    u* nearest the origin; its normal is M^T u* = G (w - s t) with G = M^T M, w = a - c' and
+    s = w.G t / t.G t (perpendicular to the edge), and |B n|^2 = n.(B^T B) n. Vectors are laid
+    out (m, seg, 3, K E), edges last, so that every product is a wide batched matmul or an
+    elementwise sum of three slices."""
+    m, seg = cp.shape[:2]
+    a, t, c1, c2 = (edges[..., i, :].reshape(m, -1, 3).transpose(1, 2)[:, None]
+                    for i in range(4))  # (m, 1, 3, KE)
+    mm = b / b.square().sum(-1, keepdim=True)  # rows of B have norms r
+    g_mat = mm.transpose(-1, -2) @ mm  # (m, seg, 3, 3), symmetric
+    h_mat = b.transpose(-1, -2) @ b
+
+    def dot(x, y):  # over the component axis 2
+        return x[:, :, 0] * y[:, :, 0] + x[:, :, 1] * y[:, :, 1] + x[:, :, 2] * y[:, :, 2]
+
+    def apply(mat, x):  # (m, seg, 3, 3) @ (m, 1 or seg, 3, KE), one wide matmul
+        return (mat.reshape(m, seg * 3, 3) @ x[:, 0]).view(m, seg, 3, -1) if x.shape[1] == 1 \
+            else mat @ x
+
+    w = a - cp[..., None]  # (m, seg, 3, KE)
+    gw = apply(g_mat, a) - (g_mat @ cp[..., None])  # G w
+    gt = apply(g_mat, t)
+    s = dot(w, gt) / dot(t, gt).clamp_min(1e-30)
+    g = gw - s[:, :, None] * gt  # towards the edge from the centre
+    length = dot(g, g).sqrt()
+    nrm = g / -length.clamp_min(1e-30)[:, :, None]  # the object's outward normal
+    inside = (dot(nrm, c1) >= 0) & (dot(nrm, c2) >= 0) & (length > 0) & (
+        dot(t, t) > 0)  # padding (t = 0) is never inside
+    gap = -dot(nrm, w) - dot(h_mat @ nrm, nrm).sqrt()  # n.(c' - a) - |B n|
+    gap = torch.where(inside, gap, torch.full_like(gap, -torch.inf))
+    return gap.view(m, seg, edges.shape[1], -1).amax(-1)
 
 
 def _sweep(model, beta, vartheta, level, obj, geom, cfg) -> torch.Tensor:
