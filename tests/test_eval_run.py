@@ -12,6 +12,8 @@ import numpy as np
 import pytest
 import yaml
 
+from hoe_train.evaluation.tables import TABLE3_COLUMNS
+
 ROOT = Path(__file__).resolve().parents[1]
 TINY_TRAIN = ["data.n=8", "data.val_n=4", "data.batch_size=4", "data.loader_workers=0",
               "model.joint_regressor.steps=30", "trainer.max_epochs=1", "trainer.max_steps=1",
@@ -163,7 +165,7 @@ def test_a_training_ablation_without_its_run_is_reported_not_run(runs, tmp_path)
     md = (out / "table3.md").read_text()
     row = next(line for line in md.splitlines() if line.startswith("| w/o L_in"))
     assert "not run: train.py stage=2 losses.weights.penetration=0" in row
-    assert row.count("| - ") == 4  # every cell missing, none invented
+    assert row.count("| - ") == len(TABLE3_COLUMNS)  # every cell missing, none invented
     proc = _run("eval.py", tmp_path, *TINY_EVAL, "tables=[3]", "ablations.rows=[no_lin]",
                 "ablations.require_runs=true", f"out={tmp_path / 'strict'}", check=False)
     assert proc.returncode == 2 and "runs.no_lin=None" in proc.stderr
