@@ -65,7 +65,7 @@
 # and .bench_old and runs refine19_old (old against new at K = 10, then refine19_validate).
 # refine20_* (issue 20 and the re-measure of issue 19, 2026-12-21, eleventh session). The
 # synthetic input of 64 distinct objects is made here (generating it needs warp-clang) and
-# carried: .cache/bench/mixed-g2-n64-seed0-r62-b32.json (REFINE_INPUT). Call 1 carries p0 (every
+# carried: .cache/bench/mixed-g3-n64-seed0-r62-b32.json (REFINE_INPUT). Call 1 carries p0 (every
 # package but warp) and runs refine20_cpu: bench/refine_held.py on MuJoCo C on the machine's
 # cores, 32 scenes, both cost forms, paper settings (about 35 M world-steps a form: 2-4 min on
 # 16 cores), useful alone. Call 2 carries p1 (warp's CUDA library) and runs refine20_gpu: the
@@ -76,7 +76,7 @@
 # the packages lack: `python bench/refine_held.py --rescore FILE` adds it on the CPU afterwards.
 set -u
 out="${OUT:-gpu_logs}"
-refine_input="${REFINE_INPUT:-.cache/bench/mixed-g2-n64-seed0-r62-b32.json}"
+refine_input="${REFINE_INPUT:-.cache/bench/mixed-g3-n64-seed0-r62-b32.json}"
 mkdir -p "$out"
 export PYTHONPATH="/tmp/site:$PWD${PYTHONPATH:+:$PYTHONPATH}" PYTHONUNBUFFERED=1
 export WARP_CACHE_PATH="${WARP_CACHE_PATH:-/tmp/wcache}" MPLCONFIGDIR="${MPLCONFIGDIR:-/tmp/mpl}"
@@ -210,7 +210,7 @@ for g in "${groups[@]}"; do
       cp /tmp/refine19_mixed/refine_mixed.json "$out/" 2>/dev/null
       bash "$0" refine19_validate ;;
     refine20_cpu)  # issue 20, call 1 (p0 only: no warp): MuJoCo C on every core
-      step refine20_cpu 560 python3 bench/refine_held.py --scenes 32 --backend mujoco \
+      step refine20_cpu 560 python3 bench/refine_held.py --scenes ${REFINE_CPU_SCENES:-32} --backend mujoco \
         --input "$refine_input" --out "$out/refine_held_cpu.json" ;;
     refine20_gpu)  # issue 20, call 2 (p1): mujoco-warp on CUDA, 64 scenes
       step refine20_gpu 570 python3 bench/refine_held.py --scenes 64 --backend warp \
