@@ -41,7 +41,7 @@ def _analytic_hand_mask(s):
 
 
 def test_masks_agree_with_analytic_silhouettes(batch):
-    checked = 0
+    checked = seen = 0
     for s in batch:
         if not s["has"][HAND]:
             assert not s["hand_mask"].any()
@@ -54,9 +54,11 @@ def test_masks_agree_with_analytic_silhouettes(batch):
             iou = (visible & analytic).sum() / (visible | analytic).sum()
             assert iou > 0.99, iou
             checked += 1
-        if s["has"][OBJ]:
-            assert s["object_mask"].any() and not (s["object_mask"] & visible).any()
-    assert checked >= 1
+        if s["has"][OBJ]:  # visible masks are disjoint; a flat disk held against the palm
+            # and seen from the back of the hand may be wholly hidden (seed 7, sample 5: E1)
+            assert not (s["object_mask"] & visible).any()
+            seen += bool(s["object_mask"].any())
+    assert checked >= 1 and seen >= 1
 
 
 def test_joints_project_into_the_hand_mask(batch):
