@@ -7,20 +7,54 @@ kernel, do not pay for it at start-up. The kernel cache goes to ``WARP_CACHE_PAT
 
 from __future__ import annotations
 
+import contextlib
 import functools
+import os
+import sys
+import tempfile
 
 import torch
 
 __all__ = ["warp", "launch"]
 
+# What Warp's native start-up prints to the C stderr where no NVIDIA driver is installed, in
+# words that say nothing on a machine without a GPU (warp/native/cuda_util.cpp).
+_NO_DRIVER = ("Warp CUDA warning: Could not find or load the NVIDIA CUDA driver",)
+
+
+@contextlib.contextmanager
+def _without_native_lines(prefixes: tuple[str, ...]):
+    """Capture what native code writes to file descriptor 2 inside the block, then write it
+    back less the lines starting with ``prefixes``."""
+    sys.stderr.flush()
+    saved = os.dup(2)
+    with tempfile.TemporaryFile(mode="w+b") as tmp:
+        os.dup2(tmp.fileno(), 2)
+        try:
+            yield
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+            tmp.seek(0)
+            text = tmp.read().decode("utf-8", "replace")
+            kept = [line for line in text.splitlines(keepends=True)
+                    if not line.startswith(prefixes)]
+            if kept:
+                sys.stderr.write("".join(kept))
+                sys.stderr.flush()
+
 
 @functools.lru_cache(maxsize=1)
 def warp():
-    """The initialised ``warp`` module."""
+    """The initialised ``warp`` module. On a machine where torch sees no CUDA device, Warp's
+    "could not find or load the NVIDIA CUDA driver" line is dropped: CPU kernels are all there
+    is to run (other native messages still show)."""
     import warp as wp
 
     wp.config.log_level = 30  # logging.WARNING: no per-module load lines
-    wp.init()
+    quiet = _NO_DRIVER if not torch.cuda.is_available() else ()
+    with _without_native_lines(quiet) if quiet else contextlib.nullcontext():
+        wp.init()
     return wp
 
 
