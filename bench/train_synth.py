@@ -83,8 +83,8 @@ def _curves(runs: list[Path], path: Path) -> None:
     offset = 0
     for run in runs:
         rows = list(csv.DictReader(open(run / "csv" / "metrics.csv")))
-        tr = [(int(r["step"]) + offset, float(r["train/loss"])) for r in rows
-              if r.get("train/loss")]
+        tr = [(int(r["step"]) + offset, float(r["train/total"])) for r in rows
+              if r.get("train/total")]
         va = [(int(r["step"]) + offset, float(r["val/mpjpe_rr_mm"])) for r in rows
               if r.get("val/mpjpe_rr_mm")]
         label = run.parent.name

@@ -15,11 +15,23 @@ defaults:
 task: train
 seed: 0
 # Resume an interrupted run of this stage: null (start anew), "latest" (the newest run of this
-# stage that has a last.ckpt) or a checkpoint path. The run continues in its own folder.
+# stage that has a last.ckpt) or a checkpoint path. The run continues in its own folder, with
+# its saved config.yaml and any keys given beside resume= on top (recorded in resume-<time>.yaml).
 resume: null
 
 hydra:
   run:
-    dir: ${paths.output_dir}/${task}/${stage.name}/${now:%Y-%m-%d_%H-%M-%S}
+    # a new OUTPUT_DIR/<task>/<stage>/<time>, or the folder of the run that `resume` continues
+    # (hoe_train/training/folders.py)
+    dir: ${hoe_run_dir:${paths.output_dir},${task},${stage.name},${resume}}
+  output_subdir: ${hoe_hydra_subdir:${resume}}
   job:
     chdir: false
+  job_logging:  # the console gets the message alone; train.log keeps time, source and level
+    formatters:
+      message:
+        format: '%(message)s'
+    handlers:
+      console:
+        formatter: message
+        stream: ext://sys.stderr

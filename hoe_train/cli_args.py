@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import re
+import sys
+from pathlib import Path
 
-__all__ = ["normalise_stage_override"]
+__all__ = ["normalise_stage_override", "print_help_and_exit"]
 
 _STAGE = re.compile(r"^(\+{0,2})stage=(\d+)$")
 
@@ -17,3 +19,28 @@ def normalise_stage_override(argv: list[str]) -> list[str]:
     validate (so ``stage=7`` fails there, listing the available options).
     """
     return [_STAGE.sub(r"\1stage=s\2", a) for a in argv]
+
+
+def print_help_and_exit(argv: list[str], config_dir, config_name: str, render: str) -> None:
+    """``--help`` / ``-h`` of a Hydra entry point: compose ``config_name`` from ``config_dir``
+    with the other arguments as overrides (so ``trainer=ddp --help`` shows that group's
+    defaults), print ``render(cfg)`` ("module:function", plain text) and exit 0. Hydra's own
+    help stays under ``--hydra-help``. Returns without doing anything when neither flag is
+    given."""
+    if not any(a in ("--help", "-h") for a in argv[1:]):
+        return
+    import importlib
+
+    from hydra import compose, initialize_config_dir
+    from hydra.errors import HydraException
+    from omegaconf.errors import OmegaConfBaseException
+
+    overrides = [a for a in argv[1:] if a not in ("--help", "-h")]
+    module, _, name = render.partition(":")
+    try:
+        with initialize_config_dir(config_dir=str(config_dir), version_base="1.3"):
+            cfg = compose(config_name=config_name, overrides=overrides)
+    except (HydraException, OmegaConfBaseException) as exc:
+        sys.exit(f"{Path(argv[0]).name}: {exc}")
+    print(getattr(importlib.import_module(module), name)(cfg), end="")
+    sys.exit(0)

@@ -160,7 +160,7 @@ def _fit(data: Path, out: Path, devices: int, batch_size: int, steps: int) -> No
                              if p.grad is not None}
 
         def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx):
-            self.losses.append(float(trainer.callback_metrics["train/loss"]))
+            self.losses.append(float(trainer.callback_metrics["train/total"]))
             if self.first is None:
                 self.first = {k: v.clone() for k, v in pl_module.net.state_dict().items()}
 
@@ -321,7 +321,7 @@ def test_train_py_ddp_on_two_cpu_processes(tmp_path):
     assert "learning rate 0.000125 = 0.001 scaled linear to the global batch 4" in proc.stderr
     assert proc.stderr.count("learning rate") == 1  # printed on rank zero only
     rows = list(csv.DictReader(open(run / "csv" / "metrics.csv")))
-    assert any(r.get("train/loss") for r in rows)
+    assert any(r.get("train/total") for r in rows)
     assert any(r.get("val/mpjpe_rr_mm") for r in rows)
     assert len(list((run / "val_grid").glob("*.png"))) == 1
     ckpt = torch.load(run / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=False)

@@ -74,7 +74,7 @@ def test_train_py_stage_1_then_2(tmp_path):
     run = s1[0].parent.parent
     assert (run / "config.yaml").is_file()
     rows = list(csv.DictReader(open(next((run / "csv").glob("metrics.csv")))))
-    assert any(r.get("train/loss") for r in rows)
+    assert any(r.get("train/total") for r in rows)
     assert any(r.get("val/mpjpe_rr_mm") for r in rows)
     assert list((run / "val_grid").glob("*.png"))
     assert (tmp_path / "data" / "joint_regressor.pt").is_file()
@@ -86,12 +86,13 @@ def test_train_py_stage_1_then_2(tmp_path):
 def test_stage_2_without_stage_1_says_what_to_do(tmp_path):
     proc = _train_py(tmp_path, "stage=2", check=False)
     assert proc.returncode == 2
-    assert "no stage-1 run" in proc.stderr and "stage=1" in proc.stderr
+    assert "no finished stage-1 run" in proc.stderr and "stage=1" in proc.stderr
 
 
 def test_bad_task_is_named(tmp_path):
     proc = _train_py(tmp_path, "task=nope", check=False)
-    assert proc.returncode == 2 and "task='nope'" in proc.stderr
+    assert proc.returncode == 2 and "task=nope: expected one of train, joint_regressor" in \
+        proc.stderr
 
 
 @pytest.fixture(scope="module")
@@ -194,7 +195,7 @@ def _fit(module, data, root, epochs, ckpt=None, stop_early=False):
                         num_sanity_val_steps=0, limit_val_batches=0)
     trainer.fit(module, train_dataloaders=dm.train_dataloader(), ckpt_path=ckpt)
     rows = csv.DictReader(open(root / "csv" / "metrics.csv"))
-    return {int(r["step"]): float(r["train/loss"]) for r in rows if r.get("train/loss")}
+    return {int(r["step"]): float(r["train/total"]) for r in rows if r.get("train/total")}
 
 
 @pytest.mark.slow
@@ -261,12 +262,12 @@ def test_compiled_loss_is_one_graph_and_matches_eager(tiny_data, regressor):
 
 def test_bad_augment_on_is_named(tmp_path):
     proc = _train_py(tmp_path, "data.augment_on=gpu", check=False)
-    assert proc.returncode == 2 and "data.augment_on='gpu'" in proc.stderr
+    assert proc.returncode == 2 and "data.augment_on=gpu: expected one of auto" in proc.stderr
 
 
 def test_bad_compile_option_is_named(tmp_path):
     proc = _train_py(tmp_path, "trainer.compile=fast", check=False)
-    assert proc.returncode == 2 and "trainer.compile='fast'" in proc.stderr
+    assert proc.returncode == 2 and "trainer.compile=fast: expected one of none" in proc.stderr
     with pytest.raises(ValueError, match="compile='fast'"):
         from hoe_train.training.module import HOEModule
 

@@ -22,7 +22,10 @@ own share of the validation set. The learning rate is
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
+import os
+import signal
 import sys
 from pathlib import Path
 
@@ -37,14 +40,13 @@ from ..hand.model import HandModel
 from ..losses.objective import LossWeights, StageLoss
 from ..models.joint_regressor import JointRegressor
 from ..models.network import HOENet, NetConfig, normalise
+from .schema import COMPILE, LR_SCALING, VAL_METRICS
 
 __all__ = ["COMPILE", "HOEModule", "LR_SCALING", "OptimConfig", "RankedData", "lr_factor",
            "scaled_lr"]
 
 _HAS = {f: i for i, f in enumerate(FLAGS)}
-_VAL_METRICS = ("mpjpe_rr_mm", "hand_iou", "object_iou", "object_centre_mm")
-LR_SCALING = ("none", "linear", "sqrt")
-COMPILE = ("none", "loss", "step")
+_VAL_METRICS = VAL_METRICS
 
 
 @dataclasses.dataclass(frozen=True)
@@ -115,23 +117,46 @@ def scaled_lr(lr: float, rule: str, global_batch: int, reference_batch: int) -> 
     raise ValueError(f"lr_scaling={rule!r}: expected one of {LR_SCALING}")
 
 
+def _worker_ignores_stop_signals(worker_id: int, *, rank: int, then=None) -> None:
+    """A DataLoader worker's start: SIGINT and SIGTERM are left to the main process (a
+    terminal's Ctrl-C or a job's SIGTERM reaches the whole process group; a worker killed by it
+    would fail the main process's next step or its last checkpoint), which stops the workers
+    itself; then ``then(worker_id)``, or Lightning's worker seeding when it is on."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    if then is not None:
+        then(worker_id)
+    elif os.environ.get("PL_SEED_WORKERS") == "1":  # what Lightning would have set
+        from lightning.fabric.utilities.seed import pl_worker_init_function
+
+        pl_worker_init_function(worker_id, rank=rank)
+
+
 class RankedData(L.LightningDataModule):
     """A :class:`~hoe_train.data.datamodule.HOEDataModule` behind Lightning's datamodule hooks,
     which Lightning calls once the processes are set up: the loaders get this rank's share
-    (``Trainer.global_rank`` of ``Trainer.world_size``). Use with
-    ``Trainer(use_distributed_sampler=False)``: the loaders shard themselves."""
+    (``Trainer.global_rank`` of ``Trainer.world_size``), and their workers leave SIGINT and
+    SIGTERM to the main process. Use with ``Trainer(use_distributed_sampler=False)``: the
+    loaders shard themselves."""
 
     def __init__(self, data):
         super().__init__()
         self.data = data
 
+    def _own(self, loader):
+        if isinstance(loader, torch.utils.data.DataLoader) and loader.num_workers > 0:
+            loader.worker_init_fn = functools.partial(
+                _worker_ignores_stop_signals, rank=self.trainer.global_rank,
+                then=loader.worker_init_fn)
+        return loader
+
     def train_dataloader(self):
-        return self.data.train_dataloader(rank=self.trainer.global_rank,
-                                          world_size=self.trainer.world_size)
+        return self._own(self.data.train_dataloader(rank=self.trainer.global_rank,
+                                                    world_size=self.trainer.world_size))
 
     def val_dataloader(self):
-        return self.data.val_dataloader(rank=self.trainer.global_rank,
-                                        world_size=self.trainer.world_size)
+        return self._own(self.data.val_dataloader(rank=self.trainer.global_rank,
+                                                  world_size=self.trainer.world_size))
 
 
 class HOEModule(L.LightningModule):
@@ -239,9 +264,11 @@ class HOEModule(L.LightningModule):
         if self.trainer.world_size > 1:
             values = self.trainer.strategy.reduce(values, reduce_op="mean")
         logged = dict(zip(names, values, strict=True))
+        total_logged = logged.pop("total")
         self.log_dict({f"train/{k}": v for k, v in logged.items()}, batch_size=bs,
                       on_step=True, on_epoch=False)
-        self.log("train/loss", logged["total"], prog_bar=True, batch_size=bs, on_step=True)
+        self.log("train/total", total_logged, prog_bar=True, batch_size=bs, on_step=True,
+                 on_epoch=False)
         return total
 
     def on_validation_epoch_start(self) -> None:

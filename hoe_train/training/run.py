@@ -35,25 +35,73 @@ sampler replacement is off), so:
 
 from __future__ import annotations
 
+import datetime
+import logging
+import os
+import signal
 import sys
+import warnings
 from pathlib import Path
 
+import yaml
 from omegaconf import DictConfig, OmegaConf
 
 from ..atomic import write_text
+from ..config_schema import ConfigError, leaves
+from .folders import (
+    latest_checkpoint,
+    read_status,
+    remove_failed_start,
+    run_of,
+    write_status,
+)
+from .schema import SCHEMA, problems
 
 __all__ = ["main", "latest_checkpoint", "ConfigError"]
 
+log = logging.getLogger("train")
 
-class ConfigError(ValueError):
-    """A configuration value that cannot work; the message names the key."""
+# Lightning's start-up lines that say nothing about this run (rank_zero_info), and warnings
+# about what is meant so: the frozen joint regressor and hand model stay in eval mode; a
+# resumed run's checkpoint folder is not empty; Lightning's own pytree deprecation; a run
+# shorter than log_every_n_steps (StepLog logs its first and last steps).
+_NOISE = ("TPU available", "HPU available", "💡 Tip", "`Trainer(limit_val_batches=1.0)`",
+          "`Trainer(val_check_interval=1.0)`", "Loading `train_dataloader` to estimate")
+_WARNINGS = (r"Found \d+ module\(s\) in eval mode", r"Checkpoint directory .* exists and is not",
+             r".*isinstance\(treespec, LeafSpec\)",
+             r"The number of training batches \(\d+\) is smaller than the logging interval")
 
 
-def latest_checkpoint(output_dir, stage_name: str) -> Path | None:
-    """The newest ``last.ckpt`` under ``output_dir/train/<stage_name>/*/checkpoints``."""
-    runs = sorted(Path(output_dir).glob(f"train/{stage_name}/*/checkpoints/last.ckpt"),
-                  key=lambda p: p.stat().st_mtime)
-    return runs[-1] if runs else None
+def _child_rank() -> bool:
+    """Whether this process is a rank other than zero that Lightning (or a cluster) started."""
+    return any(os.environ.get(k, "0") != "0" for k in ("LOCAL_RANK", "NODE_RANK", "RANK"))
+
+
+def _quiet_lightning() -> None:
+    """Each Lightning line once: ``import lightning`` gives the ``lightning`` logger a console
+    handler of its own besides propagating to the root, where Hydra's console and train.log
+    handlers already are; and no start-up lines that say nothing about the run."""
+    if logging.getLogger().handlers:
+        lg = logging.getLogger("lightning")
+        for h in list(lg.handlers):
+            lg.removeHandler(h)
+
+    def keep(record: logging.LogRecord) -> bool:
+        return not str(record.msg).startswith(_NOISE)
+
+    for name in ("lightning.pytorch.utilities.rank_zero", "lightning.fabric.utilities.rank_zero"):
+        logging.getLogger(name).addFilter(keep)
+    for pattern in _WARNINGS:
+        warnings.filterwarnings("ignore", message=pattern)
+
+
+def regressor_report(metrics: dict) -> str:
+    """The joint regressor's held-out error in words: poses drawn apart from its fit, errors
+    in mm with two significant digits (the linear part is exact to float32 rounding, so the
+    error is micrometres, not zero)."""
+    return (f"joint regressor: error on {metrics['n_val']:,} held-out poses (not used in the "
+            f"fit) mean {metrics['val_mpjpe_m'] * 1000:.2g} mm, max "
+            f"{metrics['val_max_error_m'] * 1000:.2g} mm")
 
 
 def _joint_regressor(cfg: DictConfig, *, refit: bool = False):
@@ -67,13 +115,11 @@ def _joint_regressor(cfg: DictConfig, *, refit: bool = False):
     path = Path(jr.path)
     if path.is_file() and not refit:
         return load_joint_regressor(path)
-    print(f"train.py: fitting the joint regressor J(beta, theta) ({jr.steps} steps) -> {path}",
-          file=sys.stderr)
+    log.info(f"fitting the joint regressor J(beta, theta) ({jr.steps} steps) -> {path}")
     model, metrics = fit_joint_regressor(steps=int(jr.steps), batch=int(jr.batch),
                                          lr=float(jr.lr), seed=int(cfg.seed))
     save_joint_regressor(model, path)
-    print(f"train.py: joint regressor held-out error {metrics['val_mpjpe_m'] * 1000:.2f} mm",
-          file=sys.stderr)
+    log.info(regressor_report(metrics))
     return model
 
 
@@ -82,107 +128,223 @@ def _sources(cfg: DictConfig):
     from ..data.default import ensure_synthetic
 
     d = cfg.data
-    if d.name != "synthetic":
-        raise ConfigError(f"data.name={d.name!r}: only the built-in 'synthetic' source exists "
-                          "so far (the converters add the public datasets)")
     kw = {"workers": int(d.workers), "hand_only": float(d.hand_only),
-          "object_only": float(d.object_only), "device": str(d.get("device", "auto")),
-          "batch_size": int(d.get("gen_batch_size", 32))}
+          "object_only": float(d.object_only), "device": str(d.device),
+          "batch_size": int(d.gen_batch_size)}
     train = ensure_synthetic(d.cache_dir, int(d.n), int(d.seed), **kw)
     val = ensure_synthetic(d.cache_dir, int(d.val_n), int(d.val_seed), **kw)
     return [Source("synthetic", str(train), str(val), float(d.weight))]
 
 
-def _checkpoint(value, key: str, output_dir, stage_name: str, label: str, hint: str
-                ) -> Path | None:
-    """A checkpoint setting: None, "latest" (the newest ``stage_name`` run's last.ckpt) or a
-    path; ``key``, ``label`` and ``hint`` make the error say which setting failed and what to
-    do."""
+def _init_checkpoint(cfg: DictConfig) -> Path | None:
+    """``stage.init_from``: None, a path (checked by the schema), or the newest finished
+    stage-1 run's last.ckpt."""
+    value = cfg.stage.init_from
+    if value != "latest":
+        return None if value is None else Path(value)
+    out = Path(cfg.paths.output_dir)
+    found = latest_checkpoint(out, "s1", finished=True)
+    if found is None:
+        unfinished = latest_checkpoint(out, "s1")
+        hint = ("run `python train.py stage=1` first or give stage.init_from=PATH"
+                if unfinished is None else
+                f"the newest, {unfinished.parent.parent}, stopped at "
+                f"{read_status(unfinished.parent.parent).get('state', 'an unknown state')}: "
+                "finish it with `python train.py stage=1 resume=latest`, or give "
+                "stage.init_from=PATH")
+        raise ConfigError(f"stage.init_from=latest: no finished stage-1 run with a last.ckpt "
+                          f"under {out / 'train' / 's1'}; {hint}")
+    return found
+
+
+def _resume(cfg: DictConfig, run_dir: Path) -> Path | None:
+    """The checkpoint ``resume`` continues from, in ``run_dir`` (the folder Hydra was given by
+    :func:`~hoe_train.training.folders.run_folder`), or None."""
+    value = cfg.resume
     if value is None:
         return None
     if value == "latest":
-        found = latest_checkpoint(output_dir, stage_name)
-        if found is None:
-            raise ConfigError(f"{key}=latest: no {label} run with a last.ckpt under "
-                              f"{Path(output_dir) / 'train' / stage_name}{hint}")
-        return found
-    path = Path(value)
-    if not path.is_file():
-        raise ConfigError(f"{key}={value!r}: no such checkpoint file")
-    return path
+        ckpt = run_dir / "checkpoints" / "last.ckpt"
+        if not ckpt.is_file() or run_of(ckpt) is None:
+            raise ConfigError(f"resume=latest: no {cfg.stage.name} run with a last.ckpt under "
+                              f"{Path(cfg.paths.output_dir) / 'train' / cfg.stage.name}")
+        return ckpt
+    ckpt = Path(value)
+    run = run_of(ckpt)
+    if run is None:
+        raise ConfigError(f"resume={value!r}: not a checkpoint of a run folder (expected "
+                          "RUN/checkpoints/NAME.ckpt beside RUN/config.yaml)")
+    if run.resolve() != run_dir.resolve():
+        raise ConfigError(f"resume={value!r}: its run {run} is not this session's folder "
+                          f"{run_dir} (give hydra.run.dir only with a new run)")
+    return ckpt
 
 
-def _init_checkpoint(cfg: DictConfig) -> Path | None:
-    return _checkpoint(cfg.stage.init_from, "stage.init_from", cfg.paths.output_dir, "s1",
-                       "stage-1",
-                       "; run `python train.py stage=1` first or give stage.init_from=PATH")
+def _given(overrides) -> list[tuple[str, str]]:
+    """(key, override) of each command-line override that sets a key or a group."""
+    out = []
+    for item in overrides:
+        key = item.partition("=")[0].strip().lstrip("+~")
+        if key and key != "resume" and not key.startswith("hydra"):
+            out.append((key, item))
+    return out
 
 
-def _resume(cfg: DictConfig) -> Path | None:
-    return _checkpoint(cfg.resume, "resume", cfg.paths.output_dir, cfg.stage.name,
-                       cfg.stage.name, "")
+def _resumed_config(cfg: DictConfig, run_dir: Path, ckpt: Path, overrides) -> tuple[
+        DictConfig, dict]:
+    """The configuration of a resumed run: its saved ``config.yaml``, with the keys given on
+    this command line (``overrides``) on top (and today's defaults for any setting the saved
+    file predates). Returns it and ``{key: {"was", "now"}}`` for every value that changed.
+    model.*, stage.* and config groups cannot change: the checkpoint fixes them."""
+    saved = leaves(OmegaConf.load(run_dir / "config.yaml"))
+    given = _given(overrides)
+    for key, item in given:
+        if "." not in key and OmegaConf.is_dict(cfg.get(key)) and key != "stage":
+            raise ConfigError(f"{item}: a config group cannot change on resume; give the keys "
+                              f"to change instead ({key}.KEY=VALUE)")
+    effective = OmegaConf.create(OmegaConf.to_container(cfg, resolve=True))
+    changed = {}
+    for key in SCHEMA:
+        mine = any(key == g or key.startswith(g + ".") for g, _ in given)
+        if key == "resume" or key not in saved:
+            continue
+        if not mine:
+            OmegaConf.update(effective, key, saved[key], merge=False)
+            continue
+        now = OmegaConf.select(effective, key)
+        now = OmegaConf.to_container(now) if OmegaConf.is_config(now) else now
+        if now != saved[key]:
+            if key.split(".")[0] in ("model", "stage"):
+                raise ConfigError(f"{key}={now}: cannot change on resume (the run of {ckpt} has "
+                                  f"{saved[key]}; start a new run instead)")
+            changed[key] = {"was": saved[key], "now": now}
+    effective.resume = str(ckpt)
+    found = problems(effective)
+    if found:
+        raise ConfigError("\n".join(f"resuming {run_dir}: {p}" for p in found))
+    return effective, changed
 
 
-def _compile_args(t: DictConfig) -> dict:
-    from .module import COMPILE
-
-    value = str(t.get("compile", "none"))
-    if value not in COMPILE:
-        raise ConfigError(f"trainer.compile={value!r}: expected one of {COMPILE}")
-    mode = t.get("compile_mode", None)
-    modes = (None, "default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs")
-    if mode not in modes:
-        raise ConfigError(f"trainer.compile_mode={mode!r}: expected null or one of {modes[1:]}")
-    return {"compile": value, "compile_mode": mode,
-            "compile_backend": str(t.get("compile_backend", "inductor"))}
+def _startup_sigterm(signum, frame):
+    raise SystemExit(128 + signum)  # before fit: stop, so that a failed start is cleaned up
 
 
-def _train(cfg: DictConfig, run_dir: Path) -> None:
-    import lightning as L
-    import torch
-    from lightning.pytorch.callbacks import (
-        LearningRateMonitor,
-        ModelCheckpoint,
-        RichProgressBar,
-        TQDMProgressBar,
-    )
-    from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
+def main(cfg: DictConfig, run_dir: Path, overrides=()) -> int:
+    """Run ``train.py`` with the composed ``cfg`` in Hydra's ``run_dir``; ``overrides``: the
+    command line's (for a resume). Returns the exit code: 0, 2 for a configuration error (the
+    message names the key, the value and what was expected; nothing is started), 130 / 143
+    after Ctrl-C / SIGTERM (checkpoints/last.ckpt written, resume=latest continues). A run
+    stopped before its first checkpoint leaves no folder."""
+    run_dir = Path(run_dir)
+    child = _child_rank()
+    resumed, code = False, 1
+    try:
+        signal.signal(signal.SIGTERM, _startup_sigterm)
+    except ValueError:  # not the main thread
+        pass
+    try:
+        found = problems(cfg)
+        if found:
+            raise ConfigError("\n".join(found))
+        if cfg.task == "joint_regressor":
+            _joint_regressor(cfg, refit=True)
+            code = 0
+            return code
+        resume = _resume(cfg, run_dir)
+        changed = {}
+        if resume is not None:
+            resumed = True
+            cfg, changed = _resumed_config(cfg, run_dir, resume, overrides)
+        init = _init_checkpoint(cfg) if resume is None else None
+        code = _train(cfg, run_dir, resume, init, child, overrides, changed)
+        return code
+    except ConfigError as exc:
+        for line in str(exc).splitlines():
+            print(f"train.py: {line}", file=sys.stderr)
+        code = 2
+        return code
+    except KeyboardInterrupt:
+        print("train.py: interrupted before training started", file=sys.stderr)
+        code = 130
+        return code
+    finally:
+        if code != 0 and not resumed and not child and remove_failed_start(run_dir) \
+                and code != 2:
+            print(f"train.py: no checkpoint was written; removed {run_dir}", file=sys.stderr)
 
-    from ..data.augment import AugmentConfig
-    from ..data.datamodule import AUGMENT_ON, HOEDataModule
-    from ..losses.objective import LossWeights
-    from ..models.network import NetConfig
-    from .module import HOEModule, OptimConfig, RankedData
 
-    L.seed_everything(int(cfg.seed), workers=True, verbose=False)
-    resume = _resume(cfg)
-    if resume is not None:
-        run_dir = resume.parent.parent  # continue in the interrupted run's folder
-    init = _init_checkpoint(cfg) if resume is None else None
-    gpu = torch.cuda.is_available() and cfg.trainer.accelerator in ("auto", "gpu", "cuda")
+def _trainer_args(cfg: DictConfig, gpu: bool) -> dict:
     t = cfg.trainer
-    precision = ("bf16-mixed" if gpu else "32-true") if t.precision == "auto" else t.precision
-    channels_last = gpu if t.channels_last == "auto" else bool(t.channels_last)
-    sync_bn = t.get("sync_batchnorm", False)
+    sync_bn = t.sync_batchnorm
     if sync_bn == "auto":
         sync_bn = gpu
-    elif not isinstance(sync_bn, bool):
-        raise ConfigError(f"trainer.sync_batchnorm={sync_bn!r}: expected auto, true or false")
     elif sync_bn and not gpu:
         raise ConfigError("trainer.sync_batchnorm=true: SyncBatchNorm needs CUDA devices; "
                           "use auto or false on the CPU")
-    try:
-        optim = OptimConfig(**OmegaConf.to_container(t.optim),
-                            lr_scaling=str(t.get("lr_scaling", "none")))
-    except (TypeError, ValueError) as exc:
-        raise ConfigError(f"trainer.lr_scaling / trainer.optim: {exc}") from exc
-    compile_args = _compile_args(t)
-    augment_on = str(cfg.data.get("augment_on", "auto"))
-    if augment_on not in ("auto", *AUGMENT_ON):
-        raise ConfigError(f"data.augment_on={augment_on!r}: expected auto, "
-                          f"{' or '.join(AUGMENT_ON)}")
+    precision = ("bf16-mixed" if gpu else "32-true") if t.precision == "auto" else t.precision
+    return dict(
+        accelerator=t.accelerator, devices=t.devices, strategy=t.strategy,
+        sync_batchnorm=sync_bn, use_distributed_sampler=False,  # the loaders shard themselves
+        max_epochs=int(t.max_epochs), max_steps=int(t.max_steps), max_time=t.max_time,
+        precision=precision, gradient_clip_val=float(t.gradient_clip_val),
+        log_every_n_steps=int(t.log_every_n_steps), val_check_interval=t.val_check_interval,
+        limit_val_batches=t.limit_val_batches, num_sanity_val_steps=int(t.num_sanity_val_steps),
+        deterministic=t.deterministic, enable_model_summary=False)
+
+
+def _stage_command(cfg: DictConfig) -> str:
+    return f"python train.py stage={cfg.stage.number} resume=latest"
+
+
+def _train(cfg: DictConfig, run_dir: Path, resume: Path | None, init: Path | None,
+           child: bool, overrides, changed: dict) -> int:
+    import lightning as L
+    import torch
+    from lightning.pytorch.callbacks import LearningRateMonitor, ModelCheckpoint
+    from lightning.pytorch.loggers import TensorBoardLogger
+    from lightning.pytorch.utilities.exceptions import MisconfigurationException
+
+    from ..data.augment import AugmentConfig
+    from ..data.datamodule import HOEDataModule
+    from ..losses.objective import LossWeights
+    from ..models.network import NetConfig
+    from .callbacks import (
+        CtrlCStops,
+        KeptRowsCSVLogger,
+        LastCheckpoint,
+        RichBar,
+        StepLog,
+        TQDMBar,
+        step_logger,
+    )
+    from .module import HOEModule, OptimConfig, RankedData
+
+    _quiet_lightning()
+    stamp = datetime.datetime.now().strftime("%Y-%m-%d_%H-%M-%S")
+    start_step = 0
+    if resume is not None:
+        start_step = int(torch.load(resume, map_location="cpu", mmap=True,
+                                    weights_only=False)["global_step"])
+    if not child:
+        if resume is None:
+            write_text(run_dir / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True))
+        else:  # config.yaml stays the run's own; what this session changed goes beside it
+            record = {"checkpoint": str(resume), "global_step": start_step,
+                      "overrides": [o for _, o in _given(overrides)], "changed": changed}
+            write_text(run_dir / f"resume-{stamp}.yaml", yaml.safe_dump(record, sort_keys=False))
+            log.info(f"resuming {run_dir} at step {start_step}"
+                     + (f"; changed: {', '.join(changed)}" if changed else ""))
+        write_status(run_dir, "running", global_step=start_step)
+
+    L.seed_everything(int(cfg.seed), workers=True, verbose=False)
+    gpu = torch.cuda.is_available() and cfg.trainer.accelerator in ("auto", "gpu", "cuda")
+    t = cfg.trainer
+    channels_last = gpu if t.channels_last == "auto" else bool(t.channels_last)
+    optim = OptimConfig(**OmegaConf.to_container(t.optim), lr_scaling=str(t.lr_scaling))
+    augment_on = cfg.data.augment_on
     if augment_on == "auto":  # on a GPU the warps would cap the loader workers
         augment_on = "device" if gpu else "loader"
+    trainer_args = _trainer_args(cfg, gpu)
     regressor = _joint_regressor(cfg)
 
     net = NetConfig(heatmap_size=int(cfg.model.heatmap_size), pretrained=cfg.model.pretrained,
@@ -196,7 +358,8 @@ def _train(cfg: DictConfig, run_dir: Path) -> None:
     module = HOEModule(stage=int(cfg.stage.number), net=net, weights=weights,
                        joint_regressor=regressor, optim=optim, channels_last=channels_last,
                        penetration=bool(cfg.losses.penetration),
-                       batch_size=int(cfg.data.batch_size), **compile_args)
+                       batch_size=int(cfg.data.batch_size), compile=t.compile,
+                       compile_mode=t.compile_mode, compile_backend=t.compile_backend)
     if init is not None:
         state = torch.load(init, map_location="cpu", weights_only=False)["state_dict"]
         missing, unexpected = module.load_state_dict(state, strict=False)
@@ -204,7 +367,7 @@ def _train(cfg: DictConfig, run_dir: Path) -> None:
         if bad or unexpected:
             raise ConfigError(f"stage.init_from={str(init)!r}: checkpoint does not fit the "
                               f"model (missing {bad[:5]}, unexpected {list(unexpected)[:5]})")
-        print(f"train.py: stage {cfg.stage.number} starts from {init}", file=sys.stderr)
+        log.info(f"stage {cfg.stage.number} starts from {init}")
 
     d = cfg.data
     dm = HOEDataModule(_sources(cfg), batch_size=int(d.batch_size),
@@ -213,50 +376,57 @@ def _train(cfg: DictConfig, run_dir: Path) -> None:
                        seed=int(cfg.seed), pin_memory=gpu, augment_on=augment_on)
 
     c = cfg.callbacks
-    callbacks = [ModelCheckpoint(dirpath=run_dir / "checkpoints", monitor=c.checkpoint.monitor,
-                                 mode=c.checkpoint.mode, save_top_k=int(c.checkpoint.save_top_k),
-                                 save_last=bool(c.checkpoint.save_last),
-                                 filename="best-{epoch:03d}")]
+    ckpt_dir = run_dir / "checkpoints"
+    stop = CtrlCStops()
+    callbacks = [
+        ModelCheckpoint(dirpath=ckpt_dir, monitor=c.checkpoint.monitor, mode=c.checkpoint.mode,
+                        save_top_k=int(c.checkpoint.save_top_k), filename="best-{epoch:03d}"),
+        LastCheckpoint(ckpt_dir, int(c.checkpoint.every_n_steps)),
+        stop, StepLog(step_logger(console=c.progress == "none"))]
     if c.progress == "rich":
-        callbacks.append(RichProgressBar())
+        callbacks.append(RichBar())
     elif c.progress == "tqdm":
-        callbacks.append(TQDMProgressBar())
+        callbacks.append(TQDMBar())
     loggers = []
-    if cfg.logger.tensorboard:
-        loggers.append(TensorBoardLogger(save_dir=str(run_dir), name="", version="tensorboard"))
+    purge = start_step if resume is not None else None
+    if cfg.logger.tensorboard:  # purge_step: TensorBoard hides the interrupted session's tail
+        loggers.append(TensorBoardLogger(save_dir=str(run_dir), name="", version="tensorboard",
+                                         purge_step=purge))
     if cfg.logger.csv:
-        loggers.append(CSVLogger(save_dir=str(run_dir), name="", version="csv"))
+        loggers.append(KeptRowsCSVLogger(save_dir=str(run_dir), name="", version="csv",
+                                         purge_step=purge,
+                                         flush_logs_every_n_steps=int(t.log_every_n_steps)))
     if c.lr_monitor and loggers:
         callbacks.append(LearningRateMonitor(logging_interval="step"))
-    trainer = L.Trainer(
-        accelerator=t.accelerator, devices=t.devices, strategy=t.strategy,
-        sync_batchnorm=sync_bn, use_distributed_sampler=False,  # the loaders shard themselves
-        max_epochs=int(t.max_epochs), max_steps=int(t.max_steps), max_time=t.max_time,
-        precision=precision,
-        gradient_clip_val=float(t.gradient_clip_val), log_every_n_steps=int(t.log_every_n_steps),
-        val_check_interval=t.val_check_interval, limit_val_batches=t.limit_val_batches,
-        num_sanity_val_steps=int(t.num_sanity_val_steps), deterministic=bool(t.deterministic),
-        default_root_dir=str(run_dir), logger=loggers or False, callbacks=callbacks,
-        enable_progress_bar=c.progress != "none", enable_model_summary=False)
-    if trainer.is_global_zero:
-        write_text(run_dir / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True))
-    trainer.fit(module, datamodule=RankedData(dm),
-                ckpt_path=str(resume) if resume is not None else None)
-    if trainer.is_global_zero:
-        print(f"train.py: stage {cfg.stage.number} finished; checkpoints in "
-              f"{run_dir / 'checkpoints'}", file=sys.stderr)
-
-
-def main(cfg: DictConfig, run_dir: Path) -> int:
     try:
-        if cfg.task == "joint_regressor":
-            _joint_regressor(cfg, refit=True)
-            return 0
-        if cfg.task != "train":
-            raise ConfigError(f"task={cfg.task!r}: expected 'train' or 'joint_regressor'")
-        _train(cfg, run_dir)
-        return 0
-    except ConfigError as exc:
-        print(f"train.py: {exc}", file=sys.stderr)
-        return 2
-
+        trainer = L.Trainer(**trainer_args, default_root_dir=str(run_dir),
+                            logger=loggers or False, callbacks=callbacks,
+                            enable_progress_bar=c.progress != "none")
+    except (MisconfigurationException, ValueError) as exc:
+        raise ConfigError(f"trainer: {exc}") from exc
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)  # Lightning's handler takes over in fit
+    try:
+        trainer.fit(module, datamodule=RankedData(dm),
+                    ckpt_path=str(resume) if resume is not None else None)
+    except SystemExit as exc:  # Lightning's answer to Ctrl-C (exit 1) or SIGTERM
+        ctrl_c = stop.pressed or exc.code == 1
+        if trainer.is_global_zero:
+            saved = (ckpt_dir / "last.ckpt").is_file()
+            write_status(run_dir, "interrupted", global_step=trainer.global_step,
+                         resume=_stage_command(cfg) if saved else None)
+            log.warning(f"stopped at step {trainer.global_step} by "
+                        f"{'Ctrl-C' if ctrl_c else 'SIGTERM'}"
+                        + (f"; continue with `{_stage_command(cfg)}`" if saved else ""))
+        return 130 if ctrl_c else 143
+    except BaseException as exc:
+        if trainer.is_global_zero:
+            write_status(run_dir, "failed", global_step=trainer.global_step,
+                         error=f"{type(exc).__name__}: {exc}"[:500],
+                         resume=_stage_command(cfg)
+                         if (ckpt_dir / "last.ckpt").is_file() else None)
+        raise
+    if trainer.is_global_zero:
+        write_status(run_dir, "finished", global_step=trainer.global_step)
+        log.info(f"stage {cfg.stage.number} finished at step {trainer.global_step}; "
+                 f"checkpoints in {ckpt_dir}")
+    return 0
