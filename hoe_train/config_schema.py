@@ -23,8 +23,8 @@ from typing import Any
 
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
-__all__ = ["ConfigError", "Check", "Setting", "NULL", "BOOL", "integer", "number", "choice",
-           "text", "integer_list", "leaves", "check", "help_text"]
+__all__ = ["ConfigError", "Check", "Setting", "NULL", "BOOL", "ANY", "integer", "number",
+           "choice", "text", "integer_list", "leaves", "show", "check", "help_text"]
 
 
 class ConfigError(ValueError):
@@ -80,6 +80,7 @@ def _bounds(lo, hi, lo_open: bool, hi_open: bool) -> tuple[str, Callable[[Any], 
 
 NULL = Check("null", lambda v: v is None)
 BOOL = Check("true or false", lambda v: isinstance(v, bool))
+ANY = Check("any value", lambda v: True)
 
 
 def integer(lo: int | None = None, hi: int | None = None) -> Check:
@@ -146,34 +147,49 @@ def _written(cfg: DictConfig, key: str):
     return OmegaConf.to_container(value) if isinstance(value, ListConfig) else value
 
 
-def _show(value) -> str:
+def show(value) -> str:
+    """``value`` as it is written on the command line (null, true, [a,b])."""
     if value is None:
         return "null"
     if isinstance(value, bool):
         return str(value).lower()
     if isinstance(value, list):
-        return "[" + ",".join(_show(v) for v in value) + "]"
+        return "[" + ",".join(show(v) for v in value) + "]"
     return str(value)
+
+
+def _setting(schema: Mapping[str, Setting], key: str) -> Setting | None:
+    """``key``'s setting: its own, or that of the nearest ``PREFIX.*`` above it (a group of
+    keys the user names, such as ``datasets.NAME``)."""
+    if key in schema:
+        return schema[key]
+    parts = key.split(".")
+    for n in range(len(parts) - 1, 0, -1):
+        wild = ".".join(parts[:n]) + ".*"
+        if wild in schema:
+            return schema[wild]
+    return None
 
 
 def check(cfg: DictConfig, schema: Mapping[str, Setting],
           extra: Iterable[str] = ()) -> list[str]:
     """The problems of ``cfg`` against ``schema``, one line each (``KEY=VALUE: expected
     ...``; an empty list: none), followed by ``extra`` (the entry point's checks across
-    keys). A key that cannot be resolved (a broken interpolation) is reported as such."""
+    keys). A schema key ``PREFIX.*`` covers every leaf below PREFIX (keys the user names). A
+    key that cannot be resolved (a broken interpolation) is reported as such."""
     problems = []
     try:
         values = leaves(cfg)
     except Exception as exc:  # an interpolation to a missing key or environment variable
         return [f"the configuration does not resolve: {exc}"]
     for key, value in values.items():
-        setting = schema.get(key)
+        setting = _setting(schema, key)
         if setting is None:
-            problems.append(f"{key}={_show(value)}: not a setting (see --help)")
+            problems.append(f"{key}={show(value)}: not a setting (see --help)")
         elif not setting.check.test(value):
-            problems.append(f"{key}={_show(value)}: expected {setting.check.expected}")
+            problems.append(f"{key}={show(value)}: expected {setting.check.expected}")
     for key in schema:
-        if key not in values:
+        if not key.endswith(".*") and key not in values:
             problems.append(f"{key}: missing (expected {schema[key].check.expected})")
     problems.extend(extra)
     return problems
@@ -183,24 +199,32 @@ def help_text(cfg: DictConfig, schema: Mapping[str, Setting], *, usage: str, abo
               groups: Mapping[str, str] = {}, width: int = 100) -> str:
     """``--help``: ``usage``, ``about``, the config groups (``groups``: "name=a|b" -> what it
     does), then every key of ``schema`` as ``key=DEFAULT`` (the value in ``cfg``, unresolved:
-    interpolations are shown as written) with its description and accepted values. Plain text,
-    wrapped at ``width``."""
+    interpolations are shown as written; ``PREFIX.*`` as ``PREFIX.NAME...`` with the names
+    set now) with its description and accepted values. Plain text, wrapped at ``width``."""
     def block(title: str, rows: list[tuple[str, str]]) -> list[str]:
         lines = [title]
         for head, body in rows:
             lines.append(f"  {head}")
             lines.extend(textwrap.wrap(body, width, initial_indent=" " * 6,
-                                       subsequent_indent=" " * 6))
+                                       subsequent_indent=" " * 6, break_on_hyphens=False))
         return lines
 
     out = [f"usage: {usage}", ""]
-    out.append("\n\n".join(textwrap.fill(p, width) for p in about.strip().split("\n\n")))
+    out.append("\n\n".join(textwrap.fill(p, width, break_on_hyphens=False)
+                           for p in about.strip().split("\n\n")))
     if groups:
         out.append("")
         out.extend(block("Config groups (a preset of several keys; give GROUP=OPTION):",
                          list(groups.items())))
-    rows = [(f"{key}={_show(_written(cfg, key))}", f"{s.doc} ({s.check.expected})")
-            for key, s in schema.items()]
+    rows = []
+    for key, s in schema.items():
+        if key.endswith(".*"):
+            node = OmegaConf.select(cfg, key[:-2])
+            names = list(node) if OmegaConf.is_dict(node) else []
+            now = f"; now: {', '.join(names)}" if names else ""
+            rows.append((f"{key[:-2]}.NAME...", f"{s.doc} ({s.check.expected}{now})"))
+        else:
+            rows.append((f"{key}={show(_written(cfg, key))}", f"{s.doc} ({s.check.expected})"))
     out.append("")
     out.extend(block("Settings (give KEY=VALUE; the default is shown after =):", rows))
     return "\n".join(out) + "\n"

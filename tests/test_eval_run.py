@@ -98,14 +98,44 @@ def test_eval_py_refuses_a_network_not_trained_for_its_row(runs):
 
 
 def test_eval_py_names_a_bad_dataset_checkpoint_and_row(tmp_path):
-    proc = _run("eval.py", tmp_path, "datasets.synthetic=/no/such/folder", check=False)
-    assert proc.returncode == 2 and "datasets.synthetic='/no/such/folder'" in proc.stderr
-    proc = _run("eval.py", tmp_path, *TINY_EVAL, "checkpoint=/nope", check=False)
-    assert proc.returncode == 2 and "checkpoint='/nope'" in proc.stderr
-    proc = _run("eval.py", tmp_path, "ablations.rows=[no_such_row]", check=False)
-    assert proc.returncode == 2 and "ablations.rows: unknown ['no_such_row']" in proc.stderr
-    proc = _run("eval.py", tmp_path, "tables=[4]", check=False)
-    assert proc.returncode == 2 and "tables=[4]" in proc.stderr
+    for args, message in [
+            (["datasets.synthetic=/no/such/folder"],
+             "datasets.synthetic=/no/such/folder: expected builtin or a dataset folder"),
+            ([*TINY_EVAL, "checkpoint=/nope"],
+             "checkpoint=/nope: expected latest or a .ckpt file or a bundle folder"),
+            (["ablations.rows=[no_such_row]"],
+             "ablations.rows=[no_such_row]: unknown ['no_such_row']"),
+            (["tables=[4]"], "tables=[4]: expected a list of some of 1, 2, 3"),
+            (["refine.dof=7", "limit=0"], "refine.dof=7: expected 20 or 45")]:
+        proc = _run("eval.py", tmp_path, *args, check=False)
+        assert proc.returncode == 2 and f"eval.py: {message}" in proc.stderr, proc.stderr
+        assert "Traceback" not in proc.stderr
+    assert "eval.py: limit=0: expected null or an integer >= 1" in _run(
+        "eval.py", tmp_path, "limit=0", check=False).stderr
+    assert not list((tmp_path / "outputs").rglob("*"))  # nothing started, no run folder left
+
+
+def test_eval_py_help_lists_every_setting_with_its_default(tmp_path):
+    from hoe_train.evaluation.schema import SCHEMA
+
+    code = ("import runpy, sys\n"
+            f"sys.argv = [{str(ROOT / 'eval.py')!r}, 'limit=8', '--help']\n"
+            "try:\n"
+            f"    runpy.run_path({str(ROOT / 'eval.py')!r}, run_name='__main__')\n"
+            "except SystemExit as e:\n"
+            "    print('RC', e.code, sorted({m.split('.')[0] for m in sys.modules} & "
+            "{'torch', 'lightning', 'warp', 'mujoco', 'scipy', 'trimesh'}))\n")
+    run = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True,
+                         text=True, timeout=120, env=dict(os.environ, HOE_ROOT=str(tmp_path)))
+    text = run.stdout
+    assert text.strip().splitlines()[-1] == "RC 0 []", text + run.stderr
+    assert text.startswith("usage: eval.py ") and "\n  limit=8\n" in text
+    for key in SCHEMA:
+        head = f"{key[:-2]}.NAME..." if key.endswith(".*") else f"{key}="
+        assert f"\n  {head}" in text, key
+    # train.py's groups share conf/; Hydra's own help listed them all
+    assert "\n  stage" not in text and "\n  trainer" not in text and "== Config" not in text
+    assert "`" not in text and ":class:" not in text and ".venv/bin/python eval.py" in text
 
 
 def test_eval_py_sim2real_fills_costs_from_scenes_and_fits_each_category(tmp_path):
