@@ -1,12 +1,14 @@
-"""Command-line argument normalisation shared by the Hydra entry points."""
+"""Command-line helpers shared by the entry points: the Hydra scripts' ``stage=N`` and
+``--help``, and the console scripts' help formatter."""
 
 from __future__ import annotations
 
+import argparse
 import re
 import sys
 from pathlib import Path
 
-__all__ = ["normalise_stage_override", "print_help_and_exit"]
+__all__ = ["normalise_stage_override", "print_help_and_exit", "plain", "HelpFormatter"]
 
 _STAGE = re.compile(r"^(\+{0,2})stage=(\d+)$")
 
@@ -44,3 +46,28 @@ def print_help_and_exit(argv: list[str], config_dir, config_name: str, render: s
         sys.exit(f"{Path(argv[0]).name}: {exc}")
     print(getattr(importlib.import_module(module), name)(cfg), end="")
     sys.exit(0)
+
+
+_MARKUP = re.compile(r"``([^`]+)``|:[a-z]+:`~?([^`]+)`|`([^`]+)`")
+
+
+def plain(text: str) -> str:
+    """``text`` without docstring markup: double and single backquotes and ``:role:`x```
+    references give their content."""
+    return _MARKUP.sub(lambda m: next(g for g in m.groups() if g is not None), text)
+
+
+class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """The console scripts' ``--help``: plain text (no docstring markup in the description,
+    epilog or options) and each option's default where it says something: not for a flag
+    (``store_true``), a default of None, or an option whose help already names its default."""
+
+    def _get_help_string(self, action):
+        text = plain(action.help or "")
+        if (not action.option_strings or action.default in (None, False, argparse.SUPPRESS)
+                or "default" in text or "%(default)" in text):
+            return text
+        return f"{text} (default: %(default)s)"
+
+    def _format_text(self, text):
+        return super()._format_text(plain(text))

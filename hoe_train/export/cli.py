@@ -12,7 +12,10 @@ __all__ = ["main", "build_parser"]
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="hoe-export", description=__doc__.splitlines()[0])
+    from ..cli_args import HelpFormatter
+
+    ap = argparse.ArgumentParser(prog="hoe-export", description=__doc__.splitlines()[0],
+                                 formatter_class=HelpFormatter)
     ap.add_argument("checkpoint", help="a HOEModule Lightning checkpoint (.ckpt)")
     ap.add_argument("--out", required=True, help="the bundle folder to write")
     ap.add_argument("--onnx", action="store_true",

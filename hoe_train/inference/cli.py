@@ -36,13 +36,14 @@ __all__ = ["main", "build_parser", "list_inputs"]
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from ..cli_args import HelpFormatter
     from ..physics.backend import AUTO, backend_names
     from ..refine.config import COST_FORMS, RefineConfig
     from .image_size import IMAGE_SIZE, MIN_IMAGE_SIDE
 
     ap = argparse.ArgumentParser(
         prog="hoe-infer", description=__doc__.splitlines()[0],
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=HelpFormatter,
         epilog="The crop: with a hand box, the square of 1.3 x the box's longer side centred "
                "on it (the synthetic data's crop rule, SynthConfig.margin), black where it "
                "leaves the image; without one, the central square of the image (a warning "
