@@ -170,3 +170,29 @@ def test_the_joint_regressor_report_is_a_held_out_figure():
     text = regressor_report({"n_val": 2048, "val_mpjpe_m": 1.6e-8, "val_max_error_m": 1.8e-7})
     assert text == ("joint regressor: error on 2,048 held-out poses (not used in the fit) "
                     "mean 1.6e-05 mm, max 0.00018 mm")
+
+
+def test_lightning_lines_are_logged_once_without_start_up_noise():
+    """Under Hydra the root logger has the console and train.log handlers; ``import lightning``
+    adds a console handler of its own, so every line was printed twice."""
+    import io
+    import logging
+
+    import lightning  # noqa: F401  (adds its handler)
+    from lightning.pytorch.utilities.rank_zero import rank_zero_info
+
+    from hoe_train.training.run import _quiet_lightning
+
+    stream = io.StringIO()
+    handler = logging.StreamHandler(stream)
+    root = logging.getLogger()
+    root.addHandler(handler)
+    try:
+        _quiet_lightning()
+        assert logging.getLogger("lightning").handlers == []
+        rank_zero_info("GPU available: False, used: False")
+        rank_zero_info("TPU available: False, using: 0 TPU cores")
+        rank_zero_info("💡 Tip: For seamless cloud logging ...")
+    finally:
+        root.removeHandler(handler)
+    assert stream.getvalue() == "GPU available: False, used: False\n"
