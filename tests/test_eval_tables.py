@@ -188,7 +188,24 @@ def test_state_metrics_of_the_ground_truth(samples):
     np.testing.assert_allclose(m["mpvpe_object_mm"], 0, atol=1e-3)
     # The images' hands are the 16 ellipsoids; the metric projects the smoothed hull mesh,
     # which covers a little more (see hoe_train.metrics.pose), so the IoU is high, not 1.
-    assert (m["miou_hand"] > 0.85).all() and (m["miou_object"] > 0.7).all()
+    assert (m["miou_hand"] > 0.85).all()
+    # The object's IoU falls where that larger hand hides more of it (a grasp may hide most
+    # of the object): every object pixel the metric loses lies under its hand, or on the
+    # object's one-pixel rim (the two rasterisations' edges differ by a pixel at most).
+    from scipy.ndimage import binary_erosion
+
+    from hoe_train.evaluation.estimates import state_of
+    from hoe_train.evaluation.simulate import posed_object_mesh
+    from hoe_train.metrics.pose import state_masks
+
+    K = np.stack([s["K"] for s in samples]).astype(np.float32)
+    meshes = [posed_object_mesh(s, gt, i, gt, True) for i, s in enumerate(samples)]
+    hand, obj = state_masks(state_of(gt), K, segments=32, object_meshes=meshes)
+    for i, s in enumerate(samples):
+        truth = s["object_mask"]
+        rim = truth & ~binary_erosion(truth)
+        assert not (truth & ~obj[i] & ~hand[i] & ~rim).any(), i
+        assert m["miou_object"][i] > 0 and (obj[i] & ~truth & ~rim).sum() <= rim.sum()
 
 
 def test_absolute_errors_need_a_known_camera_frame_position(samples):
