@@ -64,8 +64,9 @@ class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
 
     def _get_help_string(self, action):
         text = plain(action.help or "")
-        if (not action.option_strings or action.default in (None, False, argparse.SUPPRESS)
-                or "default" in text or "%(default)" in text):
+        # identity, not equality: a default of 0 or 0.0 says something, False does not
+        if (not action.option_strings or any(action.default is x for x in (None, False))
+                or action.default == argparse.SUPPRESS or "default" in text):
             return text
         return f"{text} (default: %(default)s)"
 

@@ -12,7 +12,10 @@ def test_plain_drops_docstring_markup():
     assert plain("no markup (default: %(default)s)") == "no markup (default: %(default)s)"
 
 
-@pytest.mark.parametrize("module", ["hoe_train.export.cli", "hoe_train.inference.cli"])
+@pytest.mark.parametrize("module", ["hoe_train.export.cli", "hoe_train.inference.cli",
+                                    "hoe_train.refine.cli", "hoe_train.data.synth_cli",
+                                    "hoe_train.data.convert.cli",
+                                    "hoe_train.data.export_images"])
 def test_help_is_plain_with_meaningful_defaults(module):
     import importlib
 
@@ -21,6 +24,16 @@ def test_help_is_plain_with_meaningful_defaults(module):
     for noise in ("(default: None)", "(default: False)"):
         assert noise not in text.replace("\n", " ").replace("  ", " "), noise
     assert text.count("(default:") == text.replace("\n", " ").count("(default:")
+    parser = importlib.import_module(module).build_parser()
+    bare = [a.option_strings for a in parser._actions if a.option_strings and not a.help]
+    assert not bare, f"options without a help text: {bare}"
+
+
+def test_a_zero_default_is_shown():
+    from hoe_train.data.synth_cli import build_parser
+
+    text = " ".join(build_parser().format_help().split())
+    assert "worker count) (default: 0)" in text  # --seed 0 is not False
 
 
 def test_hoe_infer_help_names_its_defaults():

@@ -330,7 +330,7 @@ def test_help_shows_defaults_and_the_crop_margin_without_markup():
     # The help states the crop rule's margin: it must be the synthetic data's.
     assert f"the square of {SynthConfig.margin:g} x the box's longer side" in infer
     export = " ".join(export_parser().format_help().split())
-    assert "--limit LIMIT" in export and "(default: None)" in export
+    assert "--limit LIMIT" in export and "(default: None)" not in export  # None says nothing
     for text in (infer, export):
         assert "``" not in text and ":func:" not in text and ":data:" not in text
 

@@ -114,9 +114,11 @@ def export_images(dataset, out, *, limit: int | None = None, progress: bool = Tr
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from ..cli_args import HelpFormatter
+
     ap = argparse.ArgumentParser(
         prog="hoe-export-images", description=__doc__.splitlines()[0],
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=HelpFormatter,
         epilog=f"Writes DIR/<index>_<sample_id>.png and DIR/{INDEX_NAME}, which maps each PNG "
                "to its K [px] and hand box [x0, y0, x1, y1] [px] (the extent of the hand and "
                "object masks, else of the 2D joints, else null): pass it to hoe-infer as "

@@ -191,15 +191,23 @@ def write_synthetic(out, n: int, *, seed: int = 0, workers: int = 1, batch_size:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="hoe-synth", description=__doc__.splitlines()[0])
+    from ..cli_args import HelpFormatter
+
+    ap = argparse.ArgumentParser(prog="hoe-synth", description=__doc__.splitlines()[0],
+                                 formatter_class=HelpFormatter)
     ap.add_argument("--out", required=True, type=Path, help="output folder (new)")
     ap.add_argument("--n", required=True, type=int, help="number of samples")
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--workers", type=int, default=1)
-    ap.add_argument("--batch-size", type=int, default=32)
-    ap.add_argument("--shard-size", type=int, default=1024)
-    ap.add_argument("--hand-only", type=float, default=0.1)
-    ap.add_argument("--object-only", type=float, default=0.1)
+    ap.add_argument("--seed", type=int, default=0,
+                    help="seed of every random draw (a seed and batch size give the same "
+                         "samples on any device and worker count)")
+    ap.add_argument("--workers", type=int, default=1, help="generation processes")
+    ap.add_argument("--batch-size", type=int, default=32,
+                    help="samples generated together (on a GPU, e.g. 512)")
+    ap.add_argument("--shard-size", type=int, default=1024, help="samples per shard file")
+    ap.add_argument("--hand-only", type=float, default=0.1,
+                    help="share of samples with a hand and no object")
+    ap.add_argument("--object-only", type=float, default=0.1,
+                    help="share of samples with an object and no hand")
     ap.add_argument("--device", default="auto",
                     help="auto, cpu or cuda[:k]: grasps, rendering and physics (auto: cuda "
                          "where a GPU is visible)")

@@ -65,6 +65,7 @@ def _flag(parse: Callable):
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from ..cli_args import HelpFormatter
     from ..physics.backend import AUTO, backend_names
     from ..physics.config import BOUNDS, LINK_MODES
     from ..physics.decompose import OBJECT_MODES
@@ -73,7 +74,7 @@ def build_parser() -> argparse.ArgumentParser:
     b, d = BOUNDS, RefineConfig()
     ap = argparse.ArgumentParser(
         prog="hoe-refine", description=__doc__.splitlines()[0],
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=HelpFormatter,
         epilog="Every scene is checked before anything is simulated; one outside these bounds "
                f"refuses the run (exit 2), naming it: hand link radii {b.hand_radius} m, object "
                f"radii / half-extents {b.object_radius} m, object mass {b.object_mass} kg, "

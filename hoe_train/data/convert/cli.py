@@ -46,9 +46,11 @@ _SEQUENCE = re.compile(r"\b(tuple|list|Sequence)\[")
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from ...cli_args import HelpFormatter
     from .registry import available
 
-    ap = argparse.ArgumentParser(prog="hoe-convert", description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="hoe-convert", description=__doc__.splitlines()[0],
+                                 formatter_class=HelpFormatter)
     ap.add_argument("name", metavar="NAME",
                     help=f"dataset: {', '.join(available())}, or module:Class")
     ap.add_argument("--root", type=Path, help="the dataset's top folder (required)")
