@@ -121,19 +121,16 @@ def state_metrics(scenes: list, meshes: list, gt: list) -> dict:
     """Per scene: the state (vartheta, translation), MPJPE of the keypoints vs the ground truth
     [mm], Inter. [cm3], Disp. (T=120) [mm], SC (Eq. 6 as published) and Disp. (Hasson) [mm]
     (:func:`hasson_metric`)."""
-    from hoe_train.geometry.meshing import ellipsoids_to_mesh
-    from hoe_train.hand.mesh import SMOOTHING_PAIRS
     from hoe_train.metrics.contact import intersection_volume
     from hoe_train.metrics.simulation import simulation_displacement, state_stability_cost
-    from hoe_train.physics.link_meshes import hand_keypoints, link_ellipsoids
+    from hoe_train.physics.link_meshes import hand_keypoints
 
+    hands = [_hand_mesh(s) for s in scenes]
     mpjpe, inter = [], []
-    for s, m, g in zip(scenes, meshes, gt, strict=True):
+    for s, m, g, hand in zip(scenes, meshes, gt, hands, strict=True):
         a = hand_keypoints(s.tree, s.vartheta, s.translation)
         b = hand_keypoints(g.tree, g.vartheta, g.translation)
         mpjpe.append(float(np.linalg.norm(a - b, axis=-1).mean() * 1e3))
-        c, r, rot = link_ellipsoids(s.tree, s.vartheta, s.translation)
-        hand = ellipsoids_to_mesh(c, r, rot, segments=32, hull_pairs=SMOOTHING_PAIRS)
         inter.append(intersection_volume(hand, m) * 1e6)
     disp = simulation_displacement(scenes)
     sc = state_stability_cost(scenes)
@@ -141,27 +138,34 @@ def state_metrics(scenes: list, meshes: list, gt: list) -> dict:
                 translation=[s.translation.tolist() for s in scenes], mpjpe_mm=mpjpe,
                 inter_cm3=inter, disp_mm=disp.displacement_mm.tolist(),
                 sc=np.where(np.isfinite(sc.total), sc.total, np.nan).tolist(),
-                disp_hasson_mm=hasson_metric(scenes, meshes))
+                disp_hasson_mm=hasson_metric(scenes, meshes, hands))
 
 
-def hasson_metric(scenes: list, meshes: list) -> list:
+def _hand_mesh(scene):
+    """The scene's ellipsoid hand as its convex-hull-smoothed mesh [m], scene frame: the mesh of
+    Inter. and Disp. (Hasson), built once per state."""
+    from hoe_train.geometry.meshing import ellipsoids_to_mesh
+    from hoe_train.hand.mesh import SMOOTHING_PAIRS
+    from hoe_train.physics.link_meshes import link_ellipsoids
+
+    c, r, rot = link_ellipsoids(scene.tree, scene.vartheta, scene.translation)
+    return ellipsoids_to_mesh(c, r, rot, segments=32, hull_pairs=SMOOTHING_PAIRS)
+
+
+def hasson_metric(scenes: list, meshes: list, hands: list | None = None) -> list:
     """Disp. (Hasson) [mm] of each state (``metrics.hasson``: PyBullet, the ``hasson`` extra),
     on the smoothed hand mesh and the object mesh of Inter.; NaN for all where pybullet is
     missing (the GPU machine's packages lack it: ``--rescore`` adds it afterwards)."""
-    from hoe_train.geometry.meshing import ellipsoids_to_mesh
-    from hoe_train.hand.mesh import SMOOTHING_PAIRS
     from hoe_train.metrics.hasson import hasson_displacement, require_pybullet
-    from hoe_train.physics.link_meshes import link_ellipsoids
 
     try:
         require_pybullet()
     except ImportError as exc:
         print(f"refine_held: no Disp. (Hasson): {exc}", flush=True)
         return [float("nan")] * len(scenes)
+    hands = [_hand_mesh(s) for s in scenes] if hands is None else hands
     out = []
-    for s, m in zip(scenes, meshes, strict=True):
-        c, r, rot = link_ellipsoids(s.tree, s.vartheta, s.translation)
-        hand = ellipsoids_to_mesh(c, r, rot, segments=32, hull_pairs=SMOOTHING_PAIRS)
+    for hand, m in zip(hands, meshes, strict=True):
         out.append(1e3 * hasson_displacement(hand.vertices, hand.faces, m.vertices, m.faces))
     return out
 
