@@ -3,13 +3,17 @@
     python bench/refine_held.py [--scenes 64] [--forms held paper] [--iterations 30]
                                 [--samples 300] [--steps 120] [--backend auto] [--device DEV]
                                 [--seed 0] [--data-dir DIR] [--input FILE] [--out FILE]
+                                [--variant NAME=KEY:VALUE,...] [--metrics-later]
     python bench/refine_held.py --rescore FILE [--input FILE] [--out FILE]
 
 The input: ``--scenes`` synthetic ground-truth grasps, a different object in each
 (``refine_mixed.mixed_input``), perturbed as issue 20 prescribes: every hinge by N(0, 0.1 rad),
 the root translation by 5-10 mm in a random direction (seeded by ``--seed``; the root rotation
 is kept). Each cost form of ``--forms`` (``RefineConfig.cost``: "held", this project's default,
-and "paper", Eq. 6 as published) refines the perturbed estimates through ``refine_states``.
+and "paper", Eq. 6 as published) refines the perturbed estimates through ``refine_states``;
+each ``--variant NAME=KEY:VALUE,...`` adds a row NAME refined with those ``RefineConfig`` fields
+changed (e.g. ``pen1=penetration_scale:0.001,hand_scale:0.007``), so that one call on a device
+compares settings on the same input.
 
 Per form it prints, against the perturbed input (and the ground truth, for reference):
 - held: the share of refined states whose rollout held the object (``RefineResult.held``);
@@ -27,7 +31,9 @@ Targets (issue 20, at paper settings K = 30, N = 300, T = 120): held >= 90 %, no
 state, median hand displacement <= 10 mm, MPJPE no worse than the input's, the ratios above.
 Results: ``--out`` (JSON, written at the end, atomically). A backend other than MuJoCo C first
 runs an untimed warm-up (1 iteration of 8 samples of 10 steps), so that no form's time holds
-Warp's kernel compile. CPU smoke test: ``--scenes 2
+Warp's kernel compile. ``--metrics-later`` stores the refined states without their metrics
+(Inter., Disp., SC, Hasson cost minutes of CPU per row): ``--rescore`` on another machine adds
+every missing metric. CPU smoke test: ``--scenes 2
 --iterations 1 --samples 8 --steps 20``.
 """
 
@@ -78,7 +84,39 @@ def _parser() -> argparse.ArgumentParser:
                          "(same --input / --data-dir), then print and write --out")
     ap.add_argument("--out", type=Path, default=ROOT / "outputs" / "bench" / "refine_held.json",
                     help="the results (JSON)")
+    ap.add_argument("--variant", action="append", default=[], type=_variant,
+                    metavar="NAME=KEY:VALUE,...",
+                    help="one more row: the held form with these RefineConfig fields changed")
+    ap.add_argument("--metrics-later", action="store_true",
+                    help="store the refined states only; --rescore adds their metrics")
     return ap
+
+
+def _variant(text: str) -> tuple[str, dict]:
+    """``NAME=KEY:VALUE,...`` -> (NAME, {KEY: VALUE}), VALUE an int, float or string, KEY a
+    field of RefineConfig (checked when the row runs)."""
+    import dataclasses as dc
+
+    from hoe_train.refine.config import RefineConfig
+
+    name, sep, rest = text.partition("=")
+    if not sep or not name.isidentifier() or not rest:
+        raise argparse.ArgumentTypeError(f"--variant {text!r}: expected NAME=KEY:VALUE,...")
+    fields = {f.name for f in dc.fields(RefineConfig)}
+    out = {}
+    for item in rest.split(","):
+        key, sep, value = item.partition(":")
+        if not sep or key not in fields:
+            raise argparse.ArgumentTypeError(
+                f"--variant {text!r}: {item!r} is not KEY:VALUE with KEY a RefineConfig field")
+        for cast in (int, float):
+            try:
+                value = cast(value)
+                break
+            except ValueError:
+                pass
+        out[key] = value
+    return name, out
 
 
 def perturb(scenes: list, seed: int) -> list:
@@ -236,15 +274,23 @@ def _load(args) -> tuple[Path, list, list]:
 
 
 def rescore(args) -> int:
-    """``--rescore FILE``: add Disp. (Hasson) to a results file made where pybullet was
-    missing (its states are stored), print the table and write ``--out``."""
+    """``--rescore FILE``: add the missing metrics to a results file (its states are stored):
+    all of them for rows made with ``--metrics-later``, Disp. (Hasson) where pybullet was
+    missing; print the table and write ``--out``."""
     out = json.loads(args.rescore.read_text())
     args.scenes = len(out["scenes"])
     _, gt, meshes = _load(args)
-    for m in out["rows"].values():
+    est = perturb(gt, out.get("seed", args.seed))
+    for name, m in out["rows"].items():
+        if "vartheta" not in m:  # gt and input of a --metrics-later run
+            m.update(state_metrics(gt if name == "gt" else est, meshes, gt))
+            continue
         scenes = [dataclasses.replace(s, vartheta=np.asarray(v), translation=np.asarray(t))
                   for s, v, t in zip(gt, m["vartheta"], m["translation"], strict=True)]
-        m["disp_hasson_mm"] = hasson_metric(scenes, meshes)
+        if "mpjpe_mm" not in m:
+            m.update(state_metrics(scenes, meshes, gt))
+        elif not np.isfinite(np.asarray(m["disp_hasson_mm"], dtype=float)).any():
+            m["disp_hasson_mm"] = hasson_metric(scenes, meshes)
     out["summary"] = _summary(out["rows"])
     out["rescored"] = dict(date=datetime.date.today().isoformat(), commit=git_commit())
     _print(out["summary"])
@@ -262,7 +308,10 @@ def main(argv: list[str] | None = None) -> int:
     data, gt, meshes = _load(args)
     est = perturb(gt, args.seed)
     t0 = time.perf_counter()
-    rows = {"gt": state_metrics(gt, meshes, gt), "input": state_metrics(est, meshes, gt)}
+    if args.metrics_later:
+        rows = {"gt": {}, "input": {}}
+    else:
+        rows = {"gt": state_metrics(gt, meshes, gt), "input": state_metrics(est, meshes, gt)}
     print(f"refine_held: {len(gt)} scenes; metrics of gt and input in "
           f"{time.perf_counter() - t0:.1f} s", flush=True)
     if args.backend != "mujoco":  # Warp compiles its kernels on first use (50-100 s cold)
@@ -271,28 +320,42 @@ def main(argv: list[str] | None = None) -> int:
                                         device=args.device, contacts=False))
         print(f"refine_held: untimed warm-up in {time.perf_counter() - t0:.1f} s", flush=True)
     runs = {}
-    for form in args.forms:
-        cfg = RefineConfig(iterations=args.iterations, samples=args.samples, steps=args.steps,
-                           cost=form, backend=args.backend, device=args.device,
-                           contacts=False)
+    for form, changed in [(f, {"cost": f}) for f in args.forms] + args.variant:
+        if form in rows:
+            raise SystemExit(f"refine_held: row {form!r} given twice")
+        settings = dict(iterations=args.iterations, samples=args.samples, steps=args.steps,
+                        backend=args.backend, device=args.device, contacts=False)
+        cfg = RefineConfig(**{**settings, **changed})
         report = refine_states(est, cfg)
         res = [item.result for item in report.results]
         refined = [dataclasses.replace(s, vartheta=r.vartheta, translation=r.translation)
                    for s, r in zip(est, res, strict=True)]
-        m = state_metrics(refined, meshes, gt)
+        if args.metrics_later:
+            m = dict(vartheta=[s.vartheta.tolist() for s in refined],
+                     translation=[s.translation.tolist() for s in refined])
+        else:
+            m = state_metrics(refined, meshes, gt)
         m.update(held=[bool(r.held) for r in res], initial_held=[bool(r.initial_held) for r in res],
                  contacts=[int(r.contacts) for r in res],
                  hand_displacement_mm=[r.hand_displacement * 1e3 for r in res],
                  best_iteration=[int(r.best_iteration) for r in res],
                  resets=[int(r.resets) for r in res], failure=[r.failure for r in res])
         rows[form] = m
-        runs[form] = dict(seconds=report.seconds, backend=report.backend)
-        print(f"refine_held: form {form}: {report.seconds:.1f} s on {report.backend}", flush=True)
+        runs[form] = dict(seconds=report.seconds, backend=report.backend, settings=changed)
+        print(f"refine_held: row {form} ({changed}): {report.seconds:.1f} s on "
+              f"{report.backend}; held {np.mean(m['held']):.0%}, hand moved "
+              f"{_median(m['hand_displacement_mm']):.1f} mm (median)", flush=True)
+        # Each row as it ends: a call cut off by its time limit keeps the rows it finished.
+        _write(dict(date=datetime.date.today().isoformat(), commit=git_commit(),
+                    argv=sys.argv[1:], input=str(data), seed=args.seed,
+                    scenes=[s.name for s in gt], runs=runs, rows=rows), args.out)
+    if args.metrics_later:
+        return 0
     summary = _summary(rows)
     _print(summary)
     _write(dict(date=datetime.date.today().isoformat(), commit=git_commit(),
-                argv=sys.argv[1:], input=str(data), scenes=[s.name for s in gt], runs=runs,
-                summary=summary, rows=rows), args.out)
+                argv=sys.argv[1:], input=str(data), seed=args.seed, scenes=[s.name for s in gt],
+                runs=runs, summary=summary, rows=rows), args.out)
     return 0
 
 

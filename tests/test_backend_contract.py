@@ -121,17 +121,19 @@ def test_rollout_fields(backend, scenes):
     w, n = len(v), scenes[0].dof
     shapes = dict(contacts=(w, STEPS), force=(w, STEPS, 3), torque=(w, STEPS, 3),
                   obj_pos=(w, STEPS, 3), obj_quat=(w, STEPS, 4), reset=(w, STEPS),
-                  hand_qpos=(w, n), failed=(w,))
+                  hand_qpos=(w, n), failed=(w,), depth=(w, STEPS))
     for key, shape in shapes.items():
         assert getattr(r, key).shape == shape, key
     assert np.issubdtype(r.contacts.dtype, np.integer)
     assert r.reset.dtype == bool and r.failed.dtype == bool
-    for key in ("force", "torque", "obj_pos", "obj_quat", "hand_qpos"):
+    for key in ("force", "torque", "obj_pos", "obj_quat", "hand_qpos", "depth"):
         assert getattr(r, key).dtype == np.float64, key
     assert not r.failed.any()
     # Unit quaternions to the engine's precision (float32 for mujoco-warp: a few eps).
     np.testing.assert_allclose(np.linalg.norm(r.obj_quat, axis=-1), 1.0, atol=64 * 2.0**-23)
     assert (r.contacts[[0, 1, 3]] > 0).all() and (r.contacts[2] == 0).all()
+    # The grasp's soft contacts sink in under load; the cube out of reach touches nothing.
+    assert (r.depth >= 0).all() and (r.depth[[0, 1, 3]] > 0).any() and (r.depth[2] == 0).all()
 
 
 def test_rollout_agrees_with_mujoco_c(backend, scenes, reference):
@@ -317,6 +319,22 @@ def test_contact_records_add_up_to_the_wrench(backend, scenes, reset_distance):
         assert r.reset[[0, 1, 3]].any()
     check_contact_records(r, scenes, idx, EPS.get(backend.name, EPS32), backend.config)
     assert not (r.contact_records.world == 2).any()  # the cube out of reach is never touched
+
+
+@pytest.mark.parametrize("reset_distance", [0.1, 2e-4])
+def test_depth_is_the_deepest_recorded_contact(backend, scenes, reset_distance):
+    """``depth`` of a step is minus the smallest distance among that step's recorded contacts
+    (0 where none penetrates): the engine's own contact set, read without the records."""
+    v, t, idx = _batch(scenes)
+    r = backend.rollout(scenes, v, t, STEPS, scene_index=idx, reset_distance=reset_distance,
+                        record_contacts=True)
+    rec = r.contact_records
+    want = np.zeros_like(r.depth)
+    np.maximum.at(want, (rec.world, rec.step), -rec.distance)
+    # A float32 engine rounds a distance of a contact between bodies ~0.2 m from the origin.
+    eps = EPS.get(backend.name, EPS32)
+    np.testing.assert_allclose(r.depth, want, rtol=0, atol=16 * eps * 0.2)
+    assert (want > 0).any()
 
 
 def check_contact_records(r, scenes, idx, eps, cfg):

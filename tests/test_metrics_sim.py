@@ -99,7 +99,7 @@ class _FailingBackend:
         pos[failed] = np.nan
         return RolloutResult(np.ones((w, steps), np.int64), np.zeros((w, steps, 3)),
                              np.zeros((w, steps, 3)), pos, quat, np.zeros((w, steps), bool),
-                             np.zeros((w, 20)), failed)
+                             np.zeros((w, 20)), failed, np.zeros((w, steps)))
 
 
 def test_failed_rollouts_are_missing(scenes):

@@ -153,12 +153,13 @@ def test_exploded_rollout_is_failed(scenes):
     assert cost.total[0] == np.inf
 
 
-def _rollout(n, t, *, contacts=0, force=None, pos=None):
+def _rollout(n, t, *, contacts=0, force=None, pos=None, depth=None):
     f = np.zeros((n, t, 3)) if force is None else force
     p = np.zeros((n, t, 3)) if pos is None else pos
     q = np.tile([1.0, 0, 0, 0], (n, t, 1))
+    d = np.zeros((n, t)) if depth is None else depth
     return RolloutResult(np.full((n, t), contacts), f, np.zeros((n, t, 3)), p, q,
-                         np.zeros((n, t), bool), np.zeros((n, 20)), np.zeros(n, bool))
+                         np.zeros((n, t), bool), np.zeros((n, 20)), np.zeros(n, bool), d)
 
 
 def test_cost_terms_by_hand(scenes):
@@ -233,6 +234,35 @@ def test_held_cost_terms_by_hand(scenes):
     assert c.hand_pose[0] == pytest.approx(want, rel=1e-12) and want > 1
 
 
+def test_penetration_term_by_hand(scenes):
+    """The held form's C_P: (the sampled state's deepest interpenetration / penetration_scale)^2,
+    step 0's only, in the total unless switched off; the paper's form reports the depth [m]
+    and never adds it (Eq. 6 has no such term)."""
+    s = scenes["palm_up"].scene
+    mg = s.obj.mass * G
+    depth = np.zeros((2, 10))
+    depth[0, 0] = 0.003  # 3 mm deep at the start
+    depth[1, 1:] = 0.01  # shallow at the start, deep later: not the state's own penetration
+    r = _rollout(2, 10, contacts=3, force=np.tile([0.0, -mg, 0.0], (2, 10, 1)), depth=depth)
+    v, t = np.tile(s.vartheta, (2, 1)), np.zeros((2, 3))
+    cfg = CostConfig()
+    c = stability_cost(r, s, v, t, config=cfg)
+    assert c.penetration[0] == pytest.approx((0.003 / cfg.penetration_scale) ** 2, rel=1e-12)
+    assert c.penetration[1] == 0
+    rest = c.total - c.penetration
+    assert c.total[0] > rest[0] and c.total[1] == rest[1]
+    off = stability_cost(r, s, v, t, config=CostConfig(penetration=False))
+    np.testing.assert_array_equal(off.total, rest)
+    np.testing.assert_array_equal(off.penetration, c.penetration)  # reported, not added
+    paper = stability_cost(r, s, v, t, config=CostConfig(form="paper"))
+    assert paper.penetration.tolist() == [0.003, 0.0]
+    assert paper.total[0] == pytest.approx(paper.total[1], rel=1e-12)  # identical but depth
+    # A scale of its own: half the scale, four times the term.
+    half = CostConfig(penetration_scale=cfg.penetration_scale / 2)
+    assert stability_cost(r, s, v, t, config=half).penetration[0] == pytest.approx(
+        4 * c.penetration[0], rel=1e-12)
+
+
 def _small(k=4, n=32, **kw):
     return SamplerConfig(iterations=k, samples=n, steps=60, **kw)
 
@@ -281,7 +311,8 @@ class _HeldAbove(Backend):
         zeros = np.zeros((w, steps, 3))
         return RolloutResult(np.where(holds, 3, 0)[:, None].repeat(steps, 1), zeros, zeros, pos,
                              np.tile([1.0, 0.0, 0.0, 0.0], (w, steps, 1)),
-                             np.zeros((w, steps), bool), vartheta[:, 3:], np.zeros(w, bool))
+                             np.zeros((w, steps), bool), vartheta[:, 3:], np.zeros(w, bool),
+                             np.zeros((w, steps)))
 
 
 def test_selection_prefers_held_samples(scenes, monkeypatch):

@@ -139,16 +139,18 @@ def _compare(r, ref, scenes):
 
 
 def test_record_kernel_wrench_matches_hand_wrench():
-    """The record kernel's wrench on the object against rollout.hand_wrench (float64 NumPy) on
-    the same sensor rows, pre-step poses (turned, off the origin) and centres of mass off the
-    object frame's origin: the transform is exact up to float32 rounding of O(1) values."""
-    from hoe_train.physics.backend_warp import _record_kernel, _wp
-    from hoe_train.physics.rollout import hand_wrench
+    """The record kernel's wrench on the object and depth against rollout.hand_wrench and
+    hand_depth (float64 NumPy) on the same sensor rows, pre-step poses (turned, off the origin)
+    and centres of mass off the object frame's origin: the transform is exact up to float32
+    rounding of O(1) values."""
+    from hoe_train.physics.backend_warp import _WRENCH_DIM, _record_kernel, _wp
+    from hoe_train.physics.mjcf import SENSOR_DIM
+    from hoe_train.physics.rollout import hand_depth, hand_wrench
 
     wp = _wp()
     rng = np.random.default_rng(3)
     n, adr, nq, nv = 6, 2, 9, 8  # the object's qpos at 2..8, its qvel at 2..7
-    sensor = rng.uniform(-1.0, 1.0, (n, adr + 10))
+    sensor = rng.uniform(-1.0, 1.0, (n, adr + SENSOR_DIM))  # distances of both signs
     sensor[:, adr] = rng.integers(0, 9, n)
     pre = np.concatenate([rng.uniform(-0.1, 0.1, (n, 3)), rng.standard_normal((n, 4))], 1)
     pre[:, 3:] /= np.linalg.norm(pre[:, 3:], axis=1, keepdims=True)
@@ -157,7 +159,7 @@ def test_record_kernel_wrench_matches_hand_wrench():
     qpos[:, 2:9] = pre  # at rest where it started: no reset
     f32 = lambda x: wp.array(np.ascontiguousarray(x, dtype=np.float32), dtype=wp.float32,  # noqa: E731
                               device="cpu")
-    wrench = wp.zeros((n, 1, 7), dtype=wp.float32, device="cpu")
+    wrench = wp.zeros((n, 1, _WRENCH_DIM), dtype=wp.float32, device="cpu")
     wp.launch(_record_kernel(), dim=n, device="cpu", inputs=[
         f32(qpos), f32(np.zeros((n, nv))), f32(np.zeros((n, nv))), f32(sensor), adr, 2, 2,
         f32(pre), f32(com), f32(pre), f32(np.array([1.0, 3.0])),
@@ -173,6 +175,9 @@ def test_record_kernel_wrench_matches_hand_wrench():
     np.testing.assert_array_equal(got[:, 1:4], f)
     # tau = -(tau_P + (P - c) x F) with terms of size 1: a few float32 ulps of 1.
     np.testing.assert_allclose(got[:, 4:7], tau, atol=16 * np.finfo(np.float32).eps)
+    depth = hand_depth(as32(sensor)[:, adr:])
+    np.testing.assert_array_equal(got[:, 7], depth)
+    assert (depth > 0).any() and (depth == 0).any()
 
 
 def test_import_is_lazy():

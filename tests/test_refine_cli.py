@@ -32,7 +32,8 @@ def test_json_in_results_out(states, tmp_path):
         assert s["cost"] <= s["initial_cost"] or (s["held"] and not s["initial_held"])
         assert s["held"] or s["failure"].startswith("no sample held the object")
         assert set(s["terms"]) == {"object_translation", "object_rotation", "hand_pose",
-                                   "hand_translation", "force", "torque", "contacts"}
+                                   "hand_translation", "force", "torque", "contacts",
+                                   "penetration"}
         assert len(s["history"]["best"]) == 2
         # The refined state's contacts are its rollout's at the last step (on MuJoCo C, the
         # sampler's own engine here, the very rollout that scored it).

@@ -112,6 +112,11 @@ SCHEMA: dict[str, Setting] = {
                            "(Eq. 6 as published)"),
     "refine.without": _refine("without", "a list of some of " + ", ".join(TERMS),
                               "cost terms switched off"),
+    "refine.hand_scale": _refine("hand_scale", "a length > 0 in metres",
+                                 "held form: the trust region's scale, the estimate's "
+                                 "uncertainty [m]"),
+    "refine.penetration_scale": _refine("penetration_scale", "a length > 0 in metres",
+                                        "held form: the interpenetration that costs 1 [m]"),
     "refine.links": _refine("links", _one_of(LINK_MODES), "hand links as ellipsoids or mesh "
                                                           "segments"),
     "refine.object": _refine("object", _one_of(OBJECT_MODES),

@@ -36,6 +36,7 @@ from .rollout import (
     ContactRecord,
     RolloutResult,
     check_batch,
+    hand_depth,
     hand_wrench,
     pre_step_pose,
     recorded_worlds,
@@ -216,6 +217,7 @@ class MujocoBackend(Backend):
         obj_quat = states[..., q0 + lay.obj_qpos + 3:q0 + lay.obj_qpos + 7]
         pre_pos, pre_quat = pre_step_pose(obj_pos, obj_quat, start_pos, start_quat, reset)
         contacts, force, torque = hand_wrench(sensors, pre_pos, pre_quat, com[:, None])
+        depth = hand_depth(sensors)
         speed = np.linalg.norm(states[..., v0 + lay.obj_qvel:v0 + lay.obj_qvel + 3], axis=-1)
         failed = ~np.isfinite(states).all((1, 2)) | ~np.isfinite(sensors).all((1, 2))
         # MuJoCo C answers a non-finite acceleration by resetting the data (time back to 0)
@@ -226,7 +228,7 @@ class MujocoBackend(Backend):
         failed |= np.nan_to_num(speed, nan=np.inf).max(1) > EXPLODED_SPEED
         hand_qpos = states[:, -1, q0:q0 + lay.n_hinge]
         return RolloutResult(contacts, force, torque, obj_pos, obj_quat, reset, hand_qpos,
-                             failed, records)
+                             failed, depth, records)
 
     def _roles(self, scene: Scene) -> tuple[np.ndarray, np.ndarray]:
         """:func:`~hoe_train.physics.mjcf.geom_roles` of the scene's compiled model."""

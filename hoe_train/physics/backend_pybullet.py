@@ -320,6 +320,7 @@ class PybulletBackend(Backend):
         pieces = []
         w_, n = len(vartheta), lay.n_hinge
         contacts = np.zeros((w_, steps), dtype=np.int64)
+        depth = np.zeros((w_, steps))
         force = np.zeros((w_, steps, 3))
         torque = np.zeros((w_, steps, 3))
         com_pos = np.zeros((w_, steps, 3))  # Bullet's frame: centre of mass, principal axes
@@ -341,7 +342,7 @@ class PybulletBackend(Backend):
                 out = self._world(built, pal[r], paq[r], vartheta[w, 3:], steps,
                                   reset_distance, reset_angle, keep)
                 (contacts[w], force[w], torque[w], com_pos[w], com_quat[w], reset[w],
-                 hand_qpos[w], failed[w]) = out
+                 hand_qpos[w], failed[w], depth[w]) = out
                 if keep is not None:
                     pieces.append(_records(built, keep, w))
         # Back to the object's own frame: R_o = R_b R_p^T, p_o = p_b - R_o com.
@@ -355,7 +356,7 @@ class PybulletBackend(Backend):
             records = ContactRecord.concat(pieces)
             records = records.take(np.argsort(records.world, kind="stable"))
         return RolloutResult(contacts, force, torque, obj_pos, obj_quat, reset, hand_qpos,
-                             failed, records)
+                             failed, depth, records)
 
     def _start(self, built: _Built, palm_pos, palm_quat, target) -> tuple[np.ndarray, list]:
         """Put the client in one world's start state: the saved state, the palm at palm_pos
@@ -383,7 +384,8 @@ class PybulletBackend(Backend):
                reset_angle, keep: list | None = None):
         """One rollout of ``steps`` steps: per-step contacts (T,), force and torque (T, 3),
         the object's Bullet frame (T, 3) and (T, 4) x y z w, reset (T,), the final hinges
-        (n,) and failed. ``keep``: a list that gets (step, contact points, the object's Bullet
+        (n,), failed, and the deepest interpenetration (T,) [m] of each step's contact points.
+        ``keep``: a list that gets (step, contact points, the object's Bullet
         pose after the step) of every step."""
         pb, cfg, call = self._pb, self.config, self._call
         hand, obj, joints = built.hand, built.obj, built.joints
@@ -395,6 +397,7 @@ class PybulletBackend(Backend):
         kp, kv = cfg.kp, cfg.kv
         tgt = np.asarray(target)
         contacts = np.zeros(steps, dtype=np.int64)
+        depth = np.zeros(steps)
         force = np.zeros((steps, 3))
         torque = np.zeros((steps, 3))
         pos = np.full((steps, 3), np.nan)
@@ -414,6 +417,8 @@ class PybulletBackend(Backend):
             call(pb.stepSimulation)
             points = call(pb.getContactPoints, bodyA=obj, bodyB=hand)
             contacts[t], force[t], torque[t] = contact_wrench(points, pre)
+            if points:  # contactDistance: negative inside
+                depth[t] = max(0.0, -min(p[8] for p in points))
             p_b, q_b = call(pb.getBasePositionAndOrientation, obj)
             if keep is not None:
                 keep.append((t, points, np.asarray(before[0]), np.asarray(before[1])))
@@ -436,7 +441,7 @@ class PybulletBackend(Backend):
                 pre = p_b
         js = call(pb.getJointStates, hand, joints)
         hand_qpos = np.array([x[0] for x in js])
-        return contacts, force, torque, pos, quat, reset, hand_qpos, failed
+        return contacts, force, torque, pos, quat, reset, hand_qpos, failed, depth
 
 
 def contact_wrench(points: Sequence[tuple], centre: np.ndarray

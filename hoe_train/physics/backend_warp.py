@@ -81,7 +81,8 @@ from .scene import Scene
 __all__ = ["WarpBackend", "CapacityError"]
 
 _OBJ_DIM = 10  # per step: object qpos (position 3, quaternion w x y z 4), linear velocity (3)
-_WRENCH_DIM = 7  # per step: contacts m, force f (3) [N], torque tau (3) [N m] on the object
+# per step: contacts m, force f (3) [N], torque tau (3) [N m] on the object, depth [m]
+_WRENCH_DIM = 8
 
 
 def _wp():
@@ -124,7 +125,7 @@ def _record_kernel():
         limits: wp.array(dtype=wp.float32),  # (2,): reset distance [m], reset angle [rad]
         step: wp.array(dtype=wp.int32),  # (nworld,): next step index of each world
         obj_hist: wp.array3d(dtype=wp.float32),  # (nworld, T, 10)
-        wrench_hist: wp.array3d(dtype=wp.float32),  # (nworld, T, 7): m, f (3), tau (3)
+        wrench_hist: wp.array3d(dtype=wp.float32),  # (nworld, T, 8): m, f, tau, depth
         reset_hist: wp.array2d(dtype=wp.int32),  # (nworld, T)
         bad: wp.array(dtype=wp.int32),  # (nworld,): 1 once the state turned non-finite
     ):
@@ -145,6 +146,7 @@ def _record_kernel():
             q, wp.vec3(com[w, 0], com[w, 1], com[w, 2]))
         tau = -(tau_p + wp.cross(point - centre, f))
         wrench_hist[w, t, 0] = sensordata[w, a]
+        wrench_hist[w, t, 7] = wp.max(-sensordata[w, a + 10], 0.0)  # rollout.hand_depth
         for i in range(3):
             wrench_hist[w, t, 1 + i] = -f[i]
             wrench_hist[w, t, 4 + i] = tau[i]
@@ -455,14 +457,16 @@ class WarpBackend(Backend):
         lay = layout(scene)
         jnt = mujoco.mj_name2id(mjm, mujoco.mjtObj.mjOBJ_JOINT, "object_free")
         sensor = mujoco.mj_name2id(mjm, mujoco.mjtObj.mjOBJ_SENSOR, "hand_on_object")
+        depth = mujoco.mj_name2id(mjm, mujoco.mjtObj.mjOBJ_SENSOR, "hand_depth")
         found = (mjm.nq, mjm.nv, mjm.nu, int(mjm.jnt_qposadr[jnt]) if jnt >= 0 else None,
-                 int(mjm.jnt_dofadr[jnt]) if jnt >= 0 else None,
-                 int(mjm.sensor_dim[sensor]) if sensor >= 0 else None)
-        wanted = (lay.nq, lay.nv, lay.n_hinge, lay.obj_qpos, lay.obj_qvel, SENSOR_DIM)
+                 int(mjm.jnt_dofadr[jnt]) if jnt >= 0 else None, mjm.nsensordata,
+                 int(mjm.sensor_adr[depth] - mjm.sensor_adr[sensor])
+                 if min(sensor, depth) >= 0 else None)
+        wanted = (lay.nq, lay.nv, lay.n_hinge, lay.obj_qpos, lay.obj_qvel, SENSOR_DIM, 10)
         if found != wanted:
             raise ValueError(f"scene {scene.name!r}: compiled model (nq, nv, nu, object qpos "
-                             f"and dof address, sensor dim) = {found}, layout() says "
-                             f"{wanted}")
+                             f"and dof address, sensor data, depth sensor offset) = {found}, "
+                             f"layout() says {wanted}")
         pads = frozenset(mujoco.mj_name2id(mjm, mujoco.mjtObj.mjOBJ_GEOM, f"object_geom{i}")
                          for i in range(len(scene.obj.parts), pad))
         with _wp().ScopedDevice("cpu"):  # host copies: only its arrays are kept
@@ -767,7 +771,7 @@ class WarpBackend(Backend):
 
         obj_pos, obj_quat, obj_vel = obj[..., :3], obj[..., 3:7], obj[..., 7:10]
         contacts = np.rint(wrench[..., 0]).astype(np.int64)
-        force, torque = wrench[..., 1:4], wrench[..., 4:7]
+        force, torque, depth = wrench[..., 1:4], wrench[..., 4:7], wrench[..., 7]
         speed = np.linalg.norm(obj_vel, axis=-1)
         failed = bad | ~np.isfinite(obj).all((1, 2)) | ~np.isfinite(wrench).all((1, 2))
         failed |= np.nan_to_num(speed, nan=np.inf).max(1, initial=0.0) > EXPLODED_SPEED
@@ -775,7 +779,7 @@ class WarpBackend(Backend):
         if records is not None and len(records.world):
             records = records.take(np.lexsort((records.step, records.world)))  # stable
         return RolloutResult(contacts, force, torque, obj_pos.copy(), obj_quat.copy(), reset,
-                             hand_qpos, failed, records)
+                             hand_qpos, failed, depth.copy(), records)
 
     def _recorder(self, group: _Group, run: _Run, steps: int, flags: np.ndarray) -> _Recorder:
         """``run``'s recorder, (re)allocated if it has fewer rows a step than the flagged worlds

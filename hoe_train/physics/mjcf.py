@@ -14,9 +14,11 @@ One MJCF string drives MuJoCo C and mujoco-warp alike. Layout of the generated m
   hull). The links' inertials are the ellipsoids' in both cases (the palm, a mocap body, gets
   the inertial MuJoCo infers from its ellipsoid geom, written out for the mesh geom);
 - hand geoms collide with the object only (contype/conaffinity), never with each other;
-- one contact sensor, the net hand-on-object wrench (``reduce="netforce"``), gives per step
-  [m, f (3), tau_P (3), P (3)]: the number of contacts, the force and the torque about the
-  force-weighted contact centroid P, in the scene frame.
+- two contact sensors, read as one block of :data:`SENSOR_DIM` values per step: the net
+  hand-on-object wrench (``hand_on_object``, ``reduce="netforce"``) [m, f (3), tau_P (3), P (3)]:
+  the number of contacts, the force and the torque about the force-weighted contact centroid
+  P, in the scene frame; then the signed distance [m] of the deepest hand-object contact
+  (``hand_depth``, ``reduce="mindist"``; negative inside, 0 without contact).
 
 Everything is in the scene frame of ``scene.py`` (camera axes, palm at the origin, metres).
 """
@@ -40,7 +42,7 @@ from .scene import Scene
 __all__ = ["scene_mjcf", "mesh_assets", "compile_error", "Layout", "layout", "world_states",
            "SENSOR_DIM", "root_pose", "quat_from_matrix", "geom_roles"]
 
-SENSOR_DIM = 10  # found, force (3), torque (3), pos (3)
+SENSOR_DIM = 11  # found, force (3), torque (3), pos (3); the deepest contact's distance
 _HAND_BITS = dict(contype="0", conaffinity="1")
 _OBJECT_BITS = dict(contype="1", conaffinity="0")
 _MJCF_DENSITY = 1000.0  # kg/m^3: MuJoCo's default geom density (the mocap palm's inertial)
@@ -205,6 +207,8 @@ def scene_mjcf(scene: Scene, cfg: PhysicsConfig | None = None, *, pad_parts: int
     ET.SubElement(sensor, "contact", name="hand_on_object", body1="object",
                   subtree2=tree.links[0].name, data="found force torque pos", reduce="netforce",
                   num="1")
+    ET.SubElement(sensor, "contact", name="hand_depth", body1="object",
+                  subtree2=tree.links[0].name, data="dist", reduce="mindist", num="1")
     return ET.tostring(root, encoding="unicode")
 
 

@@ -32,8 +32,9 @@ from .mjcf import SENSOR_DIM, Layout, layout
 from .scene import Scene
 
 __all__ = ["RolloutResult", "ContactRecord", "RolloutBatch", "check_batch", "recorded_worlds",
-           "contact_table", "sample_contacts", "contact_points", "hand_wrench", "pre_step_pose",
-           "quat_angle", "strayed", "held", "EXPLODED_SPEED", "HELD_DISPLACEMENT"]
+           "contact_table", "sample_contacts", "contact_points", "hand_wrench", "hand_depth",
+           "pre_step_pose", "quat_angle", "strayed", "held", "EXPLODED_SPEED",
+           "HELD_DISPLACEMENT"]
 
 # A rollout whose object moves faster than this [m/s], or whose state turns non-finite, failed:
 # nothing in a hand-held scene moves at 30 m/s (a dropped object reaches 5 m/s in 0.5 s).
@@ -99,7 +100,9 @@ class ContactRecord(NamedTuple):
 class RolloutResult(NamedTuple):
     """W rollouts of T steps (numpy, scene frame: camera axes, palm at the origin, SI units).
 
-    contacts (W, T) int: hand-object contact points m(t). force (W, T, 3) [N] and torque
+    contacts (W, T) int: hand-object contact points m(t). depth (W, T) [m]: the deepest
+    hand-object interpenetration of each step's collision pass (0 without one; step 0's is the
+    start state's). force (W, T, 3) [N] and torque
     (W, T, 3) [N m]: the resultant wrench of the hand's contacts on the object, the torque about
     the object's centre of mass. obj_pos (W, T, 3) [m] and obj_quat (W, T, 4) (w x y z): the
     object's frame after each step (before any reset). reset (W, T) bool. hand_qpos (W, n)
@@ -117,6 +120,7 @@ class RolloutResult(NamedTuple):
     reset: np.ndarray
     hand_qpos: np.ndarray
     failed: np.ndarray
+    depth: np.ndarray
     contact_records: ContactRecord | None = None
 
     def __getitem__(self, index):  # rows of every field: result[mask] or result[a:b]
@@ -217,10 +221,11 @@ def hand_wrench(sensordata: np.ndarray, pre_pos: np.ndarray, pre_quat: np.ndarra
                 com_local: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Contact sensor rows -> (m, f, tau) of the hand on the object.
 
-    sensordata (..., 10): [found, F, tau_P, P] of MuJoCo's netforce contact sensor with body1
-    the object; F and tau_P are the wrench on the hand (body 2), so the object receives their
-    negatives. pre_pos (..., 3), pre_quat (..., 4): the object's frame at the start of the step;
-    com_local (..., 3) [m] (broadcast against them): the centre of mass in the object frame.
+    sensordata (..., SENSOR_DIM): [found, F, tau_P, P, ...] of MuJoCo's netforce contact sensor
+    with body1 the object; F and tau_P are the wrench on the hand (body 2), so the object
+    receives their negatives. pre_pos (..., 3), pre_quat (..., 4): the object's frame at the
+    start of the step; com_local (..., 3) [m] (broadcast against them): the centre of mass in
+    the object frame.
     Returns m (...) int, f (..., 3) [N], tau (..., 3) [N m] about the centre of mass:
     tau = -(tau_P + (P - com) x F).
     """
@@ -234,6 +239,15 @@ def hand_wrench(sensordata: np.ndarray, pre_pos: np.ndarray, pre_quat: np.ndarra
     # No contact: the sensor writes zeros (P = 0); the arm is then irrelevant (F = 0).
     torque = -(tau_p + np.cross(point - com, force))
     return found, -force, torque
+
+
+def hand_depth(sensordata: np.ndarray) -> np.ndarray:
+    """Contact sensor rows (..., SENSOR_DIM) -> the deepest hand-object interpenetration (...)
+    [m]: minus the ``hand_depth`` sensor's distance, 0 where there is no contact or none
+    penetrates."""
+    if sensordata.shape[-1] != SENSOR_DIM:
+        raise ValueError(f"sensordata must end in {SENSOR_DIM} values, got {sensordata.shape}")
+    return np.maximum(-sensordata[..., 10], 0.0)
 
 
 def pre_step_pose(obj_pos: np.ndarray, obj_quat: np.ndarray, start_pos: np.ndarray,

@@ -114,6 +114,14 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--without", nargs="*", default=list(d.without), choices=TERMS,
                     metavar="TERM",
                     help=f"cost terms to switch off (ablations): {', '.join(TERMS)}")
+    ap.add_argument("--hand-scale", type=float, default=d.hand_scale, metavar="METRES",
+                    help="held cost: the trust region's scale, the estimate's uncertainty "
+                         "(the hand terms are the keypoints' mean squared displacement over "
+                         "its square)")
+    ap.add_argument("--penetration-scale", type=float, default=d.penetration_scale,
+                    metavar="METRES",
+                    help="held cost: the deepest hand-object interpenetration that costs 1 "
+                         "(the term is its square)")
     ap.add_argument("--object", choices=OBJECT_MODES, default=d.object, dest="object_mode",
                     help="collide with the object's mesh (mesh: its convex hull if convex, "
                          "else a V-HACD convex decomposition; hull or decompose: always that) "
@@ -135,7 +143,8 @@ def _flag_names(exc: Exception) -> str:
     names ("--batch-scenes=0: ...", "--devices: ...")."""
     text = str(exc)
     m = re.match(r"(?:refine\.)?(iterations|samples|steps|dof|seed|objective|cost|without|links|"
-                 r"object|backend|device|devices|threads|workers|batch_scenes)\b(?=[=: ])",
+                 r"object|backend|device|devices|threads|workers|batch_scenes|hand_scale|"
+                 r"penetration_scale)\b(?=[=: ])",
                  text)
     if m is None:
         return text
@@ -168,8 +177,9 @@ def _run(args) -> int:
             iterations=args.iterations, samples=args.samples, steps=args.steps, dof=args.dof,
             seed=args.seed, stop_patience=args.stop_patience,
             stop_tolerance=args.stop_tolerance, objective=args.objective, cost=args.cost,
-            without=tuple(args.without),
-            links=args.links, object=args.object_mode, backend=args.backend,
+            without=tuple(args.without), hand_scale=args.hand_scale,
+            penetration_scale=args.penetration_scale, links=args.links,
+            object=args.object_mode, backend=args.backend,
             device=args.device, threads=args.threads, workers=args.workers,
             devices=args.devices, batch_scenes=args.batch_scenes)
         plan_workers(config.backend, device=config.device, workers=config.workers,

@@ -18,9 +18,10 @@ from ..physics.decompose import OBJECT_MODES
 __all__ = ["CostConfig", "SamplerConfig", "RefineConfig", "TERMS", "COST_FORMS", "INITIAL_SPREAD",
            "parse_workers", "parse_devices"]
 
-# The cost terms of C = C_S + C_R (Eqs. 5-6), in the order results list them.
+# The cost terms of C = C_S + C_R (Eqs. 5-6), in the order results list them, and the held
+# form's penetration term C_P (not in the paper; see CostConfig).
 TERMS = ("object_translation", "object_rotation", "hand_pose", "hand_translation", "force",
-         "torque", "contacts")
+         "torque", "contacts", "penetration")
 
 
 # The forms of the cost: "held" (this project's default) or "paper" (Eq. 6 as published).
@@ -52,9 +53,13 @@ class CostConfig:
     terms are the mean squared displacement of the 21 hand keypoints
     (:func:`~hoe_train.physics.link_meshes.hand_keypoints`) from the estimate's, by the pose
     (root translation held) and by the root translation, over ``hand_scale``^2 [m^2]: a trust
-    region of the estimate's uncertainty. C_R is the paper's: its force term is what pushes a
-    penetrating hand out. Where no sample holds the object, none is chosen as held anyway
-    (``sampler.py``).
+    region of the estimate's uncertainty. C_R is the paper's. The held form adds C_P,
+    ``penetration``: (d / ``penetration_scale``)^2 with d [m] the deepest hand-object
+    interpenetration of the sampled state (``RolloutResult.depth`` at step 0). C_R alone does
+    not see penetration where opposing fingers squeeze the object (their push-out forces
+    cancel), so a sample that grips by sinking into the object would cost as little as one
+    that touches it. The paper's form reports C_P in metres and never adds it. Where no sample
+    holds the object, none is chosen as held anyway (``sampler.py``).
 
     The paper divides the torque term by ||I_o alpha||^2 with alpha = 0, which is undefined.
     Here ``tau_ref = M ||g|| L`` (the object's weight acting at arm L): ``torque_length``
@@ -74,6 +79,7 @@ class CostConfig:
     force: bool = True
     torque: bool = True
     contacts: bool = True
+    penetration: bool = True
     torque_length: str | float = "size"
     objective: str = "stability"
     reset_distance: float = 0.1
@@ -84,6 +90,9 @@ class CostConfig:
     displacement_scale: float = 0.02
     rotation_scale: float = 0.2
     hand_scale: float = 0.01
+    # A soft contact carrying a light object's weight sinks a fraction of a millimetre; the
+    # held ground truth's median interpenetration is about 1.5 mm (bench/RESULTS.md).
+    penetration_scale: float = 0.002
 
     def __post_init__(self):
         if self.objective not in ("stability", "displacement"):
@@ -95,7 +104,8 @@ class CostConfig:
             positive("CostConfig", torque_length=self.torque_length)
         positive("CostConfig", reset_distance=self.reset_distance, reset_angle=self.reset_angle,
                  displacement_scale=self.displacement_scale,
-                 rotation_scale=self.rotation_scale, hand_scale=self.hand_scale)
+                 rotation_scale=self.rotation_scale, hand_scale=self.hand_scale,
+                 penetration_scale=self.penetration_scale)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -198,8 +208,9 @@ class RefineConfig:
 
     iterations K, samples N, steps T, dof, seed, stop_patience and stop_tolerance (the
     convergence stop, off by default): :class:`SamplerConfig`'s. objective, cost (the cost's
-    form: "held", or "paper" for Eq. 6 as published) and without (cost terms switched off,
-    :data:`TERMS`): :class:`CostConfig`'s. links ("ellipsoid"
+    form: "held", or "paper" for Eq. 6 as published), without (cost terms switched off,
+    :data:`TERMS`), hand_scale [m] (the held form's trust region: the estimate's uncertainty)
+    and penetration_scale [m]: :class:`CostConfig`'s. links ("ellipsoid"
     or "mesh": the hand links as mesh segments, Table 3 "w/o Ellipsoids") and object ("mesh":
     its convex hull if convex, else a convex decomposition; "hull", "decompose", "ellipsoid"):
     how callers build scenes from states. backend: a registered name
@@ -222,6 +233,8 @@ class RefineConfig:
     objective: str = CostConfig.objective
     cost: str = CostConfig.form
     without: tuple[str, ...] = ()
+    hand_scale: float = CostConfig.hand_scale
+    penetration_scale: float = CostConfig.penetration_scale
     links: str = "ellipsoid"
     object: str = "mesh"
     backend: str = "auto"
@@ -248,6 +261,10 @@ class RefineConfig:
         need("objective", self.objective in ("stability", "displacement"),
              "'stability' or 'displacement'")
         need("cost", self.cost in COST_FORMS, " or ".join(map(repr, COST_FORMS)))
+        for key in ("hand_scale", "penetration_scale"):
+            v = getattr(self, key)
+            need(key, isinstance(v, (int, float)) and not isinstance(v, bool)
+                 and math.isfinite(v) and v > 0, "a length > 0 in metres")
         need("links", self.links in LINK_MODES, " or ".join(map(repr, LINK_MODES)))
         need("object", self.object in OBJECT_MODES, " or ".join(map(repr, OBJECT_MODES)))
         names = (*backend_names(), AUTO)
@@ -290,6 +307,8 @@ class RefineConfig:
 
     def cost_config(self) -> CostConfig:
         return CostConfig(objective=self.objective, form=self.cost,
+                          hand_scale=float(self.hand_scale),
+                          penetration_scale=float(self.penetration_scale),
                           **{t: False for t in self.without})
 
     def physics(self) -> PhysicsConfig:

@@ -3,6 +3,8 @@
 C_S = ||p_hat - p_tilde||_2 + L_Q(q_hat^-1 q_tilde)
       + ||vartheta_hat - vartheta_tilde||_1 / |vartheta| + ||t_hat - t_tilde||_2
 C_R = 1/T sum_t ||f(t) - M a||^2 / ||M g||^2 + ||tau(t) - I alpha||^2 / tau_ref^2 + exp(-m(t))
+C_P = (d / penetration_scale)^2, the held form's only (d: the sampled state's deepest
+      hand-object interpenetration [m])
 
 Reading of the symbols (the paper leaves them implicit): p_tilde, q_tilde are the object's
 estimated (start) pose and p_hat, q_hat its pose after the T steps; vartheta_tilde, t_tilde
@@ -45,6 +47,7 @@ class StabilityCost(NamedTuple):
     force: np.ndarray
     torque: np.ndarray
     contacts: np.ndarray
+    penetration: np.ndarray
 
     @property
     def c_s(self) -> np.ndarray:
@@ -97,13 +100,18 @@ def stability_cost(result: RolloutResult, scenes: list[Scene] | Scene, vartheta:
         hand_p, hand_t = _hand_terms(scenes, idx, np.asarray(vartheta, dtype=np.float64),
                                      np.asarray(translation, dtype=np.float64), cfg.hand_scale)
     contacts = np.exp(-result.contacts.astype(np.float64)).mean(1)
+    depth = np.asarray(result.depth[:, 0], dtype=np.float64)  # the sampled state's [m]
+    pen = depth if cfg.form == "paper" else np.square(depth / cfg.penetration_scale)
 
     terms = dict(object_translation=obj_t, object_rotation=obj_r, hand_pose=hand_p,
-                 hand_translation=hand_t, force=force, torque=torque, contacts=contacts)
+                 hand_translation=hand_t, force=force, torque=torque, contacts=contacts,
+                 penetration=pen)
     if cfg.objective == "displacement":  # the object's final distance [m], either form
         total = np.linalg.norm(result.obj_pos[:, -1] - p0, axis=-1)
-    else:
-        total = sum(np.where(getattr(cfg, k), v, 0.0) for k, v in terms.items())
+    else:  # Eq. 6 has no penetration term: the paper's form only reports it
+        on = {k: getattr(cfg, k) and not (k == "penetration" and cfg.form == "paper")
+              for k in terms}
+        total = sum(np.where(on[k], v, 0.0) for k, v in terms.items())
     total = np.where(result.failed | ~np.isfinite(total), np.inf, total)
     return StabilityCost(total, **terms)
 
