@@ -9,6 +9,7 @@
 #                                       refine19 refine19_hull refine19_paper refine19_validate
 #                                       refine19_new refine19_profile refine19_old
 #                                       refine20_cpu refine20_gpu refine20_validate
+#                                       refine20v_cpu refine20v_gpu
 #                                       (default: synth physics); logs go to $OUT (or ./gpu_logs)
 #
 # Expects the Python packages the GPU machine lacks under /tmp/site (warp-lang, mujoco,
@@ -74,6 +75,15 @@
 # (refine19_paper: the record kernel now computes the wrench on the device), physics_validation
 # on the new validation scenes, and the CUDA physics tests. Disp. (Hasson) needs pybullet, which
 # the packages lack: `python bench/refine_held.py --rescore FILE` adds it on the CPU afterwards.
+# refine20v_* (issue 20, twelfth session): the held form with its penetration term C_P against
+# its settings, all rows with --metrics-later (the states only: Inter., Disp., SC and Disp.
+# (Hasson) come from `bench/refine_held.py --rescore FILE` on the development machine, which has
+# pybullet, so no device minute goes to CPU metrics). Call 1 (p0, no warp): refine20v_cpu, the
+# default held form on MuJoCo C over every core, 16 scenes at paper settings (about 36 s a
+# scene on 2 cores: ~1-2 min on 16), useful alone. Call 2 (p1): refine20v_gpu, 64 scenes on
+# mujoco-warp CUDA: the default (held, penetration 4 mm, hand 1 cm), hand_scale 7 mm, and
+# without the penetration term; the cold compile (50-100 s) and then about 110 s a row (the eleventh
+# session's 106 s), so the third row may not fit: each row's states are written as it ends.
 set -u
 out="${OUT:-gpu_logs}"
 refine_input="${REFINE_INPUT:-.cache/bench/mixed-g3-n64-seed0-r62-b32.json}"
@@ -215,6 +225,15 @@ for g in "${groups[@]}"; do
     refine20_gpu)  # issue 20, call 2 (p1): mujoco-warp on CUDA, 64 scenes
       step refine20_gpu 570 python3 bench/refine_held.py --scenes 64 --backend warp \
         --device cuda --input "$refine_input" --out "$out/refine_held_gpu.json" ;;
+    refine20v_cpu)  # issue 20 (twelfth session), call 1 (p0 only): MuJoCo C on every core
+      step refine20v_cpu 300 python3 bench/refine_held.py --scenes 16 --forms held \
+        --backend mujoco --metrics-later --input "$refine_input" \
+        --out "$out/refine_variants_cpu.json" ;;
+    refine20v_gpu)  # issue 20 (twelfth session), call 2 (p1): 64 scenes, three settings
+      step refine20v_gpu 570 python3 bench/refine_held.py --scenes 64 --forms held \
+        --backend warp --device cuda --metrics-later --input "$refine_input" \
+        --variant hs7=hand_scale:0.007 --variant nopen=without:penetration \
+        --out "$out/refine_variants_gpu.json" ;;
     refine20_validate)  # issue 20, call 3 (p2): issue 19 again, validation, CUDA tests
       step refine19_paper 300 python3 bench/refine_mixed.py --trees new=. --scenes 64 1 \
         --iterations 30 --samples 300 --steps 120 --run-timeout 200 \
@@ -231,7 +250,8 @@ for g in "${groups[@]}"; do
          "quality_start"\
          "quality_wait infer cuda_tests penetration multigpu multigpu_train"\
          "multigpu_refine refine19 refine19_new refine19_profile refine19_old refine19_hull"\
-         "refine19_paper refine19_validate refine20_cpu refine20_gpu refine20_validate)"
+         "refine19_paper refine19_validate refine20_cpu refine20_gpu refine20_validate"\
+         "refine20v_cpu refine20v_gpu)"
        exit 2 ;;
   esac
 done

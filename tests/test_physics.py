@@ -334,6 +334,40 @@ def test_selection_prefers_held_samples(scenes, monkeypatch):
     assert res.contacts == 3 and res.best_iteration in (0, 1) and res.hand_displacement > 0
 
 
+def test_every_iteration_tries_the_refitted_mean(scenes, monkeypatch):
+    """Sample 0 of iteration 0 is the estimate, of every later iteration the Gaussian's refitted
+    mean (the weights of the module docstring, on the iteration before), clipped to the joint
+    limits; the other samples are the per-scene streams' draws as before."""
+    import hoe_train.refine.sampler as sampler
+    from hoe_train.physics.scene import clamp_pose
+
+    s = scenes["palm_up"].scene
+    real = sampler.stability_cost
+    seen = []
+
+    def recorded(result, scenes_, v, t, **kw):
+        seen.append((v.copy(), t.copy()))
+        return real(result, scenes_, v, t, **kw)
+
+    monkeypatch.setattr(sampler, "stability_cost", recorded)
+    cfg = _small(k=3, n=16)
+    sampler.refine([s], _HeldAbove(s), cfg, CostConfig(penetration=False))
+    est = clamp_pose(s.vartheta[None], cfg.dof)[0]
+    np.testing.assert_array_equal(seen[0][0][0], est)
+    np.testing.assert_array_equal(seen[0][1][0], s.translation)
+    for k in (1, 2):
+        v, t = seen[k - 1]
+        c = real(_HeldAbove(s).rollout([s], v, t, cfg.steps), [s], v, t,
+                 gravity=PhysicsConfig().gravity, config=CostConfig(penetration=False)).total
+        w = np.exp(-(c - c.min()) / (cfg.temperature * (np.median(c) - c.min())))
+        w /= w.sum()
+        mean_v, mean_t = w @ v, w @ t
+        np.testing.assert_allclose(seen[k][0][0], clamp_pose(mean_v[None], cfg.dof)[0],
+                                   rtol=0, atol=1e-12)
+        np.testing.assert_allclose(seen[k][1][0], mean_t, rtol=0, atol=1e-15)
+        assert not np.allclose(seen[k][0][0], seen[k][0][1])  # the rest are draws
+
+
 def test_a_result_that_holds_nothing_says_so(scenes, backend):
     """The cube 8 cm from the hand: no sample can hold it; the result is marked, with why."""
     s = scenes["palm_up"].scene

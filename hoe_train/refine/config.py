@@ -90,9 +90,9 @@ class CostConfig:
     displacement_scale: float = 0.02
     rotation_scale: float = 0.2
     hand_scale: float = 0.01
-    # A soft contact carrying a light object's weight sinks a fraction of a millimetre; the
-    # held ground truth's median interpenetration is about 1.5 mm (bench/RESULTS.md).
-    penetration_scale: float = 0.002
+    # Chosen by measurement (bench/RESULTS.md, "Refinement that holds"): at 2 mm the hand
+    # leaves the object further than the estimate's error; at 4 mm Inter. still falls 4x.
+    penetration_scale: float = 0.004
 
     def __post_init__(self):
         if self.objective not in ("stability", "displacement"):

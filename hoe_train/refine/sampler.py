@@ -5,7 +5,8 @@ translation t (3,) [m] starts at the estimate with the configured spreads. Each 
 draws N samples per scene (clipped to the joint limits), simulates all scenes' samples in one
 backend batch, scores them with the stability cost, and refits the Gaussian to the samples
 weighted by exp(-(C - C_min) / (temperature * (median(C) - C_min))): the weighted mean and the
-weighted per-dimension standard deviation, floored. The paper says that lower-cost samples get
+weighted per-dimension standard deviation, floored; every iteration's sample 0 is the current
+mean (the estimate at the first). The paper says that lower-cost samples get
 greater weight and that the variances are refitted before resampling; the weighting and the
 mean update are this implementation's choice (the cross-entropy / MPPI family). The result is
 the lowest-cost sample seen among those whose rollout *held* the object
@@ -149,8 +150,10 @@ def refine(scenes: Sequence[Scene], backend, config: SamplerConfig | None = None
         z = [(g.standard_normal((n, dim)), g.standard_normal((n, 3))) for g in rngs]
         v = mean_v[:, None] + std_v[:, None] * np.stack([zv for zv, _ in z])
         t = mean_t[:, None] + std_t[:, None] * np.stack([zt for _, zt in z])
-        if k == 0:
-            v[:, 0], t[:, 0] = mean_v, mean_t
+        # Sample 0 is the estimate at k = 0, then the refitted mean: the weighted average of
+        # the best samples, without their draws' scatter in the dimensions that do not matter
+        # (CEM's elitism of the mean; the other draws are as they were).
+        v[:, 0], t[:, 0] = mean_v, mean_t
         v = clamp_pose(v.reshape(-1, dim), cfg.dof)
         t = t.reshape(-1, 3)
         result = backend.rollout(scenes, v, t, cfg.steps, scene_index=scene_index,
