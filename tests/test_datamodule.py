@@ -172,3 +172,98 @@ def test_a_roll_drops_the_simulation_verdict(synth):
                           np.random.default_rng(0), rest)
     assert same["has"][sim] and same["held"]
     assert torch.equal(same["sim_displacement"], s["sim_displacement"])
+
+
+class _Keys(torch.utils.data.Dataset):
+    """Each sample is its sampler key (source, index, epoch, draw), so batches show the order."""
+
+    def __len__(self):
+        return 40
+
+    def __getitem__(self, key):
+        return {"key": torch.tensor(key)}
+
+
+def _keys_loader(rank=0, world=1, workers=0, batch=2, n=22):
+    from hoe_train.data.datamodule import ResumableLoader, collate
+
+    sampler = MixedSampler([30, 10], [1.0, 1.0], n, seed=4, rank=rank, world_size=world)
+    return ResumableLoader(_Keys(), sampler=sampler, batch_size=batch, collate_fn=collate,
+                           num_workers=workers, persistent_workers=workers > 0, drop_last=True)
+
+
+def _epoch(loader, epoch, stop=None):
+    """The draw indices of ``loader``'s batches of ``epoch`` (the first ``stop`` batches),
+    with set_epoch called after iter() as Lightning's fit loop does on a resume."""
+    it = iter(loader)
+    loader.sampler.set_epoch(epoch)
+    out = []
+    for batch in it:
+        assert (batch["key"][:, 2] == epoch).all()
+        out.append(batch["key"][:, 3].tolist())
+        if stop is not None and len(out) == stop:
+            break
+    return out
+
+
+@pytest.mark.parametrize("workers", [0, 2])
+@pytest.mark.parametrize("world", [1, 2])
+def test_interrupted_and_resumed_loader_sees_the_uninterrupted_draws(world, workers):
+    """A loader stopped after k batches of an epoch and a fresh one given its state_dict (as
+    Lightning restores a checkpoint: load, iter, set_epoch) hand out, together, the batches of
+    an uninterrupted loader: on every rank, with workers, in the first epoch and a later one.
+    Every rank's state is the same (Lightning saves rank zero's, every rank loads it)."""
+    for epoch, k in ((0, 2), (1, 3), (1, 0)):
+        full = [_epoch(_keys_loader(r, world, workers), epoch) for r in range(world)]
+        states, rest = [], []
+        for r in range(world):
+            cut = _keys_loader(r, world, workers)
+            if k:
+                head = _epoch(cut, epoch, stop=k)
+            else:  # stopped after Lightning's set_epoch, before the epoch's first batch
+                cut.sampler.set_epoch(epoch)
+                head = []
+            assert head == full[r][:k]
+            states.append(cut.state_dict())
+            resumed = _keys_loader(r, world, workers)
+            resumed.load_state_dict(states[-1])
+            rest.append(_epoch(resumed, epoch))
+            assert head + rest[-1] == full[r], (epoch, k, r)
+            assert len(resumed) == len(full[r])  # Lightning counts the epoch from its start
+        assert states == [{"epoch": epoch, "draws": k * 2 * world}] * world
+
+
+def test_resumed_loader_on_fewer_ranks_continues_at_the_same_draw():
+    """A state saved by two ranks (batch 2 each) and loaded by one process: it continues at
+    the next global draw of the epoch."""
+    cut = _keys_loader(0, 2)
+    _epoch(cut, 1, stop=2)
+    one = _keys_loader()
+    one.load_state_dict(cut.state_dict())
+    flat = [d for b in _epoch(one, 1) for d in b]
+    assert flat[0] == 8 and flat == list(range(8, 8 + len(flat)))
+
+
+def test_resumed_loader_state_of_a_finished_epoch_starts_the_next_one_whole():
+    cut = _keys_loader()
+    whole = _epoch(cut, 0)
+    state = cut.state_dict()
+    assert state == {"epoch": 0, "draws": len(whole) * 2}
+    resumed = _keys_loader()
+    resumed.load_state_dict(state)
+    assert _epoch(resumed, 1) == _epoch(_keys_loader(), 1)
+    assert resumed.state_dict() == {"epoch": 1, "draws": 2 * len(whole)}
+
+
+def test_a_loader_reads_its_epoch_at_the_first_batch():
+    """Lightning calls set_epoch after creating a resumed epoch's iterator; loader workers
+    prefetch indices as soon as the iterator exists, so it must not draw before then."""
+    assert _epoch(_keys_loader(workers=2), 3)  # _epoch checks every key's epoch
+
+
+def test_a_bad_loader_state_is_named():
+    loader = _keys_loader()
+    with pytest.raises(ValueError, match="loader state .*expected"):
+        loader.load_state_dict({"epoch": 0})
+    with pytest.raises(ValueError, match="draws <= 22"):
+        loader.load_state_dict({"epoch": 0, "draws": 23})

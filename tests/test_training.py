@@ -5,6 +5,7 @@ import copy
 import csv
 import functools
 import os
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -214,6 +215,73 @@ def test_resume_reproduces_the_uninterrupted_run(tiny_data, regressor, tmp_path)
     assert later and all(k in resumed for k in later)
     for k in later:
         assert resumed[k] == pytest.approx(full[k], rel=1e-4), (k, resumed[k], full[k])
+
+
+def _seen_batches(data, root, stop_at=None, resume=False):
+    """The training images of each step of a 2-epoch run (6 steps an epoch) through
+    train.py's data path (HOEDataModule behind RankedData, two loader workers) and its
+    LastCheckpoint; ``stop_at``: SIGTERM at the end of that step, as train.py's Ctrl-C does
+    (Lightning stops, LastCheckpoint saves); ``resume``: continue from root's last.ckpt. The
+    module is a single weight: only the data order matters here."""
+    import lightning as L
+
+    from hoe_train.data.augment import AugmentConfig
+    from hoe_train.data.datamodule import HOEDataModule, Source
+    from hoe_train.training.callbacks import LastCheckpoint
+    from hoe_train.training.module import RankedData
+
+    class Recorder(L.LightningModule):
+        def __init__(self):
+            super().__init__()
+            self.w = torch.nn.Parameter(torch.zeros(()))
+            self.seen = []
+
+        def training_step(self, batch, batch_idx):
+            self.seen.append(batch["image"].clone())
+            return self.w * batch["image"].float().mean()
+
+        def configure_optimizers(self):
+            return torch.optim.SGD([self.w], lr=0.0)
+
+    class Sigterm(L.Callback):
+        def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx):
+            if trainer.global_step == stop_at:
+                os.kill(os.getpid(), signal.SIGTERM)
+
+    dm = HOEDataModule([Source("s", str(data), None)], batch_size=2, workers=2,
+                       augment=AugmentConfig(), epoch_size=12, seed=3)
+    module = Recorder()
+    trainer = L.Trainer(max_epochs=2, accelerator="cpu", logger=False, default_root_dir=root,
+                        enable_progress_bar=False, enable_model_summary=False,
+                        use_distributed_sampler=False, num_sanity_val_steps=0,
+                        limit_val_batches=0, enable_checkpointing=True,
+                        callbacks=[LastCheckpoint(root / "ckpt", 100), Sigterm()])
+    ckpt = str(root / "ckpt" / "last.ckpt") if resume else None
+    if stop_at is None:
+        trainer.fit(module, datamodule=RankedData(dm), ckpt_path=ckpt)
+    else:
+        with pytest.raises(SystemExit):  # Lightning's SIGTERMException
+            trainer.fit(module, datamodule=RankedData(dm), ckpt_path=ckpt)
+        assert trainer.global_step == stop_at
+    return module.seen
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tiny_data, tmp_path_factory):
+    return _seen_batches(tiny_data, tmp_path_factory.mktemp("order") / "full")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("stop_at", [3, 6, 8])
+def test_resume_mid_epoch_keeps_the_sample_order(tiny_data, uninterrupted, tmp_path, stop_at):
+    """Interrupted after ``stop_at`` steps (mid epoch 0, at its last batch, mid epoch 1) and
+    resumed: the steps see the uninterrupted run's samples, in its order, none twice."""
+    assert len(uninterrupted) == 12
+    head = _seen_batches(tiny_data, tmp_path, stop_at=stop_at)
+    tail = _seen_batches(tiny_data, tmp_path, resume=True)
+    assert len(head) == stop_at and len(head) + len(tail) == len(uninterrupted)
+    for step, (got, want) in enumerate(zip(head + tail, uninterrupted, strict=True)):
+        assert torch.equal(got, want), f"step {step + 1}: not the uninterrupted run's batch"
 
 
 def test_compiled_loss_is_one_graph_and_matches_eager(tiny_data, regressor):

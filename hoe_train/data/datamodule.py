@@ -20,6 +20,11 @@ ranks with per-rank batch ``b`` sees exactly the draws of step ``j`` of one proc
 ``world_size * b``. A draw's augmentation depends on its global index only, not on the rank or
 the loader worker that makes it. Validation is strided the same way, without padding (so no
 sample counts twice; ranks may get one sample fewer).
+
+A training loader (:class:`ResumableLoader`) keeps its place in the epoch: Lightning saves its
+``state_dict`` in every checkpoint (the epoch and the global draws consumed), and a resumed run
+skips those draws, so an interrupted and resumed run sees the same sequence of samples as an
+uninterrupted one, under DDP and with loader workers too.
 """
 
 from __future__ import annotations
@@ -35,8 +40,8 @@ from .augment import AugmentConfig, augment_sample, draw_augmentation
 from .schema import FIELDS
 from .shards import CanonicalDataset
 
-__all__ = ["TrainingSamples", "MixedSamples", "MixedSampler", "ShardSampler", "Source",
-           "HOEDataModule", "collate", "AUGMENT_ON"]
+__all__ = ["TrainingSamples", "MixedSamples", "MixedSampler", "ShardSampler", "ResumableLoader",
+           "Source", "HOEDataModule", "collate", "AUGMENT_ON"]
 
 AUGMENT_ON = ("loader", "device")
 
@@ -109,6 +114,12 @@ class MixedSampler(torch.utils.data.Sampler):
     ...`` of the epoch's global sequence, ``num_samples // world_size`` of them on every rank
     (the last ``num_samples mod world_size`` draws are left out). Keys keep the global draw
     index, so a draw is augmented alike whichever rank makes it.
+
+    ``skip``: global draws of the current epoch already consumed (a resumed run's, set by
+    :meth:`ResumableLoader.load_state_dict`): iterations of this epoch start at draw ``skip``
+    (this rank's draws ``skip + rank, skip + rank + world_size, ...``); :meth:`set_epoch` to
+    another epoch clears it. ``len`` stays the whole epoch's share, as Lightning counts the
+    resumed epoch's batches from its start.
     """
 
     def __init__(self, sizes: Sequence[int], weights: Sequence[float], num_samples: int,
@@ -126,8 +137,11 @@ class MixedSampler(torch.utils.data.Sampler):
         self.rank = int(rank)
         self.world_size = int(world_size)
         self.epoch = 0
+        self.skip = 0
 
     def set_epoch(self, epoch: int) -> None:
+        if int(epoch) != self.epoch:
+            self.skip = 0
         self.epoch = int(epoch)
 
     def __len__(self) -> int:
@@ -138,7 +152,7 @@ class MixedSampler(torch.utils.data.Sampler):
         src = rng.choice(len(self.sizes), size=self.num_samples, p=self.p)
         u = rng.random(self.num_samples)
         end = len(self) * self.world_size
-        for draw in range(self.rank, end, self.world_size):
+        for draw in range(self.skip + self.rank, end, self.world_size):
             s = src[draw]
             yield (int(s), int(u[draw] * self.sizes[s]), self.epoch, draw)
 
@@ -158,6 +172,57 @@ class ShardSampler(torch.utils.data.Sampler):
 
     def __iter__(self):
         return iter(range(self.rank, self.n, self.world_size))
+
+
+class ResumableLoader(DataLoader):
+    """A ``DataLoader`` over a :class:`MixedSampler` that keeps its place in the epoch through
+    Lightning's stateful-loader interface (the fit loop stores :meth:`state_dict` in every
+    checkpoint and gives it back to :meth:`load_state_dict` on resume, before iterating).
+
+    The state is ``{"epoch", "draws"}``: the epoch under way and the global draws of it
+    consumed (batches handed out x ``batch_size`` x the sampler's ``world_size``, so a resume on
+    another number of ranks continues at the same draw). On resume the sampler skips them: the
+    skipped samples are not loaded. An iteration reads the sampler's epoch at its first batch
+    (after Lightning's ``set_epoch``), so workers never prefetch another epoch's draws. A
+    checkpoint written after an error inside a step counts that step's batch as consumed
+    (Ctrl-C and SIGTERM stop between steps, so their checkpoints are exact)."""
+
+    def __init__(self, dataset, *, sampler: MixedSampler, **kwargs):
+        if not isinstance(sampler, MixedSampler):
+            raise TypeError(f"ResumableLoader: sampler must be a MixedSampler, got "
+                            f"{type(sampler).__name__}")
+        super().__init__(dataset, sampler=sampler, **kwargs)
+        self._epoch, self._start, self._yielded = None, 0, 0  # the iteration under way
+
+    def __iter__(self):
+        s = self.sampler  # the body runs at the first batch, after set_epoch
+        self._epoch, self._start, self._yielded = s.epoch, s.skip, 0
+        for batch in super().__iter__():
+            self._yielded += 1
+            yield batch
+
+    def state_dict(self) -> dict:
+        """``{"epoch", "draws"}``: the epoch and the global draws of it consumed so far."""
+        s = self.sampler
+        if self._epoch != s.epoch:  # this epoch not begun yet
+            return {"epoch": s.epoch, "draws": s.skip}
+        return {"epoch": self._epoch,
+                "draws": self._start + self._yielded * self.batch_size * s.world_size}
+
+    def load_state_dict(self, state: dict) -> None:
+        """Continue at ``state`` (from :meth:`state_dict`): the next iteration of its epoch
+        starts after its consumed draws."""
+        try:
+            epoch, draws = int(state["epoch"]), int(state["draws"])
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ValueError(f"ResumableLoader: the checkpoint's loader state {state!r}: "
+                             "expected {'epoch': int, 'draws': int}") from exc
+        if epoch < 0 or not 0 <= draws <= self.sampler.num_samples:
+            raise ValueError(f"ResumableLoader: the checkpoint's loader state {state!r}: "
+                             f"expected epoch >= 0 and 0 <= draws <= "
+                             f"{self.sampler.num_samples} (the epoch's draws)")
+        self.sampler.epoch, self.sampler.skip = epoch, draws
+        self._epoch = None
 
 
 def collate(samples: Sequence[dict]) -> dict:
@@ -221,20 +286,19 @@ class HOEDataModule:
             vals = [TrainingSamples(s.val, name=s.name) for s in self.sources if s.val]
             self._val = torch.utils.data.ConcatDataset(vals) if vals else None
 
-    def _loader(self, ds, sampler, *, drop_last: bool) -> DataLoader:
-        return DataLoader(ds, batch_size=self.batch_size, sampler=sampler, shuffle=False,
-                          num_workers=self.workers, collate_fn=collate,
-                          pin_memory=self.pin_memory, persistent_workers=self.workers > 0,
-                          drop_last=drop_last)
+    def _loader(self, ds, sampler, *, drop_last: bool, kind=DataLoader) -> DataLoader:
+        return kind(ds, batch_size=self.batch_size, sampler=sampler, shuffle=False,
+                    num_workers=self.workers, collate_fn=collate, pin_memory=self.pin_memory,
+                    persistent_workers=self.workers > 0, drop_last=drop_last)
 
-    def train_dataloader(self, *, rank: int = 0, world_size: int = 1) -> DataLoader:
+    def train_dataloader(self, *, rank: int = 0, world_size: int = 1) -> ResumableLoader:
         """This rank's share of every epoch's draws, in batches of ``batch_size`` (an
-        incomplete last batch is dropped)."""
+        incomplete last batch is dropped); resumable mid-epoch (:class:`ResumableLoader`)."""
         self.setup()
         n = self.epoch_size or sum(self._sizes)
         sampler = MixedSampler(self._sizes, [s.weight for s in self.sources], n, self.seed,
                                rank=rank, world_size=world_size)
-        return self._loader(self._train, sampler, drop_last=True)
+        return self._loader(self._train, sampler, drop_last=True, kind=ResumableLoader)
 
     def val_dataloader(self, *, rank: int = 0, world_size: int = 1) -> DataLoader | list:
         """This rank's share (:class:`ShardSampler`) of the validation sets, in order."""

@@ -4,7 +4,8 @@
   regressor (fitted on first use when its file is missing), the Lightning module of ``stage``,
   its loggers and callbacks, then ``Trainer.fit``. Stage 2 starts from ``stage.init_from``: a
   checkpoint path or "latest" (the newest stage-1 run with a last.ckpt). ``resume`` continues an
-  interrupted run of the same stage in its own folder.
+  interrupted run of the same stage in its own folder, at the sample of the epoch's order it
+  stopped at (:class:`~hoe_train.data.datamodule.ResumableLoader`).
 - ``task=joint_regressor``: fits J(beta, theta) on the hand model and saves it.
 
 Several GPUs: ``python train.py stage=2 trainer=ddp`` (``conf/trainer/ddp.yaml``) trains on all
