@@ -27,6 +27,7 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from hoe_train.training.folders import NoRunError, latest_run  # noqa: E402
 from hoe_train.training.module import COMPILE  # noqa: E402
 
 # The generation batch: large on the GPU, where generation is bound by the host issuing
@@ -45,9 +46,12 @@ def _train(out: Path, stage: int, minutes: float, n: int, batch: int,
            # generation: stage 1 makes the sets, stage 2 reuses them
            f"data.gen_batch_size={GEN_BATCH}", f"data.workers={gen_workers}"]
     subprocess.run(cmd, cwd=out, env=env, check=True)
-    runs = sorted((out / "outputs" / "train" / f"s{stage}").glob("*/checkpoints/last.ckpt"),
-                  key=lambda p: p.stat().st_mtime)
-    return runs[-1]
+    try:
+        run, _ = latest_run(out / "outputs", f"s{stage}", "latest", finished=True)
+    except NoRunError as exc:
+        raise SystemExit(f"bench/train_synth.py: train.py stage={stage} left no finished run "
+                         f"({exc})") from exc
+    return run.checkpoint
 
 
 @torch.no_grad()

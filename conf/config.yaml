@@ -14,8 +14,8 @@ defaults:
 
 task: train
 seed: 0
-# Resume an interrupted run of this stage: null (start anew), "latest" (the newest run of this
-# stage that has a last.ckpt) or a checkpoint path. The run continues in its own folder, with
+# Resume an interrupted run of this stage: null (start anew), "latest" (the run of this stage
+# that saved its last.ckpt last) or a checkpoint path. The run continues in its own folder, with
 # its saved config.yaml and any keys given beside resume= on top (recorded in resume-<time>.yaml).
 resume: null
 

@@ -5,8 +5,8 @@ defaults:
   - ablations: paper
   - _self_
 
-# The network: a stage-2 .ckpt, a bundle folder (hoe-export), or latest (the newest stage-2 run
-# trained with none of the training ablations' overrides).
+# The network: a stage-2 .ckpt, a bundle folder (hoe-export), or latest (the stage-2 run that
+# finished last, per its status.yaml, trained with none of the training ablations' overrides).
 checkpoint: latest
 # name: a canonical-format folder (hoe-convert, hoe-synth), or builtin (the held-out synthetic
 # set below). Add datasets with e.g. `+datasets.dexycb=/data/canonical/dexycb`.
@@ -23,7 +23,8 @@ limit: 64             # samples per dataset (null: all)
 device: auto          # the network's device
 batch_size: 32
 segments: 32          # tessellation of the ellipsoid hand's mesh (masks, intersections)
-# The networks of Table 3's training ablations (null: the newest stage-2 run with its override).
+# The networks of Table 3's training ablations (null: the last finished stage-2 run with its
+# override).
 runs:
   no_lin: null
   no_pretrain: null

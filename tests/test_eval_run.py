@@ -191,7 +191,8 @@ def test_a_training_ablation_without_its_run_is_reported_not_run(runs, tmp_path)
     out = tmp_path / "eval"
     proc = _run("eval.py", tmp_path, *TINY_EVAL, "tables=[3]", "ablations.rows=[no_lin,full]",
                 f"out={out}")
-    assert "table 3 no_lin: WARNING no stage-2 run" in proc.stderr
+    assert "table 3 no_lin: WARNING runs.no_lin=null: no finished stage-2 run trained with " \
+        "losses.weights.penetration=0" in proc.stderr
     md = (out / "table3.md").read_text()
     row = next(line for line in md.splitlines() if line.startswith("| w/o L_in"))
     assert "not run: train.py stage=2 losses.weights.penetration=0" in row

@@ -128,14 +128,43 @@ def test_find_run_matches_saved_overrides(tmp_path):
     assert not override_matches(plain, ["losses.weights.penetration=0"])
     assert not override_matches(plain, ["no.such.key=1"])
     sets = [["losses.weights.penetration=0"], ["stage.init_from=null"]]
-    assert find_run(tmp_path, [], sets) == a  # the newest run that is no ablation
-    assert find_run(tmp_path, sets[0]) == b and find_run(tmp_path, sets[1]) == c
+    assert find_run(tmp_path, [], sets)[0].checkpoint == a  # the newest run that is no ablation
+    assert find_run(tmp_path, sets[0])[0].checkpoint == b
+    assert find_run(tmp_path, sets[1])[0].checkpoint == c
     with pytest.raises(EvalError, match=r"runs.no_lin=.*not trained with"):
         _checkpoint_of(str(a), "runs.no_lin", tmp_path, sets[0], [])
-    with pytest.raises(EvalError, match=r"no stage-2 run with stage.init_from=null"):
+    with pytest.raises(EvalError, match=r"runs.no_pretrain=null: no finished stage-2 run trained "
+                                        r"with stage.init_from=null with a checkpoints/last.ckpt "
+                                        r"under .*; train one with `python train.py stage=2 "
+                                        r"stage.init_from=null` or give runs.no_pretrain=PATH"):
         _checkpoint_of(None, "runs.no_pretrain", tmp_path / "empty", sets[1], [])
     with pytest.raises(EvalError, match="expected KEY=VALUE"):
         override_matches(plain, ["nonsense"])
+
+
+def test_checkpoint_latest_takes_the_last_finished_run_and_names_the_others(tmp_path, capsys):
+    """eval.py checkpoint=latest: the run status.yaml says finished, not a later interrupted
+    or failed one (named on stderr); none finished: an error naming what it looked for."""
+    from hoe_train.evaluation.run import EvalError, _checkpoint_of
+    from hoe_train.training.folders import write_status
+
+    cfg = {"losses": {"weights": {"penetration": 0.1}}}
+    done = _fake_run(tmp_path, "a", cfg, 100)
+    write_status(done.parent.parent, "finished", global_step=9)
+    cut = _fake_run(tmp_path, "b", cfg, 200)
+    write_status(cut.parent.parent, "interrupted", global_step=4)
+    broken = _fake_run(tmp_path, "c", cfg, 300)
+    write_status(broken.parent.parent, "failed", global_step=2)
+    assert _checkpoint_of("latest", "checkpoint", tmp_path, [], []) == done
+    err = capsys.readouterr().err
+    assert "WARNING checkpoint=latest: " in err and f"{cut.parent.parent} (interrupted at step " \
+        "4)" in err and f"{broken.parent.parent} (failed at step 2)" in err
+    write_status(done.parent.parent, "running", global_step=9)
+    with pytest.raises(EvalError, match=r"checkpoint=latest: no finished stage-2 run with a "
+                                        r"checkpoints/last.ckpt under .*; not finished: .*"
+                                        r"\(running at step 9\).*; finish it with `python "
+                                        r"train.py stage=2 resume=.*/c/checkpoints/last.ckpt`"):
+        _checkpoint_of("latest", "checkpoint", tmp_path, [], [])
 
 
 @pytest.fixture(scope="module")

@@ -58,7 +58,7 @@ def _train_py(tmp_path, *args):
     (["data.augment.p_geometric=1.5"], "data.augment.p_geometric=1.5: expected a number in [0, 1]"),
     (["trainer.max_time=10min"], "trainer.max_time=10min: expected null or a duration DD:HH:MM:SS"),
     (["resume=nowhere.ckpt"], "resume=nowhere.ckpt: expected null or latest or the path of"),
-    (["resume=latest"], "resume=latest: no s1 run with a last.ckpt under"),
+    (["resume=latest"], "resume=latest: no stage-1 run with a checkpoints/last.ckpt under"),
     (["stage=2"], "stage.init_from=latest: no finished stage-1 run"),
     (["data.hand_only=0.6", "data.object_only=0.6"],
      "data.hand_only=0.6, data.object_only=0.6: expected a sum <= 1"),
@@ -147,7 +147,7 @@ def test_resume_keeps_the_runs_config_and_applies_the_given_keys(tmp_path):
 
 
 def test_a_failed_start_is_removed_and_a_run_with_a_checkpoint_kept(tmp_path):
-    from hoe_train.training.folders import latest_checkpoint, remove_failed_start, write_status
+    from hoe_train.training.folders import NoRunError, latest_run, remove_failed_start, write_status
 
     empty = tmp_path / "train" / "s1" / "a"
     (empty / ".hydra").mkdir(parents=True)
@@ -157,11 +157,71 @@ def test_a_failed_start_is_removed_and_a_run_with_a_checkpoint_kept(tmp_path):
     assert not remove_failed_start(run) and run.is_dir()
     # init_from=latest takes a finished run only; a run from before status files counts as one
     out = tmp_path / "outputs"
-    assert latest_checkpoint(out, "s1", finished=True) == run / "checkpoints" / "last.ckpt"
+    assert latest_run(out, "s1", "k=latest", finished=True)[0].folder == run
     write_status(run, "interrupted", global_step=3)
-    assert latest_checkpoint(out, "s1", finished=True) is None
-    assert latest_checkpoint(out, "s1") == run / "checkpoints" / "last.ckpt"
+    with pytest.raises(NoRunError, match="no finished stage-1 run"):
+        latest_run(out, "s1", "k=latest", finished=True)
+    assert latest_run(out, "s1", "k=latest")[0].checkpoint == run / "checkpoints" / "last.ckpt"
     assert yaml.safe_load((run / "status.yaml").read_text())["global_step"] == 3
+
+
+def _run_with_status(out, stage, name, state, saved, mtime):
+    """A run folder whose status.yaml says ``state`` and that it saved at ``saved`` (ISO
+    time; None: no ``saved`` key), its last.ckpt modified at ``mtime`` (seconds)."""
+    from hoe_train.training.folders import write_status
+
+    run = out / "train" / stage / name
+    (run / "checkpoints").mkdir(parents=True)
+    ckpt = run / "checkpoints" / "last.ckpt"
+    ckpt.write_bytes(b"x")
+    (run / "config.yaml").write_text("{}\n")
+    write_status(run, state, global_step=7, **({"saved": saved, "saved_step": 7} if saved else {}))
+    os.utime(ckpt, (mtime, mtime))
+    return run
+
+
+def test_latest_is_the_run_that_saved_last_and_passes_over_no_unfinished_one_silently(tmp_path):
+    """"latest" orders runs by status.yaml's ``saved`` (not the folder name, not the file's
+    modification time, which a copy resets), takes finished runs only where asked, names the
+    later unfinished runs it passes over, and says what it looked for when there is none."""
+    from hoe_train.training.folders import NoRunError, latest_run, passed_over, record_save, runs
+
+    out = tmp_path / "outputs"
+    a = _run_with_status(out, "s2", "2020-01-03", "finished", "2020-01-01T10:00:00.000", 100)
+    b = _run_with_status(out, "s2", "2020-01-01", "interrupted", "2020-01-01T11:00:00.000", 50)
+    c = _run_with_status(out, "s2", "2020-01-02", "finished", "2020-01-01T09:00:00.000", 900)
+    d = _run_with_status(out, "s2", "2020-01-00", "finished", None, 1)  # before `saved`
+    assert [r.folder for r in runs(out, "s2")] == [b, a, c, d]
+    run, skipped = latest_run(out, "s2", "checkpoint=latest", finished=True)
+    assert run.folder == a and [r.folder for r in skipped] == [b]
+    note = passed_over("checkpoint=latest", run, skipped)
+    assert note == (f"checkpoint=latest: {a} (finished at step 7), the last finished run; "
+                    f"passed over the later unfinished {b} (interrupted at step 7)")
+    assert passed_over("checkpoint=latest", *latest_run(out, "s2", "x", finished=False)) is None
+    assert latest_run(out, "s2", "resume=latest")[0].folder == b  # resume takes any state
+    # a save is recorded in status.yaml, and kept by the next state written
+    record_save(c, 12)
+    assert latest_run(out, "s2", "x", finished=True)[0].folder == c
+    from hoe_train.training.folders import read_status, write_status
+
+    write_status(c, "interrupted", global_step=12)
+    assert read_status(c)["saved_step"] == 12 and read_status(c)["state"] == "interrupted"
+    # an unreadable status.yaml is not taken for a finished run
+    (a / "status.yaml").write_text("state: [unclosed\n")
+    assert latest_run(out, "s2", "x", finished=True)[0].folder == d
+    for run in (b, c, d):
+        write_status(run, "failed", global_step=1)
+    with pytest.raises(NoRunError) as info:
+        latest_run(out, "s2", "checkpoint=latest", finished=True, wanted="trained with X")
+    text = str(info.value)
+    assert text.startswith(f"checkpoint=latest: no finished stage-2 run trained with X with a "
+                           f"checkpoints/last.ckpt under {out / 'train' / 's2'}; not finished: ")
+    assert "(unreadable status.yaml at step" not in text and "unreadable status.yaml" in text
+    assert text.endswith("give checkpoint=PATH") and "resume=" in text
+    with pytest.raises(NoRunError, match=r"no finished stage-1 run with a checkpoints/last.ckpt "
+                                         r"under .*; train one with `python train.py stage=1` "
+                                         r"or give stage.init_from=PATH"):
+        latest_run(out, "s1", "stage.init_from=latest", finished=True)
 
 
 def test_the_joint_regressor_report_is_a_held_out_figure():

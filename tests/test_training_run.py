@@ -65,6 +65,7 @@ def test_ctrl_c_then_resume_latest_continues_the_run_in_its_folder(tmp_path):
     assert 1 <= stopped < 6
     status = yaml.safe_load((run / "status.yaml").read_text())
     assert status["state"] == "interrupted" and status["global_step"] == stopped
+    assert status["saved_step"] == stopped and status["saved"]  # what "latest" orders by
     assert "resume=latest" in err and "Traceback" not in err
     config = (run / "config.yaml").read_bytes()
     first = _rows(run)
@@ -83,7 +84,9 @@ def test_ctrl_c_then_resume_latest_continues_the_run_in_its_folder(tmp_path):
     record = yaml.safe_load(next(run.glob("resume-*.yaml")).read_text())
     assert record["checkpoint"] == str(ckpt) and record["global_step"] == stopped
     assert record["changed"] == {"trainer.log_every_n_steps": {"was": 10, "now": 4}}
-    assert yaml.safe_load((run / "status.yaml").read_text())["state"] == "finished"
+    status = yaml.safe_load((run / "status.yaml").read_text())
+    assert status["state"] == "finished" and status["saved_step"] == 6
+    assert f"resuming {run} (interrupted) at step {stopped}" in proc.stderr
     assert torch.load(ckpt, map_location="cpu", weights_only=False)["global_step"] == 6
     rows = _rows(run)
     assert rows[:len(first)] == [{k: r.get(k, "") for k in rows[0]} for r in first]

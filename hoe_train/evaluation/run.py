@@ -10,9 +10,10 @@ with its own seed) the first ``limit`` samples are evaluated:
 - Table 3 (on ``table3_dataset``): one row per entry of ``ablations.rows``; each entry of
   ``ablations.defs`` names the paper's label, the ``refine`` fields it changes and, for the
   training ablations, the ``train`` override its network was trained with. Those networks are
-  ``runs.<name>`` (a checkpoint, or null: the newest stage-2 run whose saved configuration has
-  that override); the run's ``config.yaml`` is checked against the override, so a row cannot
-  silently come from the wrong network. Where no such run exists the row is written as "not
+  ``runs.<name>`` (a checkpoint, or null: the last finished stage-2 run whose saved
+  configuration has that override, :func:`~hoe_train.training.folders.latest_run`); the run's
+  ``config.yaml`` is checked against the override, so a row cannot silently come from the
+  wrong network. Where no such run exists the row is written as "not
   run" with the command that trains it (``ablations.require_runs=true``: an error instead).
 
 With ``sim2real.measurements`` (a CSV or JSON in the paper's CBF form, see
@@ -38,6 +39,7 @@ import numpy as np
 import yaml
 
 from ..atomic import atomic_open, write_text
+from ..training.folders import NoRunError, Run, latest_run, passed_over
 
 __all__ = ["main", "EvalError", "find_run", "hasson_ready", "override_matches"]
 
@@ -92,30 +94,34 @@ def override_matches(cfg: dict, overrides: list[str]) -> bool:
     return True
 
 
-def find_run(output_dir, overrides: list[str], exclude: list[list[str]] = ()) -> Path | None:
-    """The newest stage-2 ``last.ckpt`` under ``output_dir/train/s2`` whose run configuration
-    has every override (and none of the ``exclude`` sets completely)."""
-    runs = sorted(Path(output_dir).glob("train/s2/*/checkpoints/last.ckpt"),
-                  key=lambda p: p.stat().st_mtime, reverse=True)
-    for ckpt in runs:
-        cfg = _run_config(ckpt)
-        if cfg is None:
-            continue
-        if override_matches(cfg, overrides) and not any(
-                ex and override_matches(cfg, ex) for ex in exclude):
-            return ckpt
-    return None
+def find_run(output_dir, overrides: list[str], exclude: list[list[str]] = (), *,
+             said: str = "checkpoint=latest") -> tuple[Run, list[Run]]:
+    """The stage-2 run that finished last (:func:`~hoe_train.training.folders.latest_run`)
+    whose configuration has every override (and none of the ``exclude`` sets completely), and
+    the later unfinished such runs it passed over. Raises ``NoRunError`` naming what ``said``
+    looked for when there is none."""
+    def accept(run: Run) -> bool:
+        cfg = _run_config(run.checkpoint)
+        return cfg is not None and override_matches(cfg, overrides) and not any(
+            ex and override_matches(cfg, ex) for ex in exclude)
+
+    wanted = (f"trained with {' '.join(overrides)}" if overrides else
+              "trained with none of the training ablations' overrides" if exclude else "")
+    return latest_run(output_dir, "s2", said, finished=True, accept=accept, wanted=wanted,
+                      train=" ".join(overrides))
 
 
 def _checkpoint_of(value, key: str, output_dir, overrides: list[str], exclude) -> Path:
     if value in (None, "latest"):
-        found = find_run(output_dir, overrides, exclude)
-        if found is None:
-            need = " ".join(overrides) or "the default settings"
-            raise EvalError(f"{key}={value}: no stage-2 run with {need} under "
-                            f"{Path(output_dir) / 'train' / 's2'}; train one with `python "
-                            f"train.py stage=2 {' '.join(overrides)}` or give {key}=PATH")
-        return found
+        said = f"{key}={'null' if value is None else value}"
+        try:
+            run, skipped = find_run(output_dir, overrides, exclude, said=said)
+        except NoRunError as exc:
+            raise EvalError(str(exc)) from exc
+        note = passed_over(said, run, skipped)
+        if note:
+            _log(f"WARNING {note}")
+        return run.checkpoint
     path = Path(str(value))
     if not path.exists():
         raise EvalError(f"{key}={value!r}: no such checkpoint file or bundle folder")
@@ -353,12 +359,16 @@ def _evaluate(cfg, out: Path) -> dict:
             overrides = list(d.get("train") or [])
             how = (f"train.py stage=2 {' '.join(overrides)}; eval.py runs.{key}=CKPT"
                    if overrides else d.get("override") or "")
-            if overrides and cfg.runs.get(key) is None and not cfg.ablations.require_runs \
-                    and find_run(cfg.paths.output_dir, overrides) is None:
+            missing = None
+            if overrides and cfg.runs.get(key) is None and not cfg.ablations.require_runs:
+                try:
+                    find_run(cfg.paths.output_dir, overrides, said=f"runs.{key}=null")
+                except NoRunError as exc:
+                    missing = exc
+            if missing is not None:
                 # No network trained for this row yet: the row says so instead of failing
                 # the whole evaluation (ablations.require_runs=true makes it an error).
-                _log(f"table 3 {key}: WARNING no stage-2 run with {' '.join(overrides)}; "
-                     "the row is reported as not run")
+                _log(f"table 3 {key}: WARNING {missing}; the row is reported as not run")
                 t3_rows.append((key, str(d["label"]), f"not run: {how}", {}))
                 continue
             if overrides:

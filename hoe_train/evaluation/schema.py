@@ -58,8 +58,9 @@ def _one_of(values) -> str:
 
 SCHEMA: dict[str, Setting] = {
     "checkpoint": Setting(choice("latest") | _NETWORK,
-                          "the network: latest (the newest stage-2 run trained with none of the "
-                          "training ablations' overrides), a stage-2 .ckpt or a bundle folder"),
+                          "the network: latest (the stage-2 run that finished last, trained with "
+                          "none of the training ablations' overrides; later unfinished runs "
+                          "are named), a stage-2 .ckpt or a bundle folder"),
     "datasets.*": Setting(choice("builtin") | text("a dataset folder",
                                                    lambda v: Path(v).is_dir()),
                           "the datasets evaluated, by name: a canonical-format folder "
@@ -80,9 +81,10 @@ SCHEMA: dict[str, Setting] = {
     "segments": Setting(integer(3), "tessellation of the ellipsoid hand's mesh (masks, "
                                     "intersections)"),
     "runs.no_lin": Setting(NULL | _NETWORK, "the network of Table 3's w/o L_in row (null: the "
-                                            "newest stage-2 run with its training override)"),
+                                            "stage-2 run with its training override that "
+                                            "finished last)"),
     "runs.no_pretrain": Setting(NULL | _NETWORK, "the network of the w/o pre-trained row (null: "
-                                                 "the newest with its override)"),
+                                                 "the last finished with its override)"),
     "sim2real.measurements": Setting(NULL | text("an existing file", lambda v: Path(v).is_file()),
                                      "the sim-to-real analysis (paper Fig. 7): a measurement "
                                      "file (layout in hoe_train/evaluation/sim2real.py); null: "
@@ -171,7 +173,7 @@ def problems(cfg: DictConfig) -> list[str]:
 ABOUT = """\
 Writes the paper's Tables 1-3 (Sec. 4) for a trained network as Markdown and CSV, with
 per-sample metrics, histograms and the before/after refinement scatter, into
-outputs/eval/<time>/ (or out=DIR). By default: the newest stage-2 run on the 64 held-out
+outputs/eval/<time>/ (or out=DIR). By default: the last finished stage-2 run on the 64 held-out
 synthetic samples, the sampler at the paper's K = 30, N = 300, T = 120; limit=8
 refine.iterations=10 gives a quick look.
 

@@ -40,11 +40,19 @@ class LastCheckpoint(ModelCheckpoint):
     """``dirpath/last.ckpt`` every ``every_n_steps`` optimiser steps, at the end of every
     training epoch and of training, and on an exception inside ``fit`` (on one process; under
     DDP only on SIGTERM or Ctrl-C, where every rank stops at the same step: a save after an
-    error on one rank would wait for the others forever). Always overwritten in place."""
+    error on one rank would wait for the others forever). Always overwritten in place.
+    on_saved: called with the global step on rank zero after each save (train.py records it
+    in status.yaml)."""
 
-    def __init__(self, dirpath, every_n_steps: int):
+    def __init__(self, dirpath, every_n_steps: int, on_saved=None):
         super().__init__(dirpath=dirpath, save_top_k=0, save_last=True,
                          every_n_train_steps=int(every_n_steps), enable_version_counter=False)
+        self._on_saved = on_saved
+
+    def _save_last_checkpoint(self, trainer, monitor_candidates) -> None:
+        super()._save_last_checkpoint(trainer, monitor_candidates)  # it always writes
+        if self._on_saved is not None and trainer.is_global_zero:
+            self._on_saved(trainer.global_step)
 
     def _save_now(self, trainer) -> None:
         if not self._should_skip_saving_checkpoint(trainer):

@@ -3,7 +3,8 @@
 - ``task=train``: the data (the synthetic default is generated on first use), the frozen joint
   regressor (fitted on first use when its file is missing), the Lightning module of ``stage``,
   its loggers and callbacks, then ``Trainer.fit``. Stage 2 starts from ``stage.init_from``: a
-  checkpoint path or "latest" (the newest stage-1 run with a last.ckpt). ``resume`` continues an
+  checkpoint path or "latest" (the stage-1 run that finished last; later unfinished runs are
+  named). ``resume`` continues an
   interrupted run of the same stage in its own folder, at the sample of the epoch's order it
   stopped at (:class:`~hoe_train.data.datamodule.ResumableLoader`).
 - ``task=joint_regressor``: fits J(beta, theta) on the hand model and saves it.
@@ -37,6 +38,7 @@ sampler replacement is off), so:
 from __future__ import annotations
 
 import datetime
+import functools
 import logging
 import os
 import signal
@@ -50,15 +52,18 @@ from omegaconf import DictConfig, OmegaConf
 from ..atomic import write_text
 from ..config_schema import ConfigError, leaves
 from .folders import (
-    latest_checkpoint,
+    NoRunError,
+    latest_run,
+    passed_over,
     read_status,
+    record_save,
     remove_failed_start,
     run_of,
     write_status,
 )
 from .schema import SCHEMA, problems
 
-__all__ = ["main", "latest_checkpoint", "ConfigError"]
+__all__ = ["main", "ConfigError"]
 
 log = logging.getLogger("train")
 
@@ -138,24 +143,20 @@ def _sources(cfg: DictConfig):
 
 
 def _init_checkpoint(cfg: DictConfig) -> Path | None:
-    """``stage.init_from``: None, a path (checked by the schema), or the newest finished
-    stage-1 run's last.ckpt."""
+    """``stage.init_from``: None, a path (checked by the schema), or the last.ckpt of the
+    stage-1 run that finished last (:func:`~hoe_train.training.folders.latest_run`)."""
     value = cfg.stage.init_from
     if value != "latest":
         return None if value is None else Path(value)
-    out = Path(cfg.paths.output_dir)
-    found = latest_checkpoint(out, "s1", finished=True)
-    if found is None:
-        unfinished = latest_checkpoint(out, "s1")
-        hint = ("run `python train.py stage=1` first or give stage.init_from=PATH"
-                if unfinished is None else
-                f"the newest, {unfinished.parent.parent}, stopped at "
-                f"{read_status(unfinished.parent.parent).get('state', 'an unknown state')}: "
-                "finish it with `python train.py stage=1 resume=latest`, or give "
-                "stage.init_from=PATH")
-        raise ConfigError(f"stage.init_from=latest: no finished stage-1 run with a last.ckpt "
-                          f"under {out / 'train' / 's1'}; {hint}")
-    return found
+    try:
+        run, skipped = latest_run(cfg.paths.output_dir, "s1", "stage.init_from=latest",
+                                  finished=True)
+    except NoRunError as exc:
+        raise ConfigError(str(exc)) from exc
+    note = passed_over("stage.init_from=latest", run, skipped)
+    if note:
+        log.warning(note)
+    return run.checkpoint
 
 
 def _resume(cfg: DictConfig, run_dir: Path) -> Path | None:
@@ -167,8 +168,11 @@ def _resume(cfg: DictConfig, run_dir: Path) -> Path | None:
     if value == "latest":
         ckpt = run_dir / "checkpoints" / "last.ckpt"
         if not ckpt.is_file() or run_of(ckpt) is None:
-            raise ConfigError(f"resume=latest: no {cfg.stage.name} run with a last.ckpt under "
-                              f"{Path(cfg.paths.output_dir) / 'train' / cfg.stage.name}")
+            try:  # no run at all (run_folder gave a new folder): the resolver's message
+                latest_run(cfg.paths.output_dir, cfg.stage.name, "resume=latest")
+            except NoRunError as exc:
+                raise ConfigError(str(exc)) from exc
+            raise ConfigError(f"resume=latest: {run_dir} has no checkpoints/last.ckpt")
         return ckpt
     ckpt = Path(value)
     run = run_of(ckpt)
@@ -333,8 +337,13 @@ def _train(cfg: DictConfig, run_dir: Path, resume: Path | None, init: Path | Non
             record = {"checkpoint": str(resume), "global_step": start_step,
                       "overrides": [o for _, o in _given(overrides)], "changed": changed}
             write_text(run_dir / f"resume-{stamp}.yaml", yaml.safe_dump(record, sort_keys=False))
-            log.info(f"resuming {run_dir} at step {start_step}"
+            was = read_status(run_dir).get("state", "of unknown state")
+            log.info(f"resuming {run_dir} ({was}) at step {start_step}"
                      + (f"; changed: {', '.join(changed)}" if changed else ""))
+            if was == "running":
+                log.warning(f"{run_dir}/status.yaml says running: its process ended without "
+                            "recording it (killed), or it still runs; if it does, stop this "
+                            "one (two runs would write one folder)")
         write_status(run_dir, "running", global_step=start_step)
 
     L.seed_everything(int(cfg.seed), workers=True, verbose=False)
@@ -382,7 +391,8 @@ def _train(cfg: DictConfig, run_dir: Path, resume: Path | None, init: Path | Non
     callbacks = [
         ModelCheckpoint(dirpath=ckpt_dir, monitor=c.checkpoint.monitor, mode=c.checkpoint.mode,
                         save_top_k=int(c.checkpoint.save_top_k), filename="best-{epoch:03d}"),
-        LastCheckpoint(ckpt_dir, int(c.checkpoint.every_n_steps)),
+        LastCheckpoint(ckpt_dir, int(c.checkpoint.every_n_steps),
+                       on_saved=None if child else functools.partial(record_save, run_dir)),
         stop, StepLog(step_logger(console=c.progress == "none"))]
     if c.progress == "rich":
         callbacks.append(RichBar())

@@ -58,8 +58,9 @@ SCHEMA: dict[str, Setting] = {
                "and save it to model.joint_regressor.path"),
     "seed": _s(_SEED, "seed of the initialisation, the data order and the augmentation"),
     "resume": _s(NULL | choice("latest") | _CKPT,
-                 "continue an interrupted run in its own folder: latest (the newest run of "
-                 "this stage with a checkpoints/last.ckpt) or a checkpoint path; keys given "
+                 "continue an interrupted run in its own folder: latest (the run of this "
+                 "stage that saved its checkpoints/last.ckpt last, whatever its state) or a "
+                 "checkpoint path; keys given "
                  "with it override the run's saved config.yaml (model.* and stage.* cannot "
                  "change)"),
     # paths
@@ -177,8 +178,8 @@ SCHEMA: dict[str, Setting] = {
     "stage.name": _s(choice("s1", "s2"), "set by stage=1|2"),
     "stage.number": _s(choice(1, 2), "set by stage=1|2"),
     "stage.init_from": _s(NULL | choice("latest") | _CKPT,
-                          "the checkpoint stage 2 starts from: latest (the newest finished "
-                          "stage-1 run) or a path; null: from scratch"),
+                          "the checkpoint stage 2 starts from: latest (the stage-1 run that "
+                          "finished last) or a path; null: from scratch"),
 }
 
 
@@ -215,7 +216,7 @@ def problems(cfg: DictConfig) -> list[str]:
 
 ABOUT = """\
 Trains the network (paper Sec. 3.1) of stage 1 (L_S1, semi-supervised pre-training) or stage 2
-(L_S2, from the newest finished stage-1 run), on the built-in synthetic data by default. A run
+(L_S2, from the last finished stage-1 run), on the built-in synthetic data by default. A run
 writes OUTPUT_DIR/train/<stage>/<time>/: checkpoints/ (last.ckpt, best-*.ckpt), csv/metrics.csv,
 tensorboard/, val_grid/, train.log, config.yaml and status.yaml.
 
