@@ -199,4 +199,4 @@ def test_a_training_ablation_without_its_run_is_reported_not_run(runs, tmp_path)
     assert row.count("| - ") == len(TABLE3_COLUMNS)  # every cell missing, none invented
     proc = _run("eval.py", tmp_path, *TINY_EVAL, "tables=[3]", "ablations.rows=[no_lin]",
                 "ablations.require_runs=true", f"out={tmp_path / 'strict'}", check=False)
-    assert proc.returncode == 2 and "runs.no_lin=None" in proc.stderr
+    assert proc.returncode == 2 and "runs.no_lin=null: no finished stage-2 run" in proc.stderr
