@@ -66,7 +66,7 @@ def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0],
                                  formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     ap.add_argument("--scenes", type=int, default=64, help="scenes (distinct objects)")
-    ap.add_argument("--forms", nargs="+", choices=COST_FORMS, default=list(COST_FORMS),
+    ap.add_argument("--forms", nargs="*", choices=COST_FORMS, default=list(COST_FORMS),
                     help="cost forms to refine with")
     ap.add_argument("--iterations", type=int, default=d.iterations, help="sampler K")
     ap.add_argument("--samples", type=int, default=d.samples, help="sampler N")
