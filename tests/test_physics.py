@@ -222,10 +222,11 @@ def test_held_cost_terms_by_hand(scenes):
     c = stability_cost(strayed, s, s.vartheta[None], np.zeros((1, 3)), config=cfg)
     assert c.object_translation[0] == pytest.approx(0.12 / cfg.displacement_scale)
     assert c.total[0] > c.force[0] + c.contacts[0] + 5
-    # The root 1 cm off: every keypoint shifts 1 cm, so the translation term is exactly 1.
-    c = stability_cost(held, s, s.vartheta[None], np.array([[0.0, 0.01, 0.0]]), config=cfg)
+    # The root hand_scale off: every keypoint shifts that far, so the translation term is 1.
+    c = stability_cost(held, s, s.vartheta[None], np.array([[0.0, cfg.hand_scale, 0.0]]),
+                       config=cfg)
     assert c.hand_translation[0] == pytest.approx(1.0) and c.hand_pose[0] == 0
-    # A pose change: the keypoints' own mean squared displacement over (1 cm)^2.
+    # A pose change: the keypoints' own mean squared displacement over hand_scale^2.
     v = s.vartheta[None] + 0.1
     keys = hand_keypoints(s.tree, v[0], s.translation)
     ref = hand_keypoints(s.tree, s.vartheta, s.translation)

@@ -14,7 +14,7 @@ stop_tolerance: 0.01   #   (relative) over stop_patience iterations
 objective: stability   # or displacement
 cost: held             # or paper (Eq. 6 as published; see hoe_train.refine.config.CostConfig)
 without: []            # cost terms switched off
-hand_scale: 0.01       # held form: the trust region's scale [m], the estimate's uncertainty
+hand_scale: 0.006      # held form: the trust region's scale [m], the estimate's uncertainty
 penetration_scale: 0.004  # held form: C_P = (deepest interpenetration / this)^2 [m]
 links: ellipsoid       # or mesh (hand links as mesh segments)
 object: mesh           # the reference mesh (hull if convex, convex decomposition if not), hull, decompose or ellipsoid

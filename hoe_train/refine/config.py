@@ -27,8 +27,8 @@ TERMS = ("object_translation", "object_rotation", "hand_pose", "hand_translation
 # The forms of the cost: "held" (this project's default) or "paper" (Eq. 6 as published).
 COST_FORMS = ("held", "paper")
 # The sampler's initial spread (pose [rad], root translation [m]) for each form: the paper's
-# "0.1 pi" and "0.05"; for "held", the trust region's own scale (CostConfig.hand_scale, 1 cm,
-# and a tenth of a radian), since samples outside it cannot win.
+# "0.1 pi" and "0.05"; for "held", about the trust region's scale (CostConfig.hand_scale) and a
+# tenth of a radian, since samples far outside it cannot win.
 INITIAL_SPREAD = {"paper": (0.1 * math.pi, 0.05), "held": (0.1, 0.01)}
 
 
@@ -86,10 +86,12 @@ class CostConfig:
     reset_angle: float = 0.3 * math.pi
     form: str = "held"
     # What a held grasp tolerates: the held verdict's 2 cm (physics.rollout.HELD_DISPLACEMENT)
-    # and about 11 degrees; a network's hand error: the paper's MPJPE is 9-11 mm (Table 1).
+    # and about 11 degrees. hand_scale: chosen by measurement against the paper's hand error
+    # (MPJPE 9-11 mm, Table 1): at 1 cm the refined hand moved a median 11.4 mm (largest
+    # keypoint), at 6 mm 9.4 mm with Inter. still cut 4x (bench/RESULTS.md).
     displacement_scale: float = 0.02
     rotation_scale: float = 0.2
-    hand_scale: float = 0.01
+    hand_scale: float = 0.006
     # Chosen by measurement (bench/RESULTS.md, "Refinement that holds"): at 2 mm the hand
     # leaves the object further than the estimate's error; at 4 mm Inter. still falls 4x.
     penetration_scale: float = 0.004
