@@ -1,20 +1,26 @@
-"""Friction models of MuJoCo C against PyBullet, the seed paper's engine: held verdicts agreed.
+"""Contact models of MuJoCo C against PyBullet, the seed paper's engine: held verdicts agreed.
 
     python bench/friction_agreement.py [--scenes 32] [--perturbations 8] [--steps 120]
+        [--candidates elliptic:10:0 elliptic:10:0:0.01:2 ...]
 
 Rollouts: the validation scenes (``physics.validation_scenes``) and ground-truth grasps of the
 built-in synthetic data (``data.synthetic.generate_batch``, scenes built as evaluation builds
-them: ``evaluation.simulate.scenes_of`` on ``gt_estimates``), each at its own pose and at
+them: ``evaluation.simulate.scenes_of`` on ``gt_estimates``; drawn now by the current
+generator, whose version and schema are printed), each at its own pose and at
 ``--perturbations`` perturbed ones (every hinge + N(0, ``--hinge-sigma``) rad, the root moved
 ``--shift`` mm in a random direction; fixed ``--seed``). PyBullet (the "pybullet" backend: its
 implicit cone friction, as the paper ran it) gives one verdict per rollout
 (``physics.rollout.held`` after T steps), and again from starts nudged by ``--nudge`` (the
-verdicts that flips are on its edge); each MuJoCo C friction model of ``--candidates`` gives its
-own on the same rollouts. Printed per candidate: the share of verdicts agreeing with PyBullet
+verdicts that flips are on its edge); each MuJoCo C contact model of ``--candidates`` (friction
+cone, impratio, noslip iterations and, optionally, the contacts' solref: time constant [s] and
+damping ratio; PhysicsConfig's fields) gives its own on the same rollouts. Printed per
+candidate: the share of verdicts agreeing with PyBullet
 (all; validation scenes; synthetic grasps; unperturbed; off the edge; starts at most
 ``--shallow`` mm inside the object), the disagreements by direction, the validation scenes
 whose expected verdict (``ValidationScene.held``) it misses, how far the held validation scenes
-moved, and how far from PyBullet's the object ends where both hold; then, for the most
+moved, how far from PyBullet's the object ends where both hold, and how fast the object
+moves before any reset (the median over rollouts of its peak speed: how violently a start's
+overlap resolves; PyBullet's is printed above the table); then, for the most
 agreeing candidate, agreement by start depth and the scenes where it disagrees most.
 """
 
@@ -31,20 +37,27 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from _common import git_commit  # noqa: E402
 
-DEFAULT_CANDIDATES = ("pyramidal:1:0", "pyramidal:10:0", "pyramidal:1:10", "elliptic:1:0",
-                      "elliptic:10:0", "elliptic:100:0", "elliptic:1:10", "elliptic:10:10")
+# Friction models at the default solref, then contact softness (solref) at the default friction.
+DEFAULT_CANDIDATES = ("pyramidal:1:0", "elliptic:1:0", "elliptic:10:0", "elliptic:100:0",
+                      "elliptic:10:10", "elliptic:10:0:0.01:1", "elliptic:10:0:0.02:1",
+                      "elliptic:10:0:0.01:4", "elliptic:10:0:0.02:2")
 
 
-def _candidate(text: str) -> tuple[str, float, int]:
-    """"cone:impratio:noslip_iterations" -> its three settings (checked by PhysicsConfig)."""
+def _candidate(text: str) -> dict:
+    """"cone:impratio:noslip_iterations[:timeconst:dampratio]" -> those PhysicsConfig fields
+    (checked by PhysicsConfig; solref left out: its default)."""
     parts = text.split(":")
-    if len(parts) != 3:
-        raise argparse.ArgumentTypeError(f"candidate {text!r}: expected cone:impratio:noslip, "
-                                         "e.g. elliptic:10:0")
+    if len(parts) not in (3, 5):
+        raise argparse.ArgumentTypeError(f"candidate {text!r}: expected cone:impratio:noslip or "
+                                         "cone:impratio:noslip:timeconst:dampratio, e.g. "
+                                         "elliptic:10:0 or elliptic:10:0:0.01:2")
     try:
-        return parts[0], float(parts[1]), int(parts[2])
+        out = dict(cone=parts[0], impratio=float(parts[1]), noslip_iterations=int(parts[2]))
+        if len(parts) == 5:
+            out["solref"] = (float(parts[3]), float(parts[4]))
     except ValueError as exc:
         raise argparse.ArgumentTypeError(f"candidate {text!r}: {exc}") from None
+    return out
 
 
 def _args(argv=None) -> argparse.Namespace:
@@ -64,9 +77,10 @@ def _args(argv=None) -> argparse.Namespace:
     ap.add_argument("--seed", type=int, default=0,
                     help="seed of the synthetic grasps and of the perturbations")
     ap.add_argument("--candidates", nargs="+", default=list(DEFAULT_CANDIDATES),
-                    metavar="CONE:IMPRATIO:NOSLIP",
-                    help="MuJoCo C friction models (PhysicsConfig cone, impratio, "
-                         "noslip_iterations)")
+                    metavar="CONE:IMPRATIO:NOSLIP[:TIMECONST:DAMPRATIO]",
+                    help="MuJoCo C contact models (PhysicsConfig cone, impratio, "
+                         "noslip_iterations and optionally solref; solref left out: "
+                         "PhysicsConfig's default)")
     ap.add_argument("--nudge", type=float, default=1e-3,
                     help="PyBullet is rerun from starts nudged by this [rad] (hinges; the root "
                          "by 10 mm per rad): verdicts it flips are on the edge (0: off)")
@@ -149,14 +163,19 @@ def _starts(scenes, args) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarra
 
 def _verdicts(backend, scenes, idx, v, t, steps) -> dict:
     """Every rollout on ``backend``: held (R,), failed (R,), the final object position (R, 3)
-    [m] and its distance from the start (R,) [m], and the seconds it took."""
+    [m] and its distance from the start (R,) [m], the object's peak speed before its first
+    reset (R,) [m/s] (from its positions step to step), and the seconds it took."""
     from hoe_train.physics.rollout import held
 
     t0 = time.perf_counter()
     start = np.array([scenes[i].obj.position for i in idx])
     r = backend.rollout(scenes, v, t, steps, scene_index=idx)
     end = r.obj_pos[:, -1]
-    return dict(held=held(r, start), failed=r.failed, end=end,
+    path = np.concatenate((start[:, None], r.obj_pos), 1)
+    speed = np.linalg.norm(np.diff(path, axis=1), axis=-1) / backend.config.timestep
+    before = np.cumsum(r.reset, axis=1) == 0  # the steps before the first reset
+    speed = np.where(before & np.isfinite(speed), speed, 0.0).max(1)
+    return dict(held=held(r, start), failed=r.failed, end=end, speed=speed,
                 disp=np.linalg.norm(end - start, axis=-1), s=time.perf_counter() - t0)
 
 
@@ -193,13 +212,18 @@ def _nudged(scenes, v, t, args) -> tuple[np.ndarray, np.ndarray]:
     return clamp_pose(vn, scenes[0].dof), t + rng.normal(0.0, args.nudge * 1e-2, t.shape)
 
 
+def _name(cfg) -> str:
+    """A contact model as its table row names it: cone, impratio, noslip, solref."""
+    return (f"{cfg.cone}, {cfg.impratio:g}, {cfg.noslip_iterations}, "
+            f"({cfg.solref[0]:g}, {cfg.solref[1]:g})")
+
+
 def main(argv=None) -> None:
     args = _args(argv)
     from hoe_train.physics.backend import make_backend
     from hoe_train.physics.config import PhysicsConfig
 
-    cands = [PhysicsConfig(cone=c, impratio=i, noslip_iterations=n) for c, i, n in
-             args.candidates]  # a bad setting fails here, named by PhysicsConfig
+    cands = [PhysicsConfig(**c) for c in args.candidates]  # a bad one fails here, named
     t0 = time.perf_counter()
     scenes, group, expected = _scenes(args)
     idx, v, t, pert = _starts(scenes, args)
@@ -210,7 +234,14 @@ def main(argv=None) -> None:
     creep_rows = val & exp  # the validation scenes meant to be held, at their own pose
     depth = _start_depths(scenes, idx, v, t)
     shallow = depth <= args.shallow * 1e-3
-    print(f"# friction agreement, commit {git_commit()}: {len(scenes)} scenes "
+    if args.scenes:
+        from hoe_train.data.schema import SCHEMA_VERSION
+        from hoe_train.data.synthetic import GENERATOR_VERSION
+        source = (f"; synthetic grasps drawn now by generator {GENERATOR_VERSION} "
+                  f"(schema {SCHEMA_VERSION}), seed {args.seed}")
+    else:
+        source = ""
+    print(f"# friction agreement, commit {git_commit()}{source}: {len(scenes)} scenes "
           f"({group.count('validation')} validation, {group.count('synthetic')} synthetic), "
           f"{len(idx)} rollouts of {args.steps} steps ({args.perturbations} perturbed per "
           f"scene: hinges + N(0, {args.hinge_sigma:g}) rad, root {args.shift[0]:g}-"
@@ -228,7 +259,8 @@ def main(argv=None) -> None:
         edge = pb_n["held"] != pb["held"]
     ref.close()
     line = (f"# PyBullet (implicit cone friction): {pb['held'].mean():.1%} held, "
-            f"{int(pb['failed'].sum())} failed, {pb['s']:.0f} s")
+            f"{int(pb['failed'].sum())} failed, median peak speed "
+            f"{np.median(pb['speed']):.2f} m/s, {pb['s']:.0f} s")
     if val.any():
         line += (f"; validation scenes as expected: {int((pb['held'] == exp)[val].sum())}/"
                  f"{int(val.sum())}, the held ones moved at most "
@@ -238,12 +270,14 @@ def main(argv=None) -> None:
         print(f"# PyBullet against itself nudged ({args.nudge:g} rad, {args.nudge * 10:g} mm): "
               f"{1 - edge.mean():.1%} of verdicts agree; {int(edge.sum())} on the edge")
     print()
-    print("| MuJoCo C friction (cone, impratio, noslip) | agree | validation | synthetic | "
+    print("| MuJoCo C contact (cone, impratio, noslip, solref) | agree | validation | synthetic | "
           f"unperturbed | off the edge | start <= {args.shallow:g} mm deep | MuJoCo drops, "
           "PyBullet holds | MuJoCo holds, PyBullet drops | held | failed | validation missed | "
-          "held validation moved [mm] | both hold: median distance to PyBullet [mm] | s |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
-    results = []
+          "held validation moved [mm] | both hold: median distance to PyBullet [mm] | "
+          "median peak speed [m/s] | s |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    bins = (0.0, 0.5e-3, 2e-3, 5e-3, np.inf)
+    results, by_depth = [], []
     for cfg in cands:
         mj = make_backend("mujoco", cfg, threads=args.threads)
         m = _verdicts(mj, scenes, idx, v, t, args.steps)
@@ -260,25 +294,25 @@ def main(argv=None) -> None:
             return (f"{agree[mask].mean():.1%} ({int(agree[mask].sum())}/{int(mask.sum())})"
                     if mask.any() else "-")
 
-        print(f"| {cfg.cone}, {cfg.impratio:g}, {cfg.noslip_iterations} | "
+        print(f"| {_name(cfg)} | "
               f"{share(np.ones_like(agree))} | {share(grp == 'validation')} | "
               f"{share(grp == 'synthetic')} | {share(own)} | {share(~edge)} | "
               f"{share(shallow)} | "
               f"{int((~h & pb['held']).sum())} | {int((h & ~pb['held']).sum())} | "
               f"{h.mean():.1%} | {int(m['failed'].sum())} | {', '.join(missed) or 'none'} | "
-              f"{creep} | {gap} | {m['s']:.0f} |")
+              f"{creep} | {gap} | {np.median(m['speed']):.2f} | {m['s']:.0f} |")
         results.append(((not missed, agree.mean()), cfg, h))
+        by_depth.append(f"#   {_name(cfg)}: " + "; ".join(
+            f"{lo * 1e3:g}-{hi * 1e3:g}: {agree[m].mean():.1%} of {int(m.sum())}"
+            for lo, hi in zip(bins[:-1], bins[1:], strict=True)
+            for m in [(depth >= lo) & (depth < hi)] if m.any()))
+    print()
+    print("# agreement by start depth [mm]:")
+    print("\n".join(by_depth))
     _, cfg, h = max(results, key=lambda x: x[0])
     bad = np.flatnonzero(h != pb["held"])
-    print()
-    print(f"# most agreeing (validation intent first): {cfg.cone}, impratio {cfg.impratio:g}, "
-          f"noslip {cfg.noslip_iterations}; {len(bad)} disagreements, {int(edge[bad].sum())} "
-          "of them on PyBullet's edge")
-    bins = (0.0, 0.5e-3, 2e-3, 5e-3, np.inf)
-    print("# agreement by start depth [mm]: " + "; ".join(
-        f"{lo * 1e3:g}-{hi * 1e3:g}: {(h == pb['held'])[m].mean():.1%} of {int(m.sum())}"
-        for lo, hi in zip(bins[:-1], bins[1:], strict=True)
-        for m in [(depth >= lo) & (depth < hi) if lo else depth < hi] if m.any()))
+    print(f"# most agreeing (validation intent first): {_name(cfg)}; {len(bad)} disagreements, "
+          f"{int(edge[bad].sum())} of them on PyBullet's edge")
     # Scenes with the most disagreeing rollouts.
     per = sorted({int(idx[r]) for r in bad}, key=lambda i: -int((idx[bad] == i).sum()))
     for i in per[:args.list]:
