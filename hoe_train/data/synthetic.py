@@ -55,8 +55,9 @@ __all__ = ["SynthConfig", "generate_batch", "generate_columns", "FULL_IMAGE_K",
 
 # Raised whenever the same settings and seed give other samples (part of the default data's
 # cache key, hoe_train.data.default). 2: rejected grasps retried with several candidates each.
-# 3: grasps closed on the collision geometry, hand-held physics, held grasps kept.
-GENERATOR_VERSION = 3
+# 3: grasps closed on the collision geometry, hand-held physics, held grasps kept. 4: the
+# physics default's contact solref (0.01, 2) decides which grasps hold.
+GENERATOR_VERSION = 4
 
 F64 = torch.float64
 # DexYCB's colour cameras: about 615 px focal length at 640x480.

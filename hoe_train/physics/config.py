@@ -77,19 +77,25 @@ class PhysicsConfig:
     hinge; the finger links weigh a few grams, so without it the PD loop at 240 Hz is unstable
     (physics.md: PyBullet's explicit PD needed it too). friction: hand-object Coulomb coefficient
     where the object has no measured one (paper: 0.8). solref (time constant [s], damping ratio):
-    contact softness; physics.md measured 3.6 mm palm penetration at MuJoCo's default and 1.5 mm
-    at (0.01, 1). condim: 3 (sliding friction) or 4 (plus torsional) or 6 (plus rolling).
+    contact softness; (0.01, 2) has the stiffness of MuJoCo's default (0.02, 1) and twice its
+    damping (overdamped), chosen by agreement with PyBullet (RESULTS.md, "contact softness",
+    2026-12-21; 684 rollouts): 91.5 % against 86.3 % for (0.01, 1), whose stiffer contacts
+    pushed a hand that starts inside the object out at twice PyBullet's speed (median peak
+    0.35 against 0.19 m/s) and ejected objects PyBullet keeps; (0.01, 2) resolves such starts at
+    PyBullet's speed (0.19 m/s). A held validation object rests 0.3-0.5 mm deep in the hand.
+    condim: 3 (sliding friction) or 4 (plus torsional) or 6 (plus rolling).
     iterations / ls_iterations: the constraint solver's caps. MuJoCo has no restitution
     coefficient (the paper sets 1.0 in Bullet): contacts here are inelastic. The friction model:
     cone "pyramidal" or "elliptic", impratio (frictional-to-normal impedance ratio; above 1
     makes friction stiffer, so held objects creep less) and noslip_iterations (a post-solve
     that removes slip; 0: off). Defaults elliptic, 10, 0, chosen by agreement of the held
     verdicts with PyBullet, the paper's engine (``bench/friction_agreement.py``, RESULTS.md
-    2026-12-21; 684 rollouts of validation scenes and synthetic grasps, mostly perturbed): 87.6 %
-    against 81.1 % for MuJoCo's own pyramidal, 1, 0, whose disagreements were almost all "MuJoCo
-    drops, PyBullet holds". impratio 1 agreed as often, but objects both engines held ended
-    farther from PyBullet's; impratio 100 agreed less; 10 noslip iterations gained no more than
-    noise. Every validation scene keeps its expected verdict.
+    2026-12-21, at solref (0.01, 1); 684 rollouts of validation scenes and synthetic grasps,
+    mostly perturbed): 87.6 % against 81.1 % for MuJoCo's own pyramidal, 1, 0, whose
+    disagreements were almost all "MuJoCo drops, PyBullet holds". impratio 1 agreed as often,
+    but objects both engines held ended farther from PyBullet's; impratio 100 agreed less; 10
+    noslip iterations gained no more than noise. Every validation scene keeps its expected
+    verdict.
     """
 
     timestep: float = 1.0 / 240.0
@@ -98,7 +104,7 @@ class PhysicsConfig:
     kv: float = 0.05
     armature: float = 2e-3
     friction: float = 0.8
-    solref: tuple[float, float] = (0.01, 1.0)
+    solref: tuple[float, float] = (0.01, 2.0)
     condim: int = 3
     iterations: int = 50
     ls_iterations: int = 20
