@@ -153,6 +153,27 @@ def test_validation_verdicts_and_wrench(scenes, validation_runs):
             assert r.reset[0].sum() >= 2 and (r.contacts[0] == 0).mean() > 0.5, name
 
 
+def test_a_hand_started_inside_the_object_holds_it_as_pybullet_does(scenes, backend):
+    """Issue 20: the pinch with its hand moved 8, 9 and 10 mm towards the object, so that it
+    starts more than 3 mm inside it: PyBullet pushes the object out and holds it, and so must
+    MuJoCo's default contacts (at solref (0.01, 1) they threw it out; bench/friction_agreement.py,
+    RESULTS.md "contact softness")."""
+    from hoe_train.physics.backend_mujoco import MujocoBackend
+
+    sc = scenes["pinch"].scene
+    toward = sc.obj.position / np.linalg.norm(sc.obj.position)
+    t = sc.translation + np.array([8e-3, 9e-3, 10e-3])[:, None] * toward
+    v = np.repeat(sc.vartheta[None], len(t), 0)
+    for ti in t:
+        _, data = _mujoco_pose(sc, sc.vartheta, ti)
+        assert -min(c.dist for c in data.contact[:data.ncon]) > 3e-3
+    mujoco_c = MujocoBackend(threads=1)
+    for b in (backend, mujoco_c):
+        r = b.rollout([sc], v, t, 120)
+        assert not r.failed.any() and verdict(r, sc).all(), (b.name, r.reset.any(1))
+    mujoco_c.close()
+
+
 def test_momentum_balance(scenes, validation_runs):
     """m (c[t] - 2 c[t-1] + c[t-2]) / dt^2 = f(t) + m g for the object's centre of mass c, and
     I (w[t] - w[t-1]) / dt = tau(t) (objects of isotropic inertia: no gyroscopic term), every

@@ -296,7 +296,7 @@ def test_keep_unstable_keeps_the_first_grasps_flagged(simulated):
     kept, unstable = simulated
     rows = [i for i, s in enumerate(unstable) if s["has"][SIM]]
     held = [bool(unstable[i]["held"]) for i in rows]
-    assert any(held) and not all(held)  # seed 12: 3 of 7 first grasps hold
+    assert any(held) and not all(held)  # seed 12: 2 of 7 first grasps hold
     for i in rows:
         if unstable[i]["held"]:
             np.testing.assert_array_equal(unstable[i]["image"], kept[i]["image"])

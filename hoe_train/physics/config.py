@@ -78,11 +78,14 @@ class PhysicsConfig:
     (physics.md: PyBullet's explicit PD needed it too). friction: hand-object Coulomb coefficient
     where the object has no measured one (paper: 0.8). solref (time constant [s], damping ratio):
     contact softness; (0.01, 2) has the stiffness of MuJoCo's default (0.02, 1) and twice its
-    damping (overdamped), chosen by agreement with PyBullet (RESULTS.md, "contact softness",
-    2026-12-21; 684 rollouts): 91.5 % against 86.3 % for (0.01, 1), whose stiffer contacts
-    pushed a hand that starts inside the object out at twice PyBullet's speed (median peak
-    0.35 against 0.19 m/s) and ejected objects PyBullet keeps; (0.01, 2) resolves such starts at
-    PyBullet's speed (0.19 m/s). A held validation object rests 0.3-0.5 mm deep in the hand.
+    damping (overdamped), chosen by agreement of the held verdicts with PyBullet
+    (``bench/friction_agreement.py``, RESULTS.md "contact softness", 2026-12-21; 684 rollouts):
+    91.8 % against 85.8 % for (0.01, 1), whose stiffer contacts push an object that starts
+    inside the hand out at twice PyBullet's speed (median peak 0.32-0.34 against 0.18 m/s) and
+    eject objects PyBullet keeps; (0.01, 2) resolves such starts at PyBullet's speed (0.17
+    m/s); softer ones, (0.02, 2) or (0.01, 4), agree as often but resolve them slower (0.12-0.13
+    m/s) and let the held validation objects move more (3.4-3.6 against 3.3 mm). A held
+    validation object rests 0.3-0.5 mm deep in the hand.
     condim: 3 (sliding friction) or 4 (plus torsional) or 6 (plus rolling).
     iterations / ls_iterations: the constraint solver's caps. MuJoCo has no restitution
     coefficient (the paper sets 1.0 in Bullet): contacts here are inelastic. The friction model:
@@ -94,8 +97,9 @@ class PhysicsConfig:
     mostly perturbed): 87.6 % against 81.1 % for MuJoCo's own pyramidal, 1, 0, whose
     disagreements were almost all "MuJoCo drops, PyBullet holds". impratio 1 agreed as often,
     but objects both engines held ended farther from PyBullet's; impratio 100 agreed less; 10
-    noslip iterations gained no more than noise. Every validation scene keeps its expected
-    verdict.
+    noslip iterations gained no more than noise; at solref (0.01, 2) they rank alike (elliptic
+    1 or 10, with or without noslip, within 5 of 684 rollouts; pyramidal 87.3 %). Every
+    validation scene keeps its expected verdict.
     """
 
     timestep: float = 1.0 / 240.0
