@@ -9,7 +9,7 @@
 #                                       refine19 refine19_hull refine19_paper refine19_validate
 #                                       refine19_new refine19_profile refine19_old
 #                                       refine20_cpu refine20_gpu refine20_validate
-#                                       refine20v_cpu refine20v_gpu
+#                                       refine20v_cpu refine20v_gpu refine20v_default
 #                                       (default: synth physics); logs go to $OUT (or ./gpu_logs)
 #
 # Expects the Python packages the GPU machine lacks under /tmp/site (warp-lang, mujoco,
@@ -234,6 +234,10 @@ for g in "${groups[@]}"; do
         --backend warp --device cuda --metrics-later --input "$refine_input" \
         --variant hs7=hand_scale:0.007 --variant nopen=without:penetration \
         --out "$out/refine_variants_gpu.json" ;;
+    refine20v_default)  # issue 20: the current defaults alone, 64 scenes (p1; ~150 s)
+      step refine20v_default 300 python3 bench/refine_held.py --scenes 64 --forms held \
+        --backend warp --device cuda --metrics-later --input "$refine_input" \
+        --out "$out/refine_default_gpu.json" ;;
     refine20_validate)  # issue 20, call 3 (p2): issue 19 again, validation, CUDA tests
       step refine19_paper 300 python3 bench/refine_mixed.py --trees new=. --scenes 64 1 \
         --iterations 30 --samples 300 --steps 120 --run-timeout 200 \
@@ -251,7 +255,7 @@ for g in "${groups[@]}"; do
          "quality_wait infer cuda_tests penetration multigpu multigpu_train"\
          "multigpu_refine refine19 refine19_new refine19_profile refine19_old refine19_hull"\
          "refine19_paper refine19_validate refine20_cpu refine20_gpu refine20_validate"\
-         "refine20v_cpu refine20v_gpu)"
+         "refine20v_cpu refine20v_gpu refine20v_default)"
        exit 2 ;;
   esac
 done
