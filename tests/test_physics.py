@@ -18,6 +18,7 @@ from hoe_train.physics.link_meshes import hand_keypoints
 from hoe_train.physics.rollout import RolloutResult
 from hoe_train.physics.scene import (
     Scene,
+    clamp_pose,
     object_from_ellipsoid,
     object_from_mesh,
     scene_from_state,
@@ -142,6 +143,30 @@ def test_batched_scenes_match_single(scenes, backend):
         one = backend.rollout([s], s.vartheta[None], np.zeros((1, 3)), 60)
         np.testing.assert_allclose(r.obj_pos[i], one.obj_pos[0], atol=1e-9)
         np.testing.assert_array_equal(r.reset[i], one.reset[0])
+
+
+def test_models_are_cached_by_their_mjcf(scenes):
+    """A copy of a scene (the stability cost's clipped one, evaluation's rebuilt one) reuses
+    its original's compiled model, and its rollout is the original's, bit for bit; the cache
+    keeps the most recent cache_size models."""
+    s = scenes["palm_up"].scene
+    b = MujocoBackend(threads=1, cache_size=2)
+    a = b.rollout([s], s.vartheta[None], np.zeros((1, 3)), 30)
+    copy = dataclasses.replace(s, name="copy")  # same values: same MJCF but the name
+    c = b.rollout([copy], s.vartheta[None], np.zeros((1, 3)), 30)
+    assert b.model(copy) is not b.model(s)  # the model name differs, so the text does
+    clipped = dataclasses.replace(s, vartheta=clamp_pose(s.vartheta[None], s.dof)[0])
+    d = b.rollout([clipped], s.vartheta[None], np.zeros((1, 3)), 30)
+    assert b.model(clipped) is b.model(s)  # within the limits already: the same text
+    for x, y in zip(a, d, strict=True):
+        if isinstance(x, np.ndarray):
+            np.testing.assert_array_equal(x, y)
+    np.testing.assert_array_equal(a.obj_pos, c.obj_pos)
+    for k in ("pinch", "open_hand"):
+        b.model(scenes[k].scene)
+    assert len(b._models) == 2 and len(b._digests) <= 2
+    with pytest.raises(ValueError, match="cache_size"):
+        MujocoBackend(cache_size=0)
 
 
 def test_exploded_rollout_is_failed(scenes):

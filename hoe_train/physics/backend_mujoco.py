@@ -1,8 +1,10 @@
 """MuJoCo C backend: many worlds on CPU threads through ``mujoco.rollout``.
 
-Each scene's MJCF (``mjcf.py``) is compiled once (cached per Scene object, so scenes with
-different link meshes, ``Scene.link_vertices``, never share a model); a batch of rollouts may
-mix scenes of the same DoF form (``rollout`` takes a model per world). The paper's reset rule
+Each scene's MJCF (``mjcf.py``) is compiled once: the models are cached by their MJCF text (so
+scenes with different link meshes, ``Scene.link_vertices``, never share a model, and a copy of a
+scene, e.g. the stability cost's clipped one, reuses its original's), the most recent
+``cache_size`` of them; a batch of rollouts may mix scenes of the same DoF form (``rollout``
+takes a model per world). The paper's reset rule
 needs a decision after every step, which ``mujoco.rollout`` cannot make, so it is applied
 exactly by re-running: all worlds run T steps; a world whose object strayed at step s is
 restarted from its state after step s with the object put back at rest in its start pose, for
@@ -23,11 +25,14 @@ unrecorded call's; the cost is one Python-driven world at a time instead of the 
 
 from __future__ import annotations
 
+import hashlib
 import os
+from collections import OrderedDict
 from collections.abc import Sequence
 
 import numpy as np
 
+from ..stages import stage
 from .backend import Backend
 from .config import PhysicsConfig
 from .mjcf import SENSOR_DIM, Layout, compile_error, geom_roles, scene_mjcf, world_states
@@ -67,27 +72,53 @@ class MujocoBackend(Backend):
     threaded = True
     device = "cpu"
 
-    def __init__(self, config: PhysicsConfig | None = None, *, threads: int | None = None):
+    def __init__(self, config: PhysicsConfig | None = None, *, threads: int | None = None,
+                 cache_size: int = 1024):
+        if not (isinstance(cache_size, int) and cache_size >= 1):
+            raise ValueError(f"MujocoBackend: cache_size must be a positive integer, got "
+                             f"{cache_size!r}")
         self.config = config or PhysicsConfig()
         self.threads = threads or os.cpu_count() or 1
-        self._models: dict[int, object] = {}
+        self.cache_size = cache_size
+        # MJCF digest -> [MjModel, geom roles or None]; id(scene) -> (scene, digest), the scene
+        # kept alive so that its id stays unique while it is listed
+        self._models: OrderedDict[bytes, list] = OrderedDict()
+        self._digests: OrderedDict[int, tuple[Scene, bytes]] = OrderedDict()
         self._pool = None
 
     @property
     def deterministic(self) -> bool:
         return True
 
-    def model(self, scene: Scene):
-        """The compiled MjModel of ``scene`` (cached per scene object)."""
-        key = id(scene)
-        if key not in self._models:
+    def _entry(self, scene: Scene) -> list:
+        """[MjModel, geom roles or None] of ``scene``, compiled on first use of its MJCF."""
+        hit = self._digests.get(id(scene))
+        if hit is not None and hit[1] in self._models:
+            self._digests.move_to_end(id(scene))
+            self._models.move_to_end(hit[1])
+            return self._models[hit[1]]
+        text = scene_mjcf(scene, self.config)
+        digest = hashlib.sha1(text.encode()).digest()
+        entry = self._models.get(digest)
+        if entry is None:
             mj = _mujoco()
             try:
-                model = mj.MjModel.from_xml_string(scene_mjcf(scene, self.config))
+                with stage("physics.compile"):
+                    model = mj.MjModel.from_xml_string(text)
             except ValueError as exc:  # MuJoCo's compile errors name the element
                 raise compile_error(scene, exc) from exc
-            self._models[key] = (scene, model)  # keep the scene alive: its id stays unique
-        return self._models[key][1]
+            entry = self._models[digest] = [model, None]
+        self._models.move_to_end(digest)
+        self._digests[id(scene)] = (scene, digest)
+        self._digests.move_to_end(id(scene))
+        for cache in (self._models, self._digests):
+            while len(cache) > self.cache_size:
+                cache.popitem(last=False)
+        return entry
+
+    def model(self, scene: Scene):
+        """The compiled MjModel of ``scene`` (cached by its MJCF text)."""
+        return self._entry(scene)[0]
 
     def close(self) -> None:
         if self._pool is not None:
@@ -173,10 +204,11 @@ class MujocoBackend(Backend):
                 sel = idx[worlds] == s_
                 if s_ not in datas:
                     datas[s_] = [mj.MjData(models[s_]) for _ in range(self.threads)]
-                st[sel], sd[sel] = pool.rollout([models[s_]] * int(sel.sum()), datas[s_],
-                                                np.ascontiguousarray(init[sel]),
-                                                np.ascontiguousarray(ctrl[sel]),
-                                                control_spec=cspec, nstep=n)
+                with stage("physics.run"):
+                    st[sel], sd[sel] = pool.rollout([models[s_]] * int(sel.sum()), datas[s_],
+                                                    np.ascontiguousarray(init[sel]),
+                                                    np.ascontiguousarray(ctrl[sel]),
+                                                    control_spec=cspec, nstep=n)
             states[worlds, first:] = st
             sensors[worlds, first:] = sd
             pos = st[..., q0 + lay.obj_qpos:q0 + lay.obj_qpos + 3]
@@ -231,13 +263,12 @@ class MujocoBackend(Backend):
     def _roles(self, scene: Scene) -> tuple[np.ndarray, np.ndarray]:
         """:func:`~hoe_train.physics.mjcf.geom_roles` of the scene's compiled model."""
         mj = _mujoco()
-        model = self.model(scene)
-        key = id(scene)
-        entry = self._models[key]
-        if len(entry) == 2:
+        entry = self._entry(scene)
+        if entry[1] is None:
+            model = entry[0]
             names = [mj.mj_id2name(model, mj.mjtObj.mjOBJ_GEOM, g) for g in range(model.ngeom)]
-            self._models[key] = entry = (*entry, geom_roles(scene, names))
-        return entry[2]
+            entry[1] = geom_roles(scene, names)
+        return entry[1]
 
 
 def _stepped(mj, model, data, roles, state0: np.ndarray, control: np.ndarray, steps: int,

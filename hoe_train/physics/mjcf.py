@@ -23,8 +23,11 @@ Everything is in the scene frame of ``scene.py`` (camera axes, palm at the origi
 
 from __future__ import annotations
 
+import functools
+import hashlib
 import re
 import xml.etree.ElementTree as ET
+from collections import OrderedDict
 from collections.abc import Mapping
 from typing import NamedTuple
 
@@ -38,7 +41,8 @@ from .config import PhysicsConfig
 from .scene import Scene
 
 __all__ = ["scene_mjcf", "mesh_assets", "compile_error", "Layout", "layout", "world_states",
-           "SENSOR_DIM", "root_pose", "quat_from_matrix", "geom_roles"]
+           "SENSOR_DIM", "root_pose", "quat_from_matrix", "geom_roles", "object_key",
+           "write_scene_values"]
 
 SENSOR_DIM = 10  # found, force (3), torque (3), pos (3)
 _HAND_BITS = dict(contype="0", conaffinity="1")
@@ -70,24 +74,68 @@ def quat_from_matrix(rot: np.ndarray) -> np.ndarray:
     return matrix_to_quaternion(torch.as_tensor(np.asarray(rot, dtype=np.float64))).numpy()
 
 
+class _Memo:
+    """A bounded map from the bytes of float64 arrays to a value computed from them: the same
+    function of the same numbers, so a hit returns exactly what a miss computes (arrays are
+    returned as copies)."""
+
+    def __init__(self, fn, size: int) -> None:
+        self.fn, self.size, self.items = fn, size, OrderedDict()
+
+    def __call__(self, *arrays: np.ndarray):
+        arrays = tuple(np.ascontiguousarray(a, dtype=np.float64) for a in arrays)
+        h = hashlib.sha1()
+        for a in arrays:
+            h.update(a.tobytes())
+        key = (tuple(a.shape for a in arrays), h.digest())
+        if key in self.items:
+            self.items.move_to_end(key)
+        else:
+            self.items[key] = self.fn(*arrays)
+            while len(self.items) > self.size:
+                self.items.popitem(last=False)
+        value = self.items[key]
+        if isinstance(value, tuple):
+            return tuple(v.copy() if isinstance(v, np.ndarray) else v for v in value)
+        return value.copy() if isinstance(value, np.ndarray) else value
+
+
+def _root(rest: np.ndarray, euler: np.ndarray, translation: np.ndarray):
+    rot = torch.as_tensor(rest) @ euler_to_matrix(torch.as_tensor(euler), ROOT_ORDER)
+    return translation, quat_from_matrix(rot.numpy())
+
+
+# Every scene of a hand repeats its links' rest rotations (the template's, whatever beta) and
+# its object's mesh parts: their quaternions and their vertex text are computed once. A scene's
+# object quaternion and palm pose are asked for by its MJCF, its start states and its written
+# values (``write_scene_values``): computed once too.
+_link_quat_value = _Memo(quat_from_matrix, 256)
+_link_quat = _Memo(lambda rot: _fmt(_link_quat_value(rot)), 256)
+_vertex_text = _Memo(_fmt, 512)
+_object_quat = _Memo(quat_from_matrix, 4096)
+_root_pose = _Memo(_root, 4096)
+
+
 def root_pose(hand: Scene | HandTree, vartheta: np.ndarray, translation: np.ndarray
               ) -> tuple[np.ndarray, np.ndarray]:
     """Palm poses for N samples of a scene's (or a tree's) hand: vartheta (N, 3 + dof),
     translation (N, 3) [m] -> positions (N, 3) and quaternions (N, 4) w x y z, with
     R_palm = rest_0 @ R_xyz(vartheta[:3]) as in :class:`~hoe_train.hand.model.HandModel`."""
     tree = hand.tree if isinstance(hand, Scene) else hand
-    rest = torch.as_tensor(tree.links[0].joint_rotation)
-    rot = rest @ euler_to_matrix(torch.as_tensor(np.asarray(vartheta)[:, :3]), ROOT_ORDER)
-    return np.asarray(translation, dtype=np.float64), quat_from_matrix(rot.numpy())
+    return _root_pose(tree.links[0].joint_rotation, np.asarray(vartheta)[:, :3], translation)
+
+
+def _ellipsoid_mass(radii: np.ndarray, density: float) -> tuple[float, np.ndarray]:
+    """A solid ellipsoid's mass [kg] and principal inertia (3,) [kg m^2]."""
+    a, b, c = radii
+    mass = density * 4.0 / 3.0 * np.pi * a * b * c
+    return mass, mass / 5.0 * np.array([b * b + c * c, a * a + c * c, a * a + b * b])
 
 
 def _ellipsoid_inertial(radii: np.ndarray, density: float) -> dict[str, str]:
     """A solid ellipsoid's mass [kg] and principal inertia [kg m^2] as MJCF attributes."""
-    a, b, c = radii
-    mass = density * 4.0 / 3.0 * np.pi * a * b * c
-    return dict(mass=f"{mass:.9g}",
-                diaginertia=_fmt(mass / 5.0 * np.array([b * b + c * c, a * a + c * c,
-                                                        a * a + b * b])))
+    mass, inertia = _ellipsoid_mass(radii, density)
+    return dict(mass=f"{mass:.9g}", diaginertia=_fmt(inertia))
 
 
 def mesh_assets(scene: Scene) -> dict[str, np.ndarray]:
@@ -145,8 +193,12 @@ def scene_mjcf(scene: Scene, cfg: PhysicsConfig | None = None, *, pad_parts: int
                   impratio=f"{cfg.impratio:.9g}",
                   noslip_iterations=str(cfg.noslip_iterations))
     asset = ET.SubElement(root, "asset")
-    for name, verts in {**mesh_assets(scene), **(extra_meshes or {})}.items():
-        ET.SubElement(asset, "mesh", name=name, vertex=_fmt(verts))
+    # The vertex lists go in after serialising (ElementTree would scan the long number lists
+    # for characters to escape, which they never hold): a placeholder per mesh until then.
+    vertex_text = {}
+    for i, (name, verts) in enumerate({**mesh_assets(scene), **(extra_meshes or {})}.items()):
+        vertex_text[f'vertex="@mesh{i}@"'] = f'vertex="{_vertex_text(verts)}"'
+        ET.SubElement(asset, "mesh", name=name, vertex=f"@mesh{i}@")
     meshes = scene.link_vertices is not None
     world = ET.SubElement(root, "worldbody")
 
@@ -163,8 +215,7 @@ def scene_mjcf(scene: Scene, cfg: PhysicsConfig | None = None, *, pad_parts: int
                               **_ellipsoid_inertial(link.radii, _MJCF_DENSITY))
         else:
             body = ET.SubElement(bodies[link.parent], "body", name=link.name,
-                                 pos=_fmt(link.joint_xyz),
-                                 quat=_fmt(quat_from_matrix(link.joint_rotation)))
+                                 pos=_fmt(link.joint_xyz), quat=_link_quat(link.joint_rotation))
             for h in link.hinges:
                 ET.SubElement(body, "joint", name=h.name, type="hinge",
                               axis=_fmt(np.eye(3)[h.axis]), range=_fmt((h.lower, h.upper)),
@@ -183,7 +234,7 @@ def scene_mjcf(scene: Scene, cfg: PhysicsConfig | None = None, *, pad_parts: int
 
     obj = scene.obj
     body = ET.SubElement(world, "body", name="object", pos=_fmt(obj.position),
-                         quat=_fmt(quat_from_matrix(obj.rotation)))
+                         quat=_fmt(_object_quat(obj.rotation)))
     ET.SubElement(body, "freejoint", name="object_free")
     i_ = obj.inertia
     ET.SubElement(body, "inertial", pos=_fmt(obj.com), mass=f"{obj.mass:.9g}",
@@ -205,7 +256,60 @@ def scene_mjcf(scene: Scene, cfg: PhysicsConfig | None = None, *, pad_parts: int
     ET.SubElement(sensor, "contact", name="hand_on_object", body1="object",
                   subtree2=tree.links[0].name, data="found force torque pos", reduce="netforce",
                   num="1")
-    return ET.tostring(root, encoding="unicode")
+    text = ET.tostring(root, encoding="unicode")
+    return re.sub(r'vertex="@mesh\d+@"', lambda m: vertex_text[m.group(0)], text)
+
+
+def object_key(scene: Scene, pad_parts: int = 0) -> bytes:
+    """A digest of what :func:`scene_mjcf` (under one config, at ``pad_parts``) takes from a
+    scene with ellipsoid links besides what :func:`write_scene_values` writes: the DoF form,
+    the links' names, parents and hinges, and the object's collision parts, mass properties
+    and friction. Scenes of one key compile to models that differ only in those values."""
+    obj = scene.obj
+    h = hashlib.sha1(repr((scene.dof, max(pad_parts, len(obj.parts)), obj.mass, obj.friction,
+                           [(li.name, li.parent, [(x.name, x.axis, x.lower, x.upper)
+                                                  for x in li.hinges])
+                            for li in scene.tree.links])).encode())
+    for a in (*obj.parts, obj.com, obj.inertia, obj.radii):
+        a = np.ascontiguousarray(a, dtype=np.float64)
+        h.update(repr(a.shape).encode() + a.tobytes())
+    return h.digest()
+
+
+def write_scene_values(model, scene: Scene) -> None:
+    """Write into ``model`` (an MjModel compiled from :func:`scene_mjcf` of a scene of the same
+    :func:`object_key`, ellipsoid links) what ``scene``'s MJCF says differently: each link's
+    joint frame, ellipsoid (geom size, offset, bounds), mass and inertia, the palm's pose (and
+    the inertial MuJoCo infers for it from its ellipsoid), the object's pose (its body and
+    ``qpos0``). ``mujoco.mj_setConst`` then derives the rest (subtree masses, inverse weights,
+    actuator accelerations): the model is ``scene``'s, but for the MJCF's 9-digit rounding of
+    these values."""
+    import mujoco
+
+    body = functools.partial(mujoco.mj_name2id, model, mujoco.mjtObj.mjOBJ_BODY)
+    geom = functools.partial(mujoco.mj_name2id, model, mujoco.mjtObj.mjOBJ_GEOM)
+    for link in scene.tree.links:
+        b, g = body(link.name), geom(f"{link.name}_geom")
+        if link.parent < 0:
+            pos, quat = root_pose(scene, scene.vartheta[None], scene.translation[None])
+            model.body_pos[b], model.body_quat[b] = pos[0], quat[0]
+            mass, inertia = _ellipsoid_mass(link.radii, _MJCF_DENSITY)  # inferred from the geom
+        else:
+            model.body_pos[b] = link.joint_xyz
+            model.body_quat[b] = _link_quat_value(link.joint_rotation)
+            mass, inertia = link.mass, link.inertia
+        model.body_ipos[b], model.body_mass[b], model.body_inertia[b] = (
+            link.ellipsoid_offset, mass, inertia)
+        model.geom_size[g], model.geom_pos[g] = link.radii, link.ellipsoid_offset
+        model.geom_rbound[g] = np.max(link.radii)
+        model.geom_aabb[g] = np.concatenate((np.zeros(3), link.radii))
+    b = body("object")
+    quat = _object_quat(scene.obj.rotation)
+    model.body_pos[b], model.body_quat[b] = scene.obj.position, quat
+    lay = layout(scene)
+    for q in (model.qpos0, model.qpos_spring):
+        q[lay.obj_qpos:lay.obj_qpos + 3], q[lay.obj_qpos + 3:lay.obj_qpos + 7] = (
+            scene.obj.position, quat)
 
 
 def geom_roles(scene: Scene, names) -> tuple[np.ndarray, np.ndarray]:
@@ -246,6 +350,6 @@ def world_states(scene: Scene, vartheta: np.ndarray, translation: np.ndarray) ->
     qpos = np.zeros((n, lay.nq))
     qpos[:, :lay.n_hinge] = vartheta[:, 3:]
     qpos[:, lay.obj_qpos:lay.obj_qpos + 3] = scene.obj.position
-    qpos[:, lay.obj_qpos + 3:lay.obj_qpos + 7] = quat_from_matrix(scene.obj.rotation)
+    qpos[:, lay.obj_qpos + 3:lay.obj_qpos + 7] = _object_quat(scene.obj.rotation)
     pos, quat = root_pose(scene, vartheta, translation)
     return WorldStates(qpos, np.zeros((n, lay.nv)), vartheta[:, 3:].copy(), pos, quat)
