@@ -68,12 +68,11 @@ def cpu_backend():
     b.close()
 
 
-def _group_run(b, scenes, idx, steps):
-    """The cached run of the one batched launch of `scenes` (one Model, per-world fields),
-    world w from scenes[idx[w]]: WarpBackend._run keys a group's run by its members, the worlds
-    per scene (the batched Model depends on them) and the steps."""
-    counts = tuple(int(c) for c in np.bincount(idx, minlength=len(scenes)))
-    return b._runs[(tuple(id(s) for s in scenes), counts, steps)]
+def _group_run(b):
+    """The device state (Data, graph) of the last rollout's one batched launch (one Model,
+    per-world fields): WarpBackend caches it per union Model, worlds and steps."""
+    assert len(b.last_groups) == 1
+    return b.last_groups[0].run
 
 
 def _reset_steps(r, w):
@@ -190,7 +189,7 @@ def test_matches_mujoco_cpu(scenes, reference, cpu_backend):
     assert r.obj_quat.shape == (5, STEPS, 4) and r.hand_qpos.shape == (5, 20)
     _compare(r, reference, scenes)
     # "held" and "away" share the cube's mesh: all five worlds ran as one graph-replayed group.
-    assert _group_run(cpu_backend, scenes, idx, STEPS).graph is not None
+    assert _group_run(cpu_backend).graph is not None
     # Momentum balance of the held cube (centre of mass at its frame origin), step by step:
     # m (p[t] - 2 p[t-1] + p[t-2]) / dt^2 = f_hand(t) + m g.
     held = scenes[0]
@@ -210,27 +209,27 @@ def test_cache_and_graph_replay(scenes, cpu_backend):
     held = scenes[0]
     v, t, _ = _worlds(held)
     first = cpu_backend.rollout([held], v[:4], t[:4], STEPS)
-    run = _group_run(cpu_backend, [held], np.zeros(4, int), STEPS)
+    run = _group_run(cpu_backend)
     graph = run.graph
     assert graph is not None
     # Same shapes: the cached Data and graph are replayed, the results repeat exactly.
     again = cpu_backend.rollout([held], v[:4], t[:4], STEPS)
-    assert _group_run(cpu_backend, [held], np.zeros(4, int), STEPS).graph is graph
+    assert _group_run(cpu_backend).graph is graph
     for a, b in zip(first, again, strict=True):
         np.testing.assert_array_equal(a, b)
     # New initial states through the same graph: world order reversed, results follow.
     rev = cpu_backend.rollout([held], v[3::-1], t[3::-1], STEPS)
-    assert _group_run(cpu_backend, [held], np.zeros(4, int), STEPS).graph is graph
+    assert _group_run(cpu_backend).graph is graph
     np.testing.assert_allclose(rev.obj_pos, first.obj_pos[::-1], atol=1e-6)
     np.testing.assert_array_equal(rev.reset, first.reset[::-1])
     # A different number of worlds builds a new entry; world by world the results agree.
     two = cpu_backend.rollout([held], v[[0, 2]], t[[0, 2]], STEPS)
-    assert _group_run(cpu_backend, [held], np.zeros(2, int), STEPS)
+    assert _group_run(cpu_backend) is not run
     np.testing.assert_allclose(two.obj_pos, first.obj_pos[[0, 2]], atol=1e-6)
     np.testing.assert_array_equal(two.reset, first.reset[[0, 2]])
     # Tighter reset limits reach the replayed graph: the held cube's settling now strays.
     tight = cpu_backend.rollout([held], v[:4], t[:4], STEPS, reset_distance=1e-4)
-    assert _group_run(cpu_backend, [held], np.zeros(4, int), STEPS).graph is graph
+    assert _group_run(cpu_backend).graph is graph
     assert tight.reset[:, 1:].any(1)[[0, 1]].all()
 
 
@@ -240,7 +239,7 @@ def test_plain_loop_matches_graph(scenes, cpu_backend):
     plain = WarpBackend(device="cpu", graph=False)
     try:
         a = plain.rollout([held], v[:3], t[:3], 40)
-        assert _group_run(plain, [held], np.zeros(3, int), 40).graph is None
+        assert _group_run(plain).graph is None
     finally:
         plain.close()
     b = cpu_backend.rollout([held], v[:3], t[:3], 40)
@@ -273,7 +272,7 @@ def test_capacity_error_names_the_scene(scenes, limit):
         with pytest.raises(CapacityError, match=r"scenes\[1\] 'held'") as err:
             small.rollout([away, held], v[:3], t[:3], 3, scene_index=np.array([0, 1, 1]))
         assert "'away'" not in str(err.value) and err.value.scenes == [(1, "held")]
-        assert len(small._groups) == 1  # they did share one Model
+        assert len(small._unions) == 1  # they did share one Model
     finally:
         small.close()
 
@@ -361,12 +360,14 @@ def test_different_meshes_share_one_launch(scenes, cpu_backend, monkeypatch):
     steps = 30
     got = cpu_backend.rollout(group, v, t, steps, scene_index=idx)
     assert len(made) == 2  # one Data (and launch) for each kind of hand link
-    by_kind = [g for g in cpu_backend._groups.values()
-               if {id(c.scene) for c in g.members} in ({id(s) for s in ell},
-                                                       {id(s) for s in mesh})]
-    assert len(by_kind) == 2
-    for g in by_kind:  # world rows select each scene's meshes, -1 hides padding
-        assert g.model.geom_dataid.shape == (2 * len(g.members), g.mjm.ngeom)
+    assert {frozenset(map(id, g.scenes)) for g in cpu_backend.last_groups} == {
+        frozenset(map(id, ell)), frozenset(map(id, mesh))}
+    for g in cpu_backend.last_groups:  # world rows select each scene's meshes, -1 padding
+        rows = g.union.model.geom_dataid.numpy()
+        assert rows.shape[0] >= 2 * len(g.scenes) and rows.shape[1] == g.union.mjm.ngeom
+        for i, c in enumerate(g.comps):
+            np.testing.assert_array_equal(rows[2 * i], g.union.dataid[c.fit_key])
+            assert (rows[2 * i][sorted(c.pads)] == -1).all()
     monkeypatch.undo()
     ref = MujocoBackend(threads=1).rollout(group, v, t, steps, scene_index=idx)
     assert not got.failed.any() and not ref.failed.any()
@@ -388,6 +389,119 @@ def test_different_meshes_share_one_launch(scenes, cpu_backend, monkeypatch):
                 assert np.abs(got.obj_pos[w][k] - ref.obj_pos[w][k]).max() < 1e-3, scene.name
     finally:
         plain.close()
+
+
+def _events(names):
+    """A stage listener collecting the names of the stages that end."""
+    from hoe_train.stages import listen
+
+    return listen(lambda name, _: names.append(name))
+
+
+def _other_hand(held, offset, name):
+    """``held`` with another hand shape (beta = offset everywhere), pose and object position."""
+    obj = dataclasses.replace(held.obj, position=held.obj.position + np.array([1e-3, 0.0, 0.0]))
+    return dataclasses.replace(held, tree=hand_tree(np.full((16, 3), offset), dof=20),
+                               vartheta=held.vartheta + 0.01, obj=obj, name=name)
+
+
+def test_scenes_are_written_into_their_objects_template(scenes):
+    """Issue 20: each scene was compiled (MJCF, MuJoCo's compiler and a host put_model: tens of
+    milliseconds, for every candidate grasp of the generator). Now the first scene of an
+    object is compiled and every scene of that object (this one too) is written into that
+    model (mjcf.write_scene_values, then mj_setConst): its rows are those MuJoCo compiles
+    from the scene's own MJCF, to that text's 9-digit rounding in the float32 rows."""
+    import mujoco
+
+    from hoe_train.physics.backend_warp import _rows_agree
+    from hoe_train.physics.mjcf import scene_mjcf
+
+    held = scenes[0]
+    other = _other_hand(held, 0.03, "other")
+    b = WarpBackend(device="cpu")
+    names = []
+    try:
+        with _events(names):
+            first, second = b._compiled(held), b._compiled(other)
+        assert names.count("physics.compile") == 1 and names.count("physics.write") == 2
+        compiled = b._compile(other, mujoco.MjModel.from_xml_string(
+            scene_mjcf(other, b.config, pad_parts=1)), 1, b"compiled")
+        assert _rows_agree(second.arrays, compiled.arrays)
+        for name in ("geom_size", "body_pos", "body_invweight0", "qpos0"):  # they do differ
+            assert not np.array_equal(first.arrays[name], second.arrays[name]), name
+        assert second.key != first.key and second.fit_key == first.fit_key
+    finally:
+        b.close()
+
+
+def _random_worlds(held, n, rng):
+    v = np.tile(held.vartheta, (n, 1))
+    v[:, 3:] += 0.02 * rng.standard_normal((n, held.dof))
+    return v, np.zeros((n, 3)), np.arange(n) % 2
+
+
+def test_new_scenes_replay_the_cached_graph(scenes, monkeypatch):
+    """Issue 20: the Model, Data and captured graph were cached per scene objects, so every
+    rollout of new scenes (each round of the generator's verdicts) built and captured anew.
+    Now a union Model serves any scenes of its objects and a run any rollout of its world
+    count: two rollouts of new scenes (other hands) of the same objects replay one captured
+    graph, each world's result its scene's alone, bit for bit (Warp's CPU device; see
+    test_different_meshes_share_one_launch)."""
+    import warp
+
+    held, away = scenes
+    rng = np.random.default_rng(1)
+    captures = []
+    capture = warp.ScopedCapture
+    monkeypatch.setattr(warp, "ScopedCapture", lambda *a, **k: captures.append(1) or
+                        capture(*a, **k))
+    b = WarpBackend(device="cpu")
+    exact = WarpBackend(device="cpu", graph=False)
+    try:
+        for group in ([held, _other_hand(held, 0.04, "wide")],
+                      [_other_hand(held, -0.03, "narrow"), away]):
+            v, t, idx = _random_worlds(held, 6, rng)
+            got = b.rollout(group, v, t, 20, scene_index=idx)
+            alone = exact.rollout(group, v, t, 20, scene_index=idx)
+            for x, y in zip(got[:-1], alone[:-1], strict=True):
+                np.testing.assert_array_equal(x, y)
+        assert len(captures) == 1
+    finally:
+        b.close()
+        exact.close()
+
+
+def test_world_buckets_and_prepare(scenes):
+    """On CUDA a launch's worlds are rounded up to a bucket (world_buckets; here on the CPU):
+    9 worlds run in a run of 10 (the padding world, its hand moved away, is dropped), which
+    10 worlds of other scenes reuse; a prepared union (prepare: every mesh of the scenes given)
+    serves rollouts of its objects without a new one. Results are each world's alone, bit for
+    bit."""
+    held, away = scenes
+    rng = np.random.default_rng(2)
+    split = _split(held, "split")  # two convex parts: the union holds their meshes too
+    b = WarpBackend(device="cpu", world_buckets=True)
+    exact = WarpBackend(device="cpu", graph=False)
+    names, runs, calls = [], [], []
+    try:
+        with _events(names):
+            b.prepare([held, split], worlds=10)
+            for group, n in (([held, _other_hand(held, 0.04, "wide")], 9),
+                             ([_other_hand(held, -0.03, "narrow"), away], 10),
+                             ([split, held], 10)):
+                v, t, idx = _random_worlds(held, n, rng)
+                calls.append(((group, v, t, 20), idx, b.rollout(group, v, t, 20,
+                                                                 scene_index=idx)))
+                runs.append(_group_run(b))
+        assert names.count("physics.union") == 1 and names.count("physics.capture") == 1
+        assert runs[0] is runs[1] is runs[2] and runs[0].data.nworld == 10
+        for args, idx, got in calls:
+            alone = exact.rollout(*args, scene_index=idx)
+            for x, y in zip(got[:-1], alone[:-1], strict=True):
+                np.testing.assert_array_equal(x, y)
+    finally:
+        b.close()
+        exact.close()
 
 
 def test_bad_mesh_names_scene_geom_and_cause(scenes, cpu_backend):
@@ -414,7 +528,7 @@ def test_matches_mujoco_cuda(scenes, reference):
         # "held" and "away" share the cube's mesh: all five worlds ran as one group, its
         # loop captured as a CUDA graph.
         assert len(b._runs) == 1
-        assert _group_run(b, scenes, idx, STEPS).graph is not None
+        assert _group_run(b).graph is not None
         # The replayed graph repeats the rollout up to the GPU's contact ordering (atomics):
         # another float32 summation order of the same contacts, as MuJoCo C's float64 run is,
         # so the ends agree as _compare's do (AGREE), with the same resets and trajectories.
@@ -443,7 +557,7 @@ def test_contact_records_cuda(scenes):
         plain = b.rollout(list(scenes), v, t, STEPS, scene_index=idx)
         r = b.rollout(list(scenes), v, t, STEPS, scene_index=idx, record_contacts=True)
         check_contact_records(r, list(scenes), idx, EPS32, b.config)
-        run = _group_run(b, scenes, idx, STEPS)
+        run = _group_run(b)
         assert run.graph is not None and run.recorder.graph is not None
         some = b.rollout(list(scenes), v, t, STEPS, scene_index=idx, record_contacts=[1])
         assert set(some.contact_records.world) == {1} and run.recorder.graph is not None

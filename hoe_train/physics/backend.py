@@ -88,6 +88,11 @@ class Backend(abc.ABC):
         compile, and :class:`CapacityError` naming the scenes whose worlds overflowed.
         """
 
+    def prepare(self, scenes: Sequence[Scene], worlds: int = 1) -> None:  # noqa: B027
+        """Optional: get ready for rollouts of up to ``worlds`` worlds of scenes like
+        ``scenes`` (their objects, with any hand and pose), e.g. build once what such rollouts
+        can share on a device. Changes no result; engines without such state ignore it."""
+
     def close(self) -> None:  # noqa: B027 - optional: engines with device state override it
         """Free what the backend holds (device memory, threads); it may not be used after."""
 

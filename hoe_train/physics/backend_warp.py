@@ -24,17 +24,32 @@ device; the step loop with it is a second captured graph, so recording costs one
 step and device memory of T x (the recorded worlds' most contacts) rows, 56 bytes each.
 
 Scenes share one Model and one launch unless their structure differs (DoF form; object and
-hand links ellipsoid or mesh: mujoco-warp can hide only mesh geoms per world). The Model is
-compiled from a union MjModel holding every scene's meshes (object parts, ``link_vertices``);
-its batched fields hold each world's scene values (``put_model``'s ``batch_sizes``):
-``geom_dataid`` picks the world's meshes, -1 hiding the padding geoms that give every object
-the group's most parts, and geom sizes, bounds and poses, body masses and inertias, friction
-are the scene's own. The contact slots of all worlds form one pool (sum of their scenes'
-shares); constraint rows are per world.
+hand links ellipsoid or mesh: mujoco-warp can hide only mesh geoms per world). That Model (a
+*union*) is compiled from a union MjModel holding the meshes of every scene it has served
+(object parts, ``link_vertices``; :meth:`WarpBackend.prepare` gives it a set up front); its
+batched fields hold each world's scene values (``put_model``'s ``batch_sizes``, rows for up to
+``capacity`` worlds, written before each rollout): ``geom_dataid`` picks the world's meshes, -1
+hiding the padding geoms that give every object the kind's most parts, and geom sizes, bounds
+and poses, body masses and inertias, friction are the scene's own. The contact slots of all
+worlds form one pool (each world's share: the most of the union's scenes); constraint rows are
+per world.
 
-Model, Data, the history buffers and the captured graph of the whole T-step loop are cached per
-(group of scenes, worlds per scene, steps), so repeated calls of one shape (the sampler's K
-iterations) only reset the Data, copy the new initial states and replay the graph. Warp 1.19
+A scene's rows come from MuJoCo's compiler once per object: the first scene of an object
+(``mjcf.object_key``: its collision parts, mass properties, friction; the DoF form) is compiled,
+and every scene of that object, the first included, is written into that compiled model
+(``mjcf.write_scene_values``: the hand's links, the palm's and the object's pose) and completed
+by ``mj_setConst`` (a few tens of microseconds, where MJCF, compile and the host ``put_model``
+took some 10-40 ms a scene). The rows are those MuJoCo compiles from the scene's own MJCF up to
+that text's 9-digit rounding, checked for each object's first scene; so a world's result does
+not depend on which scenes came before. Other scenes (mesh links, ellipsoid objects) are
+compiled, cached by their MJCF text.
+
+Data, the history buffers and the captured graph of the whole T-step loop (a *run*) are cached
+per (union, worlds, steps), so any later rollout of that many worlds of the union's scenes (the
+sampler's K iterations; the generator's rounds of new candidate grasps) only writes the rows,
+resets the Data, copies the new initial states and replays the graph. On CUDA the worlds are
+rounded up to a bucket (four an octave; the padding worlds hold the last world's scene with the
+hand moved away, and are dropped), so rollouts of varying size replay a few graphs. Warp 1.19
 captures graphs on CUDA and on CPU alike (on CPU the replay avoids Python's per-launch cost,
 about 25x faster).
 
@@ -63,6 +78,7 @@ from typing import Any
 
 import numpy as np
 
+from ..stages import stage
 from .backend import Backend, CapacityError
 from .config import PhysicsConfig
 from .mjcf import (
@@ -72,8 +88,10 @@ from .mjcf import (
     geom_roles,
     layout,
     mesh_assets,
+    object_key,
     scene_mjcf,
     world_states,
+    write_scene_values,
 )
 from .rollout import EXPLODED_SPEED, ContactRecord, RolloutResult, check_batch, recorded_worlds
 from .scene import Scene
@@ -258,17 +276,22 @@ def _contact_kernel():
 
 @dataclasses.dataclass
 class _SceneModel:
-    """One scene compiled on the host for a group whose objects have ``pad`` mesh geoms."""
+    """One scene compiled on the host for a group whose objects have ``pad`` mesh geoms: what a
+    batched Model takes of it (the MjModel itself is not kept)."""
 
-    scene: Scene  # kept alive so that its id() stays unique while cached
-    mjm: Any  # its MjModel, object padded to ``pad`` mesh geoms
+    scene: Scene  # the first scene of this MJCF (its meshes); kept alive while cached
+    key: bytes  # digest of its MJCF text or of its per-scene rows: equal rows, equal key
+    fit_key: bytes  # equal for entries of equal unbatched arrays and meshes (_Union.dataid)
+    pad: int
     arrays: dict  # mujoco-warp's batchable Model arrays of this scene (one world's row each)
     meshes: dict  # mesh name -> content key (digest of its vertices)
+    geom_mesh: dict  # mesh geom id (padding geoms left out) -> its mesh's content key
+    mesh_check: dict  # content key -> digest of MuJoCo's processing of that mesh
     pads: frozenset  # geom ids of the padding geoms (absent from this scene's worlds)
     sensor_adr: int
     nconmax: int
     njmax: int
-    fixed: str  # _fixed_digest of its Model
+    fixed: str  # _fixed_digest of its MjModel
     most: int  # the most hand-object contacts one world of it can have (_sizes)
 
     @property
@@ -278,18 +301,29 @@ class _SceneModel:
 
 
 @dataclasses.dataclass
-class _Group:
-    """Scenes that share one mujoco-warp Model: world w of scene members[i] for counts[i]
-    consecutive worlds, each taking its batched fields (meshes included) from its scene."""
+class _Union:
+    """One mujoco-warp Model that worlds of many scenes of one signature share: the MjModel of
+    its first scene (``base``) plus every mesh of a library of scenes, its batched arrays
+    (``batched``, ``capacity`` rows) holding each world's scene values, ``geom_dataid``
+    selecting the world's meshes (-1 hides a padding geom). A rollout writes its worlds' rows
+    (``placed``: of which scenes, how many worlds each) and replays the graphs of its runs."""
 
-    members: tuple  # the _SceneModel of each member (keeps the scenes alive)
-    counts: tuple
-    mjm: Any  # the union MjModel: the first member's, plus every member's meshes
+    signature: str
+    pad: int
+    mjm: Any
     model: Any
+    capacity: int
+    batched: frozenset
+    base_rows: dict  # name -> the base scene's row of every batchable array
+    mesh_ids: dict  # content key -> mesh id in the union
+    mesh_check: dict  # content key -> digest of the union's processing of that mesh
+    vertices: dict  # content key -> (V, 3) [m] vertices (a grown union takes them over)
     sensor_adr: int
-    njmax: int  # per world
-    naconmax: int  # the contact pool of all worlds: sum of each world's scene nconmax
     roles: tuple  # geom_roles of the union model: (link, part) (ngeom,) int
+    dataid: dict = dataclasses.field(default_factory=dict)  # _SceneModel.fit_key -> row/None
+    nconmax: int = 0  # the most contacts and constraint rows of one world of the scenes it
+    njmax: int = 0  # has held so far (they size new runs)
+    placed: tuple | None = None
 
 
 # Model arrays that may differ within a batched group although mujoco-warp does not batch them:
@@ -298,7 +332,20 @@ _UNBATCHED_OK = frozenset({"dof_length"})
 # Fixed (unbatched) arrays that hold mesh data: the union Model holds every scene's meshes there,
 # which the batched geom_dataid selects per world.
 _MESH_PREFIXES = ("mesh_", "oct_")
-_SCENE_CACHE = 256  # compiled scenes kept on the host (MjModel and a few arrays each)
+# Batched in every union: the arrays that differ between two scenes of one kind (another hand
+# shape, object, object pose or friction; the compiler's derived values with them). A union
+# batches the others only where its first scenes differ in them.
+_PER_SCENE = frozenset({
+    "actuator_acc0", "body_inertia", "body_invweight0", "body_ipos", "body_iquat", "body_mass",
+    "body_pos", "body_quat", "body_subtreemass", "dof_invweight0", "geom_aabb", "geom_dataid",
+    "geom_friction", "geom_pos", "geom_quat", "geom_rbound", "geom_size", "qpos0",
+    "qpos_spring"})
+_SCENE_CACHE = 2048  # compiled scenes kept on the host (a few batchable arrays each)
+_TEMPLATES = 128  # objects whose compiled model (about 1 MB each) is kept to write scenes into
+_UNION_MESHES = 1024  # meshes a union holds at most; a union that would grow past starts afresh
+# A padding world (a bucket's rows beyond the rollout's worlds) holds the last world's scene
+# with the hand this far [m] along x from its pose: no contacts, so no share of the pool.
+_PAD_OFFSET = 1.0
 
 
 @functools.lru_cache(maxsize=1)
@@ -320,18 +367,36 @@ def _kind(scene: Scene) -> tuple:
     return scene.dof, bool(scene.obj.parts), scene.link_vertices is not None
 
 
-def _fixed_digest(model, mjm) -> str:
-    """A digest of the sizes and unbatched arrays other than mesh data (which a group's union
-    Model holds for all its scenes)."""
+def _fixed_digest(mjm) -> str:
+    """A digest of the sizes and of the MjModel arrays that mujoco-warp's unbatched Model
+    arrays copy (``put_model``; its other unbatched arrays are derived from these), but for mesh
+    data (which a group's union Model holds for all its scenes)."""
     h = hashlib.sha1()
     h.update(repr((mjm.nq, mjm.nv, mjm.nu, mjm.nbody, mjm.ngeom, mjm.nsensordata)).encode())
     for name in _model_array_fields()[1]:
-        arr = getattr(model, name, None)
-        if arr is None or name in _UNBATCHED_OK or name.startswith(_MESH_PREFIXES):
+        if name in _UNBATCHED_OK or name.startswith(_MESH_PREFIXES):
             continue
-        a = arr.numpy()
-        h.update(name.encode() + repr(a.shape).encode() + np.ascontiguousarray(a).tobytes())
+        a = getattr(mjm, name, None)
+        if isinstance(a, np.ndarray):
+            h.update(name.encode() + repr(a.shape).encode() + np.ascontiguousarray(a).tobytes())
     return h.hexdigest()
+
+
+def _mesh_digest(mjm, mesh: int) -> str:
+    """A digest of MuJoCo's processing of mesh ``mesh`` (its sizes, frame and vertices)."""
+    h = hashlib.sha1()
+    for f in _MESH_CHECK:
+        h.update(np.ascontiguousarray(getattr(mjm, f)[mesh]).tobytes())
+    a, n = int(mjm.mesh_vertadr[mesh]), int(mjm.mesh_vertnum[mesh])
+    h.update(np.ascontiguousarray(mjm.mesh_vert[a:a + n]).tobytes())
+    return h.hexdigest()
+
+
+def _bucket(n: int) -> int:
+    """``n`` worlds rounded up to four steps an octave (8, 10, 12, 14, 16, 20, ...; at most 25 %
+    more): the world counts a device's cached graphs are captured for."""
+    step = 1 << max(0, n.bit_length() - 3)
+    return -(-n // step) * step
 
 
 def _pair_contacts(mjm, g1: int, g2: int) -> int:
@@ -354,6 +419,36 @@ _MESH_CHECK = ("mesh_vertnum", "mesh_pos", "mesh_quat", "mesh_polynum", "mesh_fa
 
 
 @dataclasses.dataclass
+class _Template:
+    """The compiled model of the first scene of one object (``mjcf.object_key``): every other
+    scene of that object is written into it (``mjcf.write_scene_values``, then MuJoCo's
+    ``mj_setConst``) instead of compiled, its per-scene arrays read back."""
+
+    comp: _SceneModel  # the first scene's entry: structure, meshes, object rows, sizes
+    mjm: Any
+    data: Any  # for mj_setConst
+
+
+def _rows_agree(got: dict, want: dict) -> bool:
+    """The batchable rows of a written scene against its compiled ones: equal names, dtypes,
+    shapes and integers; floats within 4 float32 ulps of each array's scale (the rows are
+    float32, and the compiled model took the MJCF's 9-digit values: 5e-10 relative)."""
+    if got.keys() != want.keys():
+        return False
+    for name, b in want.items():
+        a = got[name]
+        if a.dtype != b.dtype or a.shape != b.shape:
+            return False
+        if a.dtype.kind != "f":
+            if not np.array_equal(a, b):
+                return False
+        elif not np.allclose(a, b, rtol=0, atol=4 * np.finfo(np.float32).eps
+                             * max(float(np.abs(b).max(initial=0.0)), 1e-30)):
+            return False
+    return True
+
+
+@dataclasses.dataclass
 class _Recorder:
     """Device rows of recorded contacts, ``capacity`` per step, and the graph that fills them."""
 
@@ -369,8 +464,12 @@ class _Recorder:
 
 @dataclasses.dataclass
 class _Run:
-    """Device state for rollouts of one (group, steps): Data, histories, graph."""
+    """Device state for rollouts of ``n`` worlds of one union for ``steps`` steps: Data (a
+    contact pool of ``naconmax``, ``njmax`` constraint rows a world), histories, graph."""
 
+    union: _Union  # kept alive: the run's cache key holds its id
+    naconmax: int
+    njmax: int
     data: Any
     start: Any  # (n, 7) float32
     com: Any  # (n, 3) float32
@@ -386,6 +485,18 @@ class _Run:
     recorder: _Recorder | None = None
 
 
+@dataclasses.dataclass
+class _Placed:
+    """One group of a rollout: its scenes (with their compiled entries) and worlds per scene,
+    the union and run it went to (kept for inspection: ``WarpBackend.last_groups``)."""
+
+    scenes: tuple
+    comps: tuple
+    counts: tuple
+    union: _Union
+    run: _Run
+
+
 class WarpBackend(Backend):
     """Rollouts of scenes with mujoco-warp on ``device`` ("cuda", "cuda:N" or "cpu"; default
     the first GPU if Warp sees one, else the CPU).
@@ -399,8 +510,12 @@ class WarpBackend(Backend):
     nconmax / njmax: contacts / constraint rows allocated per world (default: sized from the
     scene's hand-object geom pairs; the contact slots of all worlds form one pool); a rollout
     that exceeds them raises :class:`CapacityError` naming the scenes. cache_size: how many
-    (group of scenes, worlds per scene, steps) device states to keep. On a GPU, contacts are
-    gathered with atomics, so a repeated call matches the last one to float32 rounding only.
+    union Models and how many (union, worlds, steps) device states to keep. world_buckets:
+    round each launch's worlds up to a bucket (:func:`_bucket`; the extra worlds are simulated
+    and dropped), so that rollouts of varying size replay a few captured graphs (default: on
+    CUDA, where a world costs little and a capture much; on the CPU every world costs). On a
+    GPU, contacts are gathered with atomics, so a repeated call matches the last one to
+    float32 rounding only.
     """
 
     name = "warp"
@@ -408,7 +523,7 @@ class WarpBackend(Backend):
 
     def __init__(self, config: PhysicsConfig | None = None, *, device: str | None = None,
                  graph: bool = True, nconmax: int | None = None, njmax: int | None = None,
-                 cache_size: int = 4):
+                 cache_size: int = 32, world_buckets: bool | None = None):
         for key, v in (("nconmax", nconmax), ("njmax", njmax)):
             if v is not None and not (isinstance(v, int) and v >= 1):
                 raise ValueError(f"WarpBackend: {key} must be a positive integer, got {v!r}")
@@ -425,11 +540,18 @@ class WarpBackend(Backend):
             raise ValueError(f"WarpBackend: unknown Warp device {device!r}: {exc}") from exc
         self.device = str(self._device)
         self.graph = bool(graph)
+        self.world_buckets = self._device.is_cuda if world_buckets is None else bool(
+            world_buckets)
         self._nconmax, self._njmax = nconmax, njmax
         self.cache_size = cache_size
-        self._models: OrderedDict[tuple, _SceneModel] = OrderedDict()
-        self._groups: OrderedDict[tuple, _Group] = OrderedDict()
+        self._models: OrderedDict[bytes, _SceneModel] = OrderedDict()  # by MJCF digest
+        self._templates: OrderedDict[bytes, _Template | None] = OrderedDict()  # object_key
+        self._by_id: OrderedDict[tuple, tuple[Scene, _SceneModel]] = OrderedDict()
+        self._row_specs: dict[tuple, dict | None] = {}  # (kind, pad) -> checked row layout
+        self._pads: dict[tuple, int] = {}  # kind -> the object padding its scenes compile at
+        self._unions: OrderedDict[int, _Union] = OrderedDict()
         self._runs: OrderedDict[tuple, _Run] = OrderedDict()
+        self.last_groups: list[_Placed] = []  # the groups of the last rollout
 
     @property
     def deterministic(self) -> bool:
@@ -439,19 +561,91 @@ class WarpBackend(Backend):
     # -- compiled scenes --------------------------------------------------------------------
 
     def _compiled(self, scene: Scene, pad: int = 0) -> _SceneModel:
-        """``scene`` compiled with its object padded to ``pad`` mesh geoms (0: its own)."""
-        key = (id(scene), max(pad, len(scene.obj.parts)))
-        if key in self._models:
-            self._models.move_to_end(key)
-            return self._models[key]
+        """``scene`` at its object padded to ``pad`` mesh geoms (0: its own), cached per scene
+        object: a mesh object with ellipsoid links is written into its object's template
+        (:class:`_Template`: no MJCF, no compile), another scene compiled (cached per MJCF
+        text)."""
+        pad = max(pad, len(scene.obj.parts))
+        key = (id(scene), pad)
+        hit = self._by_id.get(key)
+        if hit is not None:
+            self._by_id.move_to_end(key)
+            return hit[1]
+        comp = None
+        if scene.obj.parts and scene.link_vertices is None:
+            comp = self._templated(scene, pad)
+        if comp is None:
+            comp = self._from_text(scene, scene_mjcf(scene, self.config, pad_parts=pad), pad)
+        self._by_id[key] = (scene, comp)
+        while len(self._by_id) > _SCENE_CACHE:
+            self._by_id.popitem(last=False)
+        return comp
+
+    def _from_text(self, scene: Scene, text: str, pad: int, *, keep: bool = False):
+        """The entry of ``scene``'s MJCF ``text`` (cached per text), with its MjModel where
+        ``keep`` (then compiled afresh: a template is written into)."""
+        digest = hashlib.sha1(text.encode()).digest()
+        comp = None if keep else self._models.get(digest)
+        mjm = None
+        if comp is None:
+            import mujoco
+
+            with stage("physics.compile"):
+                try:
+                    mjm = mujoco.MjModel.from_xml_string(text)
+                except ValueError as exc:
+                    raise compile_error(scene, exc) from exc
+                comp = self._compile(scene, mjm, pad, digest)
+            self._models[digest] = comp
+        self._models.move_to_end(digest)
+        while len(self._models) > _SCENE_CACHE:
+            self._models.popitem(last=False)
+        return (comp, mjm) if keep else comp
+
+    def _templated(self, scene: Scene, pad: int) -> _SceneModel | None:
+        """``scene`` written into its object's template (made from this scene if there is
+        none), or None where that cannot serve: a form whose rows put_model changes, or a
+        template whose written rows disagreed with its compiled ones (then every scene of the
+        object is compiled)."""
         import mujoco
 
-        mjw = _mjw()
-        pad = key[1]
-        try:
-            mjm = mujoco.MjModel.from_xml_string(scene_mjcf(scene, self.config, pad_parts=pad))
-        except ValueError as exc:
-            raise compile_error(scene, exc) from exc
+        okey = object_key(scene, pad)
+        if okey not in self._templates:
+            comp, mjm = self._from_text(scene, scene_mjcf(scene, self.config, pad_parts=pad),
+                                        pad, keep=True)
+            tpl = _Template(comp, mjm, mujoco.MjData(mjm))
+            if self._row_specs.get((_kind(scene), pad)) is None or not _rows_agree(
+                    self._write(tpl, scene).arrays, comp.arrays):
+                tpl = None
+            self._templates[okey] = tpl
+            while len(self._templates) > _TEMPLATES:
+                self._templates.popitem(last=False)
+        self._templates.move_to_end(okey)
+        tpl = self._templates[okey]
+        if tpl is None:
+            return None
+        with stage("physics.write"):
+            return self._write(tpl, scene)
+
+    def _write(self, tpl: _Template, scene: Scene) -> _SceneModel:
+        """``scene``'s entry from its template: its values written, mj_setConst, the
+        per-scene rows read back (the others are the template's)."""
+        import mujoco
+
+        write_scene_values(tpl.mjm, scene)
+        mujoco.mj_setConst(tpl.mjm, tpl.data)
+        spec = self._row_specs[(_kind(scene), tpl.comp.pad)]
+        rows = dict(tpl.comp.arrays)
+        h = hashlib.sha1(tpl.comp.key)
+        for n in sorted(_PER_SCENE & set(spec)):
+            dtype, shape = spec[n]
+            rows[n] = np.asarray(getattr(tpl.mjm, n)).astype(dtype).reshape(shape)
+            h.update(rows[n].tobytes())
+        return dataclasses.replace(tpl.comp, scene=scene, key=h.digest(), arrays=rows)
+
+    def _compile(self, scene: Scene, mjm, pad: int, digest: bytes) -> _SceneModel:
+        import mujoco
+
         lay = layout(scene)
         jnt = mujoco.mj_name2id(mjm, mujoco.mjtObj.mjOBJ_JOINT, "object_free")
         sensor = mujoco.mj_name2id(mjm, mujoco.mjtObj.mjOBJ_SENSOR, "hand_on_object")
@@ -465,115 +659,170 @@ class WarpBackend(Backend):
                              f"{wanted}")
         pads = frozenset(mujoco.mj_name2id(mjm, mujoco.mjtObj.mjOBJ_GEOM, f"object_geom{i}")
                          for i in range(len(scene.obj.parts), pad))
-        with _wp().ScopedDevice("cpu"):  # host copies: only its arrays are kept
-            model = mjw.put_model(mjm)
-        arrays = {name: getattr(model, name).numpy()[0] for name in _model_array_fields()[0]
-                  if getattr(model, name, None) is not None}
         meshes = {name: hashlib.sha1(np.ascontiguousarray(v, dtype=np.float64).tobytes())
                   .hexdigest() for name, v in mesh_assets(scene).items()}
+        mesh_id = {mujoco.mj_name2id(mjm, mujoco.mjtObj.mjOBJ_MESH, name): content
+                   for name, content in meshes.items()}
+        geom_mesh = {int(g): mesh_id[int(mjm.geom_dataid[g])]
+                     for g in np.flatnonzero(mjm.geom_dataid >= 0) if int(g) not in pads}
         nconmax, njmax, most = self._sizes(mjm, pads)
-        while len(self._models) >= _SCENE_CACHE:
-            self._models.popitem(last=False)
-        comp = _SceneModel(scene, mjm, arrays, meshes, pads, int(mjm.sensor_adr[sensor]),
-                           nconmax, njmax, _fixed_digest(model, mjm), most)
-        self._models[key] = comp
-        return comp
+        return _SceneModel(scene, digest, digest, pad, self._rows_of(mjm, (_kind(scene), pad)),
+                           meshes, geom_mesh,
+                           {c: _mesh_digest(mjm, m) for m, c in mesh_id.items()}, pads,
+                           int(mjm.sensor_adr[sensor]), nconmax, njmax, _fixed_digest(mjm), most)
 
-    def _batched(self, members: list[Scene], counts: list[int]) -> _Group:
-        """The cached Model of a group: members share a signature (at the group's padding)."""
-        key = (tuple(id(s) for s in members), tuple(counts))
-        if key in self._groups:
-            self._groups.move_to_end(key)
-            return self._groups[key]
-        group = self._build(members, counts)
-        while len(self._groups) >= self.cache_size:
-            self._groups.popitem(last=False)
-        self._groups[key] = group
-        return group
+    def _rows_of(self, mjm, form: tuple) -> dict:
+        """mujoco-warp's batchable Model arrays of ``mjm``, one world's row each. ``put_model``
+        copies them from the MjModel; that is checked (against ``put_model`` on the host) for
+        the first scene of each (kind, padding) ``form``, whose rows then give the dtypes and
+        shapes of the copies; a form whose arrays put_model changes takes put_model's for every
+        scene (slow: tens of milliseconds each)."""
+        names = _model_array_fields()[0]
+        spec = self._row_specs.get(form, False)
+        if spec is False or spec is None:
+            mjw = _mjw()
+            with _wp().ScopedDevice("cpu"):  # host copies: only its arrays are kept
+                model = mjw.put_model(mjm)
+            rows = {name: getattr(model, name).numpy()[0] for name in names
+                    if getattr(model, name, None) is not None}
+            if spec is False:
+                same = all(hasattr(mjm, n) and np.asarray(getattr(mjm, n)).size == r.size
+                           and np.array_equal(np.asarray(getattr(mjm, n)).astype(r.dtype)
+                                              .reshape(r.shape), r) for n, r in rows.items())
+                self._row_specs[form] = ({n: (r.dtype, r.shape) for n, r in rows.items()}
+                                         if same else None)
+            return rows
+        return {n: np.asarray(getattr(mjm, n)).astype(dtype).reshape(shape)
+                for n, (dtype, shape) in spec.items()}
 
-    def _build(self, members: list[Scene], counts: list[int]) -> _Group:
-        """One Model for the worlds of ``members`` (counts[i] worlds each, scene by scene): the
-        union MjModel holds every member's meshes; batched fields (geom_dataid selecting each
-        world's meshes, -1 for padding; geom sizes, bounds, poses, masses...) hold each world's
-        scene's values."""
+    # -- union Models -----------------------------------------------------------------------
+
+    def _union_for(self, comps: list[_SceneModel], n_world: int) -> _Union:
+        """A cached union that holds ``comps`` (their signature, meshes and unbatched arrays)
+        in at least ``n_world`` rows, else a new one: it takes over the most recent union's
+        meshes of that signature (unless it would hold more than _UNION_MESHES), so that the
+        unions of a process converge on one that fits every scene it simulates."""
+        sig = comps[0].signature
+        most = max(c.nconmax for c in comps), max(c.njmax for c in comps)
+        for key in reversed(self._unions):
+            u = self._unions[key]
+            if u.signature == sig and u.capacity >= n_world and all(
+                    self._fits(u, c) is not None for c in comps):
+                self._unions.move_to_end(key)
+                u.nconmax, u.njmax = max(u.nconmax, most[0]), max(u.njmax, most[1])
+                return u
+        prev = next((u for u in reversed(self._unions.values()) if u.signature == sig), None)
+        with stage("physics.union"):
+            u = self._new_union(comps, n_world, prev)
+        u.nconmax, u.njmax = most
+        if prev is not None:
+            u.nconmax, u.njmax = max(u.nconmax, prev.nconmax), max(u.njmax, prev.njmax)
+        if prev is not None and set(prev.vertices) <= set(u.vertices):  # superseded
+            self._drop_union(prev)
+        while len(self._unions) >= self.cache_size:
+            self._drop_union(next(iter(self._unions.values())))
+        self._unions[id(u)] = u
+        return u
+
+    def _drop_union(self, u: _Union) -> None:
+        self._unions.pop(id(u), None)
+        for key in [k for k, r in self._runs.items() if r.union is u]:
+            del self._runs[key]
+
+    @staticmethod
+    def _fits(u: _Union, comp: _SceneModel):
+        """``comp``'s geom_dataid row in ``u`` (padding -1), or None where ``u`` cannot hold it
+        (a mesh it lacks or processed otherwise, an unbatched array that differs)."""
+        if comp.fit_key in u.dataid:
+            return u.dataid[comp.fit_key]
+        row = None
+        if all(u.mesh_check.get(c) == comp.mesh_check[c] for c in comp.geom_mesh.values()) and \
+                all(np.array_equal(r, u.base_rows[n]) for n, r in comp.arrays.items()
+                    if n not in u.batched):
+            row = comp.arrays["geom_dataid"].copy()
+            row[row >= 0] = -1
+            for g, content in comp.geom_mesh.items():
+                row[g] = u.mesh_ids[content]
+        u.dataid[comp.fit_key] = row
+        return row
+
+    def _new_union(self, comps: list[_SceneModel], n_world: int, prev: _Union | None
+                   ) -> _Union:
+        """The union Model of ``comps`` (and of ``prev``'s meshes, batched arrays and capacity
+        where given): the first comp's MJCF plus the other meshes as extra assets; batched
+        arrays: _PER_SCENE, those the comps differ in, and prev's."""
         import mujoco
 
         mjw = _mjw()
-        pad = max(len(s.obj.parts) for s in members)
-        comps = [self._compiled(s, pad) for s in members]
         base = comps[0]
-        # The union: the first member's MJCF plus the other members' distinct meshes.
-        extra, names = {}, {}  # union mesh name -> vertices; content key -> union mesh name
+        own = set(base.meshes.values())
+        vertices: dict[str, np.ndarray] = {}
+        if prev is not None and len(prev.vertices) < _UNION_MESHES:
+            vertices.update(prev.vertices)
         for c in comps:
             assets = None
             for name, content in c.meshes.items():
-                if content in names:
-                    continue
-                if c is base:
-                    names[content] = name
-                    continue
-                if assets is None:
-                    assets = mesh_assets(c.scene)
-                names[content] = f"union_mesh{len(extra)}"
-                extra[names[content]] = assets[name]
-        if extra:
-            try:
-                mjm = mujoco.MjModel.from_xml_string(scene_mjcf(
-                    base.scene, self.config, pad_parts=pad, extra_meshes=extra))
-            except ValueError as exc:
-                raise ValueError(f"scenes {[s.name for s in members]}: MuJoCo could not compile "
-                                 f"their shared model: {exc}") from exc
-        else:
-            mjm = base.mjm
-        union_id = {name: mujoco.mj_name2id(mjm, mujoco.mjtObj.mjOBJ_MESH, name)
-                    for name in names.values()}
-        n_world = int(sum(counts))
-        dataid = []
-        for c in comps:
-            row = c.arrays["geom_dataid"].copy()
-            for g in np.flatnonzero(row >= 0):
-                own = mujoco.mj_id2name(c.mjm, mujoco.mjtObj.mjOBJ_MESH, int(row[g]))
-                row[g] = -1 if g in c.pads else union_id[names[c.meshes[own]]]
-                self._check_mesh(c, int(c.arrays["geom_dataid"][g]), mjm, int(row[g]))
-            dataid.append(row)
-        rows = {name: [c.arrays[name] for c in comps] for name in base.arrays}
-        rows["geom_dataid"] = dataid
-        differing = [name for name, r in rows.items()
-                     if any(not np.array_equal(x, r[0]) for x in r[1:])]
-        with self._scoped_device():
-            model = mjw.put_model(mjm, batch_sizes={k: n_world for k in differing})
-            for name, r in rows.items():
-                arr = getattr(model, name)
-                if name in differing:
-                    arr.assign(np.concatenate([np.repeat(x[None], n, axis=0)
-                                               for x, n in zip(r, counts, strict=True)]))
-                elif not np.array_equal(arr.numpy()[0], r[0]):  # the union's own differs
-                    arr.assign(r[0][None])
-        if _fixed_digest(model, mjm) != base.fixed:
-            raise RuntimeError(f"scenes {[s.name for s in members]}: their union model's "
+                if content not in vertices:
+                    assets = assets if assets is not None else mesh_assets(c.scene)
+                    vertices[content] = assets[name]
+        extra = {f"union_mesh{i}": v for i, v in
+                 enumerate(v for c, v in vertices.items() if c not in own)}
+        try:
+            mjm = mujoco.MjModel.from_xml_string(scene_mjcf(
+                base.scene, self.config, pad_parts=base.pad, extra_meshes=extra))
+        except ValueError as exc:
+            raise ValueError(f"scenes {[c.scene.name for c in comps]}: MuJoCo could not "
+                             f"compile their shared model: {exc}") from exc
+        if _fixed_digest(mjm) != base.fixed:
+            raise RuntimeError(f"scenes {[c.scene.name for c in comps]}: their union model's "
                                "unbatched arrays differ from the first scene's")
+        names = dict(base.meshes)  # mesh name in the union -> content
+        names.update({f"union_mesh{i}": c for i, c in
+                      enumerate(c for c in vertices if c not in own)})
+        mesh_ids = {c: mujoco.mj_name2id(mjm, mujoco.mjtObj.mjOBJ_MESH, n)
+                    for n, c in names.items()}
+        batched = set(_PER_SCENE) | set(prev.batched if prev is not None else ())
+        batched |= {n for n, r in base.arrays.items()
+                    if any(not np.array_equal(c.arrays[n], r) for c in comps[1:])}
+        batched &= set(base.arrays)
+        capacity = max(_bucket(n_world) if self.world_buckets else n_world,
+                       prev.capacity if prev is not None else 0)
+        with self._scoped_device():
+            model = mjw.put_model(mjm, batch_sizes={k: capacity for k in batched})
+            for name, r in base.arrays.items():
+                if name not in batched and not np.array_equal(
+                        getattr(model, name).numpy()[0], r):  # the union's own differs
+                    getattr(model, name).assign(r[None])
         model.opt.warn_overflow = 0  # overflows are checked after the rollout and raised
         if self._device.is_cuda and not _wp().is_conditional_graph_supported():
             model.opt.graph_conditional = False
-        names = [mujoco.mj_id2name(mjm, mujoco.mjtObj.mjOBJ_GEOM, g) for g in range(mjm.ngeom)]
-        return _Group(tuple(comps), tuple(counts), mjm, model, base.sensor_adr,
-                      max(c.njmax for c in comps),
-                      int(sum(c.nconmax * n for c, n in zip(comps, counts, strict=True))),
-                      geom_roles(base.scene, names))
+        geoms = [mujoco.mj_id2name(mjm, mujoco.mjtObj.mjOBJ_GEOM, g) for g in range(mjm.ngeom)]
+        u = _Union(base.signature, base.pad, mjm, model, capacity, frozenset(batched),
+                   base.arrays, mesh_ids, {c: _mesh_digest(mjm, m) for c, m in mesh_ids.items()},
+                   vertices, base.sensor_adr, geom_roles(base.scene, geoms))
+        for c in comps:
+            if self._fits(u, c) is None:
+                raise RuntimeError(f"scene {c.scene.name!r}: its meshes compiled differently "
+                                   "in the batch's union model")
+        return u
 
-    @staticmethod
-    def _check_mesh(comp: _SceneModel, own: int, union, uid: int) -> None:
-        """The union's mesh ``uid`` is exactly ``comp``'s mesh ``own`` (same MuJoCo
-        processing of the same vertices), else RuntimeError."""
-        if uid < 0:
+    def _place(self, u: _Union, comps: list[_SceneModel], counts: list[int], n: int) -> None:
+        """Write the batched rows of ``n`` worlds into ``u``: counts[i] worlds of comps[i] in
+        order, then copies of the last world's (padding worlds)."""
+        placed = (tuple(c.key for c in comps), tuple(counts), n)
+        if u.placed == placed:
             return
-        m = comp.mjm
-        same = all(np.array_equal(getattr(m, f)[own], getattr(union, f)[uid]) for f in _MESH_CHECK)
-        a, n = int(m.mesh_vertadr[own]), int(m.mesh_vertnum[own])
-        b = int(union.mesh_vertadr[uid])
-        if not (same and np.array_equal(m.mesh_vert[a:a + n], union.mesh_vert[b:b + n])):
-            raise RuntimeError(f"scene {comp.scene.name!r}: mesh {own} compiled differently in "
-                               "the batch's union model")
+        extra = n - int(sum(counts))
+        with self._scoped_device():
+            for name in sorted(u.batched):
+                rows = [u.dataid[c.fit_key] if name == "geom_dataid" else c.arrays[name]
+                        for c in comps]
+                reps = list(counts)
+                reps[-1] += extra
+                arr = np.concatenate([np.repeat(r[None], k, axis=0)
+                                      for r, k in zip(rows, reps, strict=True)])
+                getattr(u.model, name)[:n].assign(arr)
+        u.placed = placed
 
     def _sizes(self, mjm, pads=frozenset()) -> tuple[int, int, int]:
         """(nconmax, njmax, most) per world: every hand-object geom pair in contact with its
@@ -597,9 +846,12 @@ class WarpBackend(Backend):
 
     def close(self) -> None:
         """Drop the cached graphs, device states and models (frees device memory)."""
+        self.last_groups = []
         self._runs.clear()
-        self._groups.clear()
+        self._unions.clear()
         self._models.clear()
+        self._by_id.clear()
+        self._templates.clear()
 
     def __del__(self):
         try:
@@ -609,13 +861,11 @@ class WarpBackend(Backend):
 
     # -- device states ----------------------------------------------------------------------
 
-    def _new_run(self, group: _Group, steps: int) -> _Run:
+    def _new_run(self, u: _Union, n: int, steps: int, naconmax: int, njmax: int) -> _Run:
         wp, mjw = _wp(), _mjw()
-        n = int(sum(group.counts))
         with self._scoped_device():
-            data = mjw.make_data(group.mjm, nworld=n, naconmax=group.naconmax,
-                                 njmax=group.njmax)
-            return _Run(data=data,
+            data = mjw.make_data(u.mjm, nworld=n, naconmax=naconmax, njmax=njmax)
+            return _Run(union=u, naconmax=naconmax, njmax=njmax, data=data,
                         start=wp.zeros((n, 7), dtype=wp.float32),
                         com=wp.zeros((n, 3), dtype=wp.float32),
                         pre=wp.zeros((n, 7), dtype=wp.float32),
@@ -626,43 +876,51 @@ class WarpBackend(Backend):
                         wrench_hist=wp.zeros((n, steps, _WRENCH_DIM), dtype=wp.float32),
                         reset_hist=wp.zeros((n, steps), dtype=wp.int32))
 
-    def _run(self, group: _Group, steps: int) -> _Run:
-        key = (tuple(id(c.scene) for c in group.members), group.counts, steps)
-        if key in self._runs:
+    def _run(self, u: _Union, n: int, steps: int, naconmax: int, njmax: int) -> _Run:
+        """The cached run of ``n`` worlds of ``u`` for ``steps`` steps with at least this pool
+        and these rows a world; a new one (or one replacing a run that has less: a new Data
+        and graph) pools the most contacts a world of the union's scenes can have
+        (``u.nconmax``) for every world, and gives each their most rows (``u.njmax``), so that
+        other scenes of the union fit it too."""
+        key = (id(u), n, steps)
+        run = self._runs.get(key)
+        if run is not None and run.naconmax >= naconmax and run.njmax >= njmax:
             self._runs.move_to_end(key)
-            return self._runs[key]
+            return run
+        naconmax, njmax = max(naconmax, n * u.nconmax), max(njmax, u.njmax)
+        if run is not None:
+            del self._runs[key]
         while len(self._runs) >= self.cache_size:
             self._runs.popitem(last=False)
-        self._runs[key] = self._new_run(group, steps)
-        return self._runs[key]
+        run = self._runs[key] = self._new_run(u, n, steps, naconmax, njmax)
+        return run
 
-    def _step(self, group: _Group, run: _Run, lay: Layout, rec: _Recorder | None = None
-              ) -> None:
+    def _step(self, u: _Union, run: _Run, lay: Layout, rec: _Recorder | None = None) -> None:
         """One physics step of every world, then (recording) the contact-record kernel, then
         the record-and-reset kernel."""
         wp, mjw = _wp(), _mjw()
         d = run.data
-        mjw.step(group.model, d)
+        mjw.step(u.model, d)
         if rec is not None:
             c = d.contact
             wp.launch(_contact_kernel(), dim=d.naconmax,
-                      inputs=[int(group.model.opt.cone), c.frame, c.friction, c.dim,
+                      inputs=[int(u.model.opt.cone), c.frame, c.friction, c.dim,
                               c.efc_address, c.adhesion, d.efc.force, d.njmax, d.nacon,
                               c.worldid, c.geom, c.pos, c.dist, *rec.roles, rec.recorded,
                               run.step, rec.count, *rec.rows])
         wp.launch(_record_kernel(), dim=d.nworld,
-                  inputs=[d.qpos, d.qvel, d.qacc_warmstart, d.sensordata, group.sensor_adr,
+                  inputs=[d.qpos, d.qvel, d.qacc_warmstart, d.sensordata, u.sensor_adr,
                           lay.obj_qpos, lay.obj_qvel, run.start, run.com, run.pre, run.limits,
                           run.step, run.obj_hist, run.wrench_hist, run.reset_hist, run.bad])
 
-    def _start(self, group: _Group, run: _Run, init: tuple[np.ndarray, ...],
+    def _start(self, u: _Union, run: _Run, init: tuple[np.ndarray, ...],
                rec: _Recorder | None = None) -> None:
         """Reset the Data (time, warm start, contacts, overflow flags...) and write the initial
         states and reset limits (and zero the recorder's counters)."""
         mjw = _mjw()
         qpos, ctrl, mocap_pos, mocap_quat, start, com, limits = init
         d = run.data
-        mjw.reset_data(group.model, d)
+        mjw.reset_data(u.model, d)
         d.qpos.assign(qpos)
         d.ctrl.assign(ctrl)
         d.mocap_pos.assign(mocap_pos[:, None])
@@ -676,7 +934,7 @@ class WarpBackend(Backend):
         if rec is not None:
             rec.count.zero_()
 
-    def _simulate(self, group: _Group, run: _Run, lay: Layout, steps: int,
+    def _simulate(self, u: _Union, run: _Run, lay: Layout, steps: int,
                   init: tuple[np.ndarray, ...], graph: bool, rec: _Recorder | None = None
                   ) -> None:
         """Run the T steps from ``init``; with ``rec`` (``run.recorder``), recording contacts
@@ -685,38 +943,55 @@ class WarpBackend(Backend):
         owner = run if rec is None else rec  # whose warm-up and graph
         with self._scoped_device():
             if not (run.warm and owner.warm):  # build every kernel outside any capture
-                self._start(group, run, init, rec)
-                self._step(group, run, lay, rec)
+                self._start(u, run, init, rec)
+                self._step(u, run, lay, rec)
                 run.warm = owner.warm = True
-            self._start(group, run, init, rec)
+            self._start(u, run, init, rec)
             if not graph:
                 for _ in range(steps):
-                    self._step(group, run, lay, rec)
+                    self._step(u, run, lay, rec)
                 return
             if owner.graph is None:
                 # Every module was loaded by the warm-up step: capture without loading all of
                 # Warp's registered modules (mujoco-warp registers many this never uses).
-                with wp.ScopedCapture(device=self._device, force_module_load=False) as capture:
+                with stage("physics.capture"), wp.ScopedCapture(
+                        device=self._device, force_module_load=False) as capture:
                     for _ in range(steps):
-                        self._step(group, run, lay, rec)
+                        self._step(u, run, lay, rec)
                 owner.graph = capture.graph
             wp.capture_launch(owner.graph)
 
     # -- the rollout ------------------------------------------------------------------------
 
-    def _groups_of(self, scenes: Sequence[Scene], idx: np.ndarray) -> list[list[int]]:
-        """The used scenes' indices, grouped by what one Model can hold (see _kind), each
-        group compiled at its largest object's part count."""
+    def _groups_of(self, scenes: Sequence[Scene], idx: np.ndarray
+                   ) -> list[tuple[list[int], int]]:
+        """The used scenes' indices, grouped by what one Model can hold (see _kind), with the
+        object padding they compile at: the most parts of the kind's scenes so far (so that
+        later rollouts reuse the unions of earlier ones)."""
         kinds: dict[tuple, list[int]] = {}
-        for s in range(len(scenes)):
-            if (idx == s).any():
-                kinds.setdefault(_kind(scenes[s]), []).append(s)
+        for s in np.unique(idx).tolist():
+            kinds.setdefault(_kind(scenes[s]), []).append(s)
         groups: dict[tuple, list[int]] = {}
+        pads = {}
         for k, members in kinds.items():
-            pad = max(len(scenes[s].obj.parts) for s in members)
+            pad = pads[k] = max(self._pads.get(k, 0),
+                                *(len(scenes[s].obj.parts) for s in members))
+            self._pads[k] = pad
             for s in members:
                 groups.setdefault((k, self._compiled(scenes[s], pad).signature), []).append(s)
-        return list(groups.values())
+        return [(members, pads[k]) for (k, _), members in groups.items()]
+
+    def prepare(self, scenes: Sequence[Scene], worlds: int = 1) -> None:
+        """Build the union Model that holds every mesh of ``scenes`` in rows for ``worlds``
+        worlds (and compile the scenes at their kind's padding): a later rollout of scenes of
+        those objects, whatever their hands and poses, reuses it and the graphs captured on it
+        instead of growing a new union (and capturing anew) each time an object appears."""
+        scenes = list(scenes)
+        if not scenes:
+            return
+        n = _bucket(int(worlds)) if self.world_buckets else int(worlds)
+        for members, pad in self._groups_of(scenes, np.arange(len(scenes))):
+            self._union_for([self._compiled(scenes[s], pad) for s in members], max(1, n))
 
     def rollout(self, scenes: Sequence[Scene], vartheta: np.ndarray, translation: np.ndarray,
                 steps: int, *, scene_index: np.ndarray | None = None,
@@ -743,27 +1018,39 @@ class WarpBackend(Backend):
         bad = np.zeros(n_world, dtype=bool)
         hand_qpos = np.zeros((n_world, lay.n_hinge))
         limits = np.array([reset_distance, reset_angle], dtype=np.float32)
-        for members in self._groups_of(scenes, idx):  # one Model, one launch per group
+        self.last_groups = []
+        for members, pad in self._groups_of(scenes, idx):  # one Model, one launch per group
             per = [np.flatnonzero(idx == s) for s in members]
             rows = np.concatenate(per)
-            group = self._batched([scenes[s] for s in members], [len(r) for r in per])
+            n = len(rows)
+            cap = _bucket(n) if self.world_buckets else n
+            comps = [self._compiled(scenes[s], pad) for s in members]
+            counts = [len(r) for r in per]
+            u = self._union_for(comps, cap)
+            run = self._run(u, cap, steps,
+                            int(sum(c.nconmax * k for c, k in zip(comps, counts, strict=True))),
+                            max(c.njmax for c in comps))
+            self._place(u, comps, counts, cap)
             init = self._init(lay, [scenes[s] for s in members], vartheta, translation, per,
-                              limits)
-            run = self._run(group, steps)
+                              limits, cap)
+            self.last_groups.append(_Placed(tuple(scenes[s] for s in members), tuple(comps),
+                                            tuple(counts), u, run))
             flags = None if recorded is None else np.isin(rows, recorded)
-            rec = None if flags is None or not flags.any() else self._recorder(group, run,
-                                                                               steps, flags)
-            self._simulate(group, run, lay, steps, init, self.graph, rec)
-            overflow = run.data.overflow.numpy()
-            if overflow.any():
-                self._check_overflow(group, overflow, members, lay, steps, init)
-            if rec is not None:
-                pieces.append(self._records(group, rec, rows, members))
-            obj[rows] = run.obj_hist.numpy()
-            wrench[rows] = run.wrench_hist.numpy()
-            reset[rows] = run.reset_hist.numpy() != 0
-            bad[rows] = run.bad.numpy() != 0
-            hand_qpos[rows] = run.data.qpos.numpy()[:, :lay.n_hinge]
+            rec = None if flags is None or not flags.any() else self._recorder(
+                u, run, steps, comps, counts, flags)
+            with stage("physics.run"):  # the launches (or graph) and the copies back
+                self._simulate(u, run, lay, steps, init, self.graph, rec)
+                overflow = run.data.overflow.numpy()[:n]
+                if overflow.any():
+                    self._check_overflow(u, overflow, members, scenes, comps, counts, lay,
+                                         steps, init)
+                if rec is not None:
+                    pieces.append(self._records(rec, rows, members, scenes))
+                obj[rows] = run.obj_hist.numpy()[:n]
+                wrench[rows] = run.wrench_hist.numpy()[:n]
+                reset[rows] = run.reset_hist.numpy()[:n] != 0
+                bad[rows] = run.bad.numpy()[:n] != 0
+                hand_qpos[rows] = run.data.qpos.numpy()[:n, :lay.n_hinge]
 
         obj_pos, obj_quat, obj_vel = obj[..., :3], obj[..., 3:7], obj[..., 7:10]
         contacts = np.rint(wrench[..., 0]).astype(np.int64)
@@ -777,12 +1064,14 @@ class WarpBackend(Backend):
         return RolloutResult(contacts, force, torque, obj_pos.copy(), obj_quat.copy(), reset,
                              hand_qpos, failed, records)
 
-    def _recorder(self, group: _Group, run: _Run, steps: int, flags: np.ndarray) -> _Recorder:
+    def _recorder(self, u: _Union, run: _Run, steps: int, comps: list[_SceneModel],
+                  counts: list[int], flags: np.ndarray) -> _Recorder:
         """``run``'s recorder, (re)allocated if it has fewer rows a step than the flagged worlds
-        can have contacts (at most the pool), its world flags set to ``flags`` (n,) bool."""
+        can have contacts (at most the pool), its world flags set to ``flags`` (n,) bool (the
+        padding worlds after them are not recorded)."""
         wp = _wp()
-        most = np.repeat([c.most for c in group.members], group.counts)
-        need = int(min(group.naconmax, most[flags].sum()))
+        most = np.repeat([c.most for c in comps], counts)
+        need = int(min(run.naconmax, most[flags].sum()))
         rec = run.recorder
         if rec is None or rec.capacity < need:
             with self._scoped_device():
@@ -790,16 +1079,17 @@ class WarpBackend(Backend):
                 rows = (*(wp.zeros(shape, dtype=wp.int32) for _ in range(4)),
                         *(wp.zeros(shape, dtype=wp.vec3) for _ in range(3)),
                         wp.zeros(shape, dtype=wp.float32))
-                roles = tuple(wp.array(r.astype(np.int32), dtype=wp.int32)
-                              for r in group.roles)
-                rec = run.recorder = _Recorder(need, wp.zeros(len(flags), dtype=wp.int32),
+                roles = tuple(wp.array(r.astype(np.int32), dtype=wp.int32) for r in u.roles)
+                rec = run.recorder = _Recorder(need, wp.zeros(run.data.nworld, dtype=wp.int32),
                                                wp.zeros(steps, dtype=wp.int32), rows, roles)
-        rec.recorded.assign(flags.astype(np.int32))
+        padded = np.zeros(run.data.nworld, dtype=np.int32)
+        padded[:len(flags)] = flags
+        rec.recorded.assign(padded)
         return rec
 
     @staticmethod
-    def _records(group: _Group, rec: _Recorder, rows: np.ndarray, members: list[int]
-                 ) -> ContactRecord:
+    def _records(rec: _Recorder, rows: np.ndarray, members: list[int],
+                 scenes: Sequence[Scene]) -> ContactRecord:
         """The recorder's rows after a rollout as a :class:`ContactRecord` (worlds renumbered
         to the batch's, ``rows``), in step then contact-slot order; CapacityError if a step
         had more rows than the recorder holds."""
@@ -808,8 +1098,8 @@ class WarpBackend(Backend):
             raise CapacityError(
                 f"mujoco-warp recorded more contacts in a step ({int(count.max())}) than the "
                 f"{rec.capacity} its recorded worlds can have (scenes "
-                f"{[c.scene.name for c in group.members]})",
-                [(m, c.scene.name) for m, c in zip(members, group.members, strict=True)])
+                f"{[scenes[m].name for m in members]})",
+                [(m, scenes[m].name) for m in members])
         world, slot, link, part, pos, normal, force, dist = (a.numpy() for a in rec.rows)
         keep = np.arange(rec.capacity)[None] < count[:, None]  # (T, capacity)
         step = np.nonzero(keep)[0]
@@ -820,22 +1110,30 @@ class WarpBackend(Backend):
 
     @staticmethod
     def _init(lay: Layout, members: list[Scene], vartheta: np.ndarray, translation: np.ndarray,
-              per: list[np.ndarray], limits: np.ndarray) -> tuple[np.ndarray, ...]:
+              per: list[np.ndarray], limits: np.ndarray, n: int) -> tuple[np.ndarray, ...]:
         """float32 (qpos, ctrl, mocap_pos, mocap_quat, start pose (n, 7), centre of mass (n, 3),
-        limits) of a group's worlds (members[i]'s at rows per[i] of vartheta / translation);
-        every entry but limits is per world."""
+        limits) of a group's ``n`` worlds (members[i]'s at rows per[i] of vartheta /
+        translation; then padding worlds: the last world's hand moved _PAD_OFFSET away); every
+        entry but limits is per world."""
         f32 = functools.partial(np.ascontiguousarray, dtype=np.float32)
         states = [world_states(s, vartheta[r], translation[r])
                   for s, r in zip(members, per, strict=True)]
-        qpos = np.concatenate([w.qpos for w in states])
-        return (f32(qpos), f32(np.concatenate([w.ctrl for w in states])),
-                f32(np.concatenate([w.mocap_pos for w in states])),
-                f32(np.concatenate([w.mocap_quat for w in states])),
-                f32(qpos[:, lay.obj_qpos:lay.obj_qpos + 7]),
-                f32(np.concatenate([np.broadcast_to(s.obj.com, (len(r), 3))
-                                    for s, r in zip(members, per, strict=True)])), limits)
+        com = np.concatenate([np.broadcast_to(s.obj.com, (len(r), 3))
+                              for s, r in zip(members, per, strict=True)])
+        qpos, ctrl, mocap_pos, mocap_quat = (
+            np.concatenate([getattr(w, f) for w in states])
+            for f in ("qpos", "ctrl", "mocap_pos", "mocap_quat"))
+        extra = n - len(qpos)
+        if extra:
+            qpos, ctrl, mocap_pos, mocap_quat, com = (
+                np.concatenate((a, np.repeat(a[-1:], extra, axis=0)))
+                for a in (qpos, ctrl, mocap_pos, mocap_quat, com))
+            mocap_pos[-extra:, 0] += _PAD_OFFSET
+        return (f32(qpos), f32(ctrl), f32(mocap_pos), f32(mocap_quat),
+                f32(qpos[:, lay.obj_qpos:lay.obj_qpos + 7]), f32(com), limits)
 
-    def _check_overflow(self, group: _Group, overflow: np.ndarray, members: list[int],
+    def _check_overflow(self, u: _Union, overflow: np.ndarray, members: list[int],
+                        scenes: Sequence[Scene], comps: list[_SceneModel], counts: list[int],
                         lay: Layout, steps: int, init: tuple[np.ndarray, ...]) -> None:
         """Raise CapacityError naming the scenes (and their index in ``scenes``) whose worlds
         overflowed. Per-world overflows (constraint rows) name their worlds; the shared contact
@@ -847,14 +1145,16 @@ class WarpBackend(Backend):
             hit |= overflow & bit
         if not hit.any():
             return
-        owner = np.repeat(np.arange(len(members)), group.counts)
+        owner = np.repeat(np.arange(len(members)), counts)
         pool = flags["BROADPHASE"] | flags["NARROWPHASE"]
         culprits: dict[int, np.ndarray] = {}  # member position -> its worlds' flags
         if (hit & pool).any() and len(members) > 1:
-            start = np.cumsum((0, *group.counts))
-            for i, comp in enumerate(group.members):
-                alone = self._build([comp.scene], [group.counts[i]])
-                run = self._new_run(alone, steps)
+            start = np.cumsum((0, *counts))
+            for i, comp in enumerate(comps):
+                k = counts[i]
+                alone = self._new_union([comp], k, None)
+                run = self._new_run(alone, k, steps, comp.nconmax * k, comp.njmax)
+                self._place(alone, [comp], [k], k)
                 self._simulate(alone, run, lay, steps,
                                tuple(a[start[i]:start[i + 1]] for a in init[:6]) + init[6:],
                                graph=False)
@@ -868,12 +1168,12 @@ class WarpBackend(Backend):
             culprits = {i: hit[owner == i] for i in range(len(members))}
         parts = []
         for i, h in culprits.items():
-            comp = group.members[i]
+            comp = comps[i]
             names = ", ".join(f"{k} in {int(((h & b) != 0).sum())} of {len(h)} worlds"
                               for k, b in flags.items() if (h & b).any())
-            parts.append(f"scenes[{members[i]}] {comp.scene.name!r} ({names}; nconmax="
+            parts.append(f"scenes[{members[i]}] {scenes[members[i]].name!r} ({names}; nconmax="
                          f"{comp.nconmax}, njmax={comp.njmax} per world)")
         raise CapacityError("mujoco-warp overflowed its preallocated contacts or constraint "
                             "rows, so some were dropped, in " + "; ".join(parts)
                             + ". Pass larger nconmax / njmax to WarpBackend.",
-                            [(members[i], group.members[i].scene.name) for i in culprits])
+                            [(members[i], scenes[members[i]].name) for i in culprits])
