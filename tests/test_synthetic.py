@@ -7,7 +7,7 @@ import torch
 from hoe_train.data.schema import FLAGS, check_sample
 from hoe_train.data.shards import CanonicalDataset, validate_dataset
 from hoe_train.data.synth_cli import main, write_synthetic
-from hoe_train.data.synthetic import SynthConfig, generate_batch
+from hoe_train.data.synthetic import SynthConfig, generate_batch, generate_columns
 from hoe_train.geometry.silhouette import ellipse_mask, pinhole_ellipse
 from hoe_train.hand import HandModel
 
@@ -287,6 +287,25 @@ def test_stored_verdicts_are_what_evaluation_simulates(simulated):
         np.testing.assert_array_equal([s["stability_cost"] for s in rows], cost.astype(np.float32))
         np.testing.assert_array_equal([s["sim_displacement"] for s in rows],
                                       disp.astype(np.float32))
+
+
+def test_verdicts_do_not_depend_on_the_backends_history():
+    """Issue 20: the verdicts' backend is kept for the process (its compiled models, on a GPU
+    its Models and graphs, serve every later batch: shared_backend). A batch is the same,
+    bit for bit on MuJoCo C, from a fresh backend and after other batches went through it."""
+    from hoe_train.data.verdict import shared_backend
+
+    cfg = SynthConfig(hand_only=0.0, object_only=0.0)
+    shared_backend.cache_clear()
+    fresh = generate_columns(3, 1, 6, cfg, threads=1)
+    generate_columns(3, 0, 6, cfg, threads=1)
+    again = generate_columns(3, 1, 6, cfg, threads=1)
+    assert fresh["has"][:, SIM].all()
+    for name, v in fresh.items():
+        if isinstance(v, list):
+            assert v == again[name], name
+        else:
+            np.testing.assert_array_equal(v, again[name], err_msg=name)
 
 
 def test_keep_unstable_keeps_the_first_grasps_flagged(simulated):

@@ -125,10 +125,12 @@ class _Background:
 def write_synthetic(out, n: int, *, seed: int = 0, workers: int = 1, batch_size: int = 32,
                     shard_size: int = 1024, hand_only: float = 0.1, object_only: float = 0.1,
                     contact_sheet_path=None, progress: bool = True, device: str = "cpu",
-                    backend: str = "auto", keep_unstable: bool = False) -> dict:
+                    backend: str = "auto", keep_unstable: bool = False,
+                    simulate: bool = True) -> dict:
     """Generate ``n`` samples into ``out`` (grasps, rendering and the physics ``backend`` on
-    ``device``; "auto" as :func:`resolve_device`); returns a summary (counts per kind, held
-    hand-and-object samples, seconds)."""
+    ``device``; "auto" as :func:`resolve_device`; ``simulate=False``: no physics verdicts, the
+    first grasps kept); returns a summary (counts per kind, held hand-and-object samples,
+    seconds)."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
 
     from .contact_sheet import contact_sheet
@@ -142,7 +144,7 @@ def write_synthetic(out, n: int, *, seed: int = 0, workers: int = 1, batch_size:
     from ..physics.backend import resolve_backend
 
     config = SynthConfig(hand_only=hand_only, object_only=object_only, backend=backend,
-                         keep_unstable=keep_unstable)  # validates the shares
+                         keep_unstable=keep_unstable, simulate=simulate)  # checks the shares
     device = resolve_device(device)
     resolve_backend(backend, device)  # an unknown name fails here, listing the registered ones
     threads = max(1, (os.cpu_count() or 1) // workers)  # a CPU backend's, per worker

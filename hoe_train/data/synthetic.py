@@ -115,6 +115,27 @@ def _objects(n_random: int) -> tuple[tuple[ObjectSpec, ...], tuple, GraspObjects
     return specs, meshes, grasp_objects(parts, [s.size for s in specs])
 
 
+@functools.lru_cache(maxsize=4)
+def _priming_scenes(n_random: int) -> tuple:
+    """One scene per catalogue object as the verdicts build theirs (the object's reference mesh
+    and collision parts, ``evaluation.simulate.scenes_of``), beside the template hand: what a
+    device backend prepares its shared Model with (``Backend.prepare``)."""
+    from ..evaluation.simulate import object_mesh_of
+    from ..physics.decompose import COLLISION
+    from ..physics.scene import object_from_mesh, scene_from_state
+
+    f32 = FIELDS["object_mass"][0].type, FIELDS["object_friction"][0].type  # as stored
+    out = []
+    for s in _objects(n_random)[0]:
+        obj = object_from_mesh(object_mesh_of({"object_mesh": f"catalogue:{s.id}"}), np.eye(3),
+                               np.array([0.0, 0.0, 0.1]), mass=float(f32[0](s.mass)),
+                               friction=float(f32[1](s.friction)),
+                               collision=COLLISION["mesh"], name=s.id)
+        out.append(scene_from_state(np.zeros((16, 3)), np.zeros((16, 3)), obj=obj,
+                                    name=f"catalogue-{s.id}"))
+    return tuple(out)
+
+
 @constant_cache(maxsize=4)
 def _full_k(device: torch.device) -> torch.Tensor:
     return torch.tensor(FULL_IMAGE_K, dtype=F64, device=device)
@@ -163,12 +184,17 @@ def generate_columns(seed: int, batch_index: int, batch_size: int,
     kinematics and rendering run on ``device``, and the physics verdicts on
     ``config.backend`` there (``threads``: a CPU backend's threads); the random draws come
     from CPU generators, so the scenes do not depend on it."""
+    from ..stages import stage  # named ranges (bench/synth.py --profile, --stages)
+
+    with stage("synth.batch"):
+        return _generate_columns(seed, batch_index, batch_size, config, device, threads)
+
+
+def _generate_columns(seed, batch_index, batch_size, config, device, threads) -> dict:
     from ..render import backgrounds, crop_to_box, render, shade, visible_masks
+    from ..stages import stage
 
     cfg = config or SynthConfig()
-    # Named ranges for torch.profiler (bench/synth.py --profile); they cost about a
-    # microsecond each when no profiler runs.
-    stage = torch.profiler.record_function
     rng = np.random.default_rng([seed, batch_index])
     gen = torch.Generator().manual_seed(int(rng.integers(2**62)))
     specs, meshes, geom = _objects(cfg.n_random_objects)
@@ -323,48 +349,56 @@ def _held_grasps(cfg, geom, specs, choice, kind, grasp, rot, palm, ids, regen, d
     (some objects are all but unholdable for this hand: a 300 mm column 10 mm thick); one that
     never held keeps its last grasp, its verdict saying so. Returns the grasps, rotations and
     object choices (updated in place), and (held, Disp. [m], SC) of the rows of kind 0."""
-    from .verdict import displacement, ground_truth_scenes, held_and_cost, verdict_backend
+    from ..stages import stage
+    from .verdict import displacement, ground_truth_scenes, held_and_cost, shared_backend
 
     sim = np.flatnonzero(kind == 0)
-    backend = verdict_backend(cfg.backend, str(device), threads)
-    try:
-        def simulate(rows, g, r):  # rows: batch rows of the grasps g, rotations r (device)
+    # Kept for the process: its compiled scenes, and on a GPU its Models and captured graphs,
+    # serve the next batches (a new backend per batch would rebuild them all).
+    backend = shared_backend(cfg.backend, str(device), threads)
+    if backend.uses_devices:  # its shared Model holds every catalogue object from the start
+        # (one captured graph per world count for the whole process)
+        backend.prepare(_priming_scenes(cfg.n_random_objects), len(kind))
+
+    def simulate(rows, g, r):  # rows: batch rows of the grasps g, rotations r (device)
+        with stage("synth.simulate.scenes"):
             p = palm[torch.as_tensor(rows, device=palm.device)]
             theta, state, obj_rot, obj_pos = _posed(g, r, p)
             cols = _columns_3d(kind[rows], [specs[choice[b]] for b in rows],
                                [ids[b] for b in rows], g, theta, state, obj_rot, obj_pos, p)
             samples = [{k: v[j] for k, v in cols.items()} for j in range(len(rows))]
             scenes, _ = ground_truth_scenes(samples)
+        with stage("synth.simulate.held"):
             return scenes, held_and_cost(scenes, backend)
 
-        rows = torch.as_tensor(sim, device=rot.device)
-        scenes, (held, cost) = simulate(sim, _rows(grasp, rows), rot[rows])
-        final = dict(zip(sim.tolist(), scenes, strict=True))
-        held_b = dict(zip(sim.tolist(), held.tolist(), strict=True))
-        cost_b = dict(zip(sim.tolist(), cost.tolist(), strict=True))
-        todo = sim[~held]
-        for round_ in range(0 if cfg.keep_unstable else cfg.hold_rounds):
-            if len(todo) == 0:
-                break
-            if round_ >= cfg.hold_rounds // 2:
-                choice[todo] = torch.randint(len(specs), (len(todo),), generator=regen).numpy()
-            k = max(1, min(cfg.hold_candidates, math.ceil(0.5 * len(sim) / len(todo))))
-            rows = np.repeat(todo, k)  # the candidates of one row are adjacent
+    rows = torch.as_tensor(sim, device=rot.device)
+    scenes, (held, cost) = simulate(sim, _rows(grasp, rows), rot[rows])
+    final = dict(zip(sim.tolist(), scenes, strict=True))
+    held_b = dict(zip(sim.tolist(), held.tolist(), strict=True))
+    cost_b = dict(zip(sim.tolist(), cost.tolist(), strict=True))
+    todo = sim[~held]
+    for round_ in range(0 if cfg.keep_unstable else cfg.hold_rounds):
+        if len(todo) == 0:
+            break
+        if round_ >= cfg.hold_rounds // 2:
+            choice[todo] = torch.randint(len(specs), (len(todo),), generator=regen).numpy()
+        k = max(1, min(cfg.hold_candidates, math.ceil(0.5 * len(sim) / len(todo))))
+        rows = np.repeat(todo, k)  # the candidates of one row are adjacent
+        with stage("synth.simulate.redraw"):
             g = sample_grasps(geom.take(choice[rows]), generator=regen, config=cfg.grasp,
                               device=device)
             r = random_rotations(len(rows), regen, device)
-            scenes, (held, cost) = simulate(rows, g, r)
-            # the held candidate of least stability cost (or the first, if none held)
-            best = np.where(held, cost, np.inf).reshape(-1, k).argmin(1)
-            for j, b in enumerate(todo.tolist()):
-                c = j * k + int(best[j])
-                _put(grasp, b, g, c)
-                rot[b] = r[c]
-                final[b], held_b[b], cost_b[b] = scenes[c], bool(held[c]), float(cost[c])
-            todo = np.array([b for b in todo.tolist() if not held_b[b]], dtype=np.int64)
+        scenes, (held, cost) = simulate(rows, g, r)
+        # the held candidate of least stability cost (or the first, if none held)
+        best = np.where(held, cost, np.inf).reshape(-1, k).argmin(1)
+        for j, b in enumerate(todo.tolist()):
+            c = j * k + int(best[j])
+            _put(grasp, b, g, c)
+            rot[b] = r[c]
+            final[b], held_b[b], cost_b[b] = scenes[c], bool(held[c]), float(cost[c])
+        todo = np.array([b for b in todo.tolist() if not held_b[b]], dtype=np.int64)
+    with stage("synth.simulate.displacement"):
         disp = displacement([final[b] for b in sim.tolist()], backend)
-    finally:
-        backend.close()
     return grasp, rot, choice, (np.array([held_b[b] for b in sim.tolist()]), disp,
                                 np.array([cost_b[b] for b in sim.tolist()]))
 

@@ -18,9 +18,12 @@ not held. Scenes are in the scene frame (camera axes, palm centre at the origin,
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
-__all__ = ["ground_truth_scenes", "held_and_cost", "displacement", "verdict_backend"]
+__all__ = ["ground_truth_scenes", "held_and_cost", "displacement", "verdict_backend",
+           "shared_backend"]
 
 
 def verdict_backend(name: str = "auto", device: str | None = None, threads: int | None = None):
@@ -33,6 +36,13 @@ def verdict_backend(name: str = "auto", device: str | None = None, threads: int 
     cls = backend_class(name)
     return make_backend(name, device=device if cls.uses_devices else None,
                         threads=threads if cls.threaded else None)
+
+
+@functools.lru_cache(maxsize=4)
+def shared_backend(name: str = "auto", device: str | None = None, threads: int | None = None):
+    """:func:`verdict_backend` made once per process and arguments and kept open (the
+    generator's: its caches of compiled scenes, Models and graphs serve every batch)."""
+    return verdict_backend(name, device, threads)
 
 
 def ground_truth_scenes(samples: list[dict]) -> tuple[list, list[str]]:
