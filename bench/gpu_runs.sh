@@ -8,7 +8,7 @@
 #                                       multigpu multigpu_train multigpu_refine
 #                                       refine19 refine19_hull refine19_paper refine19_validate
 #                                       refine19_new refine19_profile refine19_old
-#                                       refine20_cpu refine20_gpu refine20_validate
+#                                       refine20_cpu refine20_gpu refine20_validate synth20
 #                                       (default: synth physics); logs go to $OUT (or ./gpu_logs)
 #
 # Expects the Python packages the GPU machine lacks under /tmp/site (warp-lang, mujoco,
@@ -74,6 +74,23 @@
 # (refine19_paper: the record kernel now computes the wrench on the device), physics_validation
 # on the new validation scenes, and the CUDA physics tests. Disp. (Hasson) needs pybullet, which
 # the packages lack: `python bench/refine_held.py --rescore FILE` adds it on the CPU afterwards.
+# synth20 (issue 20: generation with the physics verdicts at >= 1,000 samples/s on one GPU; needs
+# p0 and p1, not warp-clang) runs bench/synth.py in one process with --stages, which prints each
+# batch's seconds by named stage as the batch ends (synth.simulate.* of the verdicts,
+# physics.compile / write / union / capture / run of mujoco-warp) and any stage of 5 s or more
+# at once, so a step cut off by its timeout still says where the time went. Step 1
+# (synth20_profile, limit 200 s): a warm-up batch of 512 (it pays the cold compile of
+# mujoco-warp's and the renderer's kernels, 50-100 s, builds the catalogue's shared Model and
+# captures a graph for each new world count), then the end to end at batch 512 with the verdicts
+# and without. Step 2 (synth20_e2e, limit 130 s): the same at batch 1024 (2048 samples after a
+# warm-up batch), the kernels then loaded from the warp cache. Expected (CPU profile of
+# 2026-12-22, same code; the GPU machine's cores are faster): the verdicts simulate about 3
+# scenes a sample (the held-or-dropped rollout of each grasp, 4-6 rounds of redrawn candidates,
+# the final Disp. rollout), about 7 launches of T = 120 a batch whatever its size (1.5-3 ms a
+# step at 300-2,000 worlds: 1.5-2.5 s a batch), and the host builds and writes each scene (no
+# MJCF or compile since the object templates; scenes_of, the template write and the start state:
+# about 3-4 ms a scene on the CPU here): so about 100-300 samples/s with the verdicts, host-bound,
+# and some 1,000-2,000 without; the stage lines give the split.
 set -u
 out="${OUT:-gpu_logs}"
 refine_input="${REFINE_INPUT:-.cache/bench/mixed-g3-n64-seed0-r62-b32.json}"
@@ -226,12 +243,18 @@ for g in "${groups[@]}"; do
         --backends mujoco warp-cuda
       step refine19_physics_cuda_tests 180 python3 -m pytest -q -m cuda \
         tests/test_physics_warp.py -p no:cacheprovider ;;
+    synth20)  # issue 20: the verdicts' cost by stage, then samples/s with and without them
+      step synth20_profile 200 python3 bench/synth.py --device cuda --workers 1 --e2e-only \
+        --stages --warmup 512 --n 512 --batch-size 512 --verdicts both
+      step synth20_e2e 130 python3 bench/synth.py --device cuda --workers 1 --e2e-only \
+        --stages --warmup 1024 --n 2048 --batch-size 1024 --verdicts both ;;
     *) echo "unknown group $g (synth synth_tests physics physics_tests train train_compile"\
          "train_compile_step quality"\
          "quality_start"\
          "quality_wait infer cuda_tests penetration multigpu multigpu_train"\
          "multigpu_refine refine19 refine19_new refine19_profile refine19_old refine19_hull"\
-         "refine19_paper refine19_validate refine20_cpu refine20_gpu refine20_validate)"
+         "refine19_paper refine19_validate refine20_cpu refine20_gpu refine20_validate"\
+         "synth20)"
        exit 2 ;;
   esac
 done

@@ -1,7 +1,8 @@
 """Benchmark: the built-in synthetic dataset, samples per second end to end and per stage.
 
     python bench/synth.py [--n 256] [--workers 2] [--batch-size 32] [--device cpu|cuda]
-                          [--sweep 32 128 256] [--profile]
+                          [--sweep 32 128 256] [--profile] [--stages] [--e2e-only]
+                          [--warmup N] [--verdicts on|off|both]
     python bench/synth.py --quality 48 [--baseline DIR] [--seed 0]
 
 With ``--device cuda`` grasps, kinematics, rendering, backgrounds and shading run on the GPU
@@ -19,6 +20,16 @@ bound by kernel launches, so the time per sample falls with the batch); ``--prof
 where one batch's time goes, by the generator's named stages (``synth.*``) and by operation,
 host and device.
 
+``--stages`` prints, as each batch of this process ends (flushed, so that a run cut off by a
+timeout still says where its time went), the batch's seconds by named stage
+(``hoe_train.stages``: ``synth.*`` of the generator, ``physics.*`` of the backend: compile,
+write, union, capture, run; outer stages include inner ones), and at once any single stage
+that took 5 s or more. ``--e2e-only`` skips the stage rows and times the end to end alone;
+``--warmup N`` first generates one batch of N samples in this process (the kernels' compile,
+the backend's caches and captured graphs: the steady state the end to end then measures, with
+one worker: in this process); ``--verdicts both`` times the end to end with the physics
+verdicts and then without them (``off``: without only).
+
 ``--quality N`` measures the ground truth instead: N hand-and-object samples (batches of
 ``--batch-size``, ``--seed``) generated in this process, each re-simulated from its stored values
 as evaluation simulates a ground truth (``hoe_train.data.verdict``: the scene of
@@ -33,6 +44,7 @@ subprocess and measured here, in the same run. Targets (issue 20): held >= 95 %,
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import subprocess
@@ -49,6 +61,31 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from hoe_train.data.grasps import sample_grasps  # noqa: E402
 from hoe_train.data.synth_cli import write_synthetic  # noqa: E402
 from hoe_train.data.synthetic import SynthConfig, generate_batch  # noqa: E402
+from hoe_train.stages import listen  # noqa: E402
+
+SLOW_STAGE = 5.0  # [s]: a stage this long is printed as it ends
+
+
+class _StagePrinter:
+    """A stage listener: each batch's seconds by stage, one line as the batch ends (the
+    generator's outermost stage, synth.batch), and any slow stage at once."""
+
+    def __init__(self) -> None:
+        self.seconds: dict[str, float] = {}
+        self.calls: dict[str, int] = {}
+        self.batches = 0
+
+    def __call__(self, name: str, seconds: float) -> None:
+        if name != "synth.batch":
+            self.seconds[name] = self.seconds.get(name, 0.0) + seconds
+            self.calls[name] = self.calls.get(name, 0) + 1
+            if seconds >= SLOW_STAGE:
+                print(f"#   slow stage {name}: {seconds:.1f} s", flush=True)
+            return
+        rows = " | ".join(f"{k} {v:.2f}/{self.calls[k]}" for k, v in sorted(self.seconds.items()))
+        print(f"# stages, batch {self.batches} ({seconds:.2f} s; s/calls): {rows}", flush=True)
+        self.batches += 1
+        self.seconds, self.calls = {}, {}
 
 
 def _best(fn, repeats: int) -> float:
@@ -72,6 +109,13 @@ def main() -> None:
     ap.add_argument("--sweep", type=int, nargs="*", default=[],
                     help="batch sizes to time generate_batch at")
     ap.add_argument("--profile", action="store_true")
+    ap.add_argument("--stages", action="store_true",
+                    help="print each batch's seconds by named stage as it ends")
+    ap.add_argument("--e2e-only", action="store_true", help="the end to end figure alone")
+    ap.add_argument("--warmup", type=int, default=0, metavar="N",
+                    help="first generate one batch of N samples in this process")
+    ap.add_argument("--verdicts", choices=("on", "off", "both"), default="on",
+                    help="end to end with the physics verdicts, without, or both")
     ap.add_argument("--quality", type=int, default=0, metavar="N",
                     help="measure N hand-and-object samples of the ground truth instead")
     ap.add_argument("--baseline", type=Path, default=None,
@@ -83,24 +127,55 @@ def main() -> None:
         return
     if args.workers is None:
         args.workers = 1 if args.device.startswith("cuda") else os.cpu_count() or 1
-    print(f"# synth bench: cpus={os.cpu_count()}, workers={args.workers}, device={args.device}")
+    print(f"# synth bench: cpus={os.cpu_count()}, workers={args.workers}, device={args.device}",
+          flush=True)
+    with listen(_StagePrinter()) if args.stages else contextlib.nullcontext():
+        _run(args)
+
+
+def _run(args) -> None:
+    bs = args.batch_size
+    dev = args.device
+    if args.warmup:
+        t = time.perf_counter()
+        generate_batch(0, 10**6, args.warmup, device=dev)
+        print(f"warm-up ({dev})    : {time.perf_counter() - t:8.1f} s (one batch of {args.warmup}"
+              ", in this process)", flush=True)
+    if not args.e2e_only:
+        _stage_rows(args)
+    for simulate in {"on": (True,), "off": (False,), "both": (True, False)}[args.verdicts]:
+        with tempfile.TemporaryDirectory() as tmp:
+            summary = write_synthetic(Path(tmp) / "ds", args.n, seed=0, workers=args.workers,
+                                      batch_size=bs, progress=False, device=dev,
+                                      simulate=simulate)
+        label = "end to end" + ("" if simulate else ", no verdicts")
+        print(f"{label:18s}: {summary['samples_per_s']:8.1f} samples/s ({args.n} samples, "
+              f"batch {bs}, {args.workers} workers, {summary['seconds']:.1f} s)", flush=True)
+    if args.profile:  # last: a diagnostic, after every figure
+        _profile(bs, dev)
+
+
+def _stage_rows(args) -> None:
+    """Grasp synthesis, the in-process batch generation (with and without the verdicts), the
+    sweep and the render alone."""
     bs = args.batch_size
     sizes = torch.full((bs, 3), 0.06, dtype=torch.float64)
     dev = args.device
     t = _best(lambda: sample_grasps(sizes, generator=torch.Generator().manual_seed(0),
                                     device=dev), 2)
-    print(f"grasps ({dev})      : {t / bs * 1e3:8.2f} ms per sample (batch {bs})")
+    print(f"grasps ({dev})      : {t / bs * 1e3:8.2f} ms per sample (batch {bs})", flush=True)
     t = _best(lambda: generate_batch(0, 1, bs, device=dev), 2)
-    print(f"generate_batch ({dev}): {t / bs * 1e3:8.2f} ms per sample (batch {bs}, one process)")
+    print(f"generate_batch ({dev}): {t / bs * 1e3:8.2f} ms per sample (batch {bs}, one process)",
+          flush=True)
     for label, cfg in (("no verdicts", SynthConfig(simulate=False)),
                        ("first grasps", SynthConfig(keep_unstable=True))):
         t = _best(lambda c=cfg: generate_batch(0, 1, bs, c, device=dev), 2)
         print(f"  {label + ' (' + dev + ')':24s}: {t / bs * 1e3:8.2f} ms per sample (batch {bs}; "
-              "the physics verdicts left out, or of the first grasps only)")
+              "the physics verdicts left out, or of the first grasps only)", flush=True)
     for size in args.sweep:
         t = _best(lambda s=size: generate_batch(0, 1, s, device=dev), 2)
         print(f"generate_batch ({dev}): {t / size * 1e3:8.2f} ms per sample (batch {size}, "
-              f"one process; {size / t:7.1f} samples/s)")
+              f"one process; {size / t:7.1f} samples/s)", flush=True)
     if args.device == "cuda":
         import trimesh
 
@@ -122,14 +197,7 @@ def main() -> None:
             torch.cuda.synchronize()
 
         t = _best(run, 5)
-        print(f"render (cuda)     : {t / b * 1e3:8.3f} ms per image (batch {b})")
-    with tempfile.TemporaryDirectory() as tmp:
-        summary = write_synthetic(Path(tmp) / "ds", args.n, seed=0, workers=args.workers,
-                                  batch_size=bs, progress=False, device=dev)
-    print(f"end to end        : {summary['samples_per_s']:8.1f} samples/s ({args.n} samples, "
-          f"{args.workers} workers, {summary['seconds']:.1f} s)")
-    if args.profile:  # last: a diagnostic, after every figure
-        _profile(bs, dev)
+        print(f"render (cuda)     : {t / b * 1e3:8.3f} ms per image (batch {b})", flush=True)
 
 
 def _profile(batch_size: int, device: str) -> None:
