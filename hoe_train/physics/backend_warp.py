@@ -523,7 +523,7 @@ class WarpBackend(Backend):
 
     def __init__(self, config: PhysicsConfig | None = None, *, device: str | None = None,
                  graph: bool = True, nconmax: int | None = None, njmax: int | None = None,
-                 cache_size: int = 32, world_buckets: bool | None = None):
+                 cache_size: int = 48, world_buckets: bool | None = None):
         for key, v in (("nconmax", nconmax), ("njmax", njmax)):
             if v is not None and not (isinstance(v, int) and v >= 1):
                 raise ValueError(f"WarpBackend: {key} must be a positive integer, got {v!r}")
