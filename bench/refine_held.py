@@ -95,14 +95,12 @@ def _parser() -> argparse.ArgumentParser:
 def _variant(text: str) -> tuple[str, dict]:
     """``NAME=KEY:VALUE,...`` -> (NAME, {KEY: VALUE}), VALUE an int, float or string, KEY a
     field of RefineConfig (checked when the row runs)."""
-    import dataclasses as dc
-
     from hoe_train.refine.config import RefineConfig
 
     name, sep, rest = text.partition("=")
     if not sep or not name.isidentifier() or not rest:
         raise argparse.ArgumentTypeError(f"--variant {text!r}: expected NAME=KEY:VALUE,...")
-    fields = {f.name for f in dc.fields(RefineConfig)}
+    fields = {f.name for f in dataclasses.fields(RefineConfig)}
     out = {}
     for item in rest.split(","):
         key, sep, value = item.partition(":")
